@@ -1,0 +1,116 @@
+"""N MuJoCo simulations of the tabletop scene, stepped together in one process.
+
+This is the numpy core under :class:`~.batched_env.LiberoLikeEnv`. Keeping it free of
+torch makes it usable from the scripted experts and the gymnasium wrapper, and keeps
+the per-step Python work to a minimum (one ``mj_step(nstep=frame_skip)`` call and a few
+array copies per simulation).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from .layout import EE_OFFSET, STATE_DIM, apply_layout, read_states
+from .scene import (
+    FINGER_MAX_OPEN,
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    SceneConfig,
+    SceneIndex,
+    build_model,
+)
+
+__all__ = ["BatchedSim", "ACTION_DIM", "ACTION_SCALE"]
+
+ACTION_DIM = 4
+#: metres between the fingertip and its commanded target at full action
+ACTION_SCALE = 0.05
+# a state beyond these bounds means the integrator blew up
+_DIVERGED_QPOS = 10.0
+_DIVERGED_QVEL = 100.0
+
+
+class BatchedSim:
+    """``n`` simulations of one scene model.
+
+    Args:
+        n: number of simulations.
+        config: physics settings.
+
+    Example:
+        >>> from torchrl_extoken.envs.layout import empty_layout
+        >>> sim = BatchedSim(2)
+        >>> sim.reset([0, 1], [empty_layout(), empty_layout()])
+        >>> states, diverged = sim.step(np.zeros((2, 4)))
+        >>> states.shape, diverged.tolist()
+        ((2, 31), [False, False])
+    """
+
+    def __init__(self, n: int, config: SceneConfig = SceneConfig()):
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}.")
+        self.config = config
+        self.model = build_model(config)
+        self.index = SceneIndex(self.model)
+        self.datas = [mujoco.MjData(self.model) for _ in range(n)]
+        self.n = n
+        self._states = np.zeros((n, STATE_DIM))
+        self._renderer = None
+
+    def reset(self, ids, layouts) -> None:
+        """Resets simulations ``ids`` to the given init-state vectors."""
+        for i, layout in zip(ids, layouts):
+            apply_layout(self.model, self.datas[i], self.index, np.asarray(layout))
+
+    def states(self) -> np.ndarray:
+        """Current ``[n, STATE_DIM]`` state matrix (a fresh copy)."""
+        return read_states(self.datas, self.index, self._states).copy()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Applies ``actions [n, 4]`` for ``frame_skip`` physics steps.
+
+        Returns:
+            ``(states [n, STATE_DIM], diverged [n] bool)``. A diverged simulation is
+            left as it is; the caller ends its episode and resets it.
+        """
+        m, skip = self.model, self.config.frame_skip
+        lo, hi = WORKSPACE_LOW, WORKSPACE_HIGH
+        ee_site = self.index.ee_site
+        diverged = np.zeros(self.n, dtype=bool)
+        targets = actions[:, :3] * ACTION_SCALE
+        fingers = (1.0 - actions[:, 3]) * (0.5 * FINGER_MAX_OPEN)
+        for i, d in enumerate(self.datas):
+            # Targets are relative to where the fingertip is, not to the last target, so
+            # a blocked gripper does not wind up a large hidden offset.
+            d.ctrl[:3] = np.clip(d.site_xpos[ee_site] + targets[i], lo, hi) - EE_OFFSET
+            d.ctrl[3] = d.ctrl[4] = fingers[i]
+            mujoco.mj_step(m, d, nstep=skip)
+            if (
+                d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+                or not np.isfinite(d.qpos).all()
+                or np.abs(d.qpos).max() > _DIVERGED_QPOS
+                or np.abs(d.qvel).max() > _DIVERGED_QVEL
+            ):
+                diverged[i] = True
+        return self.states(), diverged
+
+    def render(self, ids=None) -> np.ndarray:
+        """Offscreen RGB frames ``[len(ids), 3, H, W]`` uint8 from the ``agentview`` camera.
+
+        Needs an offscreen GL backend (``MUJOCO_GL=egl`` or ``osmesa``).
+        """
+        if self._renderer is None:
+            size = self.config.image_size
+            self._renderer = mujoco.Renderer(self.model, height=size, width=size)
+        ids = range(self.n) if ids is None else ids
+        frames = []
+        for i in ids:
+            self._renderer.update_scene(self.datas[i], camera="agentview")
+            frames.append(self._renderer.render().transpose(2, 0, 1))
+        return np.stack(frames) if frames else np.zeros((0, 3, 1, 1), np.uint8)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,236 @@
+"""The task registry: four suites named after LIBERO's, with fixed init-state sets.
+
+=========  ===========================================  ==========  =========
+suite      what varies (after LIBERO)                    families    max steps
+=========  ===========================================  ==========  =========
+spatial    where things are; one skill (carry past wall)  route       110
+object     which object, and how it is moved              push_pick,  140
+                                                          which
+goal       the goal, in a shared set of objects           mixed       150
+long       two chained sub-goals                          chain       260
+=========  ===========================================  ==========  =========
+
+Max steps follow LIBERO's 220/280/300/520 at half the count: our gripper covers the
+table in about half the steps LIBERO's arm needs at its 20 Hz control rate.
+
+Init states are fixed per task and split: the ``train`` and ``eval`` sets are drawn
+from different seeds, and checked to be disjoint. Environments use ``train`` unless
+told otherwise, so evaluation states cannot leak into training by default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from functools import lru_cache
+
+import numpy as np
+
+from .tasks import ChainTask, PushPickTask, RouteTask, TaskFamily, WhichTask
+
+__all__ = ["Suite", "SUITES", "get_suite", "get_task", "init_states", "SPLITS", "N_INIT_STATES"]
+
+SPLITS = ("train", "eval")
+#: init states per task and split (LIBERO uses 50 per task for evaluation)
+N_INIT_STATES = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    """A named list of tasks sharing an episode length.
+
+    Args:
+        name: suite name (``spatial``, ``object``, ``goal`` or ``long``).
+        tasks: the tasks, indexed by ``task_id``.
+        max_steps: truncation horizon in environment steps.
+        warmup_per_cluster: ExToken's warm-up demos per token for this suite (the paper
+            uses 2, and 6 for long-horizon tasks).
+
+    Example:
+        >>> s = get_suite("long"); s.max_steps, len(s.tasks) >= 5
+        (260, True)
+    """
+
+    name: str
+    tasks: tuple[TaskFamily, ...]
+    max_steps: int
+    warmup_per_cluster: int = 2
+
+    @property
+    def task_names(self) -> list[str]:
+        return [t.name for t in self.tasks]
+
+    @property
+    def instructions(self) -> list[str]:
+        return [t.instruction for t in self.tasks]
+
+    def task_id(self, name: str) -> int:
+        if name not in self.task_names:
+            raise ValueError(
+                f"Unknown task {name!r} in suite {self.name!r}; expected one of {self.task_names}."
+            )
+        return self.task_names.index(name)
+
+
+def _spatial() -> Suite:
+    return Suite(
+        "spatial",
+        (
+            RouteTask("red_cube_to_plate", "pick up the red cube and place it on the plate",
+                      obj="red_cube"),
+            RouteTask("blue_cube_to_plate", "pick up the blue cube and place it on the plate",
+                      obj="blue_cube", distractors=("green_cube",)),
+            RouteTask("green_cube_to_zone", "carry the green cube past the wall into the zone",
+                      obj="green_cube", onto="zone"),
+            RouteTask("cylinder_to_plate", "put the yellow cylinder on the plate",
+                      obj="yellow_cylinder", distractors=("red_cube",)),
+            RouteTask("red_cube_to_zone", "move the red cube behind the wall into the zone",
+                      obj="red_cube", onto="zone", distractors=("blue_cube", "green_cube")),
+            RouteTask("red_on_blue", "stack the red cube on the blue cube",
+                      obj="red_cube", onto="blue_cube"),
+        ),
+        max_steps=110,
+    )
+
+
+def _object() -> Suite:
+    return Suite(
+        "object",
+        (
+            PushPickTask("red_cube_to_zone", "move the red cube into the zone", obj="red_cube"),
+            PushPickTask("blue_cube_to_zone", "move the blue cube into the zone",
+                         obj="blue_cube", distractors=("red_cube",)),
+            PushPickTask("cylinder_to_zone", "move the yellow cylinder into the zone",
+                         obj="yellow_cylinder"),
+            PushPickTask("green_cube_to_zone", "move the green cube into the zone",
+                         obj="green_cube", distractors=("yellow_cylinder", "red_cube")),
+            WhichTask("any_cube_to_plate", "put a cube on the plate"),
+            WhichTask("any_cube_to_zone", "put any one of the cubes in the zone", onto="zone"),
+        ),
+        max_steps=140,
+    )
+
+
+def _goal() -> Suite:
+    return Suite(
+        "goal",
+        (
+            RouteTask("red_cube_on_plate", "put the red cube on the plate", obj="red_cube",
+                      distractors=("blue_cube", "yellow_cylinder")),
+            PushPickTask("blue_cube_in_zone", "put the blue cube in the zone", obj="blue_cube",
+                         distractors=("red_cube", "yellow_cylinder")),
+            RouteTask("green_on_red", "stack the green cube on the red cube", obj="green_cube",
+                      onto="red_cube", distractors=("blue_cube",)),
+            WhichTask("a_cube_on_plate", "put one cube on the plate"),
+            PushPickTask("cylinder_in_zone", "put the yellow cylinder in the zone",
+                         obj="yellow_cylinder", distractors=("green_cube", "blue_cube")),
+            RouteTask("blue_on_green", "stack the blue cube on the green cube", obj="blue_cube",
+                      onto="green_cube", distractors=("red_cube",)),
+        ),
+        max_steps=150,
+    )
+
+
+def _long() -> Suite:
+    pairs = [
+        ("red_cube", "blue_cube"),
+        ("green_cube", "red_cube"),
+        ("yellow_cylinder", "blue_cube"),
+        ("blue_cube", "green_cube"),
+        ("red_cube", "yellow_cylinder"),
+    ]
+
+    def words(o):
+        return o.replace("_", " ")
+
+    tasks = tuple(
+        ChainTask(f"{a}_plate_{b}_zone",
+                  f"put the {words(a)} on the plate and the {words(b)} in the zone",
+                  obj_a=a, obj_b=b)
+        for a, b in pairs
+    )
+    return Suite("long", tasks, max_steps=260, warmup_per_cluster=6)
+
+
+_BUILDERS = {"spatial": _spatial, "object": _object, "goal": _goal, "long": _long}
+SUITES: tuple[str, ...] = tuple(_BUILDERS)
+
+
+@lru_cache(maxsize=None)
+def get_suite(name: str) -> Suite:
+    """Returns the suite called ``name``.
+
+    Args:
+        name: one of :data:`SUITES`.
+
+    Raises:
+        ValueError: for an unknown suite name.
+
+    Example:
+        >>> get_suite("spatial").tasks[0].instruction
+        'pick up the red cube and place it on the plate'
+    """
+    if name not in _BUILDERS:
+        raise ValueError(f"Unknown suite {name!r}; expected one of {SUITES}.")
+    return _BUILDERS[name]()
+
+
+def get_task(suite: str, task: int | str) -> TaskFamily:
+    """Returns one task of a suite, by index or by name.
+
+    Args:
+        suite: suite name.
+        task: task id (index) or task name.
+
+    Example:
+        >>> get_task("object", "red_cube_to_zone").modes
+        ('push', 'drag', 'pick')
+    """
+    s = get_suite(suite)
+    if isinstance(task, str):
+        return s.tasks[s.task_id(task)]
+    if not 0 <= int(task) < len(s.tasks):
+        raise ValueError(
+            f"Task id {task} out of range for suite {suite!r}: expected 0 <= id < {len(s.tasks)}."
+        )
+    return s.tasks[int(task)]
+
+
+@lru_cache(maxsize=None)
+def _init_states(suite: str, task_name: str, split: str, n: int):
+    task = get_task(suite, task_name)
+    seed = zlib.crc32(f"{suite}/{task_name}/{split}".encode())
+    rng = np.random.default_rng(seed)
+    layouts, variants = zip(*(task.sample_layout(rng) for _ in range(n)))
+    layouts = np.stack(layouts)
+    layouts.setflags(write=False)
+    variants = np.asarray(variants)
+    variants.setflags(write=False)
+    return layouts, variants
+
+
+def init_states(
+    suite: str, task: int | str, split: str = "train", n: int = N_INIT_STATES
+) -> tuple[np.ndarray, np.ndarray]:
+    """The fixed init-state set of one task and split.
+
+    Args:
+        suite: suite name.
+        task: task id or name.
+        split: ``"train"`` or ``"eval"``; the two sets are disjoint.
+        n: number of states (the first ``n`` of the split's fixed sequence).
+
+    Returns:
+        ``(layouts [n, LAYOUT_DIM], variants [n])``, read-only.
+
+    Example:
+        >>> lay, var = init_states("spatial", 0, "eval")
+        >>> lay.shape
+        (50, 34)
+    """
+    if split not in SPLITS:
+        raise ValueError(f"Unknown split {split!r}; expected one of {SPLITS}.")
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}.")
+    name = get_task(suite, task).name
+    return _init_states(suite, name, split, int(n))

@@ -1,0 +1,647 @@
+"""Task families of the embedded suite: layouts, modes, success predicates, expert plans.
+
+Every task has several distinct ways to succeed (its *modes*) and init states in which
+the feasible or best mode differs. That is exactly the structure ExToken's tokens and
+selector are meant to discover. The families:
+
+``route``
+    Carry an object past a wall onto a target (the plate, the zone, or on top of
+    another cube). Modes: ``left`` (around the wall's +y end), ``right`` (around its
+    -y end), ``over`` (lift over it). The wall is shifted to block one side, or raised
+    to block going over, per init state.
+``push_pick``
+    Bring an object into the target zone. Modes: ``push`` (slide it with the closed
+    gripper from behind), ``drag`` (grasp it and slide it along the table), ``pick``
+    (grasp, carry high, put down). A ``bump`` on the path blocks ``push``/``drag``; an
+    overhead ``bridge`` blocks ``pick``.
+``which``
+    Put *any* cube on the plate (three equivalent cubes). Modes: ``use_red``,
+    ``use_blue``, ``use_green``. A low ``bridge`` over the farthest slot makes the cube
+    standing there unreachable from above.
+``chain``
+    Two sub-goals: object A onto the plate and object B into the zone. Modes:
+    ``a_then_b``, ``b_then_a``, ``a_then_push_b``. A ``bump`` in front of B blocks
+    pushing it.
+
+Success is evaluated on the state vector (docs/CONTRACTS.md) and is the only success
+metric of the suite: the predicate holds at some step, and the episode terminates
+there, so "success at the end" and "success at any time" are the same number.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from .layout import (
+    empty_layout,
+    layout_fixture,
+    layout_object,
+    set_layout_fixture,
+    set_layout_object,
+    state_fixture,
+    state_object,
+)
+from .scene import (
+    BRIDGE_HALF,
+    BUMP_HALF,
+    CUBE_HALF,
+    CYL_HALF_HEIGHT,
+    PLATE_HALF_HEIGHT,
+    PLATE_RADIUS,
+    WALL_HALF,
+    ZONE_HALF,
+)
+
+__all__ = ["Segment", "TaskFamily", "RouteTask", "PushPickTask", "WhichTask", "ChainTask"]
+
+CARRY_Z = 0.15  # carrying height for "pick"-style modes
+LOW_CARRY_Z = 0.075  # carrying height when going around obstacles
+HOVER = 0.08  # approach height above an object before descending
+TALL_WALL_TOP = 2 * WALL_HALF[2]  # fully raised wall
+LOW_WALL_TOP = 0.07
+
+
+def _half_height(obj: str) -> float:
+    return CYL_HALF_HEIGHT if obj == "yellow_cylinder" else CUBE_HALF
+
+
+@dataclasses.dataclass
+class Segment:
+    """One leg of a scripted plan: drive the fingertip to ``target`` with gripper ``grip``.
+
+    Args:
+        target: a fixed xyz, or a function of the current state vector giving one
+            (closed-loop legs, such as descending onto an object that moved).
+        grip: gripper command in ``[-1, 1]`` (``+1`` closes).
+        tol: the leg ends once the fingertip is within ``tol`` metres of the target.
+        hold: extra steps spent at the target (to let the fingers close or open).
+        max_steps: the leg is abandoned after this many steps.
+        speed: action magnitude cap in ``(0, 1]``; pushing runs slower.
+
+    Example:
+        >>> Segment(target=(0.0, 0.0, 0.1), grip=-1.0).tol
+        0.006
+    """
+
+    target: Sequence[float] | Callable[[np.ndarray], np.ndarray]
+    grip: float
+    tol: float = 0.006
+    hold: int = 0
+    max_steps: int = 80
+    speed: float = 1.0
+
+    def resolve(self, state: np.ndarray) -> np.ndarray:
+        if callable(self.target):
+            return np.asarray(self.target(state), dtype=np.float64)
+        return np.asarray(self.target, dtype=np.float64)
+
+
+class TaskFamily:
+    """Base class of a task family. A task is one family instance with fixed arguments.
+
+    Subclasses define the modes, an init-state sampler, feasibility of each mode per
+    init state, the success predicate, the task frame and the expert's plan per mode.
+
+    Args:
+        name: the task's registry name (unique within its suite).
+        instruction: the English language instruction.
+
+    Example:
+        >>> task = RouteTask("demo", "put the red cube on the plate", obj="red_cube")
+        >>> task.modes
+        ('left', 'right', 'over')
+    """
+
+    modes: tuple[str, ...] = ()
+    mode_docs: dict[str, str] = {}
+    variants: tuple[str, ...] = ()
+
+    def __init__(self, name: str, instruction: str):
+        self.name = name
+        self.instruction = instruction
+
+    # -- init states ---------------------------------------------------------------
+    def sample_layout(self, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+        """Draws one init state. Returns ``(layout, variant_index)``."""
+        raise NotImplementedError
+
+    def feasible_modes(self, layout: np.ndarray, variant: int) -> np.ndarray:
+        """Boolean ``[len(modes)]``: which modes the expert can complete from this state."""
+        raise NotImplementedError
+
+    # -- evaluation ----------------------------------------------------------------
+    def success(self, states: np.ndarray) -> np.ndarray:
+        """Boolean ``[n]`` success predicate on a state matrix ``[n, STATE_DIM]``."""
+        raise NotImplementedError
+
+    def frame(self, layout: np.ndarray) -> tuple[np.ndarray, float]:
+        """The task frame ``(origin xyz, yaw)``: origin at the manipulated object's start,
+        x axis toward its goal. Trajectory encoders express paths in this frame so that
+        embeddings capture behaviour rather than layout."""
+        raise NotImplementedError
+
+    # -- expert --------------------------------------------------------------------
+    def plan(self, mode: str, layout: np.ndarray) -> list[Segment]:
+        """The expert's waypoint plan for ``mode`` from init state ``layout``."""
+        raise NotImplementedError
+
+    def mode_index(self, mode: str) -> int:
+        if mode not in self.modes:
+            raise ValueError(
+                f"Unknown mode {mode!r} for task {self.name!r}; expected one of {self.modes}."
+            )
+        return self.modes.index(mode)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, modes={self.modes})"
+
+
+# ---------------------------------------------------------------------------------
+# shared predicates and plan pieces
+# ---------------------------------------------------------------------------------
+def _on_plate(states: np.ndarray, obj: str) -> np.ndarray:
+    p = state_object(states, obj)
+    plate = state_fixture(states, "plate")
+    rest_z = 2 * PLATE_HALF_HEIGHT + _half_height(obj)
+    xy = np.linalg.norm(p[:, :2] - plate[:, :2], axis=-1) < PLATE_RADIUS - 0.015
+    return xy & (np.abs(p[:, 2] - rest_z) < 0.008)
+
+
+def _in_zone(states: np.ndarray, obj: str) -> np.ndarray:
+    p = state_object(states, obj)
+    zone = state_fixture(states, "zone")
+    inside = np.all(np.abs(p[:, :2] - zone[:, :2]) < ZONE_HALF - 0.012, axis=-1)
+    return inside & (np.abs(p[:, 2] - _half_height(obj)) < 0.008)
+
+
+def _on_top(states: np.ndarray, obj: str, base: str) -> np.ndarray:
+    p = state_object(states, obj)
+    b = state_object(states, base)
+    xy = np.linalg.norm(p[:, :2] - b[:, :2], axis=-1) < 0.018
+    z = np.abs((p[:, 2] - b[:, 2]) - (_half_height(obj) + _half_height(base))) < 0.01
+    return xy & z & (b[:, 2] < _half_height(base) + 0.008)
+
+
+def _gripper_start(rng: np.random.Generator) -> tuple[float, float, float]:
+    # on the objects' side of the table, clear of every wall, bump and bridge position
+    return (rng.uniform(-0.13, -0.10), rng.uniform(-0.04, 0.04), 0.15)
+
+
+def _object_now(obj: str, dz: float = 0.0):
+    def target(state):
+        p = state_object(state[None], obj)[0].copy()
+        p[2] += dz
+        return p
+
+    return target
+
+
+def _grasp(obj: str) -> list[Segment]:
+    """Hover over the object, descend, close: closed-loop on the object's position."""
+    return [
+        Segment(_object_now(obj, HOVER), grip=-1.0, tol=0.01),
+        Segment(_object_now(obj, 0.0), grip=-1.0, tol=0.004, speed=0.6),
+        Segment(_object_now(obj, 0.0), grip=1.0, tol=1.0, hold=10),
+    ]
+
+
+def _release_at(xyz, lift_to: float = 0.12) -> list[Segment]:
+    xyz = np.asarray(xyz, dtype=np.float64)
+    return [
+        Segment(xyz, grip=1.0, tol=0.005, speed=0.6),
+        Segment(xyz, grip=-1.0, tol=1.0, hold=8),
+        Segment((xyz[0], xyz[1], lift_to), grip=-1.0, tol=0.02),
+    ]
+
+
+def _place_target(states_or_layout_xyz, obj: str, onto: str) -> np.ndarray:
+    """Fingertip xyz that puts ``obj`` down on ``onto`` at the given fixture/object xy."""
+    x, y = states_or_layout_xyz[:2]
+    if onto == "plate":
+        z = 2 * PLATE_HALF_HEIGHT + _half_height(obj) + 0.004
+    elif onto == "zone":
+        z = _half_height(obj) + 0.004
+    else:  # on top of another object
+        z = 2 * _half_height(onto) + _half_height(obj) + 0.006
+    return np.array([x, y, z])
+
+
+def _target_xy(layout: np.ndarray, onto: str) -> np.ndarray:
+    if onto in ("plate", "zone"):
+        return layout_fixture(layout, onto)[:2].copy()
+    return layout_object(layout, onto)[:2].copy()
+
+
+def _yaw_between(a_xy, b_xy) -> float:
+    d = np.asarray(b_xy) - np.asarray(a_xy)
+    return float(np.arctan2(d[1], d[0]))
+
+
+def _place_objects(
+    layout: np.ndarray, rng: np.random.Generator, names, boxes, min_dist: float = 0.07
+):
+    """Places each of ``names`` uniformly in its ``(x0, x1, y0, y1)`` box with spacing."""
+    placed = []
+    for name, (x0, x1, y0, y1) in zip(names, boxes):
+        for _ in range(100):
+            xy = rng.uniform((x0, y0), (x1, y1))
+            if all(np.linalg.norm(xy - q) > min_dist for q in placed):
+                break
+        placed.append(xy)
+        set_layout_object(
+            layout, name, (xy[0], xy[1], _half_height(name)), rng.uniform(-0.4, 0.4)
+        )
+    return placed
+
+
+# ---------------------------------------------------------------------------------
+# route: around the wall, left or right, or over it
+# ---------------------------------------------------------------------------------
+class RouteTask(TaskFamily):
+    """Carry ``obj`` past a wall onto ``onto`` (``"plate"``, ``"zone"`` or an object name).
+
+    The wall stands between the object and the target, across the straight path. Per
+    init state it is shifted toward ``-y`` (the left, ``+y``, way around stays open), toward
+    ``+y`` (the right way stays open) or centred and too long to go around, and it is
+    either fully raised (going over is impossible) or low.
+
+    Args:
+        name: registry name.
+        instruction: language instruction.
+        obj: the object to carry.
+        onto: target: ``"plate"``, ``"zone"`` or another object (stacking).
+        distractors: other objects placed away from the path.
+
+    Example:
+        >>> task = RouteTask("t", "put the red cube on the plate", obj="red_cube")
+        >>> lay, var = task.sample_layout(np.random.default_rng(0))
+        >>> bool(task.feasible_modes(lay, var).any())
+        True
+    """
+
+    modes = ("left", "right", "over")
+    mode_docs = {
+        "left": "carry low around the wall's +y end",
+        "right": "carry low around the wall's -y end",
+        "over": "lift high over the (low) wall",
+    }
+    #: (wall centre offset along y, wall raised?) per variant
+    variants = ("left_only", "right_only", "over_only", "left_or_over", "right_or_over")
+    _variant_geometry = {
+        "left_only": (-0.12, True),
+        "right_only": (0.12, True),
+        "over_only": (0.0, False),
+        "left_or_over": (-0.12, False),
+        "right_or_over": (0.12, False),
+    }
+    _feasible = {
+        "left_only": (True, False, False),
+        "right_only": (False, True, False),
+        "over_only": (False, False, True),
+        "left_or_over": (True, False, True),
+        "right_or_over": (False, True, True),
+    }
+
+    def __init__(self, name, instruction, *, obj, onto="plate", distractors=()):
+        super().__init__(name, instruction)
+        self.obj, self.onto, self.distractors = obj, onto, tuple(distractors)
+
+    def sample_layout(self, rng):
+        variant = int(rng.integers(len(self.variants)))
+        offset, raised = self._variant_geometry[self.variants[variant]]
+        lay = empty_layout(gripper=_gripper_start(rng))
+        y0 = rng.uniform(-0.03, 0.03)
+        _place_objects(lay, rng, [self.obj], [(-0.22, -0.17, y0, y0)])
+        tx, ty = rng.uniform(0.15, 0.2), y0 + rng.uniform(-0.02, 0.02)
+        if self.onto in ("plate", "zone"):
+            z = PLATE_HALF_HEIGHT if self.onto == "plate" else 0.0005
+            set_layout_fixture(lay, self.onto, (tx, ty, z))
+        else:
+            set_layout_object(lay, self.onto, (tx, ty, _half_height(self.onto)), 0.0)
+        top = TALL_WALL_TOP if raised else LOW_WALL_TOP
+        wx = rng.uniform(-0.025, 0.025)
+        set_layout_fixture(
+            lay, "wall", (wx, y0 + offset + rng.uniform(-0.01, 0.01), top - WALL_HALF[2])
+        )
+        # distractors sit in the far corners, clear of every route
+        for k, name in enumerate(self.distractors):
+            sy = 1 if k % 2 == 0 else -1
+            set_layout_object(
+                lay, name, (rng.uniform(0.2, 0.25), sy * rng.uniform(0.2, 0.25),
+                            _half_height(name)), rng.uniform(-0.4, 0.4),
+            )
+        return lay, variant
+
+    def feasible_modes(self, layout, variant):
+        return np.array(self._feasible[self.variants[variant]])
+
+    def success(self, states):
+        if self.onto == "plate":
+            return _on_plate(states, self.obj)
+        if self.onto == "zone":
+            return _in_zone(states, self.obj)
+        return _on_top(states, self.obj, self.onto)
+
+    def frame(self, layout):
+        start = layout_object(layout, self.obj)[:2]
+        goal = _target_xy(layout, self.onto)
+        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+
+    def plan(self, mode, layout):
+        self.mode_index(mode)
+        goal = _place_target(_target_xy(layout, self.onto), self.obj, self.onto)
+        wall = layout_fixture(layout, "wall")
+        wall_top = wall[2] + WALL_HALF[2]
+        segs = _grasp(self.obj)
+        start = layout_object(layout, self.obj)[:3]
+        if mode == "over":
+            z = wall_top + 0.065
+            segs.append(Segment((start[0], start[1], z), grip=1.0, tol=0.015))
+            segs.append(Segment((goal[0], goal[1], z), grip=1.0, tol=0.015))
+        else:
+            sign = 1.0 if mode == "left" else -1.0
+            # clear the wall's end by the palm's half width plus a margin
+            y_side = wall[1] + sign * (WALL_HALF[1] + 0.085)
+            z = LOW_CARRY_Z
+            segs.append(Segment((start[0], start[1], z), grip=1.0, tol=0.015))
+            segs.append(Segment((wall[0] - 0.09, y_side, z), grip=1.0, tol=0.02))
+            segs.append(Segment((wall[0] + 0.09, y_side, z), grip=1.0, tol=0.02))
+            segs.append(Segment((goal[0], goal[1], z), grip=1.0, tol=0.012))
+        segs += _release_at(goal)
+        return segs
+
+
+# ---------------------------------------------------------------------------------
+# push_pick: push it, drag it, or pick it up
+# ---------------------------------------------------------------------------------
+class PushPickTask(TaskFamily):
+    """Bring ``obj`` into the target zone by pushing, dragging or carrying it.
+
+    Per init state, a low ``bump`` across the path blocks sliding (``push``/``drag``), or
+    a ``bridge`` over the path blocks high carrying (``pick``), or the path is clear.
+
+    Args:
+        name: registry name.
+        instruction: language instruction.
+        obj: the object to move.
+        distractors: other objects placed away from the path.
+
+    Example:
+        >>> task = PushPickTask("t", "move the red cube into the zone", obj="red_cube")
+        >>> task.modes
+        ('push', 'drag', 'pick')
+    """
+
+    modes = ("push", "drag", "pick")
+    mode_docs = {
+        "push": "closed gripper behind the object, slide it along the table",
+        "drag": "grasp it and slide it along the table without lifting",
+        "pick": "grasp it, carry it high, put it down in the zone",
+    }
+    variants = ("bump", "bridge", "open")
+    _feasible = {
+        "bump": (False, False, True),
+        "bridge": (True, True, False),
+        "open": (True, True, True),
+    }
+
+    def __init__(self, name, instruction, *, obj, distractors=()):
+        super().__init__(name, instruction)
+        self.obj, self.distractors = obj, tuple(distractors)
+
+    def sample_layout(self, rng):
+        variant = int(rng.integers(len(self.variants)))
+        lay = empty_layout(gripper=_gripper_start(rng))
+        y0 = rng.uniform(-0.08, 0.08)
+        x0 = rng.uniform(-0.17, -0.12)
+        set_layout_object(lay, self.obj, (x0, y0, _half_height(self.obj)), 0.0)
+        zx, zy = rng.uniform(0.12, 0.16), y0 + rng.uniform(-0.015, 0.015)
+        set_layout_fixture(lay, "zone", (zx, zy, 0.0005))
+        mid = rng.uniform(-0.02, 0.02)
+        if self.variants[variant] == "bump":
+            set_layout_fixture(lay, "bump", (mid, y0, BUMP_HALF[2]))
+        elif self.variants[variant] == "bridge":
+            set_layout_fixture(lay, "bridge", (mid, 0.0, 0.10 + BRIDGE_HALF[2]))
+        for k, name in enumerate(self.distractors):
+            sy = 1 if y0 < 0 else -1
+            set_layout_object(
+                lay, name, (rng.uniform(-0.2, 0.2) if k else rng.uniform(-0.2, -0.1),
+                            sy * rng.uniform(0.2, 0.25), _half_height(name)), 0.0,
+            )
+        return lay, variant
+
+    def feasible_modes(self, layout, variant):
+        return np.array(self._feasible[self.variants[variant]])
+
+    def success(self, states):
+        return _in_zone(states, self.obj)
+
+    def frame(self, layout):
+        start = layout_object(layout, self.obj)[:2]
+        goal = layout_fixture(layout, "zone")[:2]
+        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+
+    def plan(self, mode, layout):
+        self.mode_index(mode)
+        start = layout_object(layout, self.obj)[:3].copy()
+        zone = layout_fixture(layout, "zone")[:2]
+        goal = _place_target(zone, self.obj, "zone")
+        if mode == "pick":
+            return (
+                _grasp(self.obj)
+                + [Segment((start[0], start[1], CARRY_Z), grip=1.0, tol=0.015),
+                   Segment((goal[0], goal[1], CARRY_Z), grip=1.0, tol=0.015)]
+                + _release_at(goal)
+            )
+        if mode == "drag":
+            slide_z = _half_height(self.obj) + 0.003
+            return _grasp(self.obj) + [
+                Segment((start[0], start[1], slide_z), grip=1.0, tol=0.01),
+                Segment((goal[0], goal[1], slide_z), grip=1.0, tol=0.006, speed=0.5,
+                        max_steps=150),
+                Segment((goal[0], goal[1], slide_z), grip=-1.0, tol=1.0, hold=8),
+                Segment((goal[0], goal[1], 0.12), grip=-1.0, tol=0.02),
+            ]
+        # push: stand behind the object (opposite the goal), low, gripper closed
+        direction = goal[:2] - start[:2]
+        direction /= np.linalg.norm(direction)
+        behind = start[:2] - direction * (_half_height(self.obj) + 0.035)
+        # stop so that the object's centre lands on the zone centre
+        stop = goal[:2] - direction * (_half_height(self.obj) + 0.012)
+        push_z = 0.018
+        return [
+            Segment((behind[0], behind[1], 0.10), grip=1.0, tol=0.01),
+            Segment((behind[0], behind[1], push_z), grip=1.0, tol=0.006),
+            Segment((stop[0], stop[1], push_z), grip=1.0, tol=0.006, speed=0.45,
+                    max_steps=150),
+            Segment((stop[0] - direction[0] * 0.04, stop[1] - direction[1] * 0.04, 0.10),
+                    grip=1.0, tol=0.02),
+        ]
+
+
+# ---------------------------------------------------------------------------------
+# which: any of three equivalent cubes
+# ---------------------------------------------------------------------------------
+CUBES = ("red_cube", "blue_cube", "green_cube")
+
+
+class WhichTask(TaskFamily):
+    """Put *any* cube on the plate (or in the zone): three equivalent cubes, three modes.
+
+    The cubes stand in three slots at different distances from the target, in a random
+    order. In the ``blocked`` variant a low bridge hangs over the farthest slot, so the
+    cube standing there cannot be grasped from above.
+
+    Args:
+        name: registry name.
+        instruction: language instruction.
+        onto: ``"plate"`` or ``"zone"``.
+
+    Example:
+        >>> WhichTask("t", "put a cube on the plate").modes
+        ('use_red', 'use_blue', 'use_green')
+    """
+
+    modes = ("use_red", "use_blue", "use_green")
+    mode_docs = {f"use_{c.split('_')[0]}": f"carry the {c.replace('_', ' ')}" for c in CUBES}
+    variants = ("open", "blocked")
+    _slots_x = (-0.22, -0.11, 0.0)
+
+    def __init__(self, name, instruction, *, onto="plate"):
+        super().__init__(name, instruction)
+        self.onto = onto
+
+    def sample_layout(self, rng):
+        variant = int(rng.integers(len(self.variants)))
+        lay = empty_layout(gripper=_gripper_start(rng))
+        order = rng.permutation(len(CUBES))
+        for slot, cube_i in enumerate(order):
+            x = self._slots_x[slot] + rng.uniform(-0.01, 0.01)
+            set_layout_object(
+                lay, CUBES[cube_i], (x, rng.uniform(-0.12, 0.12), CUBE_HALF),
+                rng.uniform(-0.4, 0.4),
+            )
+        tx, ty = rng.uniform(0.15, 0.2), rng.uniform(-0.1, 0.1)
+        z = PLATE_HALF_HEIGHT if self.onto == "plate" else 0.0005
+        set_layout_fixture(lay, self.onto, (tx, ty, z))
+        if self.variants[variant] == "blocked":
+            # the bar's underside sits just above the cube top: no room for the fingers
+            set_layout_fixture(lay, "bridge", (self._slots_x[0], 0.0, 0.055 + BRIDGE_HALF[2]))
+        return lay, variant
+
+    def _far_cube(self, layout) -> int:
+        xs = [layout_object(layout, c)[0] for c in CUBES]
+        return int(np.argmin(xs))
+
+    def feasible_modes(self, layout, variant):
+        ok = np.ones(3, dtype=bool)
+        if self.variants[variant] == "blocked":
+            ok[self._far_cube(layout)] = False
+        return ok
+
+    def success(self, states):
+        check = _on_plate if self.onto == "plate" else _in_zone
+        return np.any(np.stack([check(states, c) for c in CUBES]), axis=0)
+
+    def frame(self, layout):
+        # The cube is the choice, so the frame is anchored at the target, x toward the
+        # gripper's start: the three cubes then keep their slots in this frame.
+        goal = layout_fixture(layout, self.onto)[:2]
+        return np.array([goal[0], goal[1], 0.0]), _yaw_between(goal, layout[:2])
+
+    def plan(self, mode, layout):
+        cube = CUBES[self.mode_index(mode)]
+        start = layout_object(layout, cube)[:3]
+        goal = _place_target(layout_fixture(layout, self.onto)[:2], cube, self.onto)
+        return (
+            _grasp(cube)
+            + [Segment((start[0], start[1], CARRY_Z), grip=1.0, tol=0.015),
+               Segment((goal[0], goal[1], CARRY_Z), grip=1.0, tol=0.015)]
+            + _release_at(goal)
+        )
+
+
+# ---------------------------------------------------------------------------------
+# chain (long): two sub-goals, in either order, pushing or carrying the second
+# ---------------------------------------------------------------------------------
+class ChainTask(TaskFamily):
+    """Two sub-goals: ``obj_a`` onto the plate and ``obj_b`` into the zone.
+
+    Per init state, a ``bump`` may stand between ``obj_b`` and the zone, which blocks
+    pushing it.
+
+    Args:
+        name: registry name.
+        instruction: language instruction.
+        obj_a: object for the plate.
+        obj_b: object for the zone.
+
+    Example:
+        >>> ChainTask("t", "...", obj_a="red_cube", obj_b="blue_cube").modes
+        ('a_then_b', 'b_then_a', 'a_then_push_b')
+    """
+
+    modes = ("a_then_b", "b_then_a", "a_then_push_b")
+    mode_docs = {
+        "a_then_b": "carry A to the plate, then carry B to the zone",
+        "b_then_a": "carry B to the zone, then carry A to the plate",
+        "a_then_push_b": "carry A to the plate, then push B into the zone",
+    }
+    variants = ("open", "bump")
+
+    def __init__(self, name, instruction, *, obj_a, obj_b):
+        super().__init__(name, instruction)
+        self.obj_a, self.obj_b = obj_a, obj_b
+        self._sub_a = RouteTask(name + "/a", "", obj=obj_a, onto="plate")
+        self._sub_b = PushPickTask(name + "/b", "", obj=obj_b)
+
+    def sample_layout(self, rng):
+        variant = int(rng.integers(len(self.variants)))
+        lay = empty_layout(gripper=_gripper_start(rng))
+        # A on the -y half, B on the +y half; the plate and zone on the +x side
+        ay = rng.uniform(-0.16, -0.1)
+        by = rng.uniform(0.1, 0.16)
+        set_layout_object(lay, self.obj_a, (rng.uniform(-0.2, -0.14), ay,
+                                            _half_height(self.obj_a)), rng.uniform(-0.4, 0.4))
+        bx = rng.uniform(-0.16, -0.12)
+        set_layout_object(lay, self.obj_b, (bx, by, _half_height(self.obj_b)), 0.0)
+        set_layout_fixture(lay, "plate", (rng.uniform(0.14, 0.19), ay + rng.uniform(-0.02, 0.02),
+                                          PLATE_HALF_HEIGHT))
+        set_layout_fixture(lay, "zone", (rng.uniform(0.12, 0.16), by + rng.uniform(-0.015, 0.015),
+                                         0.0005))
+        if self.variants[variant] == "bump":
+            set_layout_fixture(lay, "bump", (rng.uniform(-0.02, 0.02), by + 0.1, BUMP_HALF[2]))
+        return lay, variant
+
+    def feasible_modes(self, layout, variant):
+        return np.array([True, True, self.variants[variant] == "open"])
+
+    def success(self, states):
+        return _on_plate(states, self.obj_a) & _in_zone(states, self.obj_b)
+
+    def frame(self, layout):
+        start = layout_object(layout, self.obj_a)[:2]
+        goal = layout_fixture(layout, "plate")[:2]
+        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+
+    def _carry(self, obj, onto, layout):
+        start = layout_object(layout, obj)[:3]
+        goal = _place_target(layout_fixture(layout, onto)[:2], obj, onto)
+        return (
+            _grasp(obj)
+            + [Segment((start[0], start[1], LOW_CARRY_Z + 0.03), grip=1.0, tol=0.015),
+               Segment((goal[0], goal[1], LOW_CARRY_Z + 0.03), grip=1.0, tol=0.015)]
+            + _release_at(goal)
+        )
+
+    def plan(self, mode, layout):
+        self.mode_index(mode)
+        a = self._carry(self.obj_a, "plate", layout)
+        if mode == "a_then_b":
+            return a + self._carry(self.obj_b, "zone", layout)
+        if mode == "b_then_a":
+            return self._carry(self.obj_b, "zone", layout) + a
+        return a + self._sub_b.plan("push", layout)
