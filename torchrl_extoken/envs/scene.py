@@ -56,7 +56,7 @@ CYL_HALF_HEIGHT = 0.02
 PLATE_RADIUS = 0.065
 PLATE_HALF_HEIGHT = 0.003
 ZONE_HALF = 0.06
-WALL_HALF = (0.012, 0.22, 0.10)
+WALL_HALF = (0.012, 0.30, 0.10)
 BUMP_HALF = (0.012, 0.16, 0.018)
 BRIDGE_HALF = (0.05, 0.40, 0.04)
 #: gripper slide ranges (the reachable workspace of the fingertip point)

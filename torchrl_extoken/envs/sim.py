@@ -26,6 +26,11 @@ __all__ = ["BatchedSim", "ACTION_DIM", "ACTION_SCALE"]
 ACTION_DIM = 4
 #: metres between the fingertip and its commanded target at full action
 ACTION_SCALE = 0.05
+_BAD_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 # a state beyond these bounds means the integrator blew up
 _DIVERGED_QPOS = 10.0
 _DIVERGED_QVEL = 100.0
@@ -86,8 +91,10 @@ class BatchedSim:
             d.ctrl[:3] = np.clip(d.site_xpos[ee_site] + targets[i], lo, hi) - EE_OFFSET
             d.ctrl[3] = d.ctrl[4] = fingers[i]
             mujoco.mj_step(m, d, nstep=skip)
+            # MuJoCo resets a simulation whose qpos/qvel/qacc went bad and counts a
+            # warning, so the counters catch blow-ups the finite check no longer sees
             if (
-                d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+                any(d.warning[w].number for w in _BAD_WARNINGS)
                 or not np.isfinite(d.qpos).all()
                 or np.abs(d.qpos).max() > _DIVERGED_QPOS
                 or np.abs(d.qvel).max() > _DIVERGED_QVEL

@@ -491,8 +491,8 @@ CUBES = ("red_cube", "blue_cube", "green_cube")
 class WhichTask(TaskFamily):
     """Put *any* cube on the plate (or in the zone): three equivalent cubes, three modes.
 
-    The cubes stand in three slots at different distances from the target, in a random
-    order. In the ``blocked`` variant a low bridge hangs over the farthest slot, so the
+    Each cube keeps its lane (red at +y, green in the middle, blue at -y) but stands at a
+    random one of three distances from the target. In the ``blocked`` variant a low bridge hangs over the farthest slot, so the
     cube standing there cannot be grasped from above.
 
     Args:
@@ -509,6 +509,7 @@ class WhichTask(TaskFamily):
     mode_docs = {f"use_{c.split('_')[0]}": f"carry the {c.replace('_', ' ')}" for c in CUBES}
     variants = ("open", "blocked")
     _slots_x = (-0.22, -0.11, 0.0)
+    _lanes_y = (0.14, -0.14, 0.0)  # red, blue, green
 
     def __init__(self, name, instruction, *, onto="plate"):
         super().__init__(name, instruction)
@@ -517,14 +518,15 @@ class WhichTask(TaskFamily):
     def sample_layout(self, rng):
         variant = int(rng.integers(len(self.variants)))
         lay = empty_layout(gripper=_gripper_start(rng))
+        # Each cube keeps its side of the table (red left, green centre, blue right), so
+        # the choice of cube shows in the end-effector path; how far each one stands is
+        # random, and that decides which one the bridge blocks.
         order = rng.permutation(len(CUBES))
-        for slot, cube_i in enumerate(order):
+        for cube_i, slot in enumerate(order):
             x = self._slots_x[slot] + rng.uniform(-0.01, 0.01)
-            set_layout_object(
-                lay, CUBES[cube_i], (x, rng.uniform(-0.12, 0.12), CUBE_HALF),
-                rng.uniform(-0.4, 0.4),
-            )
-        tx, ty = rng.uniform(0.15, 0.2), rng.uniform(-0.1, 0.1)
+            y = self._lanes_y[cube_i] + rng.uniform(-0.02, 0.02)
+            set_layout_object(lay, CUBES[cube_i], (x, y, CUBE_HALF), rng.uniform(-0.4, 0.4))
+        tx, ty = rng.uniform(0.15, 0.2), rng.uniform(-0.05, 0.05)
         z = PLATE_HALF_HEIGHT if self.onto == "plate" else 0.0005
         set_layout_fixture(lay, self.onto, (tx, ty, z))
         if self.variants[variant] == "blocked":

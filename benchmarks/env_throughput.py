@@ -1,0 +1,133 @@
+"""Env throughput: raw MuJoCo vs the batched TorchRL env vs ParallelEnv of batched envs.
+
+Measures env-steps/s (one env step = ``frame_skip`` MuJoCo steps) with random actions:
+
+* a raw ``mujoco.mj_step`` loop on the same scene (one MjData, no Python per sub-step);
+* :class:`~torchrl_extoken.envs.LiberoLikeEnv` at N = 1, 16 and 64;
+* ``ParallelEnv(2)`` of batched envs at N = 64 per worker.
+
+Targets (from the issue): batched N >= 16 reaches >= 70% of the raw loop, and
+``ParallelEnv(2)`` reaches >= 1.4x a single process. Writes ``results/env_throughput.json``.
+
+Usage::
+
+    python benchmarks/env_throughput.py [--seconds 3] [--out results/env_throughput.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import time
+
+import mujoco
+import numpy as np
+import torch
+
+from torchrl_extoken.envs import LiberoLikeEnv, get_suite, init_states
+from torchrl_extoken.envs.layout import EE_OFFSET, apply_layout
+from torchrl_extoken.envs.scene import (
+    FINGER_MAX_OPEN,
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    SceneConfig,
+    SceneIndex,
+    build_model,
+)
+from torchrl_extoken.envs.sim import ACTION_SCALE
+from torchrl_extoken.utils import atomic_write_json
+
+
+def raw_loop(seconds: float) -> float:
+    """env-steps/s of a bare ``mj_step`` loop with random controls on one task's scene."""
+    config = SceneConfig()
+    model = build_model(config)
+    data = mujoco.MjData(model)
+    apply_layout(model, data, SceneIndex(model), init_states("spatial", 0)[0][0])
+    index = SceneIndex(model)
+    rng = np.random.default_rng(0)
+    # the same control law as the env (fingertip + scaled random action), so both runs
+    # simulate the same motions and contacts; only the TorchRL layer differs
+    actions = rng.uniform(-1, 1, (64, 4))
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a = actions[steps % len(actions)]
+        target = data.site_xpos[index.ee_site] + a[:3] * ACTION_SCALE
+        data.ctrl[:3] = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH) - EE_OFFSET
+        data.ctrl[3:5] = (1.0 - a[3]) * 0.5 * FINGER_MAX_OPEN
+        mujoco.mj_step(model, data, nstep=config.frame_skip)
+        steps += 1
+    return steps / (time.perf_counter() - t0)
+
+
+def _random_actions(batch, n_batches, generator):
+    return [torch.rand(*batch, 4, generator=generator) * 2 - 1 for _ in range(n_batches)]
+
+
+def torchrl_env(env, seconds: float) -> float:
+    """env-steps/s of ``env`` (any batch shape) under ``step_and_maybe_reset``."""
+    env.set_seed(0)
+    td = env.reset()
+    actions = _random_actions(env.batch_size, 64, torch.Generator().manual_seed(0))
+    n_sub = env.batch_size.numel()
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        td.set("action", actions[steps % len(actions)])
+        _, td = env.step_and_maybe_reset(td)
+        steps += 1
+    return steps * n_sub / (time.perf_counter() - t0)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=3.0)
+    parser.add_argument("--out", default="results/env_throughput.json")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = {}
+    rows["raw mj_step loop"] = raw_loop(args.seconds)
+    for n in (1, 16, 64):
+        env = LiberoLikeEnv("spatial", num_envs=n)
+        rows[f"LiberoLikeEnv N={n}"] = torchrl_env(env, args.seconds)
+        env.close()
+    from torchrl.envs import ParallelEnv
+
+    penv = ParallelEnv(2, functools.partial(LiberoLikeEnv, "spatial", num_envs=64))
+    rows["ParallelEnv(2) x N=64"] = torchrl_env(penv, args.seconds)
+    penv.close()
+
+    raw = rows["raw mj_step loop"]
+    single = rows["LiberoLikeEnv N=64"]
+    print(f"{'setup':28s} {'env-steps/s':>12s} {'vs raw':>8s}")
+    for name, value in rows.items():
+        print(f"{name:28s} {value:12.0f} {value / raw:8.2f}")
+    checks = {
+        "batched_N16_vs_raw": rows["LiberoLikeEnv N=16"] / raw,
+        "batched_N64_vs_raw": single / raw,
+        "parallel2_vs_single": rows["ParallelEnv(2) x N=64"] / single,
+    }
+    targets = {"batched_N16_vs_raw": 0.70, "batched_N64_vs_raw": 0.70, "parallel2_vs_single": 1.4}
+    for k, v in checks.items():
+        status = "ok" if v >= targets[k] else "BELOW TARGET"
+        print(f"{k:24s} {v:6.2f}  (target >= {targets[k]:.2f})  {status}")
+    result = {
+        "env_steps_per_s": rows,
+        "ratios": checks,
+        "targets": targets,
+        "mujoco": mujoco.__version__,
+        "torch": torch.__version__,
+        "cpus": os.cpu_count(),
+        "machine": platform.machine(),
+        "seconds_per_setup": args.seconds,
+        "suite": get_suite("spatial").name,
+    }
+    atomic_write_json(args.out, result)
+    print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,375 @@
+"""A natively batched TorchRL environment over the embedded LIBERO-like suite.
+
+One :class:`LiberoLikeEnv` steps ``num_envs`` MuJoCo simulations in one process, so
+TorchRL's per-step overhead (about 0.25 ms) is paid once per batch rather than once per
+simulation. Wrap it in :class:`~torchrl.envs.ParallelEnv` to use more cores.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from .layout import STATE_DIM
+from .scene import SceneConfig
+from .sim import ACTION_DIM, BatchedSim
+from .suites import N_INIT_STATES, SPLITS, get_suite, init_states
+
+__all__ = ["LiberoLikeEnv"]
+
+_INIT_MODES = ("random", "cycle")
+
+
+class LiberoLikeEnv(EnvBase):
+    """The embedded LIBERO-like suite as a batched TorchRL environment (``batch_size=[N]``).
+
+    Observations follow TorchRL's VLA schema (``torchrl.data.vla``) and
+    :class:`~torchrl.envs.LiberoEnv`: ``("observation", "state")`` (31 floats, see
+    docs/CONTRACTS.md), optionally ``("observation", "image")`` (``uint8 [3, 64, 64]``),
+    the ``"language_instruction"`` string, and ``"task_id"``, ``"init_id"``, ``"group_id"``,
+    ``"success"`` and ``"diverged"`` entries of shape ``[N, 1]``.
+
+    **Actions** are ``[N, 4]`` in ``[-1, 1]``: a fingertip displacement command (scaled
+    by 5 cm) and a gripper command (``+1`` closes). Values outside the box are clipped;
+    a wrong shape or a non-finite value raises.
+
+    **Rewards and ends.** The reward is sparse and binary: 1 on the step the task's
+    success predicate first holds, where the episode ``terminated``. ``truncated`` is set
+    at the suite's ``max_steps``, and when a simulation diverges (then ``diverged`` is
+    also set). The single success metric of the suite is therefore ``success`` on the
+    final step, which equals success at any time.
+
+    **Init states.** Each reset starts a sub-env from one (task, init-state id) of the
+    chosen ``split``. ``"train"`` is the default; the ``"eval"`` states are disjoint and
+    are only used when asked for. Ways to choose:
+
+    * ``init_state_mode="random"`` (default): uniform over the tasks and their states;
+    * ``init_state_mode="cycle"``: walk through every (task, state) pair in order, the
+      fixed-trials evaluation protocol;
+    * explicit: put ``"reset_task_id"`` and/or ``"reset_init_id"`` (``int64 [N, 1]``,
+      ``-1`` for "choose as usual") into the tensordict passed to :meth:`reset`.
+
+    **GRPO groups.** With ``group_repeats=G``, consecutive blocks of ``G`` sub-envs form
+    groups: the ``k``-th episode of every member of a block starts from the same init
+    state and carries the same ``group_id``, even when members finish at different
+    times. Complete groups therefore come out of a standard TorchRL ``Collector`` and
+    feed :class:`~torchrl.objectives.llm.MCAdvantage` (``prompt_key="group_id"``) with
+    no extra glue. Without grouping every episode has its own ``group_id``.
+
+    Args:
+        suite: ``"spatial"``, ``"object"``, ``"goal"`` or ``"long"``.
+        num_envs: N, simulations stepped together.
+
+    Keyword Args:
+        tasks: task ids or names to draw from (default: every task of the suite).
+        split: ``"train"`` or ``"eval"``.
+        init_state_mode: ``"random"`` or ``"cycle"``.
+        n_init_states: init states per task in the split (at most 50... any n works,
+            the first ``n`` of the fixed sequence are used).
+        group_repeats: G, rollouts per GRPO group (must divide ``num_envs``).
+        group_id_offset: added to every ``group_id`` (give each collecting worker a
+            disjoint offset; seeding also separates workers).
+        from_pixels: also render ``("observation", "image")``.
+        instruction_key: where the instruction string goes; ``None`` leaves it out.
+            The instruction is a function of ``task_id``, and string entries cost about
+            as much as the physics in mixed-task batches, so pipelines that embed the
+            task id (like the flagship example) can skip them.
+        max_steps: override the suite's episode length.
+        scene_config: physics settings.
+        device: output device (simulation runs on CPU).
+
+    Example:
+        >>> env = LiberoLikeEnv("spatial", num_envs=4, group_repeats=2)
+        >>> td = env.reset()
+        >>> td["observation", "state"].shape, td["group_id"].squeeze(-1).tolist()[:2]
+        (torch.Size([4, 31]), [0, 0])
+        >>> td = env.rand_step(td)
+        >>> td["next", "reward"].shape
+        torch.Size([4, 1])
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        suite: str = "spatial",
+        num_envs: int = 1,
+        *,
+        tasks: Sequence[int | str] | None = None,
+        split: str = "train",
+        init_state_mode: str = "random",
+        n_init_states: int = N_INIT_STATES,
+        group_repeats: int | None = None,
+        group_id_offset: int = 0,
+        from_pixels: bool = False,
+        instruction_key: str | None = "language_instruction",
+        max_steps: int | None = None,
+        scene_config: SceneConfig = SceneConfig(),
+        device: torch.device | str | None = None,
+    ):
+        self.suite = get_suite(suite)  # raises on an unknown suite
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+        if split not in SPLITS:
+            raise ValueError(f"Unknown split {split!r}; expected one of {SPLITS}.")
+        if init_state_mode not in _INIT_MODES:
+            raise ValueError(
+                f"Unknown init_state_mode {init_state_mode!r}; expected one of {_INIT_MODES}."
+            )
+        if group_repeats is not None:
+            if int(group_repeats) < 1:
+                raise ValueError(f"group_repeats must be >= 1, got {group_repeats}.")
+            if int(num_envs) % int(group_repeats):
+                raise ValueError(
+                    f"num_envs={num_envs} must be a multiple of group_repeats={group_repeats}."
+                )
+        n = int(num_envs)
+        super().__init__(device=device, batch_size=torch.Size([n]))
+        self.num_envs = n
+        self.split = split
+        self.init_state_mode = init_state_mode
+        self.group_repeats = None if group_repeats is None else int(group_repeats)
+        self.group_id_offset = int(group_id_offset)
+        self.from_pixels = bool(from_pixels)
+        self.instruction_key = instruction_key
+        self._instruction_cache = None
+        self.max_steps = int(max_steps) if max_steps is not None else self.suite.max_steps
+        if tasks is None:
+            tasks = range(len(self.suite.tasks))
+        self.task_ids = np.array(
+            [self.suite.task_id(t) if isinstance(t, str) else int(t) for t in tasks]
+        )
+        for t in self.task_ids:
+            if not 0 <= t < len(self.suite.tasks):
+                raise ValueError(
+                    f"Task id {t} out of range for suite {suite!r}: "
+                    f"expected 0 <= id < {len(self.suite.tasks)}."
+                )
+        self.n_init_states = int(n_init_states)
+        self._layouts = {
+            int(t): init_states(suite, int(t), split, self.n_init_states)[0]
+            for t in self.task_ids
+        }
+        self.sim = BatchedSim(n, scene_config)
+        self._task = np.zeros(n, dtype=np.int64)
+        self._init = np.zeros(n, dtype=np.int64)
+        self._group = np.zeros(n, dtype=np.int64)
+        self._elapsed = np.zeros(n, dtype=np.int64)
+        self._episodes = np.zeros(n, dtype=np.int64)  # per sub-env episode counter
+        self._cycle = 0
+        self._next_group = 0
+        self._seed = 0
+        self._rng = np.random.default_rng(0)
+        self._states = np.zeros((n, STATE_DIM))
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        n, dev = self.num_envs, self.device
+        observation = Composite(
+            state=Unbounded(shape=(n, STATE_DIM), dtype=torch.float32, device=dev),
+            shape=(n,),
+        )
+        if self.from_pixels:
+            size = self.sim.config.image_size
+            observation["image"] = Bounded(
+                low=0, high=255, shape=(n, 3, size, size), dtype=torch.uint8, device=dev
+            )
+        self.observation_spec = Composite(
+            observation=observation,
+            task_id=Categorical(len(self.suite.tasks), shape=(n, 1), dtype=torch.int64, device=dev),
+            init_id=Categorical(self.n_init_states, shape=(n, 1), dtype=torch.int64, device=dev),
+            group_id=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
+            success=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+            diverged=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+            shape=(n,),
+        )
+        if self.instruction_key is not None:
+            self.observation_spec[self.instruction_key] = NonTensor(
+                shape=(n,), example_data=self.suite.instructions[0], device=dev
+            )
+        self.action_spec = Bounded(
+            low=-1.0, high=1.0, shape=(n, ACTION_DIM), dtype=torch.float32, device=dev
+        )
+        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(n, 1), dtype=torch.float32, device=dev)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+            shape=(n,),
+        )
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None) -> None:
+        seed = 0 if seed is None else int(seed)
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._cycle = 0
+        self._next_group = 0
+        self._episodes[:] = 0
+
+    # ------------------------------------------------------------------ init states
+    def _draw(self, env_ids: np.ndarray, forced_task, forced_init) -> None:
+        n_states = self.n_init_states
+        for j, i in enumerate(env_ids):
+            if self.group_repeats is not None:
+                block = i // self.group_repeats
+                k = int(self._episodes[i])
+                n_blocks = self.num_envs // self.group_repeats
+                slot = k * n_blocks + block
+                if self.init_state_mode == "cycle":
+                    pair = slot % (len(self.task_ids) * n_states)
+                    task, init = self.task_ids[pair // n_states], pair % n_states
+                else:
+                    # every member of the block draws the same pair for its k-th episode
+                    rng = np.random.default_rng([self._seed, block, k])
+                    task = self.task_ids[rng.integers(len(self.task_ids))]
+                    init = rng.integers(n_states)
+                group = slot + ((self._seed & 0x7FFF) << 40)
+            else:
+                if self.init_state_mode == "cycle":
+                    pair = self._cycle % (len(self.task_ids) * n_states)
+                    self._cycle += 1
+                    task, init = self.task_ids[pair // n_states], pair % n_states
+                else:
+                    task = self.task_ids[self._rng.integers(len(self.task_ids))]
+                    init = self._rng.integers(n_states)
+                group = self._next_group + ((self._seed & 0x7FFF) << 40)
+                self._next_group += 1
+            if forced_task is not None and forced_task[j] >= 0:
+                task = int(forced_task[j])
+                if task not in self._layouts:
+                    raise ValueError(
+                        f"reset_task_id {task} is not one of this env's tasks "
+                        f"{self.task_ids.tolist()}."
+                    )
+            if forced_init is not None and forced_init[j] >= 0:
+                init = int(forced_init[j])
+                if init >= n_states:
+                    raise ValueError(
+                        f"reset_init_id {init} out of range: expected 0 <= id < {n_states} "
+                        f"({self.split!r} split)."
+                    )
+            self._task[i], self._init[i] = task, init
+            self._group[i] = self.group_id_offset + group
+            self._episodes[i] += 1
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None:
+            mask = tensordict.get("_reset", None)
+        if mask is None:
+            env_ids = np.arange(self.num_envs)
+        else:
+            env_ids = np.flatnonzero(mask.reshape(self.num_envs, -1).any(-1).cpu().numpy())
+        forced_task = forced_init = None
+        if tensordict is not None:
+            forced_task = self._forced(tensordict, "reset_task_id", env_ids)
+            forced_init = self._forced(tensordict, "reset_init_id", env_ids)
+        self._draw(env_ids, forced_task, forced_init)
+        self.sim.reset(env_ids, [self._layouts[int(self._task[i])][self._init[i]] for i in env_ids])
+        self._elapsed[env_ids] = 0
+        self._states = self.sim.states()
+        false = np.zeros(self.num_envs, dtype=bool)
+        out = self._observation(false, false)
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _forced(self, tensordict, key, env_ids):
+        value = tensordict.get(key, None)
+        if value is None:
+            return None
+        value = torch.as_tensor(value).reshape(-1)
+        if value.numel() != self.num_envs:
+            raise ValueError(
+                f"{key!r} must hold one id per sub-env (shape [{self.num_envs}, 1]), "
+                f"got shape {tuple(torch.as_tensor(tensordict.get(key)).shape)}."
+            )
+        return value.cpu().numpy()[env_ids]
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if action.shape != (self.num_envs, ACTION_DIM):
+            raise ValueError(
+                f"Expected an action of shape {(self.num_envs, ACTION_DIM)} "
+                f"([num_envs, 4]: dx, dy, dz, gripper), got {tuple(action.shape)}."
+            )
+        action = action.detach().to("cpu", torch.float64).numpy()
+        if not np.isfinite(action).all():
+            bad = np.argwhere(~np.isfinite(action))[0]
+            raise ValueError(
+                f"Non-finite action {action[tuple(bad)]} at sub-env {bad[0]}, dim {bad[1]}; "
+                "actions must be finite values in [-1, 1]."
+            )
+        states, diverged = self.sim.step(np.clip(action, -1.0, 1.0))
+        self._states = states
+        self._elapsed += 1
+        success = np.zeros(self.num_envs, dtype=bool)
+        for t in np.unique(self._task):
+            sel = self._task == t
+            success[sel] = self.suite.tasks[t].success(states[sel])
+        success &= ~diverged
+        truncated = ((self._elapsed >= self.max_steps) | diverged) & ~success
+        out = self._observation(success, diverged)
+        dev = self.device
+        out.set("reward", torch.as_tensor(success, dtype=torch.float32, device=dev).unsqueeze(-1))
+        out.set("terminated", torch.as_tensor(success, device=dev).unsqueeze(-1))
+        out.set("truncated", torch.as_tensor(truncated, device=dev).unsqueeze(-1))
+        out.set("done", torch.as_tensor(success | truncated, device=dev).unsqueeze(-1))
+        return out
+
+    def _observation(self, success: np.ndarray, diverged: np.ndarray) -> TensorDict:
+        dev, n = self.device, self.num_envs
+        # torch.tensor copies: the id arrays are updated in place at the next reset, and
+        # tensors that shared their memory would rewrite already-collected steps
+        obs = {"state": torch.as_tensor(self._states, dtype=torch.float32, device=dev)}
+        if self.from_pixels:
+            obs["image"] = torch.as_tensor(self.sim.render(), device=dev)
+        out = TensorDict(
+            {
+                "observation": obs,
+                "task_id": torch.tensor(self._task, device=dev).unsqueeze(-1),
+                "init_id": torch.tensor(self._init, device=dev).unsqueeze(-1),
+                "group_id": torch.tensor(self._group, device=dev).unsqueeze(-1),
+                "success": torch.as_tensor(success, device=dev).unsqueeze(-1),
+                "diverged": torch.as_tensor(diverged, device=dev).unsqueeze(-1),
+            },
+            batch_size=[n],
+            device=dev,
+        )
+        if self.instruction_key is not None:
+            out.set(self.instruction_key, self._instructions())
+        return out
+
+    def _instructions(self):
+        # Per-element string stacks cost about as much as the physics at N=64, so they
+        # are rebuilt only when the task mix changes, and a batch with a single task
+        # carries one shared NonTensorData instead.
+        key = self._task.tobytes()
+        if self._instruction_cache is None or self._instruction_cache[0] != key:
+            texts = self.suite.instructions
+            if (self._task == self._task[0]).all():
+                value = NonTensorData(texts[self._task[0]], batch_size=[self.num_envs],
+                                      device=self.device)
+            else:
+                value = NonTensorStack(*(texts[t] for t in self._task),
+                                       batch_size=[self.num_envs])
+            self._instruction_cache = (key, value)
+        return self._instruction_cache[1]
+
+    def close(self, *, raise_if_closed: bool = True):
+        self.sim.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(suite={self.suite.name!r}, num_envs={self.num_envs}, "
+            f"split={self.split!r}, group_repeats={self.group_repeats}, "
+            f"max_steps={self.max_steps})"
+        )

@@ -1,0 +1,282 @@
+"""Demonstration datasets from the scripted multimodal experts.
+
+A dataset is a memory-mapped TensorDict on disk plus a ``meta.json`` (layout in
+docs/CONTRACTS.md), loaded lazily. Each demo keeps its expert's mode label as ground
+truth, which is what token quality (NMI, purity) is measured against.
+
+Command line::
+
+    python -m torchrl_extoken.envs.demos --suite spatial --demos-per-task 50 --out data/demos/spatial
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from .experts import rollout_experts
+from .layout import STATE_DIM, state_object
+from .scene import OBJECTS
+from .sim import ACTION_DIM
+from .suites import get_suite, init_states
+
+__all__ = ["DemoDataset", "generate_demos", "load_demos", "main", "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+
+
+class DemoDataset:
+    """Expert demonstrations of one suite.
+
+    Args:
+        td: the demo TensorDict, batch ``[D]`` (see docs/CONTRACTS.md).
+        meta: dataset metadata (suite, task names, instructions, mode names, ...).
+        path: where it lives on disk, if it was saved.
+
+    Example:
+        >>> ds = generate_demos("spatial", demos_per_task=2, progress=False)
+        >>> len(ds), ds.instruction(0)
+        (12, 'pick up the red cube and place it on the plate')
+    """
+
+    def __init__(self, td: TensorDict, meta: dict, path: str | os.PathLike | None = None):
+        self.td = td
+        self.meta = meta
+        self.path = None if path is None else Path(path)
+
+    def __len__(self) -> int:
+        return int(self.td.batch_size[0])
+
+    @property
+    def suite(self) -> str:
+        return self.meta["suite"]
+
+    def instruction(self, i: int) -> str:
+        """The language instruction of demo ``i``."""
+        return self.meta["instructions"][int(self.td["task_id"][i])]
+
+    def mode_name(self, i: int) -> str:
+        """The expert mode name of demo ``i``."""
+        return self.meta["mode_names"][int(self.td["task_id"][i])][int(self.td["mode"][i])]
+
+    def task_indices(self, task_id: int) -> torch.Tensor:
+        """Indices of the demos of one task."""
+        return torch.nonzero(self.td["task_id"] == int(task_id)).squeeze(-1)
+
+    def save(self, path: str | os.PathLike) -> DemoDataset:
+        """Writes the dataset to ``path`` atomically (temp folder, then rename).
+
+        Returns the dataset re-opened from disk (memory-mapped).
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        try:
+            self.td.memmap(tmp / "td")
+            with open(tmp / "meta.json", "w") as f:
+                json.dump(self.meta, f, indent=1)
+            if path.exists():
+                shutil.rmtree(path)
+            os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return load_demos(path)
+
+
+def load_demos(path: str | os.PathLike) -> DemoDataset:
+    """Opens a dataset written by :func:`generate_demos` (memory-mapped, lazy).
+
+    Args:
+        path: the dataset folder.
+
+    Raises:
+        FileNotFoundError: if ``path`` holds no dataset.
+        ValueError: if the dataset was written by an incompatible format version.
+
+    Example:
+        >>> import tempfile
+        >>> ds = generate_demos("goal", demos_per_task=1, progress=False,
+        ...                     path=tempfile.mkdtemp() + "/goal")
+        >>> load_demos(ds.path).meta["suite"]
+        'goal'
+    """
+    path = Path(path)
+    meta_file = path / "meta.json"
+    if not meta_file.is_file() or not (path / "td").is_dir():
+        raise FileNotFoundError(f"No demo dataset at {str(path)!r} (expected meta.json and td/).")
+    with open(meta_file) as f:
+        meta = json.load(f)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"Demo dataset at {str(path)!r} has format_version {meta.get('format_version')!r}; "
+            f"this library reads version {FORMAT_VERSION}. Regenerate it."
+        )
+    return DemoDataset(TensorDict.load_memmap(path / "td"), meta, path)
+
+
+def generate_demos(
+    suite: str,
+    demos_per_task: int = 50,
+    *,
+    seed: int = 0,
+    path: str | os.PathLike | None = None,
+    tasks: list[int] | None = None,
+    noise: float = 0.05,
+    render: bool = False,
+    progress: bool = True,
+) -> DemoDataset:
+    """Generates expert demos for a suite, with modes sampled among the feasible ones.
+
+    Demo ``j`` of a task starts from train init state ``j % 50``; its mode is drawn
+    uniformly among the modes feasible from that state. Evaluation init states are
+    never used.
+
+    Args:
+        suite: suite name.
+        demos_per_task: D, demos per task (LIBERO ships 50).
+        seed: seeds the mode draws and the expert noise.
+        path: if given, the dataset is written there atomically and returned
+            memory-mapped.
+        tasks: task ids to include (default: all).
+        noise: expert action noise (std).
+        render: also store 64x64 ``("observation", "image")`` frames (needs
+            ``MUJOCO_GL=egl|osmesa``; about 12 kB per step).
+        progress: show a tqdm bar.
+
+    Returns:
+        The :class:`DemoDataset`.
+
+    Example:
+        >>> ds = generate_demos("object", demos_per_task=3, progress=False)
+        >>> bool(ds.td["success"].all())
+        True
+    """
+    if demos_per_task < 1:
+        raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}.")
+    s = get_suite(suite)
+    task_ids = list(range(len(s.tasks))) if tasks is None else [int(t) for t in tasks]
+    for t in task_ids:
+        if not 0 <= t < len(s.tasks):
+            raise ValueError(f"Task id {t} out of range for suite {suite!r} ({len(s.tasks)} tasks).")
+    rng = np.random.default_rng(seed)
+    parts = []
+    for task_id in tqdm(task_ids, desc=f"demos[{suite}]", disable=not progress):
+        task = s.tasks[task_id]
+        layouts, variants = init_states(suite, task_id, "train")
+        inits = np.arange(demos_per_task) % len(layouts)
+        modes = np.array([
+            rng.choice(np.flatnonzero(task.feasible_modes(layouts[i], variants[i])))
+            for i in inits
+        ])
+        rollout = rollout_experts(
+            suite, task_id, inits, modes, noise=noise, rng=rng, render=render
+        )
+        states, actions, images = rollout["states"], rollout["actions"], rollout["images"]
+        length, success = rollout["length"], rollout["success"]
+        frames = [task.frame(layouts[i]) for i in inits]
+        parts.append(dict(
+            task_id=np.full(len(inits), task_id), init_id=inits, mode=modes, success=success,
+            length=length, frame_origin=np.stack([f[0] for f in frames]),
+            frame_yaw=np.array([f[1] for f in frames]), states=states, actions=actions,
+            images=images,
+        ))
+    cat = {k: (np.concatenate([p[k] for p in parts]) if parts[0][k] is not None else None)
+           for k in parts[0]}
+    n, t1 = cat["states"].shape[:2]
+    states = torch.as_tensor(cat["states"], dtype=torch.float32)
+    mask = torch.arange(t1)[None, :] <= torch.as_tensor(cat["length"])[:, None]
+    steps = {
+        ("observation", "state"): states,
+        "action": torch.as_tensor(cat["actions"], dtype=torch.float32),
+        "ee_pos": states[..., 0:3].clone(),
+        "gripper": states[..., 3:4].clone(),
+        "object_pos": torch.stack(
+            [torch.as_tensor(state_object(cat["states"], o), dtype=torch.float32)
+             for o in OBJECTS], dim=-2),
+        "mask": mask,
+    }
+    if render:
+        steps[("observation", "image")] = torch.as_tensor(cat["images"])
+    td = TensorDict(
+        {
+            "task_id": torch.as_tensor(cat["task_id"], dtype=torch.int64),
+            "init_id": torch.as_tensor(cat["init_id"], dtype=torch.int64),
+            "mode": torch.as_tensor(cat["mode"], dtype=torch.int64),
+            "success": torch.as_tensor(cat["success"]),
+            "length": torch.as_tensor(cat["length"], dtype=torch.int64),
+            "frame_origin": torch.as_tensor(cat["frame_origin"], dtype=torch.float32),
+            "frame_yaw": torch.as_tensor(cat["frame_yaw"], dtype=torch.float32),
+            "steps": TensorDict(steps, batch_size=[n, t1]),
+        },
+        batch_size=[n],
+    )
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "suite": suite,
+        "task_names": s.task_names,
+        "instructions": s.instructions,
+        "mode_names": [list(t.modes) for t in s.tasks],
+        "state_dim": STATE_DIM,
+        "action_dim": ACTION_DIM,
+        "max_steps": s.max_steps,
+        "demos_per_task": demos_per_task,
+        "tasks": task_ids,
+        "seed": seed,
+        "noise": noise,
+        "render": render,
+    }
+    ds = DemoDataset(td, meta)
+    return ds.save(path) if path is not None else ds
+
+
+def main(argv=None) -> None:
+    """CLI: generate a demo dataset and print expert success per task and mode."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--suite", default="spatial")
+    parser.add_argument("--demos-per-task", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="dataset folder (default: data/demos/SUITE)")
+    parser.add_argument("--render", action="store_true")
+    args = parser.parse_args(argv)
+    out = args.out or os.path.join("data", "demos", args.suite)
+    t0 = time.perf_counter()
+    ds = generate_demos(args.suite, args.demos_per_task, seed=args.seed, path=out,
+                        render=args.render)
+    print(f"wrote {len(ds)} demos to {out} in {time.perf_counter() - t0:.1f}s")
+    print(format_success_table(ds))
+
+
+def format_success_table(ds: DemoDataset) -> str:
+    """Expert success per task and mode of a dataset, as a Markdown table.
+
+    Example:
+        >>> print(format_success_table(generate_demos("spatial", 2, progress=False)))  # doctest: +ELLIPSIS
+        | task | ...
+    """
+    rows = ["| task | mode | demos | success | mean length |", "|---|---|---|---|---|"]
+    task_id, mode = ds.td["task_id"], ds.td["mode"]
+    success, length = ds.td["success"], ds.td["length"]
+    for t in sorted(set(task_id.tolist())):
+        for m, name in enumerate(ds.meta["mode_names"][t]):
+            sel = (task_id == t) & (mode == m)
+            if sel.any():
+                rows.append(
+                    f"| {ds.meta['task_names'][t]} | {name} | {int(sel.sum())} | "
+                    f"{success[sel].float().mean():.2f} | {length[sel].float().mean():.0f} |"
+                )
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+"""Small shared helpers: atomic file writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["atomic_write", "atomic_write_json"]
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
+    """Calls ``write(tmp_path)`` then renames ``tmp_path`` to ``path``.
+
+    A crash or an exception mid-write leaves any previous file at ``path`` intact, and
+    never a half-written one.
+
+    Args:
+        path: final destination.
+        write: a function that writes the complete file at the path it is given.
+
+    Example:
+        >>> import tempfile, os
+        >>> p = os.path.join(tempfile.mkdtemp(), "x.txt")
+        >>> _ = atomic_write(p, lambda tmp: open(tmp, "w").write("hi"))
+        >>> open(p).read()
+        'hi'
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> Path:
+    """Writes ``obj`` as indented JSON to ``path`` atomically.
+
+    Args:
+        path: destination.
+        obj: a JSON-serialisable object.
+
+    Example:
+        >>> import tempfile, os
+        >>> p = atomic_write_json(os.path.join(tempfile.mkdtemp(), "r.json"), {"a": 1})
+        >>> p.read_text().strip().startswith("{")
+        True
+    """
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=False, default=float)
+            f.write("\n")
+
+    return atomic_write(path, write)
