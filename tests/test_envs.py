@@ -147,7 +147,6 @@ def test_partial_reset_only_resets_done_envs():
         td = env.rand_step(td)
         td = td["next"].clone()
     before = td["observation", "state"].clone()
-    from tensordict import TensorDict
 
     # TorchRL's convention: the carrier tensordict plus a "_reset" mask (what a
     # Collector passes); rows that are not reset keep their entries

@@ -82,7 +82,7 @@ class DemoDataset:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:
-            self.td.memmap(tmp / "td")
+            self.td.memmap(tmp / "td", copy_existing=True)
             with open(tmp / "meta.json", "w") as f:
                 json.dump(self.meta, f, indent=1)
             if path.exists():

@@ -16,7 +16,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from .scene import FIXTURES, FINGER_MAX_OPEN, OBJECTS, PARK_POSITIONS, SceneIndex
+from .scene import FINGER_MAX_OPEN, FIXTURES, OBJECTS, PARK_POSITIONS, SceneIndex
 
 __all__ = [
     "LAYOUT_DIM",

@@ -20,9 +20,8 @@ Layout of the scene (metres, table top at ``z = 0``):
 from __future__ import annotations
 
 import dataclasses
-from functools import lru_cache
-
 import os
+from functools import lru_cache
 
 # dm_control imports a windowing backend at import time; headless machines have no
 # display, so default to EGL unless the user chose a backend.

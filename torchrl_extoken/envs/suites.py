@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import zlib
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -156,7 +156,7 @@ _BUILDERS = {"spatial": _spatial, "object": _object, "goal": _goal, "long": _lon
 SUITES: tuple[str, ...] = tuple(_BUILDERS)
 
 
-@lru_cache(maxsize=None)
+@cache
 def get_suite(name: str) -> Suite:
     """Returns the suite called ``name``.
 
@@ -196,7 +196,7 @@ def get_task(suite: str, task: int | str) -> TaskFamily:
     return s.tasks[int(task)]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _init_states(suite: str, task_name: str, split: str, n: int):
     task = get_task(suite, task_name)
     seed = zlib.crc32(f"{suite}/{task_name}/{split}".encode())

@@ -1,0 +1,89 @@
+"""Demo datasets: contents, memmap round trip, atomic writes, determinism, bad input."""
+
+import json
+
+import pytest
+import torch
+from tensordict.memmap import MemoryMappedTensor
+
+from torchrl_extoken.envs import generate_demos, get_suite, load_demos
+from torchrl_extoken.envs.demos import FORMAT_VERSION, DemoDataset, format_success_table, main
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "object"
+    return generate_demos("object", demos_per_task=4, seed=0, path=path, progress=False)
+
+
+def test_contents_follow_the_contract(demos):
+    suite = get_suite("object")
+    n, t1 = len(suite.tasks) * 4, suite.max_steps + 1
+    td = demos.td
+    assert td.batch_size == (n,)
+    assert td["steps"].batch_size == (n, t1)
+    assert td["steps", "observation", "state"].shape == (n, t1, 31)
+    assert td["steps", "action"].shape == (n, t1, 4)
+    assert td["steps", "object_pos"].shape == (n, t1, 4, 3)
+    assert td["success"].all()
+    # the mask covers exactly the observed steps, 0..length
+    assert (td["steps", "mask"].sum(-1) == td["length"] + 1).all()
+    # actions stay in the action box and the recorded ee path is the state's
+    assert td["steps", "action"].abs().max() <= 1.0
+    torch.testing.assert_close(td["steps", "ee_pos"], td["steps", "observation", "state"][..., :3])
+    for i in range(len(demos)):
+        task = int(td["task_id"][i])
+        assert demos.instruction(i) == suite.tasks[task].instruction
+        assert demos.mode_name(i) in suite.tasks[task].modes
+    assert set(td["mode"].tolist()) == {0, 1, 2}
+
+
+def test_loaded_lazily_from_memmap(demos):
+    again = load_demos(demos.path)
+    assert isinstance(again.td["steps", "observation", "state"], MemoryMappedTensor)
+    assert again.meta == demos.meta
+    assert torch.equal(again.td["mode"], demos.td["mode"])
+
+
+def test_same_seed_same_dataset():
+    a = generate_demos("spatial", 2, seed=3, progress=False, tasks=[0, 1])
+    b = generate_demos("spatial", 2, seed=3, progress=False, tasks=[0, 1])
+    c = generate_demos("spatial", 2, seed=4, progress=False, tasks=[0, 1])
+    assert (a.td == b.td).all()
+    assert not torch.equal(a.td["steps", "action"], c.td["steps", "action"])
+
+
+def test_save_is_atomic(tmp_path, demos):
+    target = tmp_path / "ds"
+    bad = DemoDataset(demos.td, {**demos.meta, "oops": object()})  # not JSON-serialisable
+    with pytest.raises(TypeError):
+        bad.save(target)
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []  # no temp folder left behind
+    good = demos.save(target)
+    assert len(good) == len(demos)
+
+
+def test_cli_writes_dataset_and_prints_table(tmp_path, capsys):
+    main(["--suite", "goal", "--demos-per-task", "1", "--out", str(tmp_path / "g")])
+    out = capsys.readouterr().out
+    assert "| task | mode |" in out and "wrote 6 demos" in out
+    assert load_demos(tmp_path / "g").meta["suite"] == "goal"
+    assert "| red_cube_on_plate |" in format_success_table(load_demos(tmp_path / "g"))
+
+
+def test_bad_input(tmp_path, demos):
+    with pytest.raises(ValueError, match="demos_per_task must be >= 1, got 0"):
+        generate_demos("spatial", 0)
+    with pytest.raises(ValueError, match="Task id 9 out of range"):
+        generate_demos("spatial", 1, tasks=[9])
+    with pytest.raises(ValueError, match="Unknown suite 'libero_90'"):
+        generate_demos("libero_90", 1)
+    with pytest.raises(FileNotFoundError, match="No demo dataset"):
+        load_demos(tmp_path / "missing")
+    copy = demos.save(tmp_path / "v")
+    meta = json.loads((copy.path / "meta.json").read_text())
+    meta["format_version"] = FORMAT_VERSION + 1
+    (copy.path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="format_version"):
+        load_demos(copy.path)

@@ -1,0 +1,263 @@
+"""ExplorationTokenTransform: one exploration token per episode, drawn at reset.
+
+This is ExToken's structured exploration: every rollout is conditioned on a discrete
+behaviour token that is chosen when the episode starts and held fixed until it ends.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+__all__ = ["ExplorationTokenTransform", "TOKEN_SOURCES", "TOKEN_ASSIGNMENTS"]
+
+TOKEN_SOURCES = ("uniform", "fixed", "selector")
+TOKEN_ASSIGNMENTS = ("per_rollout", "per_group")
+
+
+class ExplorationTokenTransform(Transform):
+    """Writes an exploration token at reset and holds it for the whole episode.
+
+    At every reset, each sub-env that is reset receives a token in ``[0, K)`` under
+    ``token_key`` (``int64 [..., 1]``) and its log-probability under ``log_prob_key``.
+    Steps copy both forward, so the token is constant within an episode. Partial resets
+    only touch the reset sub-envs.
+
+    **Sources.**
+
+    * ``"uniform"``: a token drawn uniformly from ``0..K-1`` (ExToken's RL exploration);
+      log-prob ``-log K``.
+    * ``"fixed"``: always ``fixed_token`` (evaluation of one behaviour mode); log-prob 0.
+    * ``"selector"``: a token-selector actor is called on the reset observation. The
+      interface: a :class:`~tensordict.nn.TensorDictModuleBase` that reads the reset
+      tensordict (batch ``[n]``, observation keys as the env writes them) and writes
+      ``token_key`` (``[n]`` or ``[n, 1]``) and ``log_prob_key`` (the same shape). A
+      ``ProbabilisticActor`` over a ``Categorical`` with ``return_log_prob=True`` fits.
+      Put this transform on the outer env, in the main process: it sees the initial
+      observation and needs no weight sync with workers.
+
+    **Assignment.**
+
+    * ``"per_rollout"``: each rollout draws its own token, so a GRPO group mixes tokens.
+    * ``"per_group"``: rollouts sharing a ``group_key`` value share one token, so a
+      group's mean success is that token's reward. Members may reset at different times:
+      the first member to start draws, the later ones reuse (a bounded memory of the
+      last ``group_memory`` groups is kept).
+
+    Transforms are not seeded by ``env.set_seed`` in TorchRL, so this one owns a
+    generator: pass ``seed`` or call :meth:`set_seed`. Same seed, same tokens.
+
+    Args:
+        num_tokens: K, the number of exploration tokens.
+
+    Keyword Args:
+        source: ``"uniform"``, ``"fixed"`` or ``"selector"``.
+        assignment: ``"per_rollout"`` or ``"per_group"``.
+        fixed_token: the token for ``source="fixed"``.
+        selector: the token-selector module for ``source="selector"``.
+        seed: seed of the token generator. Defaults to 0.
+        token_key: where the token is written. Defaults to ``"exploration_token"``.
+        log_prob_key: where its log-prob is written. Defaults to
+            ``"exploration_token_log_prob"``.
+        group_key: the group id entry used by ``"per_group"``. Defaults to ``"group_id"``.
+        group_memory: how many recent groups ``"per_group"`` remembers.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_extoken.envs import LiberoLikeEnv
+        >>> env = TransformedEnv(
+        ...     LiberoLikeEnv("spatial", num_envs=4, group_repeats=2),
+        ...     ExplorationTokenTransform(6, assignment="per_group", seed=0),
+        ... )
+        >>> td = env.reset()
+        >>> tok = td["exploration_token"].squeeze(-1)
+        >>> bool(tok[0] == tok[1]) and bool(tok[2] == tok[3])
+        True
+        >>> td = env.rollout(3)
+        >>> bool((td["exploration_token"] == td["exploration_token"][:, :1]).all())
+        True
+    """
+
+    def __init__(
+        self,
+        num_tokens: int,
+        *,
+        source: str = "uniform",
+        assignment: str = "per_rollout",
+        fixed_token: int | None = None,
+        selector: TensorDictModuleBase | None = None,
+        seed: int | None = 0,
+        token_key: NestedKey = "exploration_token",
+        log_prob_key: NestedKey = "exploration_token_log_prob",
+        group_key: NestedKey = "group_id",
+        group_memory: int = 65536,
+    ):
+        if int(num_tokens) < 1:
+            raise ValueError(f"num_tokens (K) must be >= 1, got {num_tokens}.")
+        if source not in TOKEN_SOURCES:
+            raise ValueError(f"Unknown token source {source!r}; expected one of {TOKEN_SOURCES}.")
+        if assignment not in TOKEN_ASSIGNMENTS:
+            raise ValueError(
+                f"Unknown assignment {assignment!r}; expected one of {TOKEN_ASSIGNMENTS}."
+            )
+        if source == "fixed":
+            if fixed_token is None or not 0 <= int(fixed_token) < int(num_tokens):
+                raise ValueError(
+                    f"fixed_token must be in [0, {num_tokens}) for source='fixed', "
+                    f"got {fixed_token!r}."
+                )
+        if source == "selector" and selector is None:
+            raise ValueError("source='selector' needs a selector module (got selector=None).")
+        super().__init__(in_keys=[], out_keys=[token_key, log_prob_key])
+        self.num_tokens = int(num_tokens)
+        self.source = source
+        self.assignment = assignment
+        self.fixed_token = None if fixed_token is None else int(fixed_token)
+        self.selector = selector
+        self.token_key = token_key
+        self.log_prob_key = log_prob_key
+        self.group_key = group_key
+        self.group_memory = int(group_memory)
+        self._generator = torch.Generator()
+        self.set_seed(0 if seed is None else seed)
+
+    # ------------------------------------------------------------------ state
+    def set_seed(self, seed: int) -> None:
+        """Reseeds the token generator and forgets remembered groups and tokens."""
+        self._generator.manual_seed(int(seed))
+        self._groups: OrderedDict[int, tuple[int, float]] = OrderedDict()
+        self._tokens: torch.Tensor | None = None
+        self._log_probs: torch.Tensor | None = None
+
+    def set_fixed_token(self, token: int) -> None:
+        """Switches to ``source="fixed"`` with ``token`` (e.g. to evaluate one mode)."""
+        if not 0 <= int(token) < self.num_tokens:
+            raise ValueError(f"token must be in [0, {self.num_tokens}), got {token!r}.")
+        self.source, self.fixed_token = "fixed", int(token)
+
+    # ------------------------------------------------------------------ drawing
+    def _draw(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tokens and log-probs ``[n]`` for a flat batch of reset observations."""
+        n = td.batch_size[0]
+        if self.source == "uniform":
+            tokens = torch.randint(self.num_tokens, (n,), generator=self._generator)
+            return tokens, torch.full((n,), -math.log(self.num_tokens))
+        if self.source == "fixed":
+            return torch.full((n,), self.fixed_token), torch.zeros(n)
+        out = self.selector(td.clone(False))
+        if self.token_key not in out.keys(True) or self.log_prob_key not in out.keys(True):
+            raise KeyError(
+                f"The selector must write {self.token_key!r} and {self.log_prob_key!r}; "
+                f"it wrote {sorted(map(str, out.keys(True, True)))}."
+            )
+        tokens = out.get(self.token_key).reshape(n).to(torch.int64)
+        log_probs = out.get(self.log_prob_key).reshape(n).to(torch.float32)
+        bad = (tokens < 0) | (tokens >= self.num_tokens)
+        if bad.any():
+            raise ValueError(
+                f"The selector produced token {int(tokens[bad][0])}, outside [0, {self.num_tokens})."
+            )
+        return tokens.detach(), log_probs.detach()
+
+    def _assign(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.assignment == "per_rollout":
+            return self._draw(td)
+        if self.group_key not in td.keys(True):
+            raise KeyError(
+                f"assignment='per_group' needs the group id {self.group_key!r} in the reset "
+                "observation (e.g. LiberoLikeEnv(group_repeats=G)); it is missing."
+            )
+        groups = td.get(self.group_key).reshape(-1).tolist()
+        tokens = torch.empty(len(groups), dtype=torch.int64)
+        log_probs = torch.empty(len(groups))
+        new = [i for i, g in enumerate(groups) if g not in self._groups]
+        # one draw per new group, from its first member's observation
+        first = {}
+        for i in new:
+            first.setdefault(groups[i], i)
+        if first:
+            rows = torch.tensor(list(first.values()))
+            drawn_t, drawn_lp = self._draw(td[rows])
+            for g, t, lp in zip(first, drawn_t.tolist(), drawn_lp.tolist()):
+                self._groups[g] = (t, lp)
+                if len(self._groups) > self.group_memory:
+                    self._groups.popitem(last=False)
+        for i, g in enumerate(groups):
+            tokens[i], log_probs[i] = self._groups[g]
+        return tokens, log_probs
+
+    # ------------------------------------------------------------------ transform API
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+        batch = tensordict_reset.batch_size
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is None or self._tokens is None or self._tokens.shape != batch:
+            mask = torch.ones(batch, dtype=torch.bool)
+        else:
+            mask = reset.reshape(*batch, -1).any(-1).cpu()
+        if self._tokens is None or self._tokens.shape != batch:
+            self._tokens = torch.zeros(batch, dtype=torch.int64)
+            self._log_probs = torch.zeros(batch)
+        if mask.any():
+            flat = tensordict_reset.cpu()[mask] if mask.ndim else tensordict_reset.cpu()
+            tokens, log_probs = self._assign(flat.reshape(-1))
+            self._tokens = self._tokens.clone()
+            self._log_probs = self._log_probs.clone()
+            self._tokens[mask] = tokens
+            self._log_probs[mask] = log_probs
+        device = tensordict_reset.device
+        tensordict_reset.set(self.token_key, self._tokens.unsqueeze(-1).to(device))
+        tensordict_reset.set(self.log_prob_key, self._log_probs.unsqueeze(-1).to(device))
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
+        for key in (self.token_key, self.log_prob_key):
+            value = tensordict.get(key, None)
+            if value is None:
+                raise KeyError(
+                    f"{key!r} is missing from the step input: reset the env through this "
+                    "transform before stepping it."
+                )
+            next_tensordict.set(key, value)
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = (*observation_spec.shape, 1)
+        device = observation_spec.device
+        observation_spec[self.token_key] = Categorical(
+            self.num_tokens, shape=shape, dtype=torch.int64, device=device
+        )
+        observation_spec[self.log_prob_key] = Unbounded(
+            shape=shape, dtype=torch.float32, device=device
+        )
+        return observation_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Assigns tokens to a batch of initial observations, outside an env.
+
+        Example:
+            >>> from tensordict import TensorDict
+            >>> t = ExplorationTokenTransform(4, source="fixed", fixed_token=2)
+            >>> td = t(TensorDict({}, batch_size=[3]))
+            >>> td["exploration_token"].squeeze(-1).tolist()
+            [2, 2, 2]
+        """
+        flat = tensordict.reshape(-1)
+        tokens, log_probs = self._assign(flat)
+        shape = (*tensordict.batch_size, 1)
+        tensordict.set(self.token_key, tokens.reshape(shape))
+        tensordict.set(self.log_prob_key, log_probs.reshape(shape))
+        return tensordict
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(num_tokens={self.num_tokens}, source={self.source!r}, "
+            f"assignment={self.assignment!r})"
+        )
+
