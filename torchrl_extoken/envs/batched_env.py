@@ -160,6 +160,9 @@ class LiberoLikeEnv(EnvBase):
         self._init = np.zeros(n, dtype=np.int64)
         self._group = np.zeros(n, dtype=np.int64)
         self._elapsed = np.zeros(n, dtype=np.int64)
+        self._terminated = np.zeros(n, dtype=bool)
+        self._truncated = np.zeros(n, dtype=bool)
+        self._diverged = np.zeros(n, dtype=bool)
         self._episodes = np.zeros(n, dtype=np.int64)  # per sub-env episode counter
         self._cycle = 0
         self._next_group = 0
@@ -275,6 +278,9 @@ class LiberoLikeEnv(EnvBase):
         self._draw(env_ids, forced_task, forced_init)
         self.sim.reset(env_ids, [self._layouts[int(self._task[i])][self._init[i]] for i in env_ids])
         self._elapsed[env_ids] = 0
+        self._terminated[env_ids] = False
+        self._truncated[env_ids] = False
+        self._diverged[env_ids] = False
         self._states = self.sim.states()
         false = np.zeros(self.num_envs, dtype=bool)
         out = self._observation(false, false)
@@ -307,18 +313,31 @@ class LiberoLikeEnv(EnvBase):
                 f"Non-finite action {action[tuple(bad)]} at sub-env {bad[0]}, dim {bad[1]}; "
                 "actions must be finite values in [-1, 1]."
             )
-        states, diverged = self.sim.step(np.clip(action, -1.0, 1.0))
+        # TorchRL's partial-step mask (e.g. MultiAction after a done inside a chunk):
+        # batch-locked envs must honour it themselves. Masked sub-envs are frozen: not
+        # simulated, no reward, and they keep reporting the end they reached.
+        active = tensordict.get("_step", None)
+        if active is not None:
+            active = active.reshape(self.num_envs, -1).any(-1).cpu().numpy()
+        else:
+            active = np.ones(self.num_envs, dtype=bool)
+        states, diverged = self.sim.step(np.clip(action, -1.0, 1.0), active)
         self._states = states
-        self._elapsed += 1
+        self._elapsed[active] += 1
         success = np.zeros(self.num_envs, dtype=bool)
         for t in np.unique(self._task):
             sel = self._task == t
             success[sel] = self.suite.tasks[t].success(states[sel])
         success &= ~diverged
         truncated = ((self._elapsed >= self.max_steps) | diverged) & ~success
+        reward = success & active
+        success = np.where(active, success, self._terminated)
+        truncated = np.where(active, truncated, self._truncated)
+        diverged = np.where(active, diverged, self._diverged)
+        self._terminated, self._truncated, self._diverged = success, truncated, diverged
         out = self._observation(success, diverged)
         dev = self.device
-        out.set("reward", torch.as_tensor(success, dtype=torch.float32, device=dev).unsqueeze(-1))
+        out.set("reward", torch.as_tensor(reward, dtype=torch.float32, device=dev).unsqueeze(-1))
         out.set("terminated", torch.as_tensor(success, device=dev).unsqueeze(-1))
         out.set("truncated", torch.as_tensor(truncated, device=dev).unsqueeze(-1))
         out.set("done", torch.as_tensor(success | truncated, device=dev).unsqueeze(-1))

@@ -24,8 +24,9 @@ import os
 from functools import lru_cache
 
 # dm_control imports a windowing backend at import time; headless machines have no
-# display, so default to EGL unless the user chose a backend.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# display, so default to OSMesa (software, works on any CPU machine) unless the user
+# chose a backend; MUJOCO_GL=egl is faster where a GPU EGL device exists.
+os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402

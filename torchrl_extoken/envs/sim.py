@@ -72,8 +72,14 @@ class BatchedSim:
         """Current ``[n, STATE_DIM]`` state matrix (a fresh copy)."""
         return read_states(self.datas, self.index, self._states).copy()
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def step(
+        self, actions: np.ndarray, active: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Applies ``actions [n, 4]`` for ``frame_skip`` physics steps.
+
+        Args:
+            actions: one action per simulation.
+            active: optional boolean ``[n]``; inactive simulations are not stepped.
 
         Returns:
             ``(states [n, STATE_DIM], diverged [n] bool)``. A diverged simulation is
@@ -86,6 +92,8 @@ class BatchedSim:
         targets = actions[:, :3] * ACTION_SCALE
         fingers = (1.0 - actions[:, 3]) * (0.5 * FINGER_MAX_OPEN)
         for i, d in enumerate(self.datas):
+            if active is not None and not active[i]:
+                continue
             # Targets are relative to where the fingertip is, not to the last target, so
             # a blocked gripper does not wind up a large hidden offset.
             d.ctrl[:3] = np.clip(d.site_xpos[ee_site] + targets[i], lo, hi) - EE_OFFSET

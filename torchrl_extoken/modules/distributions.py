@@ -1,0 +1,200 @@
+"""Action-chunk distributions whose log-prob is one scalar per decision.
+
+``ClipPPOLoss`` forms one importance ratio per sample, ``exp(log_prob - old_log_prob)``,
+so the log-prob of a whole chunk ``[H, action_dim]`` must reduce to the batch shape.
+Both distributions here sum over the chunk steps and the action dimensions, and expose
+the per-element terms (for masked behaviour cloning) separately.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import distributions as D
+from torchrl.data.vla import UniformActionTokenizer
+from torchrl.modules import TanhNormal
+
+__all__ = ["BinnedChunkDistribution", "ChunkTanhNormal"]
+
+
+class BinnedChunkDistribution(D.Distribution):
+    """Independent categoricals over action bins, read out as continuous actions.
+
+    The distribution is parametrised by logits of shape ``[*batch, H, action_dim, n_bins]``
+    (OpenVLA-style discretisation: each action dimension of each chunk step has its own
+    ``n_bins``-way categorical over uniform bins of ``[low, high]``). It speaks continuous
+    actions on both sides, so that it drops into a :class:`~torchrl.modules.ProbabilisticActor`
+    whose output goes straight to the env:
+
+    - :meth:`sample`, :attr:`mode` and :attr:`deterministic_sample` return **bin centres**
+      ``[*batch, H, action_dim]``;
+    - :meth:`log_prob` maps an action back to its bin and returns the exact log-probability
+      of the chunk, summed over ``H`` and ``action_dim``: one scalar per sample, shape
+      ``[*batch]``.
+
+    Because a bin centre maps back to its own bin, ``log_prob(sample())`` is exact, which
+    is what lets ``ClipPPOLoss`` recompute the log-probs of collected chunks.
+
+    The binning is :class:`torchrl.data.vla.UniformActionTokenizer` (``floor`` binning,
+    bin-centre decoding), reused rather than re-implemented.
+
+    Args:
+        logits (torch.Tensor): unnormalised log-probabilities
+            ``[*batch, H, action_dim, n_bins]``.
+
+    Keyword Args:
+        low (float): lower bound of the action space. Defaults to ``-1.0``.
+        high (float): upper bound of the action space. Defaults to ``1.0``.
+        temperature (float): sampling temperature; it divides the logits, so sampling and
+            :meth:`log_prob` agree. Defaults to ``1.0``.
+        tokenizer (UniformActionTokenizer, optional): a prebuilt codec (avoids building
+            one per call); must have ``num_bins == n_bins``. Overrides ``low``/``high``.
+
+    Examples:
+        >>> import torch
+        >>> dist = BinnedChunkDistribution(torch.zeros(2, 8, 4, 256))
+        >>> chunk = dist.sample()
+        >>> chunk.shape, dist.log_prob(chunk).shape
+        (torch.Size([2, 8, 4]), torch.Size([2]))
+        >>> bool(torch.allclose(dist.log_prob(chunk), torch.full((2,), -32 * torch.log(torch.tensor(256.0)))))
+        True
+    """
+
+    arg_constraints = {}
+    has_rsample = False
+
+    def __init__(
+        self,
+        logits: torch.Tensor,
+        *,
+        low: float = -1.0,
+        high: float = 1.0,
+        temperature: float = 1.0,
+        tokenizer: UniformActionTokenizer | None = None,
+    ) -> None:
+        if logits.ndim < 3:
+            raise ValueError(
+                "BinnedChunkDistribution expects logits of shape [*batch, H, action_dim, n_bins], "
+                f"got shape {tuple(logits.shape)}."
+            )
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}.")
+        n_bins = logits.shape[-1]
+        if tokenizer is None:
+            tokenizer = UniformActionTokenizer(n_bins, low=low, high=high)
+        elif tokenizer.num_bins != n_bins:
+            raise ValueError(
+                f"tokenizer has num_bins={tokenizer.num_bins} but the logits have "
+                f"{n_bins} bins in their last dimension."
+            )
+        self.tokenizer = tokenizer
+        self.temperature = float(temperature)
+        self.logits = (logits / self.temperature).log_softmax(-1)
+        super().__init__(
+            batch_shape=logits.shape[:-3],
+            event_shape=logits.shape[-3:-1],
+            validate_args=False,
+        )
+
+    @property
+    def num_bins(self) -> int:
+        """Number of bins per action dimension."""
+        return self.logits.shape[-1]
+
+    @property
+    def probs(self) -> torch.Tensor:
+        """Bin probabilities ``[*batch, H, action_dim, n_bins]``."""
+        return self.logits.exp()
+
+    def bins(self, action: torch.Tensor) -> torch.Tensor:
+        """Maps continuous actions ``[..., H, action_dim]`` to bin indices (int64)."""
+        return self.tokenizer.encode(action)
+
+    def decode(self, bins: torch.Tensor) -> torch.Tensor:
+        """Maps bin indices to bin centres (continuous actions)."""
+        return self.tokenizer.decode(bins).to(self.logits.dtype)
+
+    def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
+        """Draws chunks of bin centres, shape ``[*sample_shape, *batch, H, action_dim]``."""
+        with torch.no_grad():
+            flat = self.logits.reshape(-1, self.num_bins)
+            n = int(torch.Size(sample_shape).numel())
+            idx = torch.multinomial(flat.exp(), n, replacement=True)  # [B*H*A, n]
+            idx = idx.T.reshape(*sample_shape, *self.logits.shape[:-1])
+            return self.decode(idx)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        """The most likely bin centre of every element, ``[*batch, H, action_dim]``."""
+        return self.decode(self.logits.argmax(-1))
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """Same as :attr:`mode` (what ``InteractionType.DETERMINISTIC`` reads)."""
+        return self.mode
+
+    def log_prob_elements(self, action: torch.Tensor) -> torch.Tensor:
+        """Per-element log-probs of ``action``, shape ``[*batch, H, action_dim]``.
+
+        Actions outside ``[low, high]`` fall into the edge bins (the tokenizer clamps).
+        """
+        bins = self.bins(action)
+        logits = self.logits
+        if bins.shape != logits.shape[:-1]:
+            # sample_shape-prefixed actions broadcast against the parameters
+            logits = logits.expand(*bins.shape, self.num_bins)
+        return logits.gather(-1, bins.unsqueeze(-1)).squeeze(-1)
+
+    def log_prob(self, action: torch.Tensor) -> torch.Tensor:
+        """Log-probability of whole chunks, summed over ``H`` and ``action_dim``: ``[*batch]``."""
+        return self.log_prob_elements(action).sum((-2, -1))
+
+    def entropy(self) -> torch.Tensor:
+        """Entropy of whole chunks (sum of the element entropies), ``[*batch]``."""
+        return -(self.logits.exp() * self.logits).sum((-3, -2, -1))
+
+
+class ChunkTanhNormal(TanhNormal):
+    """A TanhNormal over a whole action chunk, with a per-step log-prob.
+
+    This is TorchRL's :class:`~torchrl.modules.TanhNormal` with ``event_dims=2``, so that
+    :meth:`log_prob` of an action chunk ``[*batch, H, action_dim]`` sums over both
+    trailing dimensions into ``[*batch]``. :meth:`log_prob_elements` gives the
+    ``[*batch, H, action_dim]`` terms that masked behaviour cloning needs.
+
+    Args:
+        loc (torch.Tensor): pre-tanh location ``[*batch, H, action_dim]``.
+        scale (torch.Tensor): pre-tanh scale, same shape.
+
+    Keyword Args:
+        low (float): lower action bound. Defaults to ``-1.0``.
+        high (float): upper action bound. Defaults to ``1.0``.
+        upscale (float): see :class:`~torchrl.modules.TanhNormal`. Defaults to ``5.0``.
+
+    Examples:
+        >>> import torch
+        >>> dist = ChunkTanhNormal(torch.zeros(2, 8, 4), torch.ones(2, 8, 4))
+        >>> dist.log_prob(dist.sample()).shape
+        torch.Size([2])
+    """
+
+    def __init__(
+        self,
+        loc: torch.Tensor,
+        scale: torch.Tensor,
+        *,
+        low: float = -1.0,
+        high: float = 1.0,
+        upscale: float = 5.0,
+    ) -> None:
+        super().__init__(loc, scale, low=low, high=high, upscale=upscale, event_dims=2)
+        self._params = (loc, scale)
+        self._low, self._high, self._upscale = low, high, upscale
+
+    def log_prob_elements(self, action: torch.Tensor) -> torch.Tensor:
+        """Per-element log-densities, ``[*batch, H, action_dim]``."""
+        loc, scale = self._params
+        per_elem = TanhNormal(
+            loc, scale, low=self._low, high=self._high, upscale=self._upscale,
+            event_dims=0,
+        )
+        return per_elem.log_prob(action)

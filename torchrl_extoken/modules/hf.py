@@ -1,0 +1,263 @@
+"""Exploration tokens for a real, ``transformers``-based VLA.
+
+ExToken adds ``K`` special tokens to a VLA's vocabulary and appends one of them to the
+input sequence; the rest of the model is unchanged. :func:`add_exploration_tokens` does
+the vocabulary and embedding part; :func:`append_exploration_token` (token ids) and
+:func:`append_exploration_embedding` (``inputs_embeds``, for VLAs that splice image
+features into the embedded prompt, e.g. OpenVLA) do the appending.
+
+``transformers`` is an optional dependency (``pip install torchrl-extoken[hf]``); nothing
+here imports it: the functions only call methods of the objects they are given.
+"""
+
+from __future__ import annotations
+
+import re
+
+import torch
+
+__all__ = [
+    "add_exploration_tokens",
+    "append_exploration_embedding",
+    "append_exploration_token",
+    "exploration_token_ids",
+    "exploration_token_strings",
+]
+
+_TEMPLATE = "<extoken_{}>"
+
+
+def exploration_token_strings(num_tokens: int, template: str = _TEMPLATE) -> list[str]:
+    """The special-token strings ``<extoken_0>`` ... ``<extoken_{K-1}>``.
+
+    Args:
+        num_tokens (int): ``K``.
+        template (str): a ``str.format`` template with one field. Defaults to
+            ``"<extoken_{}>"``.
+
+    Example:
+        >>> exploration_token_strings(2)
+        ['<extoken_0>', '<extoken_1>']
+    """
+    if num_tokens < 1:
+        raise ValueError(f"num_tokens must be >= 1, got {num_tokens}.")
+    return [template.format(i) for i in range(num_tokens)]
+
+
+def _present(tokenizer, template: str) -> list[str]:
+    pattern = re.compile("^" + re.escape(template).replace(r"\{\}", r"\d+") + "$")
+    return sorted(t for t in tokenizer.get_vocab() if pattern.match(t))
+
+
+def exploration_token_ids(tokenizer, num_tokens: int, template: str = _TEMPLATE) -> torch.Tensor:
+    """Vocabulary ids of the ``K`` exploration tokens already in ``tokenizer``.
+
+    Args:
+        tokenizer: a ``transformers`` tokenizer that went through
+            :func:`add_exploration_tokens`.
+        num_tokens (int): the ``K`` the caller expects.
+        template (str): see :func:`exploration_token_strings`.
+
+    Returns:
+        a ``LongTensor`` ``[K]``: entry ``k`` is the id of ``<extoken_k>``.
+
+    Raises:
+        ValueError: if the tokenizer holds another number of exploration tokens.
+
+    Example:
+        >>> ids = exploration_token_ids(tokenizer, 4)  # doctest: +SKIP
+    """
+    present = _present(tokenizer, template)
+    expected = exploration_token_strings(num_tokens, template)
+    if sorted(expected) != present:
+        raise ValueError(
+            f"Expected the tokenizer to hold K={num_tokens} exploration tokens "
+            f"({expected[0]} ... {expected[-1]}), but it holds {len(present)}: {present}. "
+            f"Call add_exploration_tokens(model, tokenizer, {num_tokens}) on a fresh tokenizer, "
+            "or pass the K it was built with."
+        )
+    return torch.tensor(tokenizer.convert_tokens_to_ids(expected), dtype=torch.long)
+
+
+def add_exploration_tokens(
+    model,
+    tokenizer,
+    num_tokens: int,
+    *,
+    template: str = _TEMPLATE,
+    init_noise: float = 1.0,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Adds ``K`` exploration tokens to a tokenizer and resizes the model's embeddings.
+
+    The new input-embedding rows start at the mean of the existing rows plus Gaussian
+    noise of ``init_noise`` times their per-dimension standard deviation (seeded), so
+    that the ``K`` tokens differ from the start. (HF's default mean resizing can give
+    ``K`` identical rows when the embedding covariance is singular, and identical tokens
+    would carry no signal until training separates them.) New output-embedding rows of
+    an untied LM head start at the mean: the model never has to emit these tokens.
+
+    Args:
+        model: a ``transformers`` ``PreTrainedModel`` (anything with
+            ``resize_token_embeddings`` and ``get_input_embeddings``).
+        tokenizer: its ``transformers`` tokenizer.
+        num_tokens (int): ``K``.
+
+    Keyword Args:
+        template (str): see :func:`exploration_token_strings`.
+        init_noise (float): noise scale of the new rows, in units of the per-dimension
+            std of the old rows. Defaults to ``1.0``.
+        seed (int): seeds the noise. Defaults to ``0``.
+
+    Returns:
+        a ``LongTensor`` ``[K]`` of the new token ids (see :func:`exploration_token_ids`).
+
+    Raises:
+        ValueError: if the tokenizer already holds exploration tokens.
+
+    Examples:
+        >>> ids = add_exploration_tokens(model, tokenizer, 4)  # doctest: +SKIP
+        >>> tokenizer.convert_ids_to_tokens(ids.tolist())  # doctest: +SKIP
+        ['<extoken_0>', '<extoken_1>', '<extoken_2>', '<extoken_3>']
+    """
+    strings = exploration_token_strings(num_tokens, template)
+    present = _present(tokenizer, template)
+    if present:
+        raise ValueError(
+            f"The tokenizer already holds exploration tokens {present}; use "
+            "exploration_token_ids(tokenizer, K) to look them up instead of adding more."
+        )
+    old_rows = model.get_input_embeddings().weight.shape[0]
+    tokenizer.add_tokens(strings, special_tokens=True)
+    ids = torch.tensor(tokenizer.convert_tokens_to_ids(strings), dtype=torch.long)
+    new_rows = max(len(tokenizer), int(ids.max()) + 1)
+    if new_rows > old_rows:
+        try:
+            model.resize_token_embeddings(new_rows, mean_resizing=False)
+        except TypeError:  # transformers < 4.46 has no mean_resizing (and never did it)
+            model.resize_token_embeddings(new_rows)
+    emb = model.get_input_embeddings().weight
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        old = emb[:old_rows].float()
+        mean, std = old.mean(0), old.std(0)
+        noise = torch.randn(num_tokens, emb.shape[1], generator=gen)
+        emb[ids] = (mean + init_noise * std * noise).to(emb.dtype)
+        out = model.get_output_embeddings() if hasattr(model, "get_output_embeddings") else None
+        if out is not None and out.weight is not emb and out.weight.shape[0] >= new_rows:
+            out.weight[ids] = out.weight[:old_rows].mean(0).to(out.weight.dtype)
+    return ids
+
+
+def _token_ids_for(token: torch.Tensor, token_ids: torch.Tensor, batch: int) -> torch.Tensor:
+    token = torch.as_tensor(token)
+    if token.dtype.is_floating_point or token.dtype == torch.bool:
+        raise TypeError(f"token must be an integer tensor of token indices, got dtype {token.dtype}.")
+    token = token.reshape(-1) if token.ndim else token.expand(batch)
+    if token.shape[0] != batch:
+        raise ValueError(
+            f"Expected one exploration token per sequence ({batch}), got {token.shape[0]}."
+        )
+    k = token_ids.shape[0]
+    bad = (token < 0) | (token >= k)
+    if bad.any():
+        raise ValueError(
+            f"exploration tokens must lie in [0, {k}), got the value(s) {token[bad].unique().tolist()}."
+        )
+    return token_ids.to(token.device)[token]
+
+
+def _insert_at(x: torch.Tensor, value: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Inserts ``value[b]`` at position ``pos[b]`` of row ``b`` of ``x`` ``[B, L, ...]``."""
+    b, length = x.shape[:2]
+    cols = torch.arange(length + 1, device=x.device).expand(b, -1)
+    src = torch.where(cols < pos[:, None], cols, cols - 1).clamp(min=0)
+    index = src.reshape(b, length + 1, *([1] * (x.ndim - 2))).expand(b, length + 1, *x.shape[2:])
+    out = x.gather(1, index)
+    at = (cols == pos[:, None]).reshape(b, length + 1, *([1] * (x.ndim - 2)))
+    return torch.where(at, value.unsqueeze(1), out)
+
+
+def _positions(attention_mask: torch.Tensor | None, b: int, length: int, device) -> torch.Tensor:
+    if attention_mask is None:
+        return torch.full((b,), length, dtype=torch.long, device=device)
+    # just after each row's last real token: the end for left padding, before the pads
+    # for right padding
+    cols = torch.arange(1, length + 1, device=device)
+    return (attention_mask.to(torch.long) * cols).amax(-1)
+
+
+def append_exploration_token(
+    input_ids: torch.Tensor,
+    token: torch.Tensor,
+    token_ids: torch.Tensor,
+    attention_mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Appends each sequence's exploration token to its prompt ids.
+
+    The token goes right after the last real token of each row: at the end with left
+    padding (the usual layout for generation), before the padding with right padding.
+
+    Args:
+        input_ids (torch.Tensor): prompt ids ``[B, L]``.
+        token (torch.Tensor): token indices in ``[0, K)``, ``[B]`` or ``[B, 1]``.
+        token_ids (torch.Tensor): vocabulary ids of the ``K`` tokens (from
+            :func:`add_exploration_tokens`).
+        attention_mask (torch.Tensor, optional): ``[B, L]``; ``None`` means no padding.
+
+    Returns:
+        ``(input_ids, attention_mask)``, both ``[B, L + 1]``.
+
+    Examples:
+        >>> ids = torch.tensor([[5, 6, 7]])
+        >>> append_exploration_token(ids, torch.tensor([1]), torch.tensor([100, 101]))[0]
+        tensor([[  5,   6,   7, 101]])
+    """
+    b, length = input_ids.shape
+    new = _token_ids_for(token, token_ids, b).to(input_ids.dtype)
+    pos = _positions(attention_mask, b, length, input_ids.device)
+    out_ids = _insert_at(input_ids, new, pos)
+    mask = torch.ones_like(input_ids) if attention_mask is None else attention_mask
+    out_mask = _insert_at(mask, torch.ones_like(new, dtype=mask.dtype), pos)
+    return out_ids, out_mask
+
+
+def append_exploration_embedding(
+    model,
+    inputs_embeds: torch.Tensor,
+    token: torch.Tensor,
+    token_ids: torch.Tensor,
+    attention_mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Appends each sequence's exploration-token embedding to ``inputs_embeds``.
+
+    For VLAs that build ``inputs_embeds`` themselves (image patches spliced into the
+    embedded prompt). The embedding is looked up in ``model.get_input_embeddings()``, so
+    the gradient reaches the token's row.
+
+    Args:
+        model: the ``transformers`` model that owns the embeddings.
+        inputs_embeds (torch.Tensor): ``[B, L, D]``.
+        token (torch.Tensor): token indices in ``[0, K)``, ``[B]`` or ``[B, 1]``.
+        token_ids (torch.Tensor): vocabulary ids of the ``K`` tokens.
+        attention_mask (torch.Tensor, optional): ``[B, L]``; ``None`` means no padding.
+
+    Returns:
+        ``(inputs_embeds, attention_mask)``: ``[B, L + 1, D]`` and ``[B, L + 1]``.
+
+    Examples:
+        >>> embeds, mask = append_exploration_embedding(  # doctest: +SKIP
+        ...     model, model.get_input_embeddings()(ids), torch.tensor([2]), token_ids)
+    """
+    b, length = inputs_embeds.shape[:2]
+    ids = _token_ids_for(token, token_ids, b).to(inputs_embeds.device)
+    new = model.get_input_embeddings()(ids).to(inputs_embeds.dtype)
+    pos = _positions(attention_mask, b, length, inputs_embeds.device)
+    out = _insert_at(inputs_embeds, new, pos)
+    mask = (
+        torch.ones(b, length, dtype=torch.long, device=inputs_embeds.device)
+        if attention_mask is None
+        else attention_mask
+    )
+    out_mask = _insert_at(mask, torch.ones(b, dtype=mask.dtype, device=mask.device), pos)
+    return out, out_mask

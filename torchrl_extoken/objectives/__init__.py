@@ -1,0 +1,5 @@
+"""Losses: token-conditioned behaviour cloning (and the GRPO wiring)."""
+
+from .bc import TokenBCLoss
+
+__all__ = ["TokenBCLoss"]

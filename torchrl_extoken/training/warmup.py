@@ -1,0 +1,383 @@
+"""Warm-up SFT: behaviour cloning of demo action chunks, token-conditioned or not.
+
+:func:`chunk_dataset` turns demo trajectories into (observation at ``t``, chunk
+``t .. t+H-1``) pairs, with each demo's exploration token; :func:`warmup` fits a policy
+to them with :class:`~torchrl_extoken.objectives.TokenBCLoss`. The baseline's
+unconditioned SFT uses the very same pairs (it ignores the token entry).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, INSTRUCTION_KEY
+from tqdm.auto import tqdm
+
+from ..modules.policy import MissingKeyError
+from ..objectives.bc import TokenBCLoss
+from ..utils import atomic_write
+
+__all__ = ["WarmupResult", "chunk_dataset", "load_checkpoint", "save_checkpoint", "warmup"]
+
+CHECKPOINT_FORMAT = 1
+
+
+def chunk_dataset(
+    dataset,
+    chunk_size: int,
+    tokens: torch.Tensor | None = None,
+    demo_indices: Sequence[int] | torch.Tensor | None = None,
+    *,
+    successful_only: bool = True,
+    instructions: Sequence[str] | None = None,
+    include_image: bool = True,
+    token_key: NestedKey = "exploration_token",
+) -> TensorDict:
+    """Builds behaviour-cloning samples from demo trajectories.
+
+    For every kept demo and every step ``t < length``, a sample holds the observation at
+    ``t`` and the action chunk ``t .. t+H-1``. Chunk steps past the demo's last action
+    repeat that action and are flagged in ``"action_is_pad"``, so that a loss can mask
+    them (:class:`~torchrl_extoken.objectives.TokenBCLoss` does) or train on the repeat.
+
+    Args:
+        dataset: a :class:`~torchrl_extoken.envs.demos.DemoDataset`, or its TensorDict
+            (batch ``[D]``, layout in docs/CONTRACTS.md).
+        chunk_size (int): ``H``.
+        tokens (torch.Tensor or TokenBook, optional): int64 ``[D]``, the exploration token
+            of every demo of ``dataset`` (indexed by demo). A TokenBook-like object (with
+            ``labels`` and ``demo_index``) is read as such. ``None`` for the baseline: no
+            token entry is written.
+        demo_indices (sequence of int, optional): the demos to use (the warm-up subset).
+            Defaults to all.
+
+    Keyword Args:
+        successful_only (bool): drop demos whose ``"success"`` is ``False``. Defaults to
+            ``True``: a failed demo teaches the failure.
+        instructions (sequence of str, optional): instruction per task id; read from
+            ``dataset.meta["instructions"]`` when ``dataset`` is a DemoDataset. Without
+            either, no instruction entry is written.
+        include_image (bool): copy ``("observation", "image")`` when the demos have it.
+            Defaults to ``True``.
+        token_key (NestedKey): where the token goes. Defaults to ``"exploration_token"``.
+
+    Returns:
+        a TensorDict, batch ``[M]``: ``("observation", "state")`` ``[M, S]`` (and
+        ``"image"``), ``"action"`` ``[M, H, A]``, ``"action_is_pad"`` bool ``[M, H]``,
+        ``"task_id"`` ``[M, 1]``, ``"language_instruction"``, ``token_key`` ``[M, 1]``
+        (when ``tokens`` is given), and ``"demo_index"``/``"t"`` ``[M]`` for provenance.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> D, T = 2, 6
+        >>> demos = TensorDict({
+        ...     "task_id": torch.zeros(D, dtype=torch.long),
+        ...     "length": torch.tensor([5, 3]),
+        ...     "success": torch.ones(D, dtype=torch.bool),
+        ...     "steps": TensorDict({
+        ...         ("observation", "state"): torch.zeros(D, T, 31),
+        ...         "action": torch.zeros(D, T, 4),
+        ...         "mask": torch.ones(D, T, dtype=torch.bool),
+        ...     }, [D, T]),
+        ... }, [D])
+        >>> data = chunk_dataset(demos, 4, tokens=torch.tensor([1, 0]))
+        >>> data.batch_size, data["action"].shape, data["exploration_token"].shape
+        (torch.Size([8]), torch.Size([8, 4, 4]), torch.Size([8, 1]))
+    """
+    td = getattr(dataset, "td", dataset)
+    if not isinstance(td, TensorDictBase) or td.batch_dims != 1:
+        raise TypeError(
+            "chunk_dataset expects a DemoDataset or a demo TensorDict with batch [D], got "
+            f"{type(dataset).__name__}."
+        )
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+    for key in ("length", "task_id", ("steps", "action"), ("steps", "observation", "state")):
+        if td.get(key, None) is None:
+            raise MissingKeyError(
+                f"The demo TensorDict has no {key!r} entry (see docs/CONTRACTS.md, demo "
+                f"dataset); present keys: {sorted(str(k) for k in td.keys(True, True))}."
+            )
+    num_demos = td.batch_size[0]
+    if instructions is None and hasattr(dataset, "meta"):
+        instructions = dataset.meta.get("instructions")
+
+    if demo_indices is None:
+        demos = torch.arange(num_demos)
+    else:
+        demos = torch.as_tensor(demo_indices, dtype=torch.long).reshape(-1)
+        bad = (demos < 0) | (demos >= num_demos)
+        if bad.any():
+            raise ValueError(
+                f"demo_indices must lie in [0, {num_demos}) (the dataset has {num_demos} demos), "
+                f"got {demos[bad].tolist()}."
+            )
+    if tokens is not None and hasattr(tokens, "labels") and hasattr(tokens, "demo_index"):
+        # a TokenBook: labels of the demos it was fitted on, -1 (no token) elsewhere
+        book = tokens
+        tokens = torch.full((num_demos,), -1, dtype=torch.long)
+        tokens[torch.as_tensor(book.demo_index).long()] = torch.as_tensor(book.labels).long()
+    if tokens is not None:
+        tokens = torch.as_tensor(tokens)
+        if tokens.dtype.is_floating_point or tokens.dtype == torch.bool:
+            raise TypeError(f"tokens must be an integer tensor, got dtype {tokens.dtype}.")
+        tokens = tokens.reshape(-1).long()
+        if tokens.shape[0] != num_demos:
+            raise ValueError(
+                f"tokens must hold one token per demo of the dataset ({num_demos}), "
+                f"got {tokens.shape[0]}."
+            )
+        if (tokens[demos] < 0).any():
+            raise ValueError(
+                f"tokens of the selected demos must be >= 0, got {tokens[demos][tokens[demos] < 0].unique().tolist()}."
+            )
+    if successful_only and td.get("success", None) is not None:
+        demos = demos[td["success"][demos].to(torch.bool)]
+    if demos.numel() == 0:
+        raise ValueError("No demos left to build samples from (check demo_indices / success).")
+
+    length = td["length"][demos].long()
+    steps = td["steps"][demos]
+    t_max = steps.batch_size[1]
+    if (length < 1).any() or (length > t_max).any():
+        raise ValueError(f"demo lengths must lie in [1, {t_max}], got {length.tolist()}.")
+    t = torch.arange(t_max)
+    keep = t[None, :] < length[:, None]  # [n, T]: one sample per action taken
+    d_idx, t_idx = keep.nonzero(as_tuple=True)
+    k = torch.arange(chunk_size)
+    raw = t_idx[:, None] + k[None, :]  # [M, H]
+    last = (length[d_idx] - 1)[:, None]
+    src = torch.minimum(raw, last)
+    actions = steps["action"]
+    chunk = actions[d_idx[:, None], src]  # [M, H, A]
+    out = {
+        ("observation", "state"): steps["observation", "state"][d_idx, t_idx].float(),
+        ACTION_KEY: chunk.float(),
+        ACTION_IS_PAD_KEY: raw > last,
+        "task_id": td["task_id"][demos][d_idx].long().unsqueeze(-1),
+        "demo_index": demos[d_idx],
+        "t": t_idx,
+    }
+    image = steps.get(("observation", "image"), None) if include_image else None
+    if image is not None:
+        out[("observation", "image")] = image[d_idx, t_idx]
+    if tokens is not None:
+        out[token_key] = tokens[demos][d_idx].unsqueeze(-1)
+    data = TensorDict(out, batch_size=[d_idx.shape[0]])
+    if instructions is not None:
+        task = data["task_id"].squeeze(-1).tolist()
+        data.set(INSTRUCTION_KEY, NonTensorStack(*[instructions[i] for i in task]))
+    return data
+
+
+@dataclass
+class WarmupResult:
+    """What :func:`warmup` returns.
+
+    Attributes:
+        steps (int): optimisation steps done in total (resumed ones included).
+        history (list of dict): per logged step: ``step`` and the loss outputs.
+    """
+
+    steps: int
+    history: list[dict] = field(default_factory=list)
+
+    def losses(self) -> list[float]:
+        """``loss_bc`` at every logged step."""
+        return [h["loss_bc"] for h in self.history]
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
+    """Writes ``state`` with ``torch.save`` atomically: a temp file, then ``os.replace``.
+
+    A crash mid-write leaves the previous checkpoint intact.
+
+    Args:
+        path: destination file.
+        state (dict): what to save.
+
+    Example:
+        >>> save_checkpoint("/tmp/ckpt.pt", {"step": 0})  # doctest: +SKIP
+    """
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    policy: nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+) -> dict:
+    """Loads a :func:`warmup` checkpoint into ``policy`` (and ``optimizer``).
+
+    Args:
+        path: the checkpoint file.
+        policy (nn.Module): the policy to load the weights into.
+        optimizer (torch.optim.Optimizer, optional): restored too when given.
+
+    Returns:
+        the checkpoint dict (``step``, ``seed``, ``history``, ...).
+
+    Example:
+        >>> load_checkpoint("warmup.pt", actor)["step"]  # doctest: +SKIP
+        2000
+    """
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{str(path)!r} is not a warm-up checkpoint of format {CHECKPOINT_FORMAT} "
+            f"(got format {state.get('format')!r})."
+        )
+    policy.load_state_dict(state["policy"])
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+    return state
+
+
+def _batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
+    # the order is a pure function of (seed, step): a resumed run sees the very batches
+    # an uninterrupted one would, with no sampler state to checkpoint
+    per_epoch = max(n // batch_size, 1)
+    epoch, pos = divmod(step, per_epoch)
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    perm = torch.randperm(n, generator=gen)
+    return perm[pos * batch_size : (pos + 1) * batch_size]
+
+
+def warmup(
+    policy: nn.Module,
+    data: TensorDictBase,
+    *,
+    steps: int = 2000,
+    batch_size: int = 128,
+    lr: float = 3e-4,
+    weight_decay: float = 0.0,
+    max_grad_norm: float | None = 1.0,
+    seed: int = 0,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int = 500,
+    resume: bool = True,
+    log_every: int = 10,
+    progress: bool = True,
+    loss_module: TokenBCLoss | None = None,
+) -> WarmupResult:
+    """Behaviour-clones ``policy`` on chunk samples (the warm-up SFT).
+
+    AdamW on :class:`~torchrl_extoken.objectives.TokenBCLoss`, shuffled minibatches drawn
+    without replacement epoch by epoch. The minibatch order depends on ``seed`` only, and
+    the policy's own initialisation on its ``seed``: the same seeds give the same weights,
+    and a run resumed from a checkpoint ends with the weights of an uninterrupted one.
+
+    Args:
+        policy (nn.Module): an :class:`~torchrl_extoken.modules.ExTokenActor` (or any
+            actor ``TokenBCLoss`` accepts). A token-conditioned policy needs the token entry
+            in ``data``; the baseline ignores it.
+        data (TensorDictBase): samples from :func:`chunk_dataset`, batch ``[M]``.
+
+    Keyword Args:
+        steps (int): total optimisation steps. Defaults to ``2000``.
+        batch_size (int): minibatch size. Defaults to ``128``.
+        lr (float): learning rate. Defaults to ``3e-4``.
+        weight_decay (float): AdamW weight decay. Defaults to ``0.0``.
+        max_grad_norm (float, optional): gradient-norm clip; ``None`` disables it.
+            Defaults to ``1.0``.
+        seed (int): seeds the minibatch order. Defaults to ``0``.
+        checkpoint (path, optional): checkpoint file, written atomically every
+            ``checkpoint_every`` steps and at the end.
+        checkpoint_every (int): steps between checkpoints. Defaults to ``500``.
+        resume (bool): continue from ``checkpoint`` when the file exists. Defaults to
+            ``True``.
+        log_every (int): steps between entries of the returned history. Defaults to ``10``.
+        progress (bool): show a tqdm bar. Defaults to ``True``.
+        loss_module (TokenBCLoss, optional): a configured loss (e.g. other keys); built
+            from ``policy`` when omitted.
+
+    Returns:
+        a :class:`WarmupResult`.
+
+    Examples:
+        >>> from torchrl_extoken.envs.demos import generate_demos  # doctest: +SKIP
+        >>> from torchrl_extoken.modules import ExTokenActor  # doctest: +SKIP
+        >>> demos = generate_demos("spatial", demos_per_task=6, progress=False)  # doctest: +SKIP
+        >>> data = chunk_dataset(demos, 8, tokens=labels)  # doctest: +SKIP
+        >>> actor = ExTokenActor(num_tokens=3, chunk_size=8, seed=0)  # doctest: +SKIP
+        >>> result = warmup(actor, data, steps=500, checkpoint="warmup.pt")  # doctest: +SKIP
+    """
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}.")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}.")
+    if data.batch_dims != 1 or data.batch_size[0] == 0:
+        raise ValueError(f"data must be a non-empty TensorDict with batch [M], got {data.batch_size}.")
+    net = getattr(policy, "net", None)
+    if getattr(net, "use_token", False):
+        key = net.tensor_keys.exploration_token
+        if data.get(key, None) is None:
+            raise MissingKeyError(
+                f"The policy is token-conditioned (num_tokens={net.num_tokens}) but the samples "
+                f"have no {key!r} entry: pass tokens= to chunk_dataset, or train the "
+                "use_token=False baseline."
+            )
+        tok = data.get(key)
+        bad = (tok < 0) | (tok >= net.num_tokens)
+        if bad.any():
+            raise ValueError(
+                f"The samples' tokens at {key!r} must lie in [0, {net.num_tokens}) (the policy's "
+                f"num_tokens), got the value(s) {tok[bad].unique().tolist()}."
+            )
+    loss_fn = TokenBCLoss(policy) if loss_module is None else loss_module
+    optim = torch.optim.AdamW(loss_fn.parameters(), lr=lr, weight_decay=weight_decay)
+    n = data.batch_size[0]
+    batch_size = min(batch_size, n)
+
+    start, history = 0, []
+    if checkpoint is not None and resume and Path(checkpoint).exists():
+        state = load_checkpoint(checkpoint, policy, optim)
+        if state["seed"] != seed or state["batch_size"] != batch_size or state["num_samples"] != n:
+            raise ValueError(
+                f"The checkpoint at {str(checkpoint)!r} was made with seed={state['seed']}, "
+                f"batch_size={state['batch_size']}, {state['num_samples']} samples; this call has "
+                f"seed={seed}, batch_size={batch_size}, {n} samples. Resuming would change the "
+                "minibatch order: pass the same arguments, or resume=False to start over."
+            )
+        start, history = int(state["step"]), list(state["history"])
+
+    def _save(step: int) -> None:
+        save_checkpoint(checkpoint, {
+            "format": CHECKPOINT_FORMAT, "step": step, "seed": seed, "batch_size": batch_size,
+            "num_samples": n, "policy": policy.state_dict(), "optimizer": optim.state_dict(),
+            "history": history,
+        })
+
+    policy.train()
+    bar = tqdm(range(start, steps), desc="warm-up SFT", disable=not progress, initial=start,
+               total=steps)
+    for step in bar:
+        batch = data[_batch_indices(step, n, batch_size, seed)]
+        out = loss_fn(batch)
+        optim.zero_grad(set_to_none=True)
+        out["loss_bc"].backward()
+        if max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), max_grad_norm)
+        optim.step()
+        if step % log_every == 0 or step == steps - 1:
+            record = {"step": step, **{k: float(v.detach()) for k, v in out.items()}}
+            history.append(record)
+            bar.set_postfix(loss=f"{record['loss_bc']:.3f}", acc=f"{record['bin_accuracy']:.2f}")
+            if not math.isfinite(record["loss_bc"]):
+                raise FloatingPointError(f"loss_bc became {record['loss_bc']} at step {step}.")
+        if checkpoint is not None and (step + 1) % checkpoint_every == 0:
+            _save(step + 1)
+    bar.close()
+    policy.eval()
+    if checkpoint is not None and steps > start:
+        _save(steps)
+    return WarmupResult(steps=max(steps, start), history=history)
