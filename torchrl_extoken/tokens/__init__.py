@@ -1,0 +1,61 @@
+"""Exploration tokens: trajectory encoders, per-task K-means, the TokenBook, warm-up subsets.
+
+The pipeline (DESIGN.md, section 2)::
+
+    demos --TrajectoryEncoder--> embeddings --KMeans per task--> TokenBook
+    TokenBook --warmup_subset--> a few demos per token, labelled, for token-conditioned SFT
+
+Example:
+    >>> from torchrl_extoken.envs.demos import generate_demos
+    >>> from torchrl_extoken.tokens import StatePathEncoder, fit_tokens, warmup_subset
+    >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
+    >>> book = fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)
+    >>> warmup_subset(book, 1).batch_size
+    torch.Size([3])
+"""
+
+from .book import FORMAT_VERSION, TokenBook, TokenWarning, fit_tokens
+from .encoders import (
+    FRAMES,
+    STATE_FEATURES,
+    NotFittedError,
+    PrecomputedEncoder,
+    StatePathEncoder,
+    TrajectoryEncoder,
+    check_encoder_type,
+)
+from .normalize import ALL_TASKS, TaskNormalizer
+from .paths import last_valid_index, resample, rotate_to_task_frame, to_task_frame
+from .quality import cluster_quality, format_quality_table, plot_embeddings, purity_score
+from .video import POOLINGS, VideoEncoder, module_fingerprint
+from .warmup import DEFAULT_WARMUP_PER_CLUSTER, default_warmup_per_cluster, warmup_subset
+
+__all__ = [
+    "TrajectoryEncoder",
+    "StatePathEncoder",
+    "VideoEncoder",
+    "PrecomputedEncoder",
+    "TaskNormalizer",
+    "TokenBook",
+    "TokenWarning",
+    "NotFittedError",
+    "check_encoder_type",
+    "fit_tokens",
+    "warmup_subset",
+    "default_warmup_per_cluster",
+    "cluster_quality",
+    "purity_score",
+    "format_quality_table",
+    "plot_embeddings",
+    "module_fingerprint",
+    "last_valid_index",
+    "resample",
+    "to_task_frame",
+    "rotate_to_task_frame",
+    "FRAMES",
+    "STATE_FEATURES",
+    "POOLINGS",
+    "ALL_TASKS",
+    "FORMAT_VERSION",
+    "DEFAULT_WARMUP_PER_CLUSTER",
+]

@@ -1,0 +1,110 @@
+"""Command line: fit exploration tokens on a demo set, save the TokenBook, report quality.
+
+Examples::
+
+    # demos generated on the fly (in memory), task-frame encoder, K=6
+    python -m torchrl_extoken.tokens --suite spatial --demos-per-task 50 --out results/tokens/spatial.pt
+
+    # demos on disk (python -m torchrl_extoken.envs.demos ...), world frame, K=3
+    python -m torchrl_extoken.tokens --demos data/demos/object --frame world -K 3 \\
+        --out results/tokens/object_world_k3.pt --json results/tokens/object_world_k3.json
+
+It prints the per-task quality table (NMI and purity against the experts' modes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .book import fit_tokens
+from .encoders import FRAMES, StatePathEncoder
+from .quality import cluster_quality, format_quality_table, plot_embeddings
+
+__all__ = ["main", "run", "build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI's argument parser.
+
+    Example:
+        >>> build_parser().parse_args(["--suite", "long"]).K
+        6
+    """
+    p = argparse.ArgumentParser(
+        prog="python -m torchrl_extoken.tokens",
+        description="Fit exploration tokens (per-task K-means over trajectory embeddings).",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--demos", help="a demo dataset folder written by torchrl_extoken.envs.demos")
+    src.add_argument("--suite", default=None,
+                     help="generate demos for this suite in memory (default: spatial)")
+    p.add_argument("--demos-per-task", type=int, default=50, help="with --suite")
+    p.add_argument("--demo-seed", type=int, default=0, help="with --suite: demo generation seed")
+    p.add_argument("-K", "--K", type=int, default=6, help="tokens per task")
+    p.add_argument("--seed", type=int, default=0, help="K-means seed")
+    p.add_argument("--frame", choices=FRAMES, default="task", help="path frame of the encoder")
+    p.add_argument("--num-points", type=int, default=32, help="resampled points per path")
+    p.add_argument("--pca-dim", type=int, default=None, help="optional PCA components")
+    p.add_argument("--global", dest="per_task", action="store_false",
+                   help="one K-means over all tasks instead of one per task")
+    p.add_argument("--all-demos", dest="success_only", action="store_false",
+                   help="fit on failed demos too")
+    p.add_argument("--out", default=None, help="where to save the TokenBook (.pt)")
+    p.add_argument("--json", default=None, help="where to write the quality report (JSON)")
+    p.add_argument("--plot", default=None, help="where to write the 2D PCA plot (PNG)")
+    return p
+
+
+def run(argv: list[str] | None = None) -> dict:
+    """Runs the CLI and returns the quality report (which it also prints as a table).
+
+    Example:
+        >>> import tempfile
+        >>> rep = run(["--suite", "spatial", "--demos-per-task", "4", "-K", "2",
+        ...            "--out", tempfile.mkdtemp() + "/b.pt"])  # doctest: +ELLIPSIS
+        ### ...
+        >>> sorted(rep)
+        ['mean', 'per_task']
+    """
+    args = build_parser().parse_args(argv)
+    from ..envs.demos import generate_demos, load_demos
+
+    if args.demos:
+        ds = load_demos(args.demos)
+    else:
+        ds = generate_demos(args.suite or "spatial", args.demos_per_task, seed=args.demo_seed,
+                            progress=sys.stderr.isatty())
+    encoder = StatePathEncoder(num_points=args.num_points, frame=args.frame, pca_dim=args.pca_dim)
+    book = fit_tokens(ds, encoder, K=args.K, per_task=args.per_task, seed=args.seed,
+                      success_only=args.success_only)
+    report = cluster_quality(book, ds)
+    title = f"{ds.meta.get('suite', '?')}: frame={args.frame}, K={args.K}, seed={args.seed}"
+    print(format_quality_table(report, title=title))
+    if args.out:
+        print(f"saved {book} to {book.save(args.out)}")
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"suite": ds.meta.get("suite"), "K": args.K, "seed": args.seed,
+                   "encoder": book.encoder_config, **report}
+        path.write_text(json.dumps(payload, indent=1))
+        print(f"wrote {path}")
+    if args.plot:
+        print(f"wrote {plot_embeddings(book, ds, args.plot, title=title)}")
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The ``extoken-tokens`` / ``python -m torchrl_extoken.tokens`` entry point.
+
+    Example:
+        >>> main(["--help"])  # doctest: +SKIP
+    """
+    run(argv)
+
+
+if __name__ == "__main__":
+    main()

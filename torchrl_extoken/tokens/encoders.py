@@ -1,0 +1,417 @@
+"""Trajectory encoders: demo trajectories (TensorDicts) to embeddings ``[N, D]``.
+
+An encoder is *fitted* on a demo set before it embeds: its per-task normalisation (and
+optional PCA) are statistics of the demos. The fitted state travels inside the
+:class:`~torchrl_extoken.tokens.book.TokenBook`, so new trajectories (e.g. RL rollouts)
+can be embedded in the very space the tokens were fitted in.
+
+Embeddings must capture *behaviour*, not *layout* (DESIGN.md, section 4): K-means on
+world-frame paths clusters "where the block was" rather than "how the arm moved". The
+default :class:`StatePathEncoder` therefore expresses paths in the task frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Protocol
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from .normalize import TaskNormalizer
+from .paths import last_valid_index, resample, rotate_to_task_frame, to_task_frame
+
+__all__ = [
+    "TrajectoryEncoder",
+    "StatePathEncoder",
+    "PrecomputedEncoder",
+    "NotFittedError",
+    "check_encoder_type",
+    "FRAMES",
+    "STATE_FEATURES",
+]
+
+FRAMES = ("task", "world")
+#: descriptor blocks of :class:`StatePathEncoder`
+STATE_FEATURES = ("ee", "gripper", "objects")
+
+
+class NotFittedError(RuntimeError, AttributeError):
+    """An encoder was used before :meth:`fit` (or ``load_fit_state``).
+
+    It is also an ``AttributeError``, as sklearn's is, so ``hasattr`` and ``getattr``
+    with a default treat a not-yet-known attribute as absent.
+    """
+
+
+#: methods and properties every encoder has (checked on the class by fit_tokens)
+ENCODER_MEMBERS = ("config", "embedding_dim", "fit", "__call__", "fit_state", "load_fit_state")
+
+
+def check_encoder_type(encoder) -> None:
+    """Raises ``TypeError`` unless ``encoder``'s class has every :class:`TrajectoryEncoder` member.
+
+    The check is on the class, so properties that need a fitted encoder are not run.
+
+    Example:
+        >>> check_encoder_type(StatePathEncoder())
+    """
+    missing = [m for m in ENCODER_MEMBERS if not hasattr(type(encoder), m)]
+    if missing:
+        raise TypeError(
+            f"{type(encoder).__name__} does not implement the TrajectoryEncoder protocol: "
+            f"missing {missing} (expected {list(ENCODER_MEMBERS)})."
+        )
+
+
+class TrajectoryEncoder(Protocol):
+    """What :func:`~torchrl_extoken.tokens.fit_tokens` needs from an encoder.
+
+    An encoder maps a batch of trajectories, a TensorDict with batch ``[N]`` (nested
+    per-step data under ``"steps"``, batch ``[N, T]``, as in docs/CONTRACTS.md), to
+    float32 embeddings ``[N, D]``.
+
+    * ``config`` is a JSON-serialisable dict that identifies the embedding space (the
+      encoder's class and every setting that changes embeddings, not its key names).
+      A saved TokenBook refuses to load for an encoder whose config differs.
+    * ``embedding_dim`` is ``D``.
+    * ``fit(td)`` learns data-dependent statistics (normalisation, PCA) and returns
+      the encoder; ``encoder(td)`` embeds; ``fit_state()`` / ``load_fit_state(state)``
+      export and restore the fitted statistics as plain tensors.
+
+    An encoder may also offer ``fit_transform(td)`` (fit, then embed the same
+    trajectories in one pass), which :func:`~torchrl_extoken.tokens.fit_tokens` uses.
+
+    Example:
+        >>> check_encoder_type(StatePathEncoder())  # structural check, no error
+    """
+
+    @property
+    def config(self) -> dict: ...
+
+    @property
+    def embedding_dim(self) -> int: ...
+
+    def fit(self, td: TensorDictBase) -> TrajectoryEncoder: ...
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor: ...
+
+    def fit_state(self) -> dict: ...
+
+    def load_fit_state(self, state: dict) -> TrajectoryEncoder: ...
+
+
+def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"The trajectories have no {what} entry {key!r} (keys: "
+            f"{', '.join(sorted(map(str, td.keys(True, True)))[:20])}); pass the right key."
+        )
+    return value
+
+
+class StatePathEncoder:
+    """The fast default encoder: a spatio-temporal descriptor of the state trajectory.
+
+    Per trajectory, the valid steps (``mask``) are resampled in time to ``num_points``
+    points, giving three blocks:
+
+    * ``"ee"``: the end-effector path;
+    * ``"gripper"``: the finger-opening signal (grasps, releases and their timing);
+    * ``"objects"``: every object's path. For "which object" tasks the moved object
+      *is* the mode, so object paths carry it even where the arm paths look alike.
+
+    With ``frame="task"`` (default), paths are expressed in the task frame stored with
+    each demo (``frame_origin``, ``frame_yaw``: origin at the manipulated object's start,
+    x toward the goal). The end-effector path is relative to that origin; object paths
+    are *displacements from their own start*, rotated into the task-frame axes, so an
+    untouched object contributes zeros wherever it stands. ``frame="world"`` keeps raw
+    world coordinates for both, which is the layout-confounded baseline of DESIGN.md
+    section 4, offered so NMI can be reported both ways.
+
+    Normalisation (see :class:`~.normalize.TaskNormalizer`) is per task: positions
+    (end-effector and objects, all in metres) share one scale, the gripper signal has
+    its own, so every resampled point weighs alike within a unit. ``weights`` then
+    scales whole blocks.
+
+    Args:
+        num_points: points per resampled path.
+        frame: ``"task"`` or ``"world"``.
+        features: which blocks to include, a subset of ``("ee", "gripper", "objects")``.
+        weights: per-block multiplier (default 1 each); ``w`` makes a block count
+            ``w**2`` times as much in squared distances.
+        per_task: normalise (and PCA) per task; otherwise with shared statistics.
+        pca_dim: optional number of principal components (sklearn ``PCA``).
+
+    Keyword Args:
+        mask_key, ee_key, gripper_key, object_key: per-step entries
+            (defaults from docs/CONTRACTS.md, under ``"steps"``).
+        task_key: the task id entry (``[N]`` or ``[N, 1]``).
+        origin_key, yaw_key: the task frame entries.
+
+    Example:
+        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0], progress=False)
+        >>> enc = StatePathEncoder(num_points=16).fit(ds.td)
+        >>> enc(ds.td).shape, enc.embedding_dim
+        (torch.Size([2, 256]), 256)
+    """
+
+    _CONFIG_VERSION = 1
+
+    def __init__(
+        self,
+        num_points: int = 32,
+        frame: str = "task",
+        features: Sequence[str] = STATE_FEATURES,
+        weights: Mapping[str, float] | None = None,
+        per_task: bool = True,
+        pca_dim: int | None = None,
+        *,
+        mask_key: NestedKey = ("steps", "mask"),
+        ee_key: NestedKey = ("steps", "ee_pos"),
+        gripper_key: NestedKey = ("steps", "gripper"),
+        object_key: NestedKey = ("steps", "object_pos"),
+        task_key: NestedKey = "task_id",
+        origin_key: NestedKey = "frame_origin",
+        yaw_key: NestedKey = "frame_yaw",
+    ):
+        if frame not in FRAMES:
+            raise ValueError(f"Unknown frame {frame!r}; expected one of {FRAMES}.")
+        if int(num_points) < 2:
+            raise ValueError(f"num_points must be >= 2, got {num_points}.")
+        features = tuple(features)
+        bad = [f for f in features if f not in STATE_FEATURES]
+        if bad or not features or len(set(features)) != len(features):
+            raise ValueError(
+                f"features must be distinct names from {STATE_FEATURES}, got {features}."
+            )
+        weights = dict(weights or {})
+        bad = [k for k in weights if k not in features]
+        if bad:
+            raise ValueError(f"weights for {bad} name no included feature; features are {features}.")
+        if any(float(w) <= 0 for w in weights.values()):
+            raise ValueError(f"weights must be > 0, got {weights}.")
+        self.num_points = int(num_points)
+        self.frame = frame
+        # the canonical order keeps the config (and the descriptor) independent of how
+        # the caller happened to list the features
+        self.features = tuple(f for f in STATE_FEATURES if f in features)
+        self.weights = {f: float(weights.get(f, 1.0)) for f in self.features}
+        self.per_task = bool(per_task)
+        self.pca_dim = None if pca_dim is None else int(pca_dim)
+        self.mask_key, self.ee_key, self.gripper_key = mask_key, ee_key, gripper_key
+        self.object_key, self.task_key = object_key, task_key
+        self.origin_key, self.yaw_key = origin_key, yaw_key
+        self._normalizer: TaskNormalizer | None = None
+        self._n_objects: int | None = None
+
+    # -- the protocol ----------------------------------------------------------------
+    @property
+    def config(self) -> dict:
+        """Settings that define the embedding space (JSON-serialisable)."""
+        return {
+            "name": type(self).__name__,
+            "version": self._CONFIG_VERSION,
+            "num_points": self.num_points,
+            "frame": self.frame,
+            "features": list(self.features),
+            "weights": dict(self.weights),
+            "per_task": self.per_task,
+            "pca_dim": self.pca_dim,
+        }
+
+    @property
+    def embedding_dim(self) -> int:
+        """``D``; known once the encoder is fitted (it depends on the number of objects)."""
+        if self._normalizer is None:
+            raise NotFittedError("embedding_dim is known once the encoder is fitted: call fit() first.")
+        return self._normalizer.out_dim
+
+    def _feature_layout(self, n_objects: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Unit group and weight of every descriptor feature, in descriptor order."""
+        sizes = {"ee": 3, "gripper": 1, "objects": 3 * (n_objects or 0)}
+        # metres share one scale; the gripper opening is another unit
+        unit = {"ee": 0, "gripper": 1, "objects": 0}
+        group_of, weight_of = [], []
+        for f in self.features:
+            n = self.num_points * sizes[f]
+            group_of.append(torch.full((n,), unit[f], dtype=torch.int64))
+            weight_of.append(torch.full((n,), self.weights[f], dtype=torch.float64))
+        return torch.cat(group_of), torch.cat(weight_of)
+
+    def descriptors(self, td: TensorDictBase) -> torch.Tensor:
+        """Raw (un-normalised) descriptors ``[N, F]`` (float64), blocks in ``features`` order.
+
+        Example:
+            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> ds = generate_demos("spatial", demos_per_task=1, tasks=[0], progress=False)
+            >>> StatePathEncoder(num_points=8).descriptors(ds.td).shape
+            torch.Size([1, 128])
+        """
+        last = last_valid_index(_get(td, self.mask_key, "mask"))
+        blocks = []
+        if "ee" in self.features:
+            ee = resample(_get(td, self.ee_key, "end-effector"), last, self.num_points)
+            if self.frame == "task":
+                ee = to_task_frame(ee, _get(td, self.origin_key, "frame origin"),
+                                   _get(td, self.yaw_key, "frame yaw"))
+            blocks.append(ee.flatten(1))
+        if "gripper" in self.features:
+            grip = resample(_get(td, self.gripper_key, "gripper"), last, self.num_points)
+            blocks.append(grip.flatten(1))
+        if "objects" in self.features:
+            obj = self._objects(td)
+            obj = resample(obj, last, self.num_points)
+            if self.frame == "task":
+                # displacement from each object's own start: where an object stands is
+                # layout, how it moved is behaviour
+                obj = rotate_to_task_frame(obj - obj[:, :1], _get(td, self.yaw_key, "frame yaw"))
+            blocks.append(obj.flatten(1))
+        x = torch.cat(blocks, dim=1)
+        if not torch.isfinite(x).all():
+            bad = torch.nonzero(~torch.isfinite(x).all(1)).flatten()
+            raise ValueError(
+                f"Trajectories {bad[:10].tolist()} hold NaN or infinite values in their "
+                "valid steps; expected finite states."
+            )
+        return x
+
+    def _objects(self, td: TensorDictBase) -> torch.Tensor:
+        obj = _get(td, self.object_key, "object position")
+        if obj.ndim != 4 or obj.shape[-1] != 3:
+            raise ValueError(
+                f"Expected object paths of shape [N, T, n_objects, 3], got {tuple(obj.shape)}."
+            )
+        return obj
+
+    def _n_objects_of(self, td: TensorDictBase) -> int | None:
+        return int(self._objects(td).shape[-2]) if "objects" in self.features else None
+
+    def _task_ids(self, td: TensorDictBase) -> torch.Tensor:
+        return _get(td, self.task_key, "task id").reshape(-1).long()
+
+    def fit_transform(self, td: TensorDictBase) -> torch.Tensor:
+        """Fits the per-task normalisation (and PCA) on ``td`` and returns its embeddings."""
+        n_objects = self._n_objects_of(td)
+        x = self.descriptors(td)
+        tasks = self._task_ids(td)
+        groups, weights = self._feature_layout(n_objects)
+        self._normalizer = TaskNormalizer(
+            groups, weights, per_task=self.per_task, pca_dim=self.pca_dim
+        ).fit(x, tasks)
+        self._n_objects = n_objects
+        return self._normalizer.transform(x, tasks)
+
+    def fit(self, td: TensorDictBase) -> StatePathEncoder:
+        """Fits the per-task normalisation (and PCA) on the trajectories ``td``.
+
+        Returns:
+            ``self``.
+        """
+        self.fit_transform(td)
+        return self
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        """Embeds trajectories: float32 ``[N, embedding_dim]``.
+
+        Raises:
+            RuntimeError: if the encoder is not fitted.
+            ValueError: for a task id the encoder was not fitted on, or trajectories
+                with another number of objects.
+        """
+        if self._normalizer is None:
+            raise NotFittedError("The encoder is not fitted: call fit(demos.td) first.")
+        n_objects = self._n_objects_of(td)
+        if n_objects != self._n_objects:
+            raise ValueError(
+                f"Trajectories have {n_objects} objects; the encoder was fitted with "
+                f"{self._n_objects}."
+            )
+        return self._normalizer.transform(self.descriptors(td), self._task_ids(td))
+
+    def fit_state(self) -> dict:
+        """The fitted statistics as plain tensors, saved inside a TokenBook."""
+        if self._normalizer is None:
+            raise NotFittedError("The encoder is not fitted: nothing to export.")
+        return {"n_objects": self._n_objects, "normalizer": self._normalizer.state()}
+
+    def load_fit_state(self, state: dict) -> StatePathEncoder:
+        """Restores statistics exported by :meth:`fit_state`. Returns ``self``."""
+        n_objects = None if state["n_objects"] is None else int(state["n_objects"])
+        groups, weights = self._feature_layout(n_objects)
+        self._normalizer = TaskNormalizer(
+            groups, weights, per_task=self.per_task, pca_dim=self.pca_dim
+        ).load_state(state["normalizer"])
+        self._n_objects = n_objects
+        return self
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(num_points={self.num_points}, frame={self.frame!r}, "
+            f"features={self.features}, per_task={self.per_task}, pca_dim={self.pca_dim})"
+        )
+
+
+class PrecomputedEncoder:
+    """Reads embeddings computed elsewhere from an entry of the trajectories.
+
+    Use it to cluster embeddings from an external model run offline, or to plug any
+    ``[N, D]`` features into :func:`~torchrl_extoken.tokens.fit_tokens`. It has nothing
+    to fit beyond remembering ``D``.
+
+    Args:
+        key: the ``[N, D]`` entry holding the embeddings.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"embedding": torch.randn(4, 3)}, batch_size=[4])
+        >>> PrecomputedEncoder().fit(td)(td).shape
+        torch.Size([4, 3])
+    """
+
+    def __init__(self, key: NestedKey = "embedding"):
+        self.key = key
+        self._dim: int | None = None
+
+    @property
+    def config(self) -> dict:
+        """The encoder name and its source entry."""
+        key = list(self.key) if isinstance(self.key, tuple) else self.key
+        return {"name": type(self).__name__, "key": key}
+
+    @property
+    def embedding_dim(self) -> int:
+        """``D``, known once fitted."""
+        if self._dim is None:
+            raise NotFittedError("embedding_dim is known once the encoder is fitted: call fit() first.")
+        return self._dim
+
+    def _read(self, td: TensorDictBase) -> torch.Tensor:
+        x = _get(td, self.key, "embedding")
+        if x.ndim != 2:
+            raise ValueError(f"Expected embeddings of shape [N, D] at {self.key!r}, got {tuple(x.shape)}.")
+        return x.float()
+
+    def fit(self, td: TensorDictBase) -> PrecomputedEncoder:
+        """Remembers the embedding size. Returns ``self``."""
+        self._dim = int(self._read(td).shape[1])
+        return self
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        """The stored embeddings, float32 ``[N, D]``."""
+        x = self._read(td)
+        if self._dim is not None and x.shape[1] != self._dim:
+            raise ValueError(f"Embeddings have dimension {x.shape[1]}; fitted with {self._dim}.")
+        return x
+
+    def fit_state(self) -> dict:
+        """``{"dim": D}``."""
+        return {"dim": self.embedding_dim}
+
+    def load_fit_state(self, state: dict) -> PrecomputedEncoder:
+        """Restores ``D``. Returns ``self``."""
+        self._dim = int(state["dim"])
+        return self
