@@ -16,14 +16,6 @@ from torchrl_extoken.training import chunk_dataset, load_checkpoint, warmup
 S, A = 31, 4
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny models on 2 shared cores: a second intra-op thread only contends with the other
-    # processes (measured 10x slower under load), so these tests run single-threaded
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _demos(lengths, *, success=None, t_max: int = 12, seed: int = 0) -> TensorDict:

@@ -20,14 +20,6 @@ WORDS = ["[UNK]", "[PAD]", "in", "what", "action", "should", "the", "robot", "ta
          "pick", "up", "red", "blue", "cube", "and", "place", "it", "on", "plate", "out"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny models on 2 shared cores: a second intra-op thread only contends with the other
-    # processes (measured 10x slower under load), so these tests run single-threaded
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _tokenizer():

@@ -29,14 +29,6 @@ S, A, H, K = 31, 4, 4, 3
 INSTRUCTIONS = ["pick up the red cube and place it on the plate", "push the blue cube to the zone"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny models on 2 shared cores: a second intra-op thread only contends with the other
-    # processes (measured 10x slower under load), so these tests run single-threaded
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _obs(n: int = 6, *, k: int = K, seed: int = 0, image: bool = False) -> TensorDict:

@@ -16,6 +16,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from .utils import check_one_of
+
 __all__ = ["ExplorationTokenTransform", "TOKEN_SOURCES", "TOKEN_ASSIGNMENTS"]
 
 TOKEN_SOURCES = ("uniform", "fixed", "selector")
@@ -101,12 +103,8 @@ class ExplorationTokenTransform(Transform):
     ):
         if int(num_tokens) < 1:
             raise ValueError(f"num_tokens (K) must be >= 1, got {num_tokens}.")
-        if source not in TOKEN_SOURCES:
-            raise ValueError(f"Unknown token source {source!r}; expected one of {TOKEN_SOURCES}.")
-        if assignment not in TOKEN_ASSIGNMENTS:
-            raise ValueError(
-                f"Unknown assignment {assignment!r}; expected one of {TOKEN_ASSIGNMENTS}."
-            )
+        check_one_of("token source", source, TOKEN_SOURCES)
+        check_one_of("assignment", assignment, TOKEN_ASSIGNMENTS)
         if source == "fixed":
             if fixed_token is None or not 0 <= int(fixed_token) < int(num_tokens):
                 raise ValueError(

@@ -1,4 +1,4 @@
-"""Small shared helpers: atomic file writes."""
+"""Small shared helpers: atomic file writes, argument checks."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["atomic_write", "atomic_write_json"]
+__all__ = ["atomic_write", "atomic_write_json", "check_one_of"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
@@ -62,3 +62,21 @@ def atomic_write_json(path: str | os.PathLike, obj) -> Path:
             f.write("\n")
 
     return atomic_write(path, write)
+
+
+def check_one_of(what: str, value, choices) -> None:
+    """Raises a ``ValueError`` naming ``value`` unless it is one of ``choices``.
+
+    Args:
+        what: what the value is, for the message (e.g. ``"split"``).
+        value: the value given.
+        choices: the accepted values.
+
+    Example:
+        >>> check_one_of("split", "test", ("train", "eval"))
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown split 'test'; expected one of ('train', 'eval').
+    """
+    if value not in choices:
+        raise ValueError(f"Unknown {what} {value!r}; expected one of {tuple(choices)}.")

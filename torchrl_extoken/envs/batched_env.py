@@ -15,6 +15,7 @@ from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
+from ..utils import check_one_of
 from .layout import STATE_DIM
 from .scene import SceneConfig
 from .sim import ACTION_DIM, BatchedSim
@@ -115,12 +116,8 @@ class LiberoLikeEnv(EnvBase):
         self.suite = get_suite(suite)  # raises on an unknown suite
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-        if split not in SPLITS:
-            raise ValueError(f"Unknown split {split!r}; expected one of {SPLITS}.")
-        if init_state_mode not in _INIT_MODES:
-            raise ValueError(
-                f"Unknown init_state_mode {init_state_mode!r}; expected one of {_INIT_MODES}."
-            )
+        check_one_of("split", split, SPLITS)
+        check_one_of("init_state_mode", init_state_mode, _INIT_MODES)
         if group_repeats is not None:
             if int(group_repeats) < 1:
                 raise ValueError(f"group_repeats must be >= 1, got {group_repeats}.")

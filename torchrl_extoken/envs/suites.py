@@ -26,6 +26,7 @@ from functools import cache
 
 import numpy as np
 
+from ..utils import check_one_of
 from .tasks import ChainTask, PushPickTask, RouteTask, TaskFamily, WhichTask
 
 __all__ = ["Suite", "SUITES", "get_suite", "get_task", "init_states", "SPLITS", "N_INIT_STATES"]
@@ -170,8 +171,7 @@ def get_suite(name: str) -> Suite:
         >>> get_suite("spatial").tasks[0].instruction
         'pick up the red cube and place it on the plate'
     """
-    if name not in _BUILDERS:
-        raise ValueError(f"Unknown suite {name!r}; expected one of {SUITES}.")
+    check_one_of("suite", name, SUITES)
     return _BUILDERS[name]()
 
 
@@ -228,8 +228,7 @@ def init_states(
         >>> lay.shape
         (50, 34)
     """
-    if split not in SPLITS:
-        raise ValueError(f"Unknown split {split!r}; expected one of {SPLITS}.")
+    check_one_of("split", split, SPLITS)
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}.")
     name = get_task(suite, task).name

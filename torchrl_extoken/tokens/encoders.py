@@ -112,7 +112,22 @@ def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
     return value
 
 
-class StatePathEncoder:
+class _NormalizedEncoder:
+    """Shared by encoders whose output goes through a fitted :class:`TaskNormalizer`."""
+
+    _normalizer: TaskNormalizer | None = None
+
+    @property
+    def embedding_dim(self) -> int:
+        """``D``; known once the encoder is fitted (it depends on the data's features)."""
+        if self._normalizer is None:
+            raise NotFittedError(
+                "embedding_dim is known once the encoder is fitted: call fit() first."
+            )
+        return self._normalizer.out_dim
+
+
+class StatePathEncoder(_NormalizedEncoder):
     """The fast default encoder: a spatio-temporal descriptor of the state trajectory.
 
     Per trajectory, the valid steps (``mask``) are resampled in time to ``num_points``
@@ -222,13 +237,6 @@ class StatePathEncoder:
             "per_task": self.per_task,
             "pca_dim": self.pca_dim,
         }
-
-    @property
-    def embedding_dim(self) -> int:
-        """``D``; known once the encoder is fitted (it depends on the number of objects)."""
-        if self._normalizer is None:
-            raise NotFittedError("embedding_dim is known once the encoder is fitted: call fit() first.")
-        return self._normalizer.out_dim
 
     def _feature_layout(self, n_objects: int | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Unit group and weight of every descriptor feature, in descriptor order."""

@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from .encoders import NotFittedError, _get
+from .encoders import NotFittedError, _get, _NormalizedEncoder
 from .normalize import TaskNormalizer
 from .paths import last_valid_index
 
@@ -73,7 +73,7 @@ def _pool_features(out) -> torch.Tensor:
     raise ValueError(f"Model features must be 2-, 3- or 4-D, got shape {tuple(out.shape)}.")
 
 
-class VideoEncoder:
+class VideoEncoder(_NormalizedEncoder):
     """Embeds pixel trajectories: a vision model per frame, then temporal pooling.
 
     Per trajectory, ``num_frames`` frames are taken at evenly spaced times over the
@@ -285,13 +285,6 @@ class VideoEncoder:
             "per_task": self.per_task,
             "pca_dim": self.pca_dim,
         }
-
-    @property
-    def embedding_dim(self) -> int:
-        """``D``, known once fitted (it depends on the model's feature size)."""
-        if self._normalizer is None:
-            raise NotFittedError("embedding_dim is known once the encoder is fitted: call fit() first.")
-        return self._normalizer.out_dim
 
     def _frames(self, td: TensorDictBase) -> torch.Tensor:
         """Sampled frames ``[N, num_frames * clip_len, 3, H, W]`` uint8."""
