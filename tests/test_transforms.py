@@ -199,3 +199,14 @@ def test_bad_input():
 
     with pytest.raises(KeyError, match="group_id"):
         ExplorationTokenTransform(K, assignment="per_group")(TensorDict({}, batch_size=[2]))
+
+
+def test_token_book_sets_and_checks_k():
+    from torchrl_extoken.envs import generate_demos
+    from torchrl_extoken.tokens import fit_tokens
+
+    book = fit_tokens(generate_demos("spatial", 8, tasks=[0], progress=False), K=4, seed=0)
+    assert ExplorationTokenTransform(book).num_tokens == 4
+    ExplorationTokenTransform(4).check_num_tokens(book)
+    with pytest.raises(ValueError, match="K=4 exploration tokens but this transform draws from K=6"):
+        ExplorationTokenTransform(6).check_num_tokens(book)

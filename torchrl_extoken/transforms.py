@@ -16,7 +16,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from .utils import check_one_of
+from .utils import check_one_of, num_tokens_of
 
 __all__ = ["ExplorationTokenTransform", "TOKEN_SOURCES", "TOKEN_ASSIGNMENTS"]
 
@@ -57,7 +57,8 @@ class ExplorationTokenTransform(Transform):
     generator: pass ``seed`` or call :meth:`set_seed`. Same seed, same tokens.
 
     Args:
-        num_tokens: K, the number of exploration tokens.
+        num_tokens: K, the number of exploration tokens: an ``int``, or a
+            :class:`~torchrl_extoken.tokens.TokenBook` (its ``K`` is read).
 
     Keyword Args:
         source: ``"uniform"``, ``"fixed"`` or ``"selector"``.
@@ -101,7 +102,8 @@ class ExplorationTokenTransform(Transform):
         group_key: NestedKey = "group_id",
         group_memory: int = 65536,
     ):
-        if int(num_tokens) < 1:
+        num_tokens = num_tokens_of(num_tokens)
+        if num_tokens < 1:
             raise ValueError(f"num_tokens (K) must be >= 1, got {num_tokens}.")
         check_one_of("token source", source, TOKEN_SOURCES)
         check_one_of("assignment", assignment, TOKEN_ASSIGNMENTS)
@@ -133,6 +135,22 @@ class ExplorationTokenTransform(Transform):
         self._groups: OrderedDict[int, tuple[int, float]] = OrderedDict()
         self._tokens: torch.Tensor | None = None
         self._log_probs: torch.Tensor | None = None
+
+    def check_num_tokens(self, source) -> None:
+        """Raises if ``source`` (an int, a TokenBook or a policy) declares another ``K``.
+
+        Example:
+            >>> ExplorationTokenTransform(6).check_num_tokens(4)
+            Traceback (most recent call last):
+            ...
+            ValueError: The token source has K=4 exploration tokens but this transform draws from K=6.
+        """
+        k = num_tokens_of(source)
+        if k != self.num_tokens:
+            raise ValueError(
+                f"The token source has K={k} exploration tokens but this transform draws "
+                f"from K={self.num_tokens}."
+            )
 
     def set_fixed_token(self, token: int) -> None:
         """Switches to ``source="fixed"`` with ``token`` (e.g. to evaluate one mode)."""

@@ -8,7 +8,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["atomic_write", "atomic_write_json", "check_one_of"]
+__all__ = ["atomic_write", "atomic_write_json", "check_one_of", "num_tokens_of"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
@@ -80,3 +80,32 @@ def check_one_of(what: str, value, choices) -> None:
     """
     if value not in choices:
         raise ValueError(f"Unknown {what} {value!r}; expected one of {tuple(choices)}.")
+
+
+def num_tokens_of(source) -> int:
+    """The number of exploration tokens ``K`` that ``source`` declares.
+
+    Accepts an ``int``, or any object with an integer ``K`` or ``num_tokens`` attribute
+    (a :class:`~torchrl_extoken.tokens.TokenBook`, an :class:`ExTokenPolicyNet`, an
+    :class:`ExTokenActor`, an exploration-token transform, ...).
+
+    Args:
+        source: an ``int`` or an object exposing ``num_tokens`` / ``K``.
+
+    Example:
+        >>> num_tokens_of(4)
+        4
+    """
+    if isinstance(source, bool):
+        raise TypeError(f"Expected a number of tokens, got the bool {source!r}.")
+    if isinstance(source, int):
+        return source
+    # a TokenBook's K is an attribute (its num_tokens(task) is a per-task method)
+    for attr in ("K", "num_tokens"):
+        value = getattr(source, attr, None)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    raise TypeError(
+        f"Cannot read a number of exploration tokens from {type(source).__name__}: expected "
+        "an int or an object with an integer 'K' or 'num_tokens' attribute."
+    )

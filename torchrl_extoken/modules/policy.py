@@ -25,6 +25,7 @@ from torchrl.data.vla import UniformActionTokenizer
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 from torchrl.modules import ProbabilisticActor
 
+from ..utils import num_tokens_of
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal
 from .encoders import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 
@@ -36,35 +37,6 @@ InstructionMode = Literal["hash", "task_id", "none"]
 
 TOKEN_KEY: NestedKey = "exploration_token"
 TASK_ID_KEY: NestedKey = "task_id"
-
-
-def num_tokens_of(source) -> int:
-    """The number of exploration tokens ``K`` that ``source`` declares.
-
-    Accepts an ``int``, or any object with an integer ``K`` or ``num_tokens`` attribute
-    (a :class:`~torchrl_extoken.tokens.TokenBook`, an :class:`ExTokenPolicyNet`, an
-    :class:`ExTokenActor`, an exploration-token transform, ...).
-
-    Args:
-        source: an ``int`` or an object exposing ``num_tokens`` / ``K``.
-
-    Example:
-        >>> num_tokens_of(4)
-        4
-    """
-    if isinstance(source, bool):
-        raise TypeError(f"Expected a number of tokens, got the bool {source!r}.")
-    if isinstance(source, int):
-        return source
-    # a TokenBook's K is an attribute (its num_tokens(task) is a per-task method)
-    for attr in ("K", "num_tokens"):
-        value = getattr(source, attr, None)
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    raise TypeError(
-        f"Cannot read a number of exploration tokens from {type(source).__name__}: expected "
-        "an int or an object with an integer 'K' or 'num_tokens' attribute."
-    )
 
 
 class MissingKeyError(KeyError):

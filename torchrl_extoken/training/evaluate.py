@@ -31,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data.vla.schema import INSTRUCTION_KEY
+from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
@@ -714,8 +715,6 @@ def evaluate(
     )
     horizon = base.max_steps
     recorder = _EpisodeRecorder(record_paths)
-    from torchrl.envs import TransformedEnv
-
     env = make_chunked_env(TransformedEnv(base, recorder), chunk)
     if table is not None:
         full = torch.full((len(s.tasks), n_init), _NO_TOKEN, dtype=torch.long)
@@ -963,6 +962,9 @@ def token_distinctness(
         >>> d.within > 0
         True
     """
+    K = _actor_attr(actor, "num_tokens", 0) if K is None else K
+    if not isinstance(K, int) or K < 2:
+        raise ValueError(f"token_distinctness() compares tokens: it needs K >= 2, got K={K!r}.")
     kw = dict(tasks=tasks, split=split, n_init_states=n_init_states, record_paths=True,
               progress=progress, num_envs=num_envs, max_steps=max_steps)
     sweeps = [evaluate_tokens(actor, suite, K, deterministic=False, seed=seed + j, **kw)
