@@ -88,30 +88,36 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     rows = {}
     rows["raw mj_step loop"] = raw_loop(args.seconds)
-    for n in (1, 16, 64):
-        env = LiberoLikeEnv("spatial", num_envs=n)
-        rows[f"LiberoLikeEnv N={n}"] = torchrl_env(env, args.seconds)
-        env.close()
+    # "strings": the default env, which also emits the language_instruction strings;
+    # "ids": instruction_key=None, the instruction left to the task id (see README)
+    configs = {"strings": {}, "ids": {"instruction_key": None}}
+    for tag, kwargs in configs.items():
+        for n in (1, 16, 64):
+            env = LiberoLikeEnv("spatial", num_envs=n, **kwargs)
+            rows[f"LiberoLikeEnv N={n} [{tag}]"] = torchrl_env(env, args.seconds)
+            env.close()
     from torchrl.envs import ParallelEnv
 
-    penv = ParallelEnv(2, functools.partial(LiberoLikeEnv, "spatial", num_envs=64))
-    rows["ParallelEnv(2) x N=64"] = torchrl_env(penv, args.seconds)
-    penv.close()
+    for tag, kwargs in configs.items():
+        penv = ParallelEnv(2, functools.partial(LiberoLikeEnv, "spatial", num_envs=64, **kwargs))
+        rows[f"ParallelEnv(2) x N=64 [{tag}]"] = torchrl_env(penv, args.seconds)
+        penv.close()
 
     raw = rows["raw mj_step loop"]
-    single = rows["LiberoLikeEnv N=64"]
-    print(f"{'setup':28s} {'env-steps/s':>12s} {'vs raw':>8s}")
+    print(f"{'setup':34s} {'env-steps/s':>12s} {'vs raw':>8s}")
     for name, value in rows.items():
-        print(f"{name:28s} {value:12.0f} {value / raw:8.2f}")
-    checks = {
-        "batched_N16_vs_raw": rows["LiberoLikeEnv N=16"] / raw,
-        "batched_N64_vs_raw": single / raw,
-        "parallel2_vs_single": rows["ParallelEnv(2) x N=64"] / single,
-    }
-    targets = {"batched_N16_vs_raw": 0.70, "batched_N64_vs_raw": 0.70, "parallel2_vs_single": 1.4}
+        print(f"{name:34s} {value:12.0f} {value / raw:8.2f}")
+    checks, targets = {}, {}
+    for tag in configs:
+        single = rows[f"LiberoLikeEnv N=64 [{tag}]"]
+        checks[f"batched_N16_vs_raw [{tag}]"] = rows[f"LiberoLikeEnv N=16 [{tag}]"] / raw
+        checks[f"batched_N64_vs_raw [{tag}]"] = single / raw
+        checks[f"parallel2_vs_single [{tag}]"] = rows[f"ParallelEnv(2) x N=64 [{tag}]"] / single
+        targets.update({f"batched_N16_vs_raw [{tag}]": 0.70, f"batched_N64_vs_raw [{tag}]": 0.70,
+                        f"parallel2_vs_single [{tag}]": 1.4})
     for k, v in checks.items():
         status = "ok" if v >= targets[k] else "BELOW TARGET"
-        print(f"{k:24s} {v:6.2f}  (target >= {targets[k]:.2f})  {status}")
+        print(f"{k:34s} {v:6.2f}  (target >= {targets[k]:.2f})  {status}")
     result = {
         "env_steps_per_s": rows,
         "ratios": checks,
