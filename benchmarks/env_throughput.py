@@ -102,11 +102,18 @@ def main(argv=None) -> dict:
         penv = ParallelEnv(2, functools.partial(LiberoLikeEnv, "spatial", num_envs=64, **kwargs))
         rows[f"ParallelEnv(2) x N=64 [{tag}]"] = torchrl_env(penv, args.seconds)
         penv.close()
+    # TorchRL 0.14's ParallelEnv parent spin-polls shared-memory flags while workers
+    # step (use_buffers=True, the default): with W workers it wants W + 1 cores. With
+    # use_buffers=False it blocks on the pipes instead and leaves the cores to workers.
+    penv = ParallelEnv(2, functools.partial(LiberoLikeEnv, "spatial", num_envs=64,
+                                            instruction_key=None), use_buffers=False)
+    rows["ParallelEnv(2, use_buffers=False) x N=64 [ids]"] = torchrl_env(penv, args.seconds)
+    penv.close()
 
     raw = rows["raw mj_step loop"]
-    print(f"{'setup':34s} {'env-steps/s':>12s} {'vs raw':>8s}")
+    print(f"{'setup':48s} {'env-steps/s':>12s} {'vs raw':>8s}")
     for name, value in rows.items():
-        print(f"{name:34s} {value:12.0f} {value / raw:8.2f}")
+        print(f"{name:48s} {value:12.0f} {value / raw:8.2f}")
     checks, targets = {}, {}
     for tag in configs:
         single = rows[f"LiberoLikeEnv N=64 [{tag}]"]
@@ -115,9 +122,13 @@ def main(argv=None) -> dict:
         checks[f"parallel2_vs_single [{tag}]"] = rows[f"ParallelEnv(2) x N=64 [{tag}]"] / single
         targets.update({f"batched_N16_vs_raw [{tag}]": 0.70, f"batched_N64_vs_raw [{tag}]": 0.70,
                         f"parallel2_vs_single [{tag}]": 1.4})
+    checks["parallel2_nobuffers_vs_single [ids]"] = (
+        rows["ParallelEnv(2, use_buffers=False) x N=64 [ids]"] / rows["LiberoLikeEnv N=64 [ids]"]
+    )
+    targets["parallel2_nobuffers_vs_single [ids]"] = 1.4
     for k, v in checks.items():
         status = "ok" if v >= targets[k] else "BELOW TARGET"
-        print(f"{k:34s} {v:6.2f}  (target >= {targets[k]:.2f})  {status}")
+        print(f"{k:48s} {v:6.2f}  (target >= {targets[k]:.2f})  {status}")
     result = {
         "env_steps_per_s": rows,
         "ratios": checks,
@@ -127,6 +138,7 @@ def main(argv=None) -> dict:
         "cpus": os.cpu_count(),
         "machine": platform.machine(),
         "seconds_per_setup": args.seconds,
+        "load_average_after": os.getloadavg(),
         "suite": get_suite("spatial").name,
     }
     atomic_write_json(args.out, result)
