@@ -1,20 +1,27 @@
-"""Prints the Markdown table of every suite task, its instruction, modes and variants.
+"""Prints the README's Markdown tables of task families and of every suite task.
 
-The README's task table is this script's output:  python scripts/task_table.py
+    python scripts/task_table.py
 """
 
 from torchrl_extoken.envs import SUITES, get_suite
 
 
 def main() -> None:
-    print("| suite | id | task | instruction | modes | init-state variants |")
-    print("|---|---|---|---|---|---|")
+    families = {}
     for name in SUITES:
-        suite = get_suite(name)
-        for i, task in enumerate(suite.tasks):
-            modes = "<br>".join(f"`{m}`: {task.mode_docs[m]}" for m in task.modes)
-            print(f"| {name} | {i} | `{task.name}` | {task.instruction} | {modes} | "
-                  f"{', '.join(task.variants)} |")
+        for task in get_suite(name).tasks:
+            families.setdefault(type(task).__name__, task)
+    print("| family | modes | init-state variants |")
+    print("|---|---|---|")
+    for family, task in families.items():
+        modes = "<br>".join(f"`{m}`: {task.mode_docs[m]}" for m in task.modes)
+        print(f"| `{family}` | {modes} | {', '.join(task.variants)} |")
+    print()
+    print("| suite | id | task | instruction | family |")
+    print("|---|---|---|---|---|")
+    for name in SUITES:
+        for i, task in enumerate(get_suite(name).tasks):
+            print(f"| {name} | {i} | `{task.name}` | {task.instruction} | `{type(task).__name__}` |")
 
 
 if __name__ == "__main__":

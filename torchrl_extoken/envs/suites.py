@@ -89,6 +89,14 @@ def _spatial() -> Suite:
                       obj="red_cube", onto="zone", distractors=("blue_cube", "green_cube")),
             RouteTask("red_on_blue", "stack the red cube on the blue cube",
                       obj="red_cube", onto="blue_cube"),
+            RouteTask("blue_cube_to_zone", "carry the blue cube around the wall into the zone",
+                      obj="blue_cube", onto="zone", distractors=("red_cube",)),
+            RouteTask("green_cube_to_plate", "pick up the green cube and place it on the plate",
+                      obj="green_cube", distractors=("yellow_cylinder", "blue_cube")),
+            RouteTask("cylinder_to_zone", "put the yellow cylinder in the zone behind the wall",
+                      obj="yellow_cylinder", onto="zone", distractors=("green_cube",)),
+            RouteTask("blue_on_red", "stack the blue cube on the red cube",
+                      obj="blue_cube", onto="red_cube", distractors=("yellow_cylinder",)),
         ),
         max_steps=110,
     )
@@ -127,6 +135,13 @@ def _goal() -> Suite:
                          obj="yellow_cylinder", distractors=("green_cube", "blue_cube")),
             RouteTask("blue_on_green", "stack the blue cube on the green cube", obj="blue_cube",
                       onto="green_cube", distractors=("red_cube",)),
+            PushPickTask("green_cube_in_zone", "put the green cube in the zone",
+                         obj="green_cube", distractors=("blue_cube", "red_cube")),
+            RouteTask("red_on_green", "stack the red cube on the green cube", obj="red_cube",
+                      onto="green_cube", distractors=("yellow_cylinder",)),
+            RouteTask("cylinder_on_plate", "put the yellow cylinder on the plate",
+                      obj="yellow_cylinder", distractors=("red_cube", "green_cube")),
+            WhichTask("a_cube_in_zone", "put one cube in the zone", onto="zone"),
         ),
         max_steps=150,
     )
@@ -139,6 +154,11 @@ def _long() -> Suite:
         ("yellow_cylinder", "blue_cube"),
         ("blue_cube", "green_cube"),
         ("red_cube", "yellow_cylinder"),
+        ("green_cube", "blue_cube"),
+        ("blue_cube", "red_cube"),
+        ("yellow_cylinder", "green_cube"),
+        ("green_cube", "yellow_cylinder"),
+        ("blue_cube", "yellow_cylinder"),
     ]
 
     def words(o):
