@@ -3,8 +3,10 @@
 Measures env-steps/s (one env step = ``frame_skip`` MuJoCo steps) with random actions:
 
 * a raw ``mujoco.mj_step`` loop on the same scene (one MjData, no Python per sub-step);
-* :class:`~torchrl_extoken.envs.LiberoLikeEnv` at N = 1, 16 and 64;
-* ``ParallelEnv(2)`` of batched envs at N = 64 per worker.
+* :class:`~torchrl_extoken.envs.LiberoLikeEnv` at N = 1, 16, 64 and 256, with the
+  instruction strings (the default) and without them (``instruction_key=None``);
+* ``ParallelEnv(2)`` of batched envs at N = 64 and 256 per worker, with TorchRL's
+  default shared buffers and with ``use_buffers=False``.
 
 Targets (from the issue): batched N >= 16 reaches >= 70% of the raw loop, and
 ``ParallelEnv(2)`` reaches >= 1.4x a single process. Writes ``results/env_throughput.json``.
@@ -92,43 +94,44 @@ def main(argv=None) -> dict:
     # "ids": instruction_key=None, the instruction left to the task id (see README)
     configs = {"strings": {}, "ids": {"instruction_key": None}}
     for tag, kwargs in configs.items():
-        for n in (1, 16, 64):
+        for n in (1, 16, 64, 256):
             env = LiberoLikeEnv("spatial", num_envs=n, **kwargs)
             rows[f"LiberoLikeEnv N={n} [{tag}]"] = torchrl_env(env, args.seconds)
             env.close()
     from torchrl.envs import ParallelEnv
 
-    for tag, kwargs in configs.items():
-        penv = ParallelEnv(2, functools.partial(LiberoLikeEnv, "spatial", num_envs=64, **kwargs))
-        rows[f"ParallelEnv(2) x N=64 [{tag}]"] = torchrl_env(penv, args.seconds)
-        penv.close()
     # TorchRL 0.14's ParallelEnv parent spin-polls shared-memory flags while workers
-    # step (use_buffers=True, the default): with W workers it wants W + 1 cores. With
-    # use_buffers=False it blocks on the pipes instead and leaves the cores to workers.
-    penv = ParallelEnv(2, functools.partial(LiberoLikeEnv, "spatial", num_envs=64,
-                                            instruction_key=None), use_buffers=False)
-    rows["ParallelEnv(2, use_buffers=False) x N=64 [ids]"] = torchrl_env(penv, args.seconds)
-    penv.close()
+    # step (use_buffers=True, the default), so with W workers it wants W + 1 cores. With
+    # use_buffers=False it blocks on the pipes and leaves the cores to the workers. Its
+    # per-step cost in the parent is amortised by a larger batch per worker.
+    for tag, kwargs in configs.items():
+        for n in (64, 256):
+            for use_buffers in (True, False):
+                make = functools.partial(LiberoLikeEnv, "spatial", num_envs=n, **kwargs)
+                penv = ParallelEnv(2, make, use_buffers=use_buffers)
+                name = f"ParallelEnv(2, use_buffers={use_buffers}) x N={n} [{tag}]"
+                rows[name] = torchrl_env(penv, args.seconds)
+                penv.close()
 
     raw = rows["raw mj_step loop"]
-    print(f"{'setup':48s} {'env-steps/s':>12s} {'vs raw':>8s}")
+    print(f"{'setup':52s} {'env-steps/s':>12s} {'vs raw':>8s}")
     for name, value in rows.items():
-        print(f"{name:48s} {value:12.0f} {value / raw:8.2f}")
+        print(f"{name:52s} {value:12.0f} {value / raw:8.2f}")
     checks, targets = {}, {}
     for tag in configs:
-        single = rows[f"LiberoLikeEnv N=64 [{tag}]"]
-        checks[f"batched_N16_vs_raw [{tag}]"] = rows[f"LiberoLikeEnv N=16 [{tag}]"] / raw
-        checks[f"batched_N64_vs_raw [{tag}]"] = single / raw
-        checks[f"parallel2_vs_single [{tag}]"] = rows[f"ParallelEnv(2) x N=64 [{tag}]"] / single
-        targets.update({f"batched_N16_vs_raw [{tag}]": 0.70, f"batched_N64_vs_raw [{tag}]": 0.70,
-                        f"parallel2_vs_single [{tag}]": 1.4})
-    checks["parallel2_nobuffers_vs_single [ids]"] = (
-        rows["ParallelEnv(2, use_buffers=False) x N=64 [ids]"] / rows["LiberoLikeEnv N=64 [ids]"]
-    )
-    targets["parallel2_nobuffers_vs_single [ids]"] = 1.4
+        for n in (16, 64, 256):
+            checks[f"batched_N{n}_vs_raw [{tag}]"] = rows[f"LiberoLikeEnv N={n} [{tag}]"] / raw
+            targets[f"batched_N{n}_vs_raw [{tag}]"] = 0.70
+        for n in (64, 256):
+            single = rows[f"LiberoLikeEnv N={n} [{tag}]"]
+            for use_buffers in (True, False):
+                name = f"ParallelEnv(2, use_buffers={use_buffers}) x N={n} [{tag}]"
+                key = f"parallel2_vs_single N={n} use_buffers={use_buffers} [{tag}]"
+                checks[key] = rows[name] / single
+                targets[key] = 1.4
     for k, v in checks.items():
         status = "ok" if v >= targets[k] else "BELOW TARGET"
-        print(f"{k:48s} {v:6.2f}  (target >= {targets[k]:.2f})  {status}")
+        print(f"{k:52s} {v:6.2f}  (target >= {targets[k]:.2f})  {status}")
     result = {
         "env_steps_per_s": rows,
         "ratios": checks,
