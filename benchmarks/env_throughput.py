@@ -39,7 +39,7 @@ from torchrl_extoken.envs.scene import (
     build_model,
 )
 from torchrl_extoken.envs.sim import ACTION_SCALE
-from torchrl_extoken.utils import atomic_write_json
+from torchrl_extoken.utils import atomic_write, atomic_write_json
 
 
 def raw_loop(seconds: float) -> float:
@@ -145,7 +145,16 @@ def main(argv=None) -> dict:
         "suite": get_suite("spatial").name,
     }
     atomic_write_json(args.out, result)
-    print(f"wrote {args.out}")
+    lines = [f"mujoco {mujoco.__version__}, {os.cpu_count()} cores, {args.seconds:g} s per setup, "
+             f"load average after the run {os.getloadavg()[0]:.2f}", "",
+             "| setup | env-steps/s | vs raw |", "|---|---|---|"]
+    lines += [f"| {name} | {value:.0f} | {value / raw:.2f} |" for name, value in rows.items()]
+    lines += ["", "| check | value | target | |", "|---|---|---|---|"]
+    lines += [f"| {k} | {v:.2f} | {targets[k]:.2f} | {'ok' if v >= targets[k] else 'below'} |"
+              for k, v in checks.items()]
+    md = os.path.splitext(args.out)[0] + ".md"
+    atomic_write(md, lambda tmp: open(tmp, "w").write("\n".join(lines) + "\n"))
+    print(f"wrote {args.out} and {md}")
     return result
 
 
