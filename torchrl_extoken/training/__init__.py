@@ -9,6 +9,7 @@ from .evaluate import (
     evaluate_tokens,
     path_distance,
     token_distinctness,
+    uniform_tokens,
 )
 from .warmup import WarmupResult, chunk_dataset, load_checkpoint, save_checkpoint, warmup
 
@@ -25,5 +26,6 @@ __all__ = [
     "evaluate_tokens",
     "token_distinctness",
     "path_distance",
+    "uniform_tokens",
     "SUCCESS_METRIC",
 ]

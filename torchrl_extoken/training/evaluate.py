@@ -43,6 +43,7 @@ from ..envs.suites import N_INIT_STATES, SPLITS, get_suite, init_states
 from ..modules.chunking import make_chunked_env
 from ..tokens.paths import resample, to_task_frame
 from ..transforms import ExplorationTokenTransform
+from ..utils import check_one_of, num_tokens_of
 
 __all__ = [
     "EvalResult",
@@ -52,6 +53,7 @@ __all__ = [
     "evaluate_tokens",
     "token_distinctness",
     "path_distance",
+    "uniform_tokens",
     "SUCCESS_METRIC",
 ]
 
@@ -443,6 +445,32 @@ class TokenSweep:
         }
 
 
+def uniform_tokens(K: int, n_tasks: int, n_init_states: int, seed: int = 0) -> torch.Tensor:
+    """The uniform random tokens :func:`evaluate` uses for ``tokens="uniform"``.
+
+    One draw per (task row, init state), from a generator seeded with ``seed``, so the
+    tokens do not depend on how episodes are batched. Pass the result to
+    :meth:`TokenSweep.select` to read the uniform-token episodes from a sweep.
+
+    Args:
+        K (int): number of tokens.
+        n_tasks (int): task rows.
+        n_init_states (int): init states per task.
+        seed (int): the evaluation seed. Defaults to ``0``.
+
+    Returns:
+        int64 ``[n_tasks, n_init_states]`` in ``[0, K)``.
+
+    Example:
+        >>> uniform_tokens(6, 2, 3, seed=0).shape
+        torch.Size([2, 3])
+    """
+    K = _check_int("K", num_tokens_of(K))
+    gen = torch.Generator().manual_seed(int(seed))
+    return torch.randint(K, (_check_int("n_tasks", n_tasks), _check_int("n_init_states", n_init_states)),
+                         generator=gen)
+
+
 # ----------------------------------------------------------------------------- internals
 class _TokenTable(TensorDictModuleBase):
     """A token selector that looks an episode's token up by ``(task_id, init_id)``.
@@ -574,10 +602,12 @@ def evaluate(
     One :class:`~torchrl_extoken.envs.LiberoLikeEnv` steps ``num_envs`` episodes together,
     wrapped in :func:`~torchrl_extoken.modules.make_chunked_env` (one decision executes
     ``actor.chunk_size`` env steps) and an
-    :class:`~torchrl_extoken.transforms.ExplorationTokenTransform`. Every pair is forced
-    exactly once through ``reset_task_id`` / ``reset_init_id``; the batch runs until every
-    episode is done, with finished episodes frozen (TorchRL's ``"_step"`` mask), so they
-    cost no simulation.
+    :class:`~torchrl_extoken.transforms.ExplorationTokenTransform`. Every pair runs exactly
+    once: each batch is reset onto its pairs (``reset_task_id`` / ``reset_init_id``, in the
+    env's ``"cycle"`` order) and the ids the env reports are checked. A batch runs until
+    every episode is done, with finished episodes frozen (TorchRL's ``"_step"`` mask), so
+    they cost no simulation; a short last batch is padded with episodes frozen from the
+    start.
 
     Success is ``"success"`` at the episode's end, which equals success at any time (the
     env terminates on success), see :data:`SUCCESS_METRIC`.
@@ -641,8 +671,7 @@ def evaluate(
     """
     t0 = time.perf_counter()
     s = get_suite(suite)  # raises on an unknown suite
-    if split not in SPLITS:
-        raise ValueError(f"Unknown split {split!r}; expected one of {SPLITS}.")
+    check_one_of("split", split, SPLITS)
     n_init = _check_int("n_init_states", n_init_states)
     if n_init > N_INIT_STATES:
         raise ValueError(
@@ -668,6 +697,13 @@ def evaluate(
             "steps one decision executes."
         )
     chunk = _check_int("chunk_size", chunk)
+    net = getattr(actor, "net", None)
+    if getattr(net, "instruction", None) == "task_id" and max(task_ids) >= net.num_tasks:
+        raise ValueError(
+            f"The policy looks tasks up in a table of num_tasks={net.num_tasks}, but suite "
+            f"{suite!r} task id {max(task_ids)} is evaluated: build it with num_tasks >= "
+            f"{max(task_ids) + 1} (the suite has {len(s.tasks)} tasks)."
+        )
     use_token = bool(_actor_attr(actor, "use_token", False))
     k = int(_actor_attr(actor, "num_tokens", 0) or 0) if use_token else 0
 
@@ -693,8 +729,7 @@ def evaluate(
             if tokens != "uniform":
                 raise ValueError(f"Unknown tokens {tokens!r}; expected None, 'uniform', an int or "
                                  "a LongTensor.")
-            gen = torch.Generator().manual_seed(int(seed))
-            table = torch.randint(k, (n_tasks, n_init), generator=gen)
+            table = uniform_tokens(k, n_tasks, n_init, seed)
             source, log_prob = "uniform", -math.log(k)
         else:
             table = _token_table(tokens, k, n_tasks, n_init)
@@ -743,10 +778,15 @@ def evaluate(
         with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
             torch.manual_seed(int(seed))
             for b in range(n_batches):
-                batch = pairs[b * n_envs : (b + 1) * n_envs]
-                n_real = len(batch)
-                # pad a short last batch with copies of its first pair, frozen from the start
-                batch = batch + [batch[0]] * (n_envs - n_real)
+                # sub-env j of batch b runs pair b * n_envs + j; a short last batch is
+                # padded with wrapped-around pairs that stay frozen from the start. This is
+                # also the order of the env's "cycle" mode, which matters: TransformedEnv.reset
+                # keeps only reset and state-spec keys, so reset_task_id / reset_init_id do
+                # not reach LiberoLikeEnv through the wrappers; the check below makes sure
+                # every sub-env starts where it must either way.
+                first = b * n_envs
+                n_real = min(n_envs, n_pairs - first)
+                batch = [pairs[(first + j) % n_pairs] for j in range(n_envs)]
                 forced = TensorDict(
                     {"reset_task_id": torch.tensor([p[0] for p in batch]).unsqueeze(-1),
                      "reset_init_id": torch.tensor([p[1] for p in batch]).unsqueeze(-1)},
@@ -756,7 +796,10 @@ def evaluate(
                 if (td["task_id"].reshape(-1) != forced["reset_task_id"].reshape(-1)).any() or (
                     td["init_id"].reshape(-1) != forced["reset_init_id"].reshape(-1)
                 ).any():
-                    raise RuntimeError("The env did not start from the forced init states.")
+                    raise RuntimeError(
+                        f"The env did not start from the forced (task, init) pairs {batch} but "
+                        f"from {list(zip(td['task_id'].reshape(-1).tolist(), td['init_id'].reshape(-1).tolist()))}."
+                    )
                 done = torch.zeros(n_envs, dtype=torch.bool)
                 done[n_real:] = True
                 ok = torch.zeros(n_envs, dtype=torch.bool)
@@ -820,7 +863,8 @@ def evaluate_tokens(actor, suite: str, K: int | None = None, **kwargs) -> TokenS
     Args:
         actor: a token-conditioned policy (see :func:`evaluate`).
         suite (str): the suite.
-        K (int, optional): tokens to sweep; default: the actor's ``num_tokens``.
+        K (int or TokenBook, optional): tokens to sweep (an int, or a TokenBook-like
+            object to read ``K`` from); default: the actor's ``num_tokens``.
 
     Keyword Args:
         **kwargs: forwarded to :func:`evaluate` (``split``, ``n_init_states``, ``tasks``,
@@ -842,7 +886,7 @@ def evaluate_tokens(actor, suite: str, K: int | None = None, **kwargs) -> TokenS
     n_actor = int(_actor_attr(actor, "num_tokens", 0) or 0)
     if not _actor_attr(actor, "use_token", False) or n_actor == 0:
         raise ValueError("evaluate_tokens() needs a token-conditioned policy (use_token=True).")
-    K = n_actor if K is None else _check_int("K", K)
+    K = n_actor if K is None else _check_int("K", num_tokens_of(K))
     if K > n_actor:
         raise ValueError(f"K={K} exceeds the policy's num_tokens={n_actor}: tokens lie in "
                          f"[0, {n_actor}).")
@@ -854,7 +898,8 @@ def path_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """RMS distance between paths resampled to the same points: ``sqrt(mean_t |a_t - b_t|^2)``.
 
     Args:
-        a, b: ``[..., P, 3]`` paths (e.g. :meth:`EvalResult.task_frame_paths`).
+        a, b: ``[..., P, 3]`` paths (e.g. :meth:`EvalResult.task_frame_paths`); the
+            leading dims broadcast.
 
     Returns:
         ``[...]``, in the paths' unit (metres).
@@ -865,9 +910,14 @@ def path_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         [1.7320508075688772, 1.7320508075688772]
     """
     a, b = torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64)
-    if a.shape != b.shape or a.ndim < 2:
-        raise ValueError(f"Paths must have the same shape [..., P, 3], got {tuple(a.shape)} "
-                         f"and {tuple(b.shape)}.")
+    try:
+        ok = a.ndim >= 2 and b.ndim >= 2 and a.shape[-2:] == b.shape[-2:]
+        ok = ok and bool(torch.broadcast_shapes(a.shape, b.shape))
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"Paths must have the same shape [..., P, 3] (leading dims may "
+                         f"broadcast), got {tuple(a.shape)} and {tuple(b.shape)}.")
     return ((a - b) ** 2).sum(-1).mean(-1).sqrt()
 
 
@@ -886,6 +936,11 @@ class Distinctness:
         deterministic_between (float): the between-token distance of the argmax policy
             (its within-token distance is 0 by construction).
         config (dict): how it was measured.
+
+    Example:
+        >>> d = Distinctness(0.08, 0.02, 4.0, {}, 0.07, {})
+        >>> d.to_dict()["ratio"]
+        4.0
     """
 
     between: float
@@ -943,7 +998,8 @@ def token_distinctness(
     Args:
         actor: a token-conditioned policy.
         suite (str): the suite.
-        K (int, optional): tokens to compare; default: the actor's ``num_tokens``.
+        K (int or TokenBook, optional): tokens to compare (at least 2); default: the
+            actor's ``num_tokens``.
 
     Keyword Args:
         tasks, split, n_init_states, num_envs, max_steps, progress: as in :func:`evaluate`
@@ -962,7 +1018,7 @@ def token_distinctness(
         >>> d.within > 0
         True
     """
-    K = _actor_attr(actor, "num_tokens", 0) if K is None else K
+    K = _actor_attr(actor, "num_tokens", 0) if K is None else num_tokens_of(K)
     if not isinstance(K, int) or K < 2:
         raise ValueError(f"token_distinctness() compares tokens: it needs K >= 2, got K={K!r}.")
     kw = dict(tasks=tasks, split=split, n_init_states=n_init_states, record_paths=True,
