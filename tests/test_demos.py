@@ -67,7 +67,8 @@ def test_save_is_atomic(tmp_path, demos):
 def test_cli_writes_dataset_and_prints_table(tmp_path, capsys):
     main(["--suite", "goal", "--demos-per-task", "1", "--out", str(tmp_path / "g")])
     out = capsys.readouterr().out
-    assert "| task | mode |" in out and "wrote 6 demos" in out
+    assert "| task | mode |" in out
+    assert f"wrote {len(get_suite('goal').tasks)} demos" in out
     assert load_demos(tmp_path / "g").meta["suite"] == "goal"
     assert "| red_cube_on_plate |" in format_success_table(load_demos(tmp_path / "g"))
 
@@ -75,8 +76,8 @@ def test_cli_writes_dataset_and_prints_table(tmp_path, capsys):
 def test_bad_input(tmp_path, demos):
     with pytest.raises(ValueError, match="demos_per_task must be >= 1, got 0"):
         generate_demos("spatial", 0)
-    with pytest.raises(ValueError, match="Task id 9 out of range"):
-        generate_demos("spatial", 1, tasks=[9])
+    with pytest.raises(ValueError, match="Task id 99 out of range"):
+        generate_demos("spatial", 1, tasks=[99])
     with pytest.raises(ValueError, match="Unknown suite 'libero_90'"):
         generate_demos("libero_90", 1)
     with pytest.raises(FileNotFoundError, match="No demo dataset"):

@@ -49,8 +49,9 @@ torch.set_num_threads(1)
 # -- fixtures -----------------------------------------------------------------------------
 @pytest.fixture(scope="session")
 def spatial():
-    """6 route tasks x 12 demos (modes left / right / over)."""
-    return generate_demos("spatial", demos_per_task=12, seed=0, progress=False)
+    """The first 6 route tasks x 12 demos (modes left / right / over)."""
+    return generate_demos("spatial", demos_per_task=12, seed=0, progress=False,
+                          tasks=list(range(6)))
 
 
 @pytest.fixture(scope="session")

@@ -44,9 +44,9 @@ class DemoDataset:
         path: where it lives on disk, if it was saved.
 
     Example:
-        >>> ds = generate_demos("spatial", demos_per_task=2, progress=False)
+        >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0, 1], progress=False)
         >>> len(ds), ds.instruction(0)
-        (12, 'pick up the red cube and place it on the plate')
+        (4, 'pick up the red cube and place it on the plate')
     """
 
     def __init__(self, td: TensorDict, meta: dict, path: str | os.PathLike | None = None):
