@@ -236,3 +236,20 @@ def test_diverging_simulation_truncates_and_flags_without_crashing():
     _, td = env.step_and_maybe_reset(td)
     assert torch.isfinite(td["observation", "state"]).all()
     assert not td["diverged"].any()
+
+
+def test_reset_targets_reach_the_env_through_wrappers():
+    from torchrl_extoken.modules import make_chunked_env
+    from torchrl_extoken.transforms import ExplorationTokenTransform
+
+    env = make_chunked_env(LiberoLikeEnv("spatial", num_envs=3, init_state_mode="cycle"), 8)
+    env.append_transform(ExplorationTokenTransform(6))
+    env.set_reset_targets([1, 1, 0], [3, 4, -1])
+    td = env.reset()
+    assert td["task_id"].squeeze(-1).tolist() == [1, 1, 0]
+    assert td["init_id"].squeeze(-1).tolist()[:2] == [3, 4]
+    # one-shot: the next reset chooses as usual again
+    td = env.reset()
+    assert td["task_id"].squeeze(-1).tolist() != [1, 1, 0] or td["init_id"].squeeze(-1).tolist()[:2] != [3, 4]
+    with pytest.raises(ValueError, match=r"task_ids must hold one id per sub-env \(3\), got shape \(2,\)"):
+        env.set_reset_targets([1, 2])

@@ -52,8 +52,10 @@ class LiberoLikeEnv(EnvBase):
     * ``init_state_mode="random"`` (default): uniform over the tasks and their states;
     * ``init_state_mode="cycle"``: walk through every (task, state) pair in order, the
       fixed-trials evaluation protocol;
-    * explicit: put ``"reset_task_id"`` and/or ``"reset_init_id"`` (``int64 [N, 1]``,
-      ``-1`` for "choose as usual") into the tensordict passed to :meth:`reset`.
+    * explicit: :meth:`set_reset_targets` before a reset (works through any
+      ``TransformedEnv``), or ``"reset_task_id"`` / ``"reset_init_id"`` entries
+      (``int64 [N, 1]``, ``-1`` for "choose as usual") in the tensordict passed to the
+      bare env's :meth:`reset` (TorchRL's ``TransformedEnv`` drops such entries).
 
     **GRPO groups.** With ``group_repeats=G``, consecutive blocks of ``G`` sub-envs form
     groups: the ``k``-th episode of every member of a block starts from the same init
@@ -163,6 +165,7 @@ class LiberoLikeEnv(EnvBase):
         self._episodes = np.zeros(n, dtype=np.int64)  # per sub-env episode counter
         self._cycle = 0
         self._next_group = 0
+        self._targets = None
         self._seed = 0
         self._rng = np.random.default_rng(0)
         self._states = np.zeros((n, STATE_DIM))
@@ -272,6 +275,11 @@ class LiberoLikeEnv(EnvBase):
         if tensordict is not None:
             forced_task = self._forced(tensordict, "reset_task_id", env_ids)
             forced_init = self._forced(tensordict, "reset_init_id", env_ids)
+        if self._targets is not None:
+            task_t, init_t = self._targets
+            self._targets = None
+            forced_task = task_t[env_ids] if forced_task is None else forced_task
+            forced_init = init_t[env_ids] if forced_init is None else forced_init
         self._draw(env_ids, forced_task, forced_init)
         self.sim.reset(env_ids, [self._layouts[int(self._task[i])][self._init[i]] for i in env_ids])
         self._elapsed[env_ids] = 0
@@ -283,6 +291,38 @@ class LiberoLikeEnv(EnvBase):
         out = self._observation(false, false)
         out.update(self.full_done_spec.zero())
         return out
+
+    def set_reset_targets(self, task_ids=None, init_ids=None) -> None:
+        """Forces the (task, init state) of every sub-env at the next reset only.
+
+        The same as passing ``reset_task_id`` / ``reset_init_id`` to :meth:`reset`, but it
+        also works through wrappers: TorchRL's ``TransformedEnv`` forwards only reset and
+        state keys to the base env's reset and would drop those entries, while it
+        forwards unknown attributes, so ``transformed_env.set_reset_targets(...)`` reaches
+        this env.
+
+        Args:
+            task_ids: ``[N]`` task ids (``-1``: choose as usual), or ``None``.
+            init_ids: ``[N]`` init-state ids (``-1``: choose as usual), or ``None``.
+
+        Example:
+            >>> env = LiberoLikeEnv("spatial", num_envs=2)
+            >>> env.set_reset_targets([3, 3], [7, 8])
+            >>> env.reset()["init_id"].squeeze(-1).tolist()
+            [7, 8]
+        """
+        def as_array(value, name):
+            if value is None:
+                return np.full(self.num_envs, -1)
+            arr = np.asarray(torch.as_tensor(value).reshape(-1).cpu(), dtype=np.int64)
+            if arr.shape != (self.num_envs,):
+                raise ValueError(
+                    f"{name} must hold one id per sub-env ({self.num_envs}), got shape "
+                    f"{tuple(torch.as_tensor(value).shape)}."
+                )
+            return arr
+
+        self._targets = (as_array(task_ids, "task_ids"), as_array(init_ids, "init_ids"))
 
     def _forced(self, tensordict, key, env_ids):
         value = tensordict.get(key, None)

@@ -779,22 +779,23 @@ def evaluate(
             torch.manual_seed(int(seed))
             for b in range(n_batches):
                 # sub-env j of batch b runs pair b * n_envs + j; a short last batch is
-                # padded with wrapped-around pairs that stay frozen from the start. This is
-                # also the order of the env's "cycle" mode, which matters: TransformedEnv.reset
-                # keeps only reset and state-spec keys, so reset_task_id / reset_init_id do
-                # not reach LiberoLikeEnv through the wrappers; the check below makes sure
-                # every sub-env starts where it must either way.
+                # padded with wrapped-around pairs that stay frozen from the start. The pairs
+                # are forced with set_reset_targets, which reaches the base env through the
+                # wrappers; the check below makes sure every sub-env starts where it must.
                 first = b * n_envs
                 n_real = min(n_envs, n_pairs - first)
                 batch = [pairs[(first + j) % n_pairs] for j in range(n_envs)]
+                want_task = torch.tensor([p[0] for p in batch])
+                want_init = torch.tensor([p[1] for p in batch])
                 forced = TensorDict(
-                    {"reset_task_id": torch.tensor([p[0] for p in batch]).unsqueeze(-1),
-                     "reset_init_id": torch.tensor([p[1] for p in batch]).unsqueeze(-1)},
+                    {"reset_task_id": want_task.unsqueeze(-1),
+                     "reset_init_id": want_init.unsqueeze(-1)},
                     batch_size=[n_envs],
                 )
+                env.set_reset_targets(want_task, want_init)
                 td = env.reset(forced)
-                if (td["task_id"].reshape(-1) != forced["reset_task_id"].reshape(-1)).any() or (
-                    td["init_id"].reshape(-1) != forced["reset_init_id"].reshape(-1)
+                if (td["task_id"].reshape(-1) != want_task).any() or (
+                    td["init_id"].reshape(-1) != want_init
                 ).any():
                     raise RuntimeError(
                         f"The env did not start from the forced (task, init) pairs {batch} but "
