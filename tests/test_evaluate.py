@@ -26,13 +26,6 @@ H, K = 8, 3
 SMALL = dict(tasks=[0, 1], n_init_states=3, max_steps=16, progress=False)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny models on 2 shared cores: a second intra-op thread only contends
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -30,12 +30,6 @@ K, H, SEED = 3, 8, 0
 EVAL = dict(tasks=[0], split="eval", n_init_states=8, progress=False)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _warm(ds, tokens, subset) -> ExTokenActor:
