@@ -4,6 +4,7 @@
 # matching dm-control 1.0.52, then runs the env tests and the throughput benchmark there.
 #
 #   bash benchmarks/mujoco_compat.sh            # venv in .venv-mujoco4, results/env_throughput_mujoco4.json
+#   bash benchmarks/mujoco_compat.sh --seconds 1 --out /tmp/t.json   # extra args go to the benchmark
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv-mujoco4}
@@ -15,4 +16,4 @@ python3 -m venv "$VENV"
 "$VENV/bin/pip" install -q "mujoco==4.0.1" "dm-control==1.0.52"
 "$VENV/bin/python" -c "import mujoco, dm_control; print('mujoco', mujoco.__version__)"
 "$VENV/bin/python" -m pytest -q -p no:cacheprovider tests/test_envs.py tests/test_experts.py tests/test_demos.py
-"$VENV/bin/python" benchmarks/env_throughput.py --out results/env_throughput_mujoco4.json
+"$VENV/bin/python" benchmarks/env_throughput.py --out results/env_throughput_mujoco4.json "$@"
