@@ -140,15 +140,7 @@ class LiberoLikeEnv(EnvBase):
         self.max_steps = int(max_steps) if max_steps is not None else self.suite.max_steps
         if tasks is None:
             tasks = range(len(self.suite.tasks))
-        self.task_ids = np.array(
-            [self.suite.task_id(t) if isinstance(t, str) else int(t) for t in tasks]
-        )
-        for t in self.task_ids:
-            if not 0 <= t < len(self.suite.tasks):
-                raise ValueError(
-                    f"Task id {t} out of range for suite {suite!r}: "
-                    f"expected 0 <= id < {len(self.suite.tasks)}."
-                )
+        self.task_ids = np.array([self.suite.resolve_task(t) for t in tasks])
         self.n_init_states = int(n_init_states)
         self._layouts = {
             int(t): init_states(suite, int(t), split, self.n_init_states)[0]

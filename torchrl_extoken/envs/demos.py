@@ -148,7 +148,7 @@ def generate_demos(
         seed: seeds the mode draws and the expert noise.
         path: if given, the dataset is written there atomically and returned
             memory-mapped.
-        tasks: task ids to include (default: all).
+        tasks: task ids or names to include (default: all).
         noise: expert action noise (std).
         render: also store 64x64 ``("observation", "image")`` frames (needs
             ``MUJOCO_GL=egl|osmesa``; about 12 kB per step).
@@ -165,10 +165,8 @@ def generate_demos(
     if demos_per_task < 1:
         raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}.")
     s = get_suite(suite)
-    task_ids = list(range(len(s.tasks))) if tasks is None else [int(t) for t in tasks]
-    for t in task_ids:
-        if not 0 <= t < len(s.tasks):
-            raise ValueError(f"Task id {t} out of range for suite {suite!r} ({len(s.tasks)} tasks).")
+    task_ids = (list(range(len(s.tasks))) if tasks is None
+                else [s.resolve_task(t) for t in tasks])
     rng = np.random.default_rng(seed)
     parts = []
     for task_id in tqdm(task_ids, desc=f"demos[{suite}]", disable=not progress):

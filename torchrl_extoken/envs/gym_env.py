@@ -52,7 +52,7 @@ class LiberoLikeGymEnv(gym.Env):
 
     def __init__(self, suite: str, task: int | str, split: str = "train", render_mode=None):
         s = get_suite(suite)
-        self.task_id = s.task_id(task) if isinstance(task, str) else int(task)
+        self.task_id = s.resolve_task(task)
         self.task = s.tasks[self.task_id]
         self.max_steps = s.max_steps
         self.layouts = init_states(suite, self.task_id, split)[0]

@@ -72,6 +72,22 @@ class Suite:
             )
         return self.task_names.index(name)
 
+    def resolve_task(self, task: int | str) -> int:
+        """The task id of ``task``, given by id or by name, checked against this suite.
+
+        Example:
+            >>> get_suite("spatial").resolve_task("blue_cube_to_plate")
+            1
+        """
+        if isinstance(task, str):
+            return self.task_id(task)
+        if not 0 <= int(task) < len(self.tasks):
+            raise ValueError(
+                f"Task id {task} out of range for suite {self.name!r}: "
+                f"expected 0 <= id < {len(self.tasks)}."
+            )
+        return int(task)
+
 
 def _spatial() -> Suite:
     return Suite(
@@ -207,13 +223,7 @@ def get_task(suite: str, task: int | str) -> TaskFamily:
         ('push', 'drag', 'pick')
     """
     s = get_suite(suite)
-    if isinstance(task, str):
-        return s.tasks[s.task_id(task)]
-    if not 0 <= int(task) < len(s.tasks):
-        raise ValueError(
-            f"Task id {task} out of range for suite {suite!r}: expected 0 <= id < {len(s.tasks)}."
-        )
-    return s.tasks[int(task)]
+    return s.tasks[s.resolve_task(task)]
 
 
 @cache
