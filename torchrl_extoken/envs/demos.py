@@ -30,7 +30,7 @@ from .scene import OBJECTS
 from .sim import ACTION_DIM
 from .suites import get_suite, init_states
 
-__all__ = ["DemoDataset", "generate_demos", "load_demos", "main", "FORMAT_VERSION"]
+__all__ = ["DemoDataset", "demo_steps", "generate_demos", "load_demos", "main", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 
@@ -125,6 +125,38 @@ def load_demos(path: str | os.PathLike) -> DemoDataset:
     return DemoDataset(TensorDict.load_memmap(path / "td"), meta, path)
 
 
+def demo_steps(states: torch.Tensor, length: torch.Tensor) -> TensorDict:
+    """The per-step entries of the demo layout (docs/CONTRACTS.md) from recorded states.
+
+    Demos and evaluation rollouts share this layout, so trajectory encoders embed both
+    the same way.
+
+    Args:
+        states: ``[n, T, STATE_DIM]`` state vectors.
+        length: ``[n]`` actions taken per trajectory; observation ``t`` is valid iff
+            ``t <= length``.
+
+    Returns:
+        a TensorDict, batch ``[n, T]``: ``("observation", "state")``, ``"ee_pos"``,
+        ``"gripper"``, ``"object_pos"`` ``[n, T, n_objects, 3]`` and ``"mask"``.
+
+    Example:
+        >>> demo_steps(torch.zeros(2, 5, STATE_DIM), torch.tensor([4, 1]))["mask"].sum(-1).tolist()
+        [5, 2]
+    """
+    n, t1 = states.shape[:2]
+    return TensorDict(
+        {
+            ("observation", "state"): states,
+            "ee_pos": states[..., 0:3].clone(),
+            "gripper": states[..., 3:4].clone(),
+            "object_pos": torch.stack([state_object(states, o) for o in OBJECTS], dim=-2),
+            "mask": torch.arange(t1)[None, :] <= length[:, None],
+        },
+        batch_size=[n, t1],
+    )
+
+
 def generate_demos(
     suite: str,
     demos_per_task: int = 50,
@@ -192,20 +224,11 @@ def generate_demos(
     cat = {k: (np.concatenate([p[k] for p in parts]) if parts[0][k] is not None else None)
            for k in parts[0]}
     n, t1 = cat["states"].shape[:2]
-    states = torch.as_tensor(cat["states"], dtype=torch.float32)
-    mask = torch.arange(t1)[None, :] <= torch.as_tensor(cat["length"])[:, None]
-    steps = {
-        ("observation", "state"): states,
-        "action": torch.as_tensor(cat["actions"], dtype=torch.float32),
-        "ee_pos": states[..., 0:3].clone(),
-        "gripper": states[..., 3:4].clone(),
-        "object_pos": torch.stack(
-            [torch.as_tensor(state_object(cat["states"], o), dtype=torch.float32)
-             for o in OBJECTS], dim=-2),
-        "mask": mask,
-    }
+    steps = demo_steps(torch.as_tensor(cat["states"], dtype=torch.float32),
+                       torch.as_tensor(cat["length"]))
+    steps["action"] = torch.as_tensor(cat["actions"], dtype=torch.float32)
     if render:
-        steps[("observation", "image")] = torch.as_tensor(cat["images"])
+        steps["observation", "image"] = torch.as_tensor(cat["images"])
     td = TensorDict(
         {
             "task_id": torch.as_tensor(cat["task_id"], dtype=torch.int64),
@@ -215,7 +238,7 @@ def generate_demos(
             "length": torch.as_tensor(cat["length"], dtype=torch.int64),
             "frame_origin": torch.as_tensor(cat["frame_origin"], dtype=torch.float32),
             "frame_yaw": torch.as_tensor(cat["frame_yaw"], dtype=torch.float32),
-            "steps": TensorDict(steps, batch_size=[n, t1]),
+            "steps": steps,
         },
         batch_size=[n],
     )

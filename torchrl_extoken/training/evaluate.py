@@ -37,8 +37,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from ..envs.batched_env import LiberoLikeEnv
+from ..envs.demos import demo_steps
 from ..envs.layout import STATE_DIM
-from ..envs.scene import OBJECTS
 from ..envs.suites import N_INIT_STATES, SPLITS, get_suite, init_states
 from ..modules.chunking import make_chunked_env
 from ..tokens.paths import resample, to_task_frame
@@ -61,8 +61,6 @@ __all__ = [
 SUCCESS_METRIC = "success_at_episode_end (== success at any time: the env terminates on success)"
 
 _NO_TOKEN = -1
-# states 4:16 are the xyz of the four objects, in OBJECTS order (docs/CONTRACTS.md)
-_OBJ_SLICE = slice(4, 4 + 3 * len(OBJECTS))
 
 
 # ----------------------------------------------------------------------------- results
@@ -197,19 +195,8 @@ class EvalResult:
         """
         states = self._need_paths("trajectories()")
         n, m = self.n_tasks, self.n_init_states
-        t1 = states.shape[2]
-        states = states.reshape(n * m, t1, STATE_DIM)
         length = self.lengths.reshape(-1)
-        steps = TensorDict(
-            {
-                ("observation", "state"): states,
-                "ee_pos": states[..., 0:3],
-                "gripper": states[..., 3:4],
-                "object_pos": states[..., _OBJ_SLICE].reshape(n * m, t1, len(OBJECTS), 3),
-                "mask": torch.arange(t1)[None] <= length[:, None],
-            },
-            batch_size=[n * m, t1],
-        )
+        steps = demo_steps(states.reshape(n * m, states.shape[2], STATE_DIM), length)
         return TensorDict(
             {
                 "task_id": torch.tensor(self.task_ids).repeat_interleave(m),
