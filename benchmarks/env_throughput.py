@@ -29,16 +29,13 @@ import numpy as np
 import torch
 
 from torchrl_extoken.envs import LiberoLikeEnv, get_suite, init_states
-from torchrl_extoken.envs.layout import EE_OFFSET, apply_layout
+from torchrl_extoken.envs.layout import apply_layout
 from torchrl_extoken.envs.scene import (
-    FINGER_MAX_OPEN,
-    WORKSPACE_HIGH,
-    WORKSPACE_LOW,
     SceneConfig,
     SceneIndex,
     build_model,
 )
-from torchrl_extoken.envs.sim import ACTION_SCALE
+from torchrl_extoken.envs.sim import set_control
 from torchrl_extoken.utils import atomic_write, atomic_write_json
 
 
@@ -47,18 +44,15 @@ def raw_loop(seconds: float) -> float:
     config = SceneConfig()
     model = build_model(config)
     data = mujoco.MjData(model)
-    apply_layout(model, data, SceneIndex(model), init_states("spatial", 0)[0][0])
     index = SceneIndex(model)
+    apply_layout(model, data, index, init_states("spatial", 0)[0][0])
     rng = np.random.default_rng(0)
-    # the same control law as the env (fingertip + scaled random action), so both runs
-    # simulate the same motions and contacts; only the TorchRL layer differs
+    # the env's control law on one MjData, so both runs simulate the same motions and
+    # contacts; only the batching and TorchRL layers differ
     actions = rng.uniform(-1, 1, (64, 4))
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        a = actions[steps % len(actions)]
-        target = data.site_xpos[index.ee_site] + a[:3] * ACTION_SCALE
-        data.ctrl[:3] = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH) - EE_OFFSET
-        data.ctrl[3:5] = (1.0 - a[3]) * 0.5 * FINGER_MAX_OPEN
+        set_control(data, index.ee_site, actions[steps % len(actions)])
         mujoco.mj_step(model, data, nstep=config.frame_skip)
         steps += 1
     return steps / (time.perf_counter() - t0)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from .layout import EE_OFFSET, STATE_DIM, apply_layout, read_states
+from .layout import EE_OFFSET, apply_layout, read_states
 from .scene import (
     FINGER_MAX_OPEN,
     WORKSPACE_HIGH,
@@ -21,7 +21,7 @@ from .scene import (
     build_model,
 )
 
-__all__ = ["BatchedSim", "ACTION_DIM", "ACTION_SCALE"]
+__all__ = ["BatchedSim", "set_control", "ACTION_DIM", "ACTION_SCALE"]
 
 ACTION_DIM = 4
 #: metres between the fingertip and its commanded target at full action
@@ -34,6 +34,32 @@ _BAD_WARNINGS = (
 # a state beyond these bounds means the integrator blew up
 _DIVERGED_QPOS = 10.0
 _DIVERGED_QVEL = 100.0
+
+
+def set_control(data: mujoco.MjData, ee_site: int, action: np.ndarray) -> None:
+    """Writes one action ``[4]`` into ``data.ctrl``: the suite's control law.
+
+    The fingertip target is the fingertip's current position plus ``ACTION_SCALE``
+    times the xyz action, clipped to the workspace; the gripper command maps ``[-1, 1]``
+    to fully open .. closed.
+
+    Args:
+        data: the simulation.
+        ee_site: id of the fingertip site (``SceneIndex.ee_site``).
+        action: ``(dx, dy, dz, gripper)`` in ``[-1, 1]``.
+
+    Example:
+        >>> from torchrl_extoken.envs.layout import empty_layout
+        >>> sim = BatchedSim(1); sim.reset([0], [empty_layout()])
+        >>> set_control(sim.datas[0], sim.index.ee_site, np.array([0.0, 0.0, 0.0, 1.0]))
+        >>> float(sim.datas[0].ctrl[3])
+        0.0
+    """
+    # Targets are relative to where the fingertip is, not to the last target, so a
+    # blocked gripper does not wind up a large hidden offset.
+    target = data.site_xpos[ee_site] + action[:3] * ACTION_SCALE
+    data.ctrl[:3] = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH) - EE_OFFSET
+    data.ctrl[3] = data.ctrl[4] = (1.0 - action[3]) * (0.5 * FINGER_MAX_OPEN)
 
 
 class BatchedSim:
@@ -60,7 +86,6 @@ class BatchedSim:
         self.index = SceneIndex(self.model)
         self.datas = [mujoco.MjData(self.model) for _ in range(n)]
         self.n = n
-        self._states = np.zeros((n, STATE_DIM))
         self._renderer = None
 
     def reset(self, ids, layouts) -> None:
@@ -70,7 +95,7 @@ class BatchedSim:
 
     def states(self) -> np.ndarray:
         """Current ``[n, STATE_DIM]`` state matrix (a fresh copy)."""
-        return read_states(self.datas, self.index, self._states).copy()
+        return read_states(self.datas, self.index)
 
     def step(
         self, actions: np.ndarray, active: np.ndarray | None = None
@@ -86,18 +111,12 @@ class BatchedSim:
             left as it is; the caller ends its episode and resets it.
         """
         m, skip = self.model, self.config.frame_skip
-        lo, hi = WORKSPACE_LOW, WORKSPACE_HIGH
         ee_site = self.index.ee_site
         diverged = np.zeros(self.n, dtype=bool)
-        targets = actions[:, :3] * ACTION_SCALE
-        fingers = (1.0 - actions[:, 3]) * (0.5 * FINGER_MAX_OPEN)
         for i, d in enumerate(self.datas):
             if active is not None and not active[i]:
                 continue
-            # Targets are relative to where the fingertip is, not to the last target, so
-            # a blocked gripper does not wind up a large hidden offset.
-            d.ctrl[:3] = np.clip(d.site_xpos[ee_site] + targets[i], lo, hi) - EE_OFFSET
-            d.ctrl[3] = d.ctrl[4] = fingers[i]
+            set_control(d, ee_site, actions[i])
             mujoco.mj_step(m, d, nstep=skip)
             # MuJoCo resets a simulation whose qpos/qvel/qacc went bad and counts a
             # warning, so the counters catch blow-ups the finite check no longer sees
