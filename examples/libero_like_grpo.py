@@ -76,7 +76,8 @@ def parse_args() -> Args:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for field in dataclasses.fields(Args):
         flag = "--" + field.name.replace("_", "-")
-        kind = {"int | None": int}.get(str(field.type), None) or eval(str(field.type))
+        # every field's default has its type, except the optional ints (default None)
+        kind = int if field.default is None else type(field.default)
         parser.add_argument(flag, type=kind, default=field.default)
     return Args(**vars(parser.parse_args()))
 

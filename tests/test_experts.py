@@ -5,6 +5,7 @@ import pytest
 
 from torchrl_extoken.envs import SUITES, generate_demos, get_suite, get_task, init_states
 from torchrl_extoken.envs.experts import ScriptedExpert, rollout_experts
+from torchrl_extoken.tokens.paths import resample, to_task_frame
 
 PER_MODE = 4
 
@@ -46,16 +47,9 @@ def test_infeasible_modes_fail(suite):
 
 def _task_frame_paths(ds, points=32):
     """End-effector paths in each demo's task frame, resampled to ``points``."""
-    ee, length = ds.td["steps", "ee_pos"].numpy(), ds.td["length"].numpy()
-    origin, yaw = ds.td["frame_origin"].numpy(), ds.td["frame_yaw"].numpy()
-    out = []
-    for i in range(len(ds)):
-        p = ee[i, : length[i] + 1] - origin[i]
-        c, s = np.cos(-yaw[i]), np.sin(-yaw[i])
-        p = np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1], p[:, 2]], -1)
-        t = np.linspace(0, len(p) - 1, points)
-        out.append(np.stack([np.interp(t, np.arange(len(p)), p[:, k]) for k in range(3)], -1))
-    return np.stack(out)
+    td = ds.td
+    paths = resample(td["steps", "ee_pos"], td["length"], points)
+    return to_task_frame(paths, td["frame_origin"], td["frame_yaw"]).numpy()
 
 
 @pytest.mark.parametrize("suite", SUITES)
