@@ -155,7 +155,6 @@ class LiberoLikeEnv(EnvBase):
         self._truncated = np.zeros(n, dtype=bool)
         self._diverged = np.zeros(n, dtype=bool)
         self._episodes = np.zeros(n, dtype=np.int64)  # per sub-env episode counter
-        self._cycle = 0
         self._next_group = 0
         self._targets = None
         self._seed = 0
@@ -204,38 +203,32 @@ class LiberoLikeEnv(EnvBase):
         seed = 0 if seed is None else int(seed)
         self._seed = seed
         self._rng = np.random.default_rng(seed)
-        self._cycle = 0
         self._next_group = 0
         self._episodes[:] = 0
 
     # ------------------------------------------------------------------ init states
     def _draw(self, env_ids: np.ndarray, forced_task, forced_init) -> None:
         n_states = self.n_init_states
+        n_pairs = len(self.task_ids) * n_states
+        seed_bits = (self._seed & 0x7FFF) << 40
         for j, i in enumerate(env_ids):
+            # ``slot`` numbers the episode: its group id, and its place in "cycle" order
             if self.group_repeats is not None:
                 block = i // self.group_repeats
                 k = int(self._episodes[i])
-                n_blocks = self.num_envs // self.group_repeats
-                slot = k * n_blocks + block
-                if self.init_state_mode == "cycle":
-                    pair = slot % (len(self.task_ids) * n_states)
-                    task, init = self.task_ids[pair // n_states], pair % n_states
-                else:
-                    # every member of the block draws the same pair for its k-th episode
-                    rng = np.random.default_rng([self._seed, block, k])
-                    task = self.task_ids[rng.integers(len(self.task_ids))]
-                    init = rng.integers(n_states)
-                group = slot + ((self._seed & 0x7FFF) << 40)
+                slot = k * (self.num_envs // self.group_repeats) + block
             else:
-                if self.init_state_mode == "cycle":
-                    pair = self._cycle % (len(self.task_ids) * n_states)
-                    self._cycle += 1
-                    task, init = self.task_ids[pair // n_states], pair % n_states
-                else:
-                    task = self.task_ids[self._rng.integers(len(self.task_ids))]
-                    init = self._rng.integers(n_states)
-                group = self._next_group + ((self._seed & 0x7FFF) << 40)
+                slot = self._next_group
                 self._next_group += 1
+            if self.init_state_mode == "cycle":
+                task, init = self.task_ids[(slot % n_pairs) // n_states], slot % n_states
+            else:
+                # grouped: every member of the block draws the same pair for its k-th episode
+                rng = (np.random.default_rng([self._seed, block, k])
+                       if self.group_repeats is not None else self._rng)
+                task = self.task_ids[rng.integers(len(self.task_ids))]
+                init = rng.integers(n_states)
+            group = slot + seed_bits
             if forced_task is not None and forced_task[j] >= 0:
                 task = int(forced_task[j])
                 if task not in self._layouts:
