@@ -774,13 +774,8 @@ def evaluate(
                 batch = [pairs[(first + j) % n_pairs] for j in range(n_envs)]
                 want_task = torch.tensor([p[0] for p in batch])
                 want_init = torch.tensor([p[1] for p in batch])
-                forced = TensorDict(
-                    {"reset_task_id": want_task.unsqueeze(-1),
-                     "reset_init_id": want_init.unsqueeze(-1)},
-                    batch_size=[n_envs],
-                )
                 env.set_reset_targets(want_task, want_init)
-                td = env.reset(forced)
+                td = env.reset()
                 if (td["task_id"].reshape(-1) != want_task).any() or (
                     td["init_id"].reshape(-1) != want_init
                 ).any():
