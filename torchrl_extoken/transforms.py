@@ -213,13 +213,14 @@ class ExplorationTokenTransform(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         batch = tensordict_reset.batch_size
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        if reset is None or self._tokens is None or self._tokens.shape != batch:
+        fresh = self._tokens is None or self._tokens.shape != batch
+        if fresh:
+            self._tokens = torch.zeros(batch, dtype=torch.int64)
+            self._log_probs = torch.zeros(batch)
+        if reset is None or fresh:
             mask = torch.ones(batch, dtype=torch.bool)
         else:
             mask = reset.reshape(*batch, -1).any(-1).cpu()
-        if self._tokens is None or self._tokens.shape != batch:
-            self._tokens = torch.zeros(batch, dtype=torch.int64)
-            self._log_probs = torch.zeros(batch)
         if mask.any():
             flat = tensordict_reset.cpu()[mask] if mask.ndim else tensordict_reset.cpu()
             tokens, log_probs = self._assign(flat.reshape(-1))
