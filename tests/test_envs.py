@@ -253,3 +253,22 @@ def test_reset_targets_reach_the_env_through_wrappers():
     assert td["task_id"].squeeze(-1).tolist() != [1, 1, 0] or td["init_id"].squeeze(-1).tolist()[:2] != [3, 4]
     with pytest.raises(ValueError, match=r"task_ids must hold one id per sub-env \(3\), got shape \(2,\)"):
         env.set_reset_targets([1, 2])
+
+
+def test_collected_step_entries_never_change_after_later_steps_and_resets():
+    # Regression: the flag entries a step returned shared memory with the env's flag
+    # arrays, and a partial reset cleared them inside already-collected steps.
+    env = LiberoLikeEnv("spatial", num_envs=4, max_steps=3, instruction_key=None)
+    env.set_seed(0)
+    td = env.reset()
+    kept = []
+    for _ in range(8):  # episodes of 3 steps: several partial resets in between
+        td = env.rand_action(td)
+        out, td = env.step_and_maybe_reset(td)
+        kept.append((out["next"].clone(), out["next"]))  # a snapshot, and the live output
+    keys = ("success", "terminated", "truncated", "done", "diverged", "reward",
+            "task_id", "init_id", "group_id", ("observation", "state"))
+    for snapshot, live in kept:
+        for key in keys:
+            assert torch.equal(snapshot[key], live[key]), key
+    assert any(bool(live["truncated"].any()) for _, live in kept), "needs truncated episodes"

@@ -359,27 +359,30 @@ class LiberoLikeEnv(EnvBase):
         self._terminated, self._truncated, self._diverged = success, truncated, diverged
         out = self._observation(success, diverged)
         dev = self.device
-        out.set("reward", torch.as_tensor(reward, dtype=torch.float32, device=dev).unsqueeze(-1))
-        out.set("terminated", torch.as_tensor(success, device=dev).unsqueeze(-1))
-        out.set("truncated", torch.as_tensor(truncated, device=dev).unsqueeze(-1))
-        out.set("done", torch.as_tensor(success | truncated, device=dev).unsqueeze(-1))
+        # torch.tensor copies: the flag arrays are cleared in place by the next partial
+        # reset, and outputs sharing their memory would rewrite already-collected steps
+        out.set("reward", torch.tensor(reward, dtype=torch.float32, device=dev).unsqueeze(-1))
+        out.set("terminated", torch.tensor(success, device=dev).unsqueeze(-1))
+        out.set("truncated", torch.tensor(truncated, device=dev).unsqueeze(-1))
+        out.set("done", torch.tensor(success | truncated, device=dev).unsqueeze(-1))
         return out
 
     def _observation(self, success: np.ndarray, diverged: np.ndarray) -> TensorDict:
         dev, n = self.device, self.num_envs
-        # torch.tensor copies: the id arrays are updated in place at the next reset, and
-        # tensors that shared their memory would rewrite already-collected steps
-        obs = {"state": torch.as_tensor(self._states, dtype=torch.float32, device=dev)}
+        # torch.tensor copies every entry: the id and flag arrays are updated in place at
+        # the next reset, and tensors that shared their memory would rewrite
+        # already-collected steps
+        obs = {"state": torch.tensor(self._states, dtype=torch.float32, device=dev)}
         if self.from_pixels:
-            obs["image"] = torch.as_tensor(self.sim.render(), device=dev)
+            obs["image"] = torch.tensor(self.sim.render(), device=dev)
         out = TensorDict(
             {
                 "observation": obs,
                 "task_id": torch.tensor(self._task, device=dev).unsqueeze(-1),
                 "init_id": torch.tensor(self._init, device=dev).unsqueeze(-1),
                 "group_id": torch.tensor(self._group, device=dev).unsqueeze(-1),
-                "success": torch.as_tensor(success, device=dev).unsqueeze(-1),
-                "diverged": torch.as_tensor(diverged, device=dev).unsqueeze(-1),
+                "success": torch.tensor(success, device=dev).unsqueeze(-1),
+                "diverged": torch.tensor(diverged, device=dev).unsqueeze(-1),
             },
             batch_size=[n],
             device=dev,
