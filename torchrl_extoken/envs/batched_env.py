@@ -140,7 +140,12 @@ class LiberoLikeEnv(EnvBase):
         self.max_steps = int(max_steps) if max_steps is not None else self.suite.max_steps
         if tasks is None:
             tasks = range(len(self.suite.tasks))
-        self.task_ids = np.array([self.suite.resolve_task(t) for t in tasks])
+        self.task_ids = np.array([self.suite.resolve_task(t) for t in tasks], dtype=np.int64)
+        if len(self.task_ids) == 0:
+            raise ValueError(
+                f"tasks is empty: give at least one task id or name of suite "
+                f"{self.suite.name!r} (or None for all {len(self.suite.tasks)} tasks)."
+            )
         self.n_init_states = int(n_init_states)
         self._layouts = {
             int(t): init_states(suite, int(t), split, self.n_init_states)[0]

@@ -1,9 +1,13 @@
-"""Action-chunk distributions whose log-prob is one scalar per decision.
+"""Action-chunk distributions with a log-prob per decision or per action element.
 
-``ClipPPOLoss`` forms one importance ratio per sample, ``exp(log_prob - old_log_prob)``,
-so the log-prob of a whole chunk ``[H, action_dim]`` must reduce to the batch shape.
-Both distributions here sum over the chunk steps and the action dimensions, and expose
-the per-element terms (for masked behaviour cloning) separately.
+``ClipPPOLoss`` forms one importance ratio per log-prob entry, ``exp(log_prob -
+old_log_prob)``. With ``log_prob_level="chunk"`` (default) the log-prob of a whole chunk
+``[H, action_dim]`` is summed to the batch shape: one ratio per decision. With
+``log_prob_level="element"`` it stays ``[*batch, H, action_dim]``: ``ClipPPOLoss``
+broadcasts the decision's advantage over those dims and clips one ratio per action
+element (per action *token*), the SimpleVLA-RL / TorchRL ``vla_grpo`` semantics. Both
+distributions also expose the per-element terms (for masked behaviour cloning) as
+:meth:`log_prob_elements`.
 """
 
 from __future__ import annotations
@@ -13,7 +17,16 @@ from torch import distributions as D
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.modules import TanhNormal
 
-__all__ = ["BinnedChunkDistribution", "ChunkTanhNormal"]
+__all__ = ["BinnedChunkDistribution", "ChunkTanhNormal", "LOG_PROB_LEVELS", "DECODINGS"]
+
+LOG_PROB_LEVELS = ("chunk", "element")
+DECODINGS = ("argmax", "mean")
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.")
+    return value
 
 
 class BinnedChunkDistribution(D.Distribution):
@@ -48,6 +61,11 @@ class BinnedChunkDistribution(D.Distribution):
             :meth:`log_prob` agree. Defaults to ``1.0``.
         tokenizer (UniformActionTokenizer, optional): a prebuilt codec (avoids building
             one per call); must have ``num_bins == n_bins``. Overrides ``low``/``high``.
+        log_prob_level (str): ``"chunk"`` (default; :meth:`log_prob` is ``[*batch]``) or
+            ``"element"`` (``[*batch, H, action_dim]``, one ratio per action token).
+        decoding (str): what :attr:`deterministic_sample` returns: ``"argmax"`` (default;
+            the most likely bin of every element) or ``"mean"`` (the expected value of
+            the tempered bin distribution, a smoother greedy action).
 
     Examples:
         >>> import torch
@@ -70,7 +88,11 @@ class BinnedChunkDistribution(D.Distribution):
         high: float = 1.0,
         temperature: float = 1.0,
         tokenizer: UniformActionTokenizer | None = None,
+        log_prob_level: str = "chunk",
+        decoding: str = "argmax",
     ) -> None:
+        self.log_prob_level = _check_choice("log_prob_level", log_prob_level, LOG_PROB_LEVELS)
+        self.decoding = _check_choice("decoding", decoding, DECODINGS)
         if logits.ndim < 3:
             raise ValueError(
                 "BinnedChunkDistribution expects logits of shape [*batch, H, action_dim, n_bins], "
@@ -128,9 +150,15 @@ class BinnedChunkDistribution(D.Distribution):
         return self.decode(self.logits.argmax(-1))
 
     @property
+    def mean(self) -> torch.Tensor:
+        """The expected bin centre of every element, ``[*batch, H, action_dim]``."""
+        centres = self.decode(torch.arange(self.num_bins, device=self.logits.device))
+        return (self.logits.exp() * centres).sum(-1)
+
+    @property
     def deterministic_sample(self) -> torch.Tensor:
-        """Same as :attr:`mode` (what ``InteractionType.DETERMINISTIC`` reads)."""
-        return self.mode
+        """What ``InteractionType.DETERMINISTIC`` reads: :attr:`mode` or :attr:`mean`."""
+        return self.mode if self.decoding == "argmax" else self.mean
 
     def log_prob_elements(self, action: torch.Tensor) -> torch.Tensor:
         """Per-element log-probs of ``action``, shape ``[*batch, H, action_dim]``.
@@ -145,12 +173,15 @@ class BinnedChunkDistribution(D.Distribution):
         return logits.gather(-1, bins.unsqueeze(-1)).squeeze(-1)
 
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
-        """Log-probability of whole chunks, summed over ``H`` and ``action_dim``: ``[*batch]``."""
-        return self.log_prob_elements(action).sum((-2, -1))
+        """Log-probability of ``action``: ``[*batch]`` summed over the chunk
+        (``log_prob_level="chunk"``) or ``[*batch, H, action_dim]`` (``"element"``)."""
+        elements = self.log_prob_elements(action)
+        return elements if self.log_prob_level == "element" else elements.sum((-2, -1))
 
     def entropy(self) -> torch.Tensor:
-        """Entropy of whole chunks (sum of the element entropies), ``[*batch]``."""
-        return -(self.logits.exp() * self.logits).sum((-3, -2, -1))
+        """Entropy, reduced like :meth:`log_prob` (a sum of element entropies per chunk)."""
+        elements = -(self.logits.exp() * self.logits).sum(-1)
+        return elements if self.log_prob_level == "element" else elements.sum((-2, -1))
 
 
 class ChunkTanhNormal(TanhNormal):
@@ -169,6 +200,8 @@ class ChunkTanhNormal(TanhNormal):
         low (float): lower action bound. Defaults to ``-1.0``.
         high (float): upper action bound. Defaults to ``1.0``.
         upscale (float): see :class:`~torchrl.modules.TanhNormal`. Defaults to ``5.0``.
+        log_prob_level (str): ``"chunk"`` (default; ``[*batch]``) or ``"element"``
+            (``[*batch, H, action_dim]``).
 
     Examples:
         >>> import torch
@@ -185,8 +218,11 @@ class ChunkTanhNormal(TanhNormal):
         low: float = -1.0,
         high: float = 1.0,
         upscale: float = 5.0,
+        log_prob_level: str = "chunk",
     ) -> None:
-        super().__init__(loc, scale, low=low, high=high, upscale=upscale, event_dims=2)
+        self.log_prob_level = _check_choice("log_prob_level", log_prob_level, LOG_PROB_LEVELS)
+        event_dims = 2 if log_prob_level == "chunk" else 0
+        super().__init__(loc, scale, low=low, high=high, upscale=upscale, event_dims=event_dims)
         self._params = (loc, scale)
         self._low, self._high, self._upscale = low, high, upscale
 

@@ -464,6 +464,12 @@ class ExTokenActor(ProbabilisticActor):
             buffers, and the loss recomputes them anyway.
         temperature (float): sampling temperature of the bin head (it also enters the
             log-prob, so ratios stay exact). Defaults to ``1.0``.
+        log_prob_level (str): ``"chunk"`` (default): one log-prob per decision, summed
+            over the chunk; ``"element"``: ``[*batch, H, action_dim]``, one per action
+            token, so that ``ClipPPOLoss`` forms and clips a ratio per token.
+        decoding (str): the deterministic action of the bin head: ``"argmax"``
+            (default) or ``"mean"`` (expected bin centre). See
+            :class:`~torchrl_extoken.modules.BinnedChunkDistribution`.
         default_interaction_type (InteractionType): used when no exploration context is
             set. Defaults to ``InteractionType.RANDOM``.
         **net_kwargs: forwarded to :class:`ExTokenPolicyNet` when ``net`` is omitted.
@@ -491,6 +497,8 @@ class ExTokenActor(ProbabilisticActor):
         *,
         action_key: NestedKey = "action",
         temperature: float = 1.0,
+        log_prob_level: str = "chunk",
+        decoding: str = "argmax",
         default_interaction_type: InteractionType = InteractionType.RANDOM,
         return_dist_params: bool = False,
         **net_kwargs,
@@ -505,7 +513,8 @@ class ExTokenActor(ProbabilisticActor):
         if net.action_head == "bins":
             in_keys = {"logits": keys.logits}
             dist_cls = BinnedChunkDistribution
-            dist_kwargs = {"tokenizer": net.tokenizer, "temperature": temperature}
+            dist_kwargs = {"tokenizer": net.tokenizer, "temperature": temperature,
+                           "log_prob_level": log_prob_level, "decoding": decoding}
         else:
             if temperature != 1.0:
                 raise ValueError(
@@ -514,7 +523,13 @@ class ExTokenActor(ProbabilisticActor):
                 )
             in_keys = {"loc": keys.loc, "scale": keys.scale}
             dist_cls = ChunkTanhNormal
-            dist_kwargs = {"low": float(net.tokenizer.low), "high": float(net.tokenizer.high)}
+            if decoding != "argmax":
+                raise ValueError(
+                    f"decoding applies to the 'bins' head only, got decoding={decoding!r} "
+                    "with action_head='continuous' (its deterministic action is the mode)."
+                )
+            dist_kwargs = {"low": float(net.tokenizer.low), "high": float(net.tokenizer.high),
+                           "log_prob_level": log_prob_level}
         super().__init__(
             module=net,
             in_keys=in_keys,
@@ -525,6 +540,9 @@ class ExTokenActor(ProbabilisticActor):
             default_interaction_type=default_interaction_type,
         )
         self.action_key = action_key
+        self.temperature = float(temperature)
+        self.log_prob_level = log_prob_level
+        self.decoding = decoding
         self.return_dist_params = bool(return_dist_params)
         self._dist_param_keys = list(in_keys.values())
         if not self.return_dist_params:
@@ -543,6 +561,57 @@ class ExTokenActor(ProbabilisticActor):
                 if isinstance(sub, TensorDictBase) and sub.is_empty():
                     out.pop(root)
         return out
+
+    def set_distribution(
+        self,
+        *,
+        temperature: float | None = None,
+        log_prob_level: str | None = None,
+        decoding: str | None = None,
+    ) -> ExTokenActor:
+        """Changes the action distribution in place; ``None`` keeps a setting.
+
+        The distribution is rebuilt from these settings at every forward, so collection
+        and the loss always use the same one: set them once before RL, not in between.
+
+        Keyword Args:
+            temperature (float, optional): the bin head's temperature.
+            log_prob_level (str, optional): ``"chunk"`` or ``"element"``.
+            decoding (str, optional): ``"argmax"`` or ``"mean"``.
+
+        Returns:
+            ``self``.
+
+        Example:
+            >>> actor = ExTokenActor(instruction="none", seed=0)
+            >>> actor.set_distribution(temperature=0.7, log_prob_level="element").temperature
+            0.7
+        """
+        kwargs = self.module[-1].distribution_kwargs
+        binned = self.net.action_head == "bins"
+        if temperature is not None:
+            if float(temperature) <= 0:
+                raise ValueError(f"temperature must be > 0, got {temperature}.")
+            if not binned and float(temperature) != 1.0:
+                raise ValueError(f"temperature applies to the 'bins' head only, got "
+                                 f"temperature={temperature} with action_head='continuous'.")
+            if binned:
+                kwargs["temperature"] = float(temperature)
+            self.temperature = float(temperature)
+        if log_prob_level is not None:
+            if log_prob_level not in ("chunk", "element"):
+                raise ValueError(
+                    f"log_prob_level must be 'chunk' or 'element', got {log_prob_level!r}.")
+            kwargs["log_prob_level"] = log_prob_level
+            self.log_prob_level = log_prob_level
+        if decoding is not None:
+            if decoding not in ("argmax", "mean") or (not binned and decoding != "argmax"):
+                raise ValueError(f"decoding must be 'argmax' or 'mean' (bins head only), got "
+                                 f"{decoding!r}.")
+            if binned:
+                kwargs["decoding"] = decoding
+            self.decoding = decoding
+        return self
 
     @property
     def net(self) -> ExTokenPolicyNet:

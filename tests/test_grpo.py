@@ -1,0 +1,253 @@
+"""GRPO on the embedded suite: collection, group advantages, the loss, the trainer."""
+
+import dataclasses
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_extoken.modules import ExTokenActor
+from torchrl_extoken.objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
+from torchrl_extoken.training.grpo import (
+    GRPOConfig,
+    make_grpo_collector,
+    train_grpo,
+    trajectory_summary,
+)
+
+G = 4
+
+
+def _actor(**kw):
+    return ExTokenActor(instruction="task_id", num_tasks=10, seed=0, **kw)
+
+
+def _collect(actor, B=16, tasks=(0, 1), max_steps=None, seed=0, **cfg):
+    config = GRPOConfig(rollouts_per_step=B, group_size=G, tasks=list(tasks), **cfg)
+    collector, env = make_grpo_collector(config, actor)
+    if max_steps is not None:
+        env.base_env.max_steps = max_steps
+    collector.set_seed(seed)
+    torch.manual_seed(seed)
+    with set_exploration_type(ExplorationType.RANDOM):
+        batch = next(iter(collector))
+    collector.shutdown()
+    return batch.reshape(-1)
+
+
+def test_collector_yields_B_whole_fresh_episodes_from_train_states():
+    actor = _actor()
+    batch = _collect(actor, B=16)
+    s = trajectory_summary(batch)
+    assert len(s["success"]) == 16
+    # every group holds G whole episodes of one (task, init state), starting at t = 0
+    ends = batch["next", "done"].reshape(-1).nonzero().squeeze(-1)
+    starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
+    assert torch.allclose(batch["observation", "state"][starts, 2], torch.full((16,), 0.15),
+                          atol=2e-3)  # the gripper's start height: fresh resets
+    for g in s["group"].unique():
+        rows = starts[s["group"] == g]
+        assert len(rows) == G
+        assert batch["init_id"][rows].unique().numel() == 1
+    # episodes last until truncation at the suite's max steps (no success at random init)
+    assert int(s["decisions"].max()) == 14  # ceil(110 / 8)
+
+
+def test_ratio_is_exactly_one_at_the_first_minibatch():
+    for level, temperature in (("element", 0.7), ("chunk", 1.3)):
+        actor = _actor()
+        actor.set_distribution(temperature=temperature, log_prob_level=level)
+        batch = _collect(actor, B=8, tasks=(0,))
+        loss = make_grpo_loss(actor)
+        batch.set("advantage", torch.randn(batch.shape[0], 1))
+        out = loss(batch)
+        assert float(out["clip_fraction"]) == 0.0
+        assert float(out["kl_approx"]) == 0.0
+        lp = actor.get_dist(batch.copy()).log_prob(batch["action"])
+        assert torch.equal(lp, batch["action_log_prob"]), level
+
+
+def _fake_successes(batch, succeed):
+    # a small collected batch, with the success reward set by hand on the last decision
+    # of the chosen trajectories (a random policy never succeeds here)
+    batch = batch.clone()
+    done = batch["next", "done"].reshape(-1)
+    ends = done.nonzero().squeeze(-1)
+    reward = torch.zeros_like(batch["next", "reward"])
+    for i in succeed:
+        reward[ends[i]] = 1.0
+    batch.set(("next", "reward"), reward)
+    return batch
+
+
+def test_group_advantages_match_a_hand_computation_with_dropped_groups():
+    batch = _collect(_actor(), B=16)
+    # groups of 4 trajectories: 1/4 succeed, 0/4 (dropped), 4/4 (dropped), 2/4
+    batch = _fake_successes(batch, succeed=[0, 8, 9, 10, 11, 12, 13])
+    s = trajectory_summary(batch)
+    rb = make_grpo_buffer(G, 10_000, minibatch_size=64, keep_return_bounds=(0.1, 0.9))
+    rb.extend(batch)
+    data = rb[:]
+    kept = data["group_id"].unique().tolist()
+    groups = s["group"].unique(sorted=False)
+    expected_kept = []
+    for g in groups.tolist():
+        r = s["success"][s["group"] == g]
+        if not 0.1 < float(r.mean()) < 0.9:
+            assert g not in kept
+            continue
+        expected_kept.append(g)
+        adv = (r - r.mean()) / r.std().clamp_min(1e-6)  # unbiased std, as MCAdvantage
+        rows = data[data["group_id"].squeeze(-1) == g]
+        ends = rows["next", "done"].reshape(-1).nonzero().squeeze(-1)
+        starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
+        # every decision of a trajectory carries its trajectory's advantage
+        for k, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
+            got = rows["advantage"][a : b + 1].reshape(-1)
+            torch.testing.assert_close(got, torch.full_like(got, float(adv[k])))
+    assert sorted(kept) == sorted(expected_kept) and len(kept) == 2
+
+
+def test_zero_variance_groups_give_zeros_not_nan():
+    batch = _fake_successes(_collect(_actor(), B=8), succeed=[0, 1, 2, 3])
+    rb = make_grpo_buffer(G, 10_000, minibatch_size=64, keep_return_bounds=None)
+    rb.extend(batch)
+    adv = rb[:]["advantage"]
+    assert torch.isfinite(adv).all() and (adv == 0).all()
+
+
+def test_all_dropped_step_is_skipped_and_logged(tmp_path):
+    # an untrained policy never succeeds: every group is all-fail and dropped
+    actor = _actor()
+    before = [p.clone() for p in actor.parameters()]
+    cfg = GRPOConfig(rollouts_per_step=8, group_size=G, steps=1, tasks=[0],
+                     eval_init_states=1, progress=False, out=str(tmp_path))
+    result = train_grpo(cfg, actor)
+    row = result.history[0]
+    assert row["train/skipped"] == 1 and row["train/groups_kept"] == 0
+    assert row["train/groups_dropped"] == 2
+    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+    assert (tmp_path / "logs").exists() and (tmp_path / "result.json").exists()
+
+
+def _metrics(history):
+    # wall times differ run to run; an interrupted run also evaluates where it stopped
+    return [{k: v for k, v in row.items() if not k.startswith(("time/", "eval/"))}
+            for row in history]
+
+
+def test_resume_continues_exactly_and_same_seed_same_metrics(tmp_path):
+    base = dict(rollouts_per_step=8, group_size=G, tasks=[0], eval_init_states=1,
+                eval_every=0, progress=False, keep_return_bounds=None, lr=1e-3,
+                checkpoint_every=1)
+    full = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "a"), **base), _actor())
+    again = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "b"), **base), _actor())
+    assert _metrics(full.history) == _metrics(again.history)
+    # interrupted after one step, then resumed from its checkpoint
+    actor = _actor()
+    train_grpo(GRPOConfig(steps=1, out=str(tmp_path / "c"), **base), actor)
+    resumed_actor = _actor()
+    resumed = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "c"), **base), resumed_actor)
+    assert _metrics(resumed.history) == _metrics(full.history)
+    final = _actor()
+    final.load_state_dict(torch.load(tmp_path / "a" / "checkpoint.pt")["actor"])
+    for a, b in zip(final.parameters(), resumed_actor.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_updates_move_the_policy_and_track_clip_and_kl():
+    actor = _actor()
+    batch = _fake_successes(_collect(actor, B=8), succeed=[0, 5])
+    rb = make_grpo_buffer(G, 10_000, minibatch_size=32, keep_return_bounds=(0.1, 0.9))
+    rb.extend(batch)
+    loss = make_grpo_loss(actor)
+    optim = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    kls = []
+    for _ in range(6):
+        out = loss(rb.sample())
+        optim.zero_grad()
+        out["loss_objective"].backward()
+        optim.step()
+        kls.append(abs(float(out["kl_approx"])))
+    assert kls[0] == 0.0 and max(kls[1:]) > 0
+
+
+def test_reference_kl_is_zero_at_the_start_and_grows():
+    actor = _actor()
+    batch = _collect(actor, B=8, tasks=(0,))
+    kl = ReferenceKL(actor)
+    assert float(kl(batch)) == pytest.approx(0.0, abs=1e-6)
+    with torch.no_grad():
+        actor.net.head.bias.add_(torch.randn_like(actor.net.head.bias))
+    assert float(kl(batch)) > 0.01
+    assert all(not p.requires_grad for p in kl.reference.parameters())
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(rollouts_per_step=10, group_size=4), "multiple of group_size"),
+        (dict(group_size=1, rollouts_per_step=8), "group_size"),
+        (dict(temperature=0.0), "temperature"),
+        (dict(tokens="selectorr"), "tokens"),
+        (dict(collector="ray"), "collector"),
+        (dict(suite="spatail"), "spatail"),
+    ],
+)
+def test_bad_config_errors(change, match):
+    with pytest.raises(ValueError, match=match):
+        GRPOConfig(**change).validate()
+
+
+def test_bad_input_errors():
+    with pytest.raises(ValueError, match="tasks"):
+        make_grpo_collector(GRPOConfig(tasks=[], rollouts_per_step=8, group_size=4), _actor())
+    with pytest.raises(ValueError, match="token-conditioned"):
+        make_grpo_collector(GRPOConfig(tokens="uniform", rollouts_per_step=8, group_size=4),
+                            _actor())
+    with pytest.raises(ValueError, match="exploration token"):
+        make_grpo_collector(GRPOConfig(rollouts_per_step=8, group_size=4),
+                            _actor(num_tokens=3))
+    batch = _collect(_actor(), B=8, tasks=(0,))
+    batch["next", "reward"][0] = float("nan")
+    with pytest.raises(ValueError, match="NaN reward"):
+        trajectory_summary(batch)
+    batch["next", "reward"][0] = 0.0
+    batch.set("advantage", torch.zeros(batch.shape[0], 1))
+    with pytest.raises(KeyError, match="'adv'"):
+        make_grpo_loss(_actor(), advantage_key="adv")(batch)
+
+
+def test_multisync_collector_with_two_workers_gives_whole_groups():
+    actor = _actor()
+    cfg = GRPOConfig(rollouts_per_step=16, group_size=G, tasks=[0, 1], collector="multisync",
+                     num_workers=2)
+    collector, env = make_grpo_collector(cfg, actor)
+    assert env is None
+    try:
+        batch = next(iter(collector)).reshape(-1)
+    finally:
+        collector.shutdown()
+    s = trajectory_summary(batch)
+    assert len(s["success"]) == 16
+    counts = torch.stack([(s["group"] == g).sum() for g in s["group"].unique()])
+    assert (counts == G).all() and len(counts) == 4  # worker group ids do not collide
+
+
+def test_token_transform_slots_in_per_group():
+    actor = _actor(num_tokens=3)
+    batch = _collect(actor, B=16, tokens="uniform", token_assignment="per_group")
+    s = trajectory_summary(batch)
+    ends = batch["next", "done"].reshape(-1).nonzero().squeeze(-1)
+    starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
+    tok = batch["exploration_token"].reshape(-1)
+    for a, b in zip(starts.tolist(), ends.tolist()):  # one token per episode
+        assert tok[a : b + 1].unique().numel() == 1
+    for g in s["group"].unique():  # and one per group
+        assert tok[starts[s["group"] == g]].unique().numel() == 1
+
+
+def test_config_is_a_plain_dataclass_with_a_paper_preset():
+    cfg = GRPOConfig.paper()
+    assert cfg.rollouts_per_step == 512 and cfg.steps == 100 and cfg.group_size == 8
+    assert dataclasses.asdict(cfg)["clip_epsilon"] == (0.2, 0.28)
