@@ -49,8 +49,9 @@ def test_collector_yields_B_whole_fresh_episodes_from_train_states():
         rows = starts[s["group"] == g]
         assert len(rows) == G
         assert batch["init_id"][rows].unique().numel() == 1
-    # episodes last until truncation at the suite's max steps (no success at random init)
-    assert int(s["decisions"].max()) == 14  # ceil(110 / 8)
+    # episodes last until truncation at the suite's max steps (no success at random init):
+    # 14 decisions of 8 steps, the last one cut at step 110
+    assert (s["decisions"] == 14).all() and (s["env_steps"] == 110).all()
 
 
 def test_ratio_is_exactly_one_at_the_first_minibatch():
@@ -251,3 +252,32 @@ def test_config_is_a_plain_dataclass_with_a_paper_preset():
     cfg = GRPOConfig.paper()
     assert cfg.rollouts_per_step == 512 and cfg.steps == 100 and cfg.group_size == 8
     assert dataclasses.asdict(cfg)["clip_epsilon"] == (0.2, 0.28)
+
+
+@pytest.mark.slow
+def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
+    from torchrl_extoken.envs import generate_demos
+    from torchrl_extoken.training import chunk_dataset, evaluate, warmup
+
+    demos = generate_demos("spatial", 20, seed=0, tasks=[0], progress=False)
+    actor = _actor()
+    warmup(actor, chunk_dataset(demos, 8), steps=LEARN_WARMUP_STEPS, batch_size=64, lr=1e-3,
+           seed=0, progress=False)
+
+    def sampled_success():
+        return sum(evaluate(actor, "spatial", tokens=None, split="train", tasks=[0],
+                            n_init_states=50, deterministic=False, seed=s, progress=False).mean
+                   for s in (0, 1)) / 2
+
+    before = sampled_success()
+    cfg = GRPOConfig(rollouts_per_step=64, steps=LEARN_STEPS, tasks=[0], lr=LEARN_LR,
+                     eval_every=0, eval_init_states=1, progress=False, seed=0)
+    result = train_grpo(cfg, actor)
+    after = sampled_success()
+    kept = [row["train/groups_kept"] for row in result.history]
+    print(f"sampled train success {before:.2f} -> {after:.2f}; groups kept {kept}")
+    assert 0.05 < before < 0.6, "the warm-up must be weak but not hopeless"
+    assert after > before + 0.15, (before, after)
+
+
+LEARN_WARMUP_STEPS, LEARN_STEPS, LEARN_LR = 300, 8, 3e-4

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import ParallelEnv, TransformedEnv
+from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
@@ -49,9 +49,10 @@ from ..utils import atomic_write, atomic_write_json
 from .evaluate import evaluate
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
-           "trajectory_summary", "COLLECTORS"]
+           "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary", "COLLECTORS"]
 
 COLLECTORS = ("single", "parallel", "multisync")
+ENV_STEPS_KEY = "env_steps"
 _CHECKPOINT_VERSION = 1
 
 
@@ -241,7 +242,9 @@ def make_grpo_env(config: GRPOConfig, actor, *, num_envs: int | None = None,
         group_repeats=config.group_size, group_id_offset=group_id_offset,
         instruction_key=None if _reads_task_id(actor) else "language_instruction",
     )
-    env = make_chunked_env(base, actor.chunk_size)
+    # counts env steps, not decisions: an episode stops inside its last chunk
+    env = make_chunked_env(TransformedEnv(base, StepCounter(step_count_key=ENV_STEPS_KEY)),
+                           actor.chunk_size)
     if config.tokens is not None:
         if not getattr(actor, "use_token", False):
             raise ValueError(
@@ -289,20 +292,20 @@ def make_grpo_collector(config: GRPOConfig, actor):
         >>> collector.shutdown()
     """
     config.validate()
-    B, W = config.rollouts_per_step, config.num_workers
+    B = config.rollouts_per_step
     frames = B * _max_decisions(config, actor.chunk_size)
     common = dict(total_frames=-1, trajs_per_batch=B, traj_format="cat",
                   reset_at_each_iter=True)
     if config.collector == "multisync":
-        # group ids must not collide across workers: each worker gets its own offset
-        fns = [_EnvFactory(config, actor, B // W, (w + 1) << 36) for w in range(W)]
+        fns = grpo_env_factories(config, actor)
         collector = MultiSyncCollector(
             fns, actor, frames_per_batch=frames, cat_results="stack", **common)
         return collector, None
     if config.collector == "parallel":
-        fns = [_EnvFactory(config, actor, B // W, (w + 1) << 36, tokens=False)
-               for w in range(W)]
-        env = ParallelEnv(W, fns, use_buffers=False)
+        # the token transform stays on the outer env, in this process (see the README)
+        fns = grpo_env_factories(config, actor, tokens=False)
+        # use_buffers=False: TorchRL's shared-buffer mode spin-polls, which costs a core
+        env = ParallelEnv(len(fns), fns, use_buffers=False)
         env = TransformedEnv(env)
         env = _with_tokens(env, config, actor)
     else:
@@ -320,8 +323,61 @@ def _with_tokens(env, config, actor):
     return env
 
 
-class _EnvFactory:
-    """Picklable env constructor for worker processes."""
+def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = None,
+                       tokens: bool = True) -> list[GRPOEnvFactory]:
+    """One picklable env constructor per worker, each holding whole GRPO groups.
+
+    The step's ``groups_per_step`` groups are split evenly over the workers, and every
+    worker's group ids get their own offset, so groups never collide. The list feeds
+    :class:`~torchrl.collectors.MultiSyncCollector`, :class:`~torchrl.envs.ParallelEnv`
+    or TorchRL's distributed collectors (e.g. ``RayCollector``) unchanged.
+
+    Args:
+        config (GRPOConfig): the run's config.
+        actor: the policy (only its chunk size, token count and instruction input are
+            read: the factories carry no weights).
+
+    Keyword Args:
+        num_workers (int, optional): default ``config.num_workers``.
+        tokens (bool): put the exploration-token transform in the workers' envs
+            (``False`` when it goes on the outer env). Defaults to ``True``.
+
+    Returns:
+        a list of :class:`GRPOEnvFactory`.
+
+    Examples:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> actor = ExTokenActor(instruction="task_id", num_tasks=10, seed=0)
+        >>> fns = grpo_env_factories(GRPOConfig(rollouts_per_step=32), actor, num_workers=2)
+        >>> [fn().batch_size[0] for fn in fns]
+        [16, 16]
+    """
+    W = config.num_workers if num_workers is None else int(num_workers)
+    if config.groups_per_step % W:
+        raise ValueError(f"{config.groups_per_step} groups per step do not split evenly over "
+                         f"{W} workers.")
+    n = config.rollouts_per_step // W
+    return [GRPOEnvFactory(config, actor, n, (w + 1) << 36, tokens=tokens) for w in range(W)]
+
+
+class GRPOEnvFactory:
+    """A picklable constructor of one worker's training env (see :func:`grpo_env_factories`).
+
+    Args:
+        config (GRPOConfig): the run's config.
+        actor: the policy (its shape only).
+        num_envs (int): sub-envs of this worker (a multiple of the group size).
+        offset (int): added to this worker's group ids.
+
+    Keyword Args:
+        tokens (bool): include the exploration-token transform. Defaults to ``True``.
+
+    Example:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> actor = ExTokenActor(instruction="task_id", num_tasks=10, seed=0)
+        >>> GRPOEnvFactory(GRPOConfig(), actor, 8, 0)().batch_size
+        torch.Size([8])
+    """
 
     def __init__(self, config, actor, num_envs, offset, tokens=True):
         self.config = dataclasses.replace(config, tokens=config.tokens if tokens else None)
@@ -357,7 +413,9 @@ def trajectory_summary(batch, group_key="group_id") -> dict:
 
     Returns:
         a dict of tensors: ``success`` ``[n]`` (float), ``decisions`` ``[n]`` (int),
-        ``group`` ``[n]`` (int), ``task`` ``[n]`` (int).
+        ``group`` ``[n]`` (int), ``task`` ``[n]`` (int), and ``env_steps`` ``[n]`` when
+        the batch counts env steps (``("next", "env_steps")``, as :func:`make_grpo_env`
+        writes).
 
     Examples:
         >>> import torch
@@ -381,12 +439,16 @@ def trajectory_summary(batch, group_key="group_id") -> dict:
     traj[ends[:-1] + 1] = 1
     traj = traj.cumsum(0)[: int(ends[-1]) + 1] if len(ends) else traj[:0]
     returns = torch.zeros(len(ends)).index_add_(0, traj, reward[: len(traj)])
-    return {
+    out = {
         "success": (returns > 0).float(),
         "decisions": (ends - starts + 1),
         "group": batch.get(group_key).reshape(-1)[starts],
         "task": batch.get("task_id").reshape(-1)[starts],
     }
+    steps = batch.get(("next", ENV_STEPS_KEY), None)
+    if steps is not None:
+        out["env_steps"] = steps.reshape(-1)[ends]
+    return out
 
 
 def _step_seed(seed: int, step: int) -> int:
@@ -527,7 +589,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
             row["time/collect"] = time.perf_counter() - t0
             batch = batch.reshape(-1)
             summary = trajectory_summary(batch)
-            interactions += _interactions(batch, summary, chunk, config)
+            interactions += int(summary["env_steps"].sum())
             row["train/success"] = float(summary["success"].mean())
             row["charts/env_decisions"] = int(batch.numel())
             row["charts/interactions"] = int(interactions)
@@ -584,14 +646,6 @@ def _kept_groups(rb) -> int:
     if len(rb) == 0:
         return 0
     return int(rb[:].get("group_id").unique().numel())
-
-
-def _interactions(batch, summary, chunk, config) -> int:
-    # Env steps: every decision executes `chunk` steps, except the last of an episode,
-    # which stops at success or at the suite's max steps.
-    max_steps = get_suite(config.suite).max_steps
-    full = (summary["decisions"] * chunk).clamp(max=max_steps)
-    return int(full.sum())
 
 
 def _update(rb, loss_module, optim, params, config: GRPOConfig, kl_term) -> dict:

@@ -1,0 +1,160 @@
+"""Cost of one GRPO step: collection with the policy in the loop, the update, memory.
+
+For each collection setup, at the same batch size B (sub-envs = rollouts per step):
+
+* the bare env's env-steps/s (random chunks, no policy) on the same chunked env;
+* one full RL step of :func:`~torchrl_extoken.training.train_grpo`'s machinery:
+  collection of B whole episodes with the policy in the loop, then the MCAdvantage +
+  ClipPPOLoss update (every group kept, so the update is as large as it gets);
+* the ratio of collection env-steps/s to the bare env's;
+* peak RSS of the process (children included for the multi-process setups).
+
+Targets (issue): collection >= 60% of the bare env's env-steps/s, one RL step at
+B = 512 <= 30 s on 2 cores, peak RSS < 4 GiB. Writes ``results/grpo_step.json`` and
+``results/grpo_step.md``.
+
+Usage::
+
+    python benchmarks/grpo_step.py [--B 512] [--setups single,parallel,multisync,strings]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import resource
+import time
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_extoken.modules import ExTokenActor
+from torchrl_extoken.objectives.grpo import make_grpo_buffer, make_grpo_loss
+from torchrl_extoken.training.grpo import (
+    GRPOConfig,
+    make_grpo_collector,
+    make_grpo_env,
+    trajectory_summary,
+)
+from torchrl_extoken.utils import atomic_write, atomic_write_json
+
+
+def bare_env_steps_per_s(config: GRPOConfig, actor, seconds: float) -> float:
+    """env-steps/s of the chunked training env stepping random chunks, no policy."""
+    env = make_grpo_env(config, actor)
+    env.set_seed(0)
+    td = env.reset()
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        td = env.rand_action(td)
+        out, td = env.step_and_maybe_reset(td)
+        # env steps this decision executed: the step counter's increase (it restarts at 0
+        # on reset and stops where an episode ends inside the chunk)
+        steps += int((out["next", "env_steps"] - out["env_steps"]).sum())
+    env.close()
+    return steps / (time.perf_counter() - t0)
+
+
+def rl_step(config: GRPOConfig, actor) -> dict:
+    """One collection + one update at ``config``'s budget; returns timings."""
+    collector, _ = make_grpo_collector(config, actor)
+    try:
+        it = iter(collector)
+        torch.manual_seed(0)
+        with set_exploration_type(ExplorationType.RANDOM):
+            next(it)  # warm-up yield: worker start-up and first allocations
+            t0 = time.perf_counter()
+            batch = next(it).reshape(-1)
+            collect = time.perf_counter() - t0
+    finally:
+        collector.shutdown()
+    summary = trajectory_summary(batch)
+    # all groups kept (no bounds): the largest update a step can have
+    rb = make_grpo_buffer(config.group_size, batch.numel(), minibatch_size=config.minibatch_size,
+                          keep_return_bounds=None)
+    batch.set(("next", "reward"), torch.rand_like(batch["next", "reward"]))
+    loss = make_grpo_loss(actor)
+    optim = torch.optim.Adam(actor.parameters(), lr=1e-5)
+    t0 = time.perf_counter()
+    rb.extend(batch)
+    for _ in range(config.epochs * -(-len(rb) // config.minibatch_size)):
+        out = loss(rb.sample())
+        optim.zero_grad()
+        out["loss_objective"].backward()
+        optim.step()
+    update = time.perf_counter() - t0
+    env_steps = int(summary["env_steps"].sum())
+    return {"collect_s": collect, "update_s": update, "step_s": collect + update,
+            "env_steps": env_steps, "decisions": int(batch.numel()),
+            "collect_env_steps_per_s": env_steps / collect}
+
+
+def peak_rss_gib() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + kids) / 2**20  # ru_maxrss is in KiB on Linux
+
+
+SETUPS = {
+    "single": dict(collector="single", instruction="task_id"),
+    "strings": dict(collector="single", instruction="hash"),
+    "parallel": dict(collector="parallel", instruction="task_id"),
+    "multisync": dict(collector="multisync", instruction="task_id"),
+}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--B", type=int, default=512, help="rollouts per step")
+    parser.add_argument("--setups", default="single,strings,parallel,multisync")
+    parser.add_argument("--seconds", type=float, default=5.0, help="bare-env timing window")
+    parser.add_argument("--out", default="results/grpo_step.json")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    for name in args.setups.split(","):
+        setup = SETUPS[name]
+        actor = ExTokenActor(instruction=setup["instruction"], num_tasks=10, seed=0,
+                             log_prob_level="element")
+        config = GRPOConfig(rollouts_per_step=args.B, collector=setup["collector"],
+                            num_workers=2, keep_return_bounds=None)
+        bare = bare_env_steps_per_s(dataclasses.replace(config, collector="single"), actor,
+                                    args.seconds)
+        step = rl_step(config, actor)
+        rows.append({"setup": name, **setup, "B": args.B, "bare_env_steps_per_s": bare,
+                     **step, "vs_bare": step["collect_env_steps_per_s"] / bare})
+        print(rows[-1], flush=True)
+    payload = {
+        "rows": rows,
+        "peak_rss_gib": peak_rss_gib(),
+        "targets": {"vs_bare": 0.6, "step_s_at_512": 30.0, "peak_rss_gib": 4.0},
+        "machine": {"cores": os.cpu_count(), "platform": platform.platform(),
+                    "torch": torch.__version__},
+        "command": "python benchmarks/grpo_step.py " + " ".join(argv or []),
+    }
+    atomic_write_json(args.out, payload)
+    md = format_table(payload)
+    atomic_write(os.path.splitext(args.out)[0] + ".md",
+                 lambda tmp: open(tmp, "w").write(md))
+    print(md)
+    return payload
+
+
+def format_table(payload: dict) -> str:
+    """The Markdown table of a payload written by :func:`main`."""
+    lines = [f"One GRPO step, {payload['machine']['cores']} cores, torch "
+             f"{payload['machine']['torch']}; peak RSS {payload['peak_rss_gib']:.2f} GiB "
+             f"(target < {payload['targets']['peak_rss_gib']:.0f})", "",
+             "| setup | B | bare env-steps/s | collect env-steps/s | vs bare | collect s | "
+             "update s | step s |", "|---|---|---|---|---|---|---|---|"]
+    for r in payload["rows"]:
+        lines.append(f"| {r['setup']} | {r['B']} | {r['bare_env_steps_per_s']:,.0f} | "
+                     f"{r['collect_env_steps_per_s']:,.0f} | {r['vs_bare']:.2f} | "
+                     f"{r['collect_s']:.1f} | {r['update_s']:.1f} | {r['step_s']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
