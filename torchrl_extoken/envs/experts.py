@@ -1,25 +1,279 @@
-"""Scripted multimodal experts: one waypoint-following controller per (task, mode).
+"""Scripted multimodal experts: a waypoint plan per (task family, mode), and its controller.
 
-The expert turns its task's plan (a list of :class:`~.tasks.Segment`) into actions in
-the suite's action space: a proportional controller on the fingertip position, plus a
-gripper command, plus small Gaussian noise so demos of one mode are not identical.
+A plan is a list of :class:`Segment` legs laid out from the init state; one planner per
+task family is registered with :func:`register_plan` and looked up by :func:`plan`. The
+:class:`ScriptedExpert` turns a plan into actions in the suite's action space: a
+proportional controller on the fingertip position, plus a gripper command, plus small
+Gaussian noise so demos of one mode are not identical.
+
+A new task family needs a planner here, next to the others::
+
+    @register_plan(MyTask)
+    def _my_plan(task, mode, layout):
+        return _grasp(task.obj) + _release_at(goal)
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable, Sequence
+
 import numpy as np
 
-from .layout import STATE_DIM
+from .layout import STATE_DIM, layout_fixture, layout_object, state_object
+from .scene import PLATE_HALF_HEIGHT, WALL_HALF
 from .sim import ACTION_DIM, BatchedSim
 from .suites import get_suite, init_states
-from .tasks import Segment, TaskFamily
+from .tasks import (
+    CUBES,
+    ChainTask,
+    PushPickTask,
+    RouteTask,
+    TaskFamily,
+    WhichTask,
+    object_half_height,
+    target_xy,
+)
 
-__all__ = ["ScriptedExpert", "rollout_experts"]
+__all__ = ["Segment", "plan", "register_plan", "ScriptedExpert", "rollout_experts"]
 
 #: distance (m) at which the proportional controller saturates at full speed
 _P_RANGE = 0.015
+CARRY_Z = 0.15  # carrying height for "pick"-style modes
+LOW_CARRY_Z = 0.075  # carrying height when going around obstacles
+HOVER = 0.08  # approach height above an object before descending
 
 
+@dataclasses.dataclass
+class Segment:
+    """One leg of a scripted plan: drive the fingertip to ``target`` with gripper ``grip``.
+
+    Args:
+        target: a fixed xyz, or a function of the current state vector giving one
+            (closed-loop legs, such as descending onto an object that moved).
+        grip: gripper command in ``[-1, 1]`` (``+1`` closes).
+        tol: the leg ends once the fingertip is within ``tol`` metres of the target.
+        hold: extra steps spent at the target (to let the fingers close or open).
+        max_steps: the leg is abandoned after this many steps.
+        speed: action magnitude cap in ``(0, 1]``; pushing runs slower.
+
+    Example:
+        >>> Segment(target=(0.0, 0.0, 0.1), grip=-1.0).tol
+        0.006
+    """
+
+    target: Sequence[float] | Callable[[np.ndarray], np.ndarray]
+    grip: float
+    tol: float = 0.006
+    hold: int = 0
+    max_steps: int = 80
+    speed: float = 1.0
+
+    def resolve(self, state: np.ndarray) -> np.ndarray:
+        """The leg's target xyz for the current state vector."""
+        if callable(self.target):
+            return np.asarray(self.target(state), dtype=np.float64)
+        return np.asarray(self.target, dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------- registry
+Planner = Callable[[TaskFamily, str, np.ndarray], list[Segment]]
+_PLANNERS: dict[type, Planner] = {}
+
+
+def register_plan(family: type[TaskFamily]) -> Callable[[Planner], Planner]:
+    """Registers ``planner(task, mode, layout) -> list[Segment]`` for a task family.
+
+    Subclasses of ``family`` use it too, unless they register their own.
+
+    Args:
+        family (type): a :class:`~torchrl_extoken.envs.tasks.TaskFamily` subclass.
+
+    Example:
+        >>> class Wave(RouteTask):
+        ...     pass
+        >>> @register_plan(Wave)
+        ... def _wave(task, mode, layout):
+        ...     return [Segment((0.0, 0.0, 0.15), grip=-1.0)]
+        >>> len(plan(Wave("w", "wave", obj="red_cube"), "left", None))
+        1
+    """
+    if not (isinstance(family, type) and issubclass(family, TaskFamily)):
+        raise TypeError(f"register_plan expects a TaskFamily subclass, got {family!r}.")
+
+    def register(planner: Planner) -> Planner:
+        _PLANNERS[family] = planner
+        return planner
+
+    return register
+
+
+def plan(task: TaskFamily, mode: str, layout: np.ndarray) -> list[Segment]:
+    """The expert's waypoint plan for ``mode`` of ``task`` from init state ``layout``.
+
+    Args:
+        task (TaskFamily): the task.
+        mode (str): one of ``task.modes``.
+        layout (np.ndarray): the init state the episode starts from.
+
+    Raises:
+        ValueError: for an unknown mode.
+        TypeError: for a task family without a registered planner.
+
+    Example:
+        >>> from torchrl_extoken.envs.suites import get_task, init_states
+        >>> task = get_task("spatial", 0)
+        >>> segments = plan(task, "over", init_states("spatial", 0)[0][0])
+        >>> segments[-1].grip
+        -1.0
+    """
+    task.mode_index(mode)  # raises on an unknown mode
+    for cls in type(task).__mro__:
+        if cls in _PLANNERS:
+            return _PLANNERS[cls](task, mode, layout)
+    raise TypeError(
+        f"No expert plan is registered for {type(task).__name__}: add one with "
+        f"@register_plan({type(task).__name__}) in torchrl_extoken/envs/experts.py."
+    )
+
+
+# ----------------------------------------------------------------------------- plan pieces
+def _object_now(obj: str, dz: float = 0.0):
+    def target(state):
+        p = state_object(state[None], obj)[0].copy()
+        p[2] += dz
+        return p
+
+    return target
+
+
+def _grasp(obj: str) -> list[Segment]:
+    """Hover over the object, descend, close: closed-loop on the object's position."""
+    return [
+        Segment(_object_now(obj, HOVER), grip=-1.0, tol=0.01),
+        Segment(_object_now(obj, 0.0), grip=-1.0, tol=0.004, speed=0.6),
+        Segment(_object_now(obj, 0.0), grip=1.0, tol=1.0, hold=10),
+    ]
+
+
+def _release_at(xyz, lift_to: float = 0.12) -> list[Segment]:
+    xyz = np.asarray(xyz, dtype=np.float64)
+    return [
+        Segment(xyz, grip=1.0, tol=0.005, speed=0.6),
+        Segment(xyz, grip=-1.0, tol=1.0, hold=8),
+        Segment((xyz[0], xyz[1], lift_to), grip=-1.0, tol=0.02),
+    ]
+
+
+def _carry_at(obj: str, start, goal, z: float) -> list[Segment]:
+    """Grasp ``obj``, lift it to ``z`` where it stands, carry it at ``z``, put it down at ``goal``."""
+    return (
+        _grasp(obj)
+        + [Segment((start[0], start[1], z), grip=1.0, tol=0.015),
+           Segment((goal[0], goal[1], z), grip=1.0, tol=0.015)]
+        + _release_at(goal)
+    )
+
+
+def _place_target(states_or_layout_xyz, obj: str, onto: str) -> np.ndarray:
+    """Fingertip xyz that puts ``obj`` down on ``onto`` at the given fixture/object xy."""
+    x, y = states_or_layout_xyz[:2]
+    if onto == "plate":
+        z = 2 * PLATE_HALF_HEIGHT + object_half_height(obj) + 0.004
+    elif onto == "zone":
+        z = object_half_height(obj) + 0.004
+    else:  # on top of another object
+        z = 2 * object_half_height(onto) + object_half_height(obj) + 0.006
+    return np.array([x, y, z])
+
+
+# ----------------------------------------------------------------------------- planners
+@register_plan(RouteTask)
+def _route_plan(task: RouteTask, mode: str, layout: np.ndarray) -> list[Segment]:
+    goal = _place_target(target_xy(layout, task.onto), task.obj, task.onto)
+    wall = layout_fixture(layout, "wall")
+    wall_top = wall[2] + WALL_HALF[2]
+    segs = _grasp(task.obj)
+    start = layout_object(layout, task.obj)[:3]
+    if mode == "over":
+        z = wall_top + 0.065
+        segs.append(Segment((start[0], start[1], z), grip=1.0, tol=0.015))
+        segs.append(Segment((goal[0], goal[1], z), grip=1.0, tol=0.015))
+    else:
+        sign = 1.0 if mode == "left" else -1.0
+        # clear the wall's end by the palm's half width plus a margin
+        y_side = wall[1] + sign * (WALL_HALF[1] + 0.085)
+        z = LOW_CARRY_Z
+        segs.append(Segment((start[0], start[1], z), grip=1.0, tol=0.015))
+        segs.append(Segment((wall[0] - 0.09, y_side, z), grip=1.0, tol=0.02))
+        segs.append(Segment((wall[0] + 0.09, y_side, z), grip=1.0, tol=0.02))
+        segs.append(Segment((goal[0], goal[1], z), grip=1.0, tol=0.012))
+    segs += _release_at(goal)
+    return segs
+
+
+def _push_pick(obj: str, mode: str, layout: np.ndarray) -> list[Segment]:
+    """Bring ``obj`` into the zone: ``"push"``, ``"drag"`` or ``"pick"``."""
+    start = layout_object(layout, obj)[:3].copy()
+    zone = layout_fixture(layout, "zone")[:2]
+    goal = _place_target(zone, obj, "zone")
+    if mode == "pick":
+        return _carry_at(obj, start, goal, CARRY_Z)
+    if mode == "drag":
+        slide_z = object_half_height(obj) + 0.003
+        return _grasp(obj) + [
+            Segment((start[0], start[1], slide_z), grip=1.0, tol=0.01),
+            Segment((goal[0], goal[1], slide_z), grip=1.0, tol=0.006, speed=0.5,
+                    max_steps=150),
+            Segment((goal[0], goal[1], slide_z), grip=-1.0, tol=1.0, hold=8),
+            Segment((goal[0], goal[1], 0.12), grip=-1.0, tol=0.02),
+        ]
+    # push: stand behind the object (opposite the goal), low, gripper closed
+    direction = goal[:2] - start[:2]
+    direction /= np.linalg.norm(direction)
+    behind = start[:2] - direction * (object_half_height(obj) + 0.035)
+    # stop so that the object's centre lands on the zone centre
+    stop = goal[:2] - direction * (object_half_height(obj) + 0.012)
+    push_z = 0.018
+    return [
+        Segment((behind[0], behind[1], 0.10), grip=1.0, tol=0.01),
+        Segment((behind[0], behind[1], push_z), grip=1.0, tol=0.006),
+        Segment((stop[0], stop[1], push_z), grip=1.0, tol=0.006, speed=0.45,
+                max_steps=150),
+        Segment((stop[0] - direction[0] * 0.04, stop[1] - direction[1] * 0.04, 0.10),
+                grip=1.0, tol=0.02),
+    ]
+
+
+@register_plan(PushPickTask)
+def _push_pick_plan(task: PushPickTask, mode: str, layout: np.ndarray) -> list[Segment]:
+    return _push_pick(task.obj, mode, layout)
+
+
+@register_plan(WhichTask)
+def _which_plan(task: WhichTask, mode: str, layout: np.ndarray) -> list[Segment]:
+    cube = CUBES[task.mode_index(mode)]
+    start = layout_object(layout, cube)[:3]
+    goal = _place_target(layout_fixture(layout, task.onto)[:2], cube, task.onto)
+    return _carry_at(cube, start, goal, CARRY_Z)
+
+
+@register_plan(ChainTask)
+def _chain_plan(task: ChainTask, mode: str, layout: np.ndarray) -> list[Segment]:
+    def carry(obj, onto):
+        start = layout_object(layout, obj)[:3]
+        goal = _place_target(layout_fixture(layout, onto)[:2], obj, onto)
+        return _carry_at(obj, start, goal, LOW_CARRY_Z + 0.03)
+
+    a = carry(task.obj_a, "plate")
+    if mode == "a_then_b":
+        return a + carry(task.obj_b, "zone")
+    if mode == "b_then_a":
+        return carry(task.obj_b, "zone") + a
+    return a + _push_pick(task.obj_b, "push", layout)
+
+
+# ----------------------------------------------------------------------------- the expert
 class ScriptedExpert:
     """Closed-loop scripted expert for one task, executing one mode.
 
@@ -54,7 +308,7 @@ class ScriptedExpert:
         self.mode_index = task.mode_index(mode)
         self.noise = float(noise)
         self.rng = rng if rng is not None else np.random.default_rng()
-        self.segments: list[Segment] = task.plan(mode, layout)
+        self.segments: list[Segment] = plan(task, mode, layout)
         self._seg = 0
         self._steps_in_seg = 0
         self._holding = 0

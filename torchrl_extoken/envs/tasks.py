@@ -1,4 +1,4 @@
-"""Task families of the embedded suite: layouts, modes, success predicates, expert plans.
+"""Task families of the embedded suite: layouts, modes, success predicates, task frames.
 
 Every task has several distinct ways to succeed (its *modes*) and init states in which
 the feasible or best mode differs. That is exactly the structure ExToken's tokens and
@@ -26,12 +26,12 @@ selector are meant to discover. The families:
 Success is evaluated on the state vector (docs/CONTRACTS.md) and is the only success
 metric of the suite: the predicate holds at some step, and the episode terminates
 there, so "success at the end" and "success at any time" are the same number.
+
+How an expert completes each mode (its waypoint plan) lives with the experts, in
+:mod:`torchrl_extoken.envs.experts`.
 """
 
 from __future__ import annotations
-
-import dataclasses
-from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -55,55 +55,37 @@ from .scene import (
     ZONE_HALF,
 )
 
-__all__ = ["Segment", "TaskFamily", "RouteTask", "PushPickTask", "WhichTask", "ChainTask"]
+__all__ = [
+    "TaskFamily",
+    "RouteTask",
+    "PushPickTask",
+    "WhichTask",
+    "ChainTask",
+    "CUBES",
+    "object_half_height",
+    "target_xy",
+]
 
-CARRY_Z = 0.15  # carrying height for "pick"-style modes
-LOW_CARRY_Z = 0.075  # carrying height when going around obstacles
-HOVER = 0.08  # approach height above an object before descending
 TALL_WALL_TOP = 2 * WALL_HALF[2]  # fully raised wall
 LOW_WALL_TOP = 0.07
 
 
-def _half_height(obj: str) -> float:
-    return CYL_HALF_HEIGHT if obj == "yellow_cylinder" else CUBE_HALF
-
-
-@dataclasses.dataclass
-class Segment:
-    """One leg of a scripted plan: drive the fingertip to ``target`` with gripper ``grip``.
-
-    Args:
-        target: a fixed xyz, or a function of the current state vector giving one
-            (closed-loop legs, such as descending onto an object that moved).
-        grip: gripper command in ``[-1, 1]`` (``+1`` closes).
-        tol: the leg ends once the fingertip is within ``tol`` metres of the target.
-        hold: extra steps spent at the target (to let the fingers close or open).
-        max_steps: the leg is abandoned after this many steps.
-        speed: action magnitude cap in ``(0, 1]``; pushing runs slower.
+def object_half_height(obj: str) -> float:
+    """Half the height of object ``obj``: its centre's height when it rests on the table.
 
     Example:
-        >>> Segment(target=(0.0, 0.0, 0.1), grip=-1.0).tol
-        0.006
+        >>> object_half_height("red_cube") == CUBE_HALF
+        True
     """
-
-    target: Sequence[float] | Callable[[np.ndarray], np.ndarray]
-    grip: float
-    tol: float = 0.006
-    hold: int = 0
-    max_steps: int = 80
-    speed: float = 1.0
-
-    def resolve(self, state: np.ndarray) -> np.ndarray:
-        if callable(self.target):
-            return np.asarray(self.target(state), dtype=np.float64)
-        return np.asarray(self.target, dtype=np.float64)
+    return CYL_HALF_HEIGHT if obj == "yellow_cylinder" else CUBE_HALF
 
 
 class TaskFamily:
     """Base class of a task family. A task is one family instance with fixed arguments.
 
     Subclasses define the modes, an init-state sampler, feasibility of each mode per
-    init state, the success predicate, the task frame and the expert's plan per mode.
+    init state, the success predicate and the task frame. The expert's plan per mode is
+    registered next to the experts (:func:`torchrl_extoken.envs.experts.register_plan`).
 
     Args:
         name: the task's registry name (unique within its suite).
@@ -143,12 +125,9 @@ class TaskFamily:
         embeddings capture behaviour rather than layout."""
         raise NotImplementedError
 
-    # -- expert --------------------------------------------------------------------
-    def plan(self, mode: str, layout: np.ndarray) -> list[Segment]:
-        """The expert's waypoint plan for ``mode`` from init state ``layout``."""
-        raise NotImplementedError
-
+    # -- modes ---------------------------------------------------------------------
     def mode_index(self, mode: str) -> int:
+        """The index of ``mode`` in :attr:`modes`; raises ``ValueError`` for an unknown mode."""
         if mode not in self.modes:
             raise ValueError(
                 f"Unknown mode {mode!r} for task {self.name!r}; expected one of {self.modes}."
@@ -160,12 +139,12 @@ class TaskFamily:
 
 
 # ---------------------------------------------------------------------------------
-# shared predicates and plan pieces
+# shared predicates and layout pieces
 # ---------------------------------------------------------------------------------
 def _on_plate(states: np.ndarray, obj: str) -> np.ndarray:
     p = state_object(states, obj)
     plate = state_fixture(states, "plate")
-    rest_z = 2 * PLATE_HALF_HEIGHT + _half_height(obj)
+    rest_z = 2 * PLATE_HALF_HEIGHT + object_half_height(obj)
     xy = np.linalg.norm(p[:, :2] - plate[:, :2], axis=-1) < PLATE_RADIUS - 0.015
     return xy & (np.abs(p[:, 2] - rest_z) < 0.008)
 
@@ -174,15 +153,15 @@ def _in_zone(states: np.ndarray, obj: str) -> np.ndarray:
     p = state_object(states, obj)
     zone = state_fixture(states, "zone")
     inside = np.all(np.abs(p[:, :2] - zone[:, :2]) < ZONE_HALF - 0.012, axis=-1)
-    return inside & (np.abs(p[:, 2] - _half_height(obj)) < 0.008)
+    return inside & (np.abs(p[:, 2] - object_half_height(obj)) < 0.008)
 
 
 def _on_top(states: np.ndarray, obj: str, base: str) -> np.ndarray:
     p = state_object(states, obj)
     b = state_object(states, base)
     xy = np.linalg.norm(p[:, :2] - b[:, :2], axis=-1) < 0.018
-    z = np.abs((p[:, 2] - b[:, 2]) - (_half_height(obj) + _half_height(base))) < 0.01
-    return xy & z & (b[:, 2] < _half_height(base) + 0.008)
+    z = np.abs((p[:, 2] - b[:, 2]) - (object_half_height(obj) + object_half_height(base))) < 0.01
+    return xy & z & (b[:, 2] < object_half_height(base) + 0.008)
 
 
 def _gripper_start(rng: np.random.Generator) -> tuple[float, float, float]:
@@ -190,46 +169,14 @@ def _gripper_start(rng: np.random.Generator) -> tuple[float, float, float]:
     return (rng.uniform(-0.13, -0.10), rng.uniform(-0.04, 0.04), 0.15)
 
 
-def _object_now(obj: str, dz: float = 0.0):
-    def target(state):
-        p = state_object(state[None], obj)[0].copy()
-        p[2] += dz
-        return p
+def target_xy(layout: np.ndarray, onto: str) -> np.ndarray:
+    """The xy of the target ``onto`` (``"plate"``, ``"zone"`` or an object) in ``layout``.
 
-    return target
-
-
-def _grasp(obj: str) -> list[Segment]:
-    """Hover over the object, descend, close: closed-loop on the object's position."""
-    return [
-        Segment(_object_now(obj, HOVER), grip=-1.0, tol=0.01),
-        Segment(_object_now(obj, 0.0), grip=-1.0, tol=0.004, speed=0.6),
-        Segment(_object_now(obj, 0.0), grip=1.0, tol=1.0, hold=10),
-    ]
-
-
-def _release_at(xyz, lift_to: float = 0.12) -> list[Segment]:
-    xyz = np.asarray(xyz, dtype=np.float64)
-    return [
-        Segment(xyz, grip=1.0, tol=0.005, speed=0.6),
-        Segment(xyz, grip=-1.0, tol=1.0, hold=8),
-        Segment((xyz[0], xyz[1], lift_to), grip=-1.0, tol=0.02),
-    ]
-
-
-def _place_target(states_or_layout_xyz, obj: str, onto: str) -> np.ndarray:
-    """Fingertip xyz that puts ``obj`` down on ``onto`` at the given fixture/object xy."""
-    x, y = states_or_layout_xyz[:2]
-    if onto == "plate":
-        z = 2 * PLATE_HALF_HEIGHT + _half_height(obj) + 0.004
-    elif onto == "zone":
-        z = _half_height(obj) + 0.004
-    else:  # on top of another object
-        z = 2 * _half_height(onto) + _half_height(obj) + 0.006
-    return np.array([x, y, z])
-
-
-def _target_xy(layout: np.ndarray, onto: str) -> np.ndarray:
+    Example:
+        >>> from torchrl_extoken.envs.layout import empty_layout
+        >>> target_xy(empty_layout(), "plate").shape
+        (2,)
+    """
     if onto in ("plate", "zone"):
         return layout_fixture(layout, onto)[:2].copy()
     return layout_object(layout, onto)[:2].copy()
@@ -252,7 +199,7 @@ def _place_objects(
                 break
         placed.append(xy)
         set_layout_object(
-            layout, name, (xy[0], xy[1], _half_height(name)), rng.uniform(-0.4, 0.4)
+            layout, name, (xy[0], xy[1], object_half_height(name)), rng.uniform(-0.4, 0.4)
         )
     return placed
 
@@ -320,7 +267,7 @@ class RouteTask(TaskFamily):
             z = PLATE_HALF_HEIGHT if self.onto == "plate" else 0.0005
             set_layout_fixture(lay, self.onto, (tx, ty, z))
         else:
-            set_layout_object(lay, self.onto, (tx, ty, _half_height(self.onto)), 0.0)
+            set_layout_object(lay, self.onto, (tx, ty, object_half_height(self.onto)), 0.0)
         top = TALL_WALL_TOP if raised else LOW_WALL_TOP
         wx = rng.uniform(-0.025, 0.025)
         set_layout_fixture(
@@ -331,7 +278,7 @@ class RouteTask(TaskFamily):
             sy = 1 if k % 2 == 0 else -1
             set_layout_object(
                 lay, name, (rng.uniform(0.2, 0.25), sy * rng.uniform(0.2, 0.25),
-                            _half_height(name)), rng.uniform(-0.4, 0.4),
+                            object_half_height(name)), rng.uniform(-0.4, 0.4),
             )
         return lay, variant
 
@@ -347,31 +294,9 @@ class RouteTask(TaskFamily):
 
     def frame(self, layout):
         start = layout_object(layout, self.obj)[:2]
-        goal = _target_xy(layout, self.onto)
+        goal = target_xy(layout, self.onto)
         return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
 
-    def plan(self, mode, layout):
-        self.mode_index(mode)
-        goal = _place_target(_target_xy(layout, self.onto), self.obj, self.onto)
-        wall = layout_fixture(layout, "wall")
-        wall_top = wall[2] + WALL_HALF[2]
-        segs = _grasp(self.obj)
-        start = layout_object(layout, self.obj)[:3]
-        if mode == "over":
-            z = wall_top + 0.065
-            segs.append(Segment((start[0], start[1], z), grip=1.0, tol=0.015))
-            segs.append(Segment((goal[0], goal[1], z), grip=1.0, tol=0.015))
-        else:
-            sign = 1.0 if mode == "left" else -1.0
-            # clear the wall's end by the palm's half width plus a margin
-            y_side = wall[1] + sign * (WALL_HALF[1] + 0.085)
-            z = LOW_CARRY_Z
-            segs.append(Segment((start[0], start[1], z), grip=1.0, tol=0.015))
-            segs.append(Segment((wall[0] - 0.09, y_side, z), grip=1.0, tol=0.02))
-            segs.append(Segment((wall[0] + 0.09, y_side, z), grip=1.0, tol=0.02))
-            segs.append(Segment((goal[0], goal[1], z), grip=1.0, tol=0.012))
-        segs += _release_at(goal)
-        return segs
 
 
 # ---------------------------------------------------------------------------------
@@ -417,7 +342,7 @@ class PushPickTask(TaskFamily):
         lay = empty_layout(gripper=_gripper_start(rng))
         y0 = rng.uniform(-0.08, 0.08)
         x0 = rng.uniform(-0.17, -0.12)
-        set_layout_object(lay, self.obj, (x0, y0, _half_height(self.obj)), 0.0)
+        set_layout_object(lay, self.obj, (x0, y0, object_half_height(self.obj)), 0.0)
         zx, zy = rng.uniform(0.12, 0.16), y0 + rng.uniform(-0.015, 0.015)
         set_layout_fixture(lay, "zone", (zx, zy, 0.0005))
         mid = rng.uniform(-0.02, 0.02)
@@ -429,7 +354,7 @@ class PushPickTask(TaskFamily):
             sy = 1 if y0 < 0 else -1
             set_layout_object(
                 lay, name, (rng.uniform(-0.2, 0.2) if k else rng.uniform(-0.2, -0.1),
-                            sy * rng.uniform(0.2, 0.25), _half_height(name)), 0.0,
+                            sy * rng.uniform(0.2, 0.25), object_half_height(name)), 0.0,
             )
         return lay, variant
 
@@ -444,42 +369,6 @@ class PushPickTask(TaskFamily):
         goal = layout_fixture(layout, "zone")[:2]
         return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
 
-    def plan(self, mode, layout):
-        self.mode_index(mode)
-        start = layout_object(layout, self.obj)[:3].copy()
-        zone = layout_fixture(layout, "zone")[:2]
-        goal = _place_target(zone, self.obj, "zone")
-        if mode == "pick":
-            return (
-                _grasp(self.obj)
-                + [Segment((start[0], start[1], CARRY_Z), grip=1.0, tol=0.015),
-                   Segment((goal[0], goal[1], CARRY_Z), grip=1.0, tol=0.015)]
-                + _release_at(goal)
-            )
-        if mode == "drag":
-            slide_z = _half_height(self.obj) + 0.003
-            return _grasp(self.obj) + [
-                Segment((start[0], start[1], slide_z), grip=1.0, tol=0.01),
-                Segment((goal[0], goal[1], slide_z), grip=1.0, tol=0.006, speed=0.5,
-                        max_steps=150),
-                Segment((goal[0], goal[1], slide_z), grip=-1.0, tol=1.0, hold=8),
-                Segment((goal[0], goal[1], 0.12), grip=-1.0, tol=0.02),
-            ]
-        # push: stand behind the object (opposite the goal), low, gripper closed
-        direction = goal[:2] - start[:2]
-        direction /= np.linalg.norm(direction)
-        behind = start[:2] - direction * (_half_height(self.obj) + 0.035)
-        # stop so that the object's centre lands on the zone centre
-        stop = goal[:2] - direction * (_half_height(self.obj) + 0.012)
-        push_z = 0.018
-        return [
-            Segment((behind[0], behind[1], 0.10), grip=1.0, tol=0.01),
-            Segment((behind[0], behind[1], push_z), grip=1.0, tol=0.006),
-            Segment((stop[0], stop[1], push_z), grip=1.0, tol=0.006, speed=0.45,
-                    max_steps=150),
-            Segment((stop[0] - direction[0] * 0.04, stop[1] - direction[1] * 0.04, 0.10),
-                    grip=1.0, tol=0.02),
-        ]
 
 
 # ---------------------------------------------------------------------------------
@@ -554,16 +443,6 @@ class WhichTask(TaskFamily):
         goal = layout_fixture(layout, self.onto)[:2]
         return np.array([goal[0], goal[1], 0.0]), _yaw_between(goal, layout[:2])
 
-    def plan(self, mode, layout):
-        cube = CUBES[self.mode_index(mode)]
-        start = layout_object(layout, cube)[:3]
-        goal = _place_target(layout_fixture(layout, self.onto)[:2], cube, self.onto)
-        return (
-            _grasp(cube)
-            + [Segment((start[0], start[1], CARRY_Z), grip=1.0, tol=0.015),
-               Segment((goal[0], goal[1], CARRY_Z), grip=1.0, tol=0.015)]
-            + _release_at(goal)
-        )
 
 
 # ---------------------------------------------------------------------------------
@@ -597,8 +476,6 @@ class ChainTask(TaskFamily):
     def __init__(self, name, instruction, *, obj_a, obj_b):
         super().__init__(name, instruction)
         self.obj_a, self.obj_b = obj_a, obj_b
-        self._sub_a = RouteTask(name + "/a", "", obj=obj_a, onto="plate")
-        self._sub_b = PushPickTask(name + "/b", "", obj=obj_b)
 
     def sample_layout(self, rng):
         variant = int(rng.integers(len(self.variants)))
@@ -607,9 +484,9 @@ class ChainTask(TaskFamily):
         ay = rng.uniform(-0.16, -0.1)
         by = rng.uniform(0.1, 0.16)
         set_layout_object(lay, self.obj_a, (rng.uniform(-0.2, -0.14), ay,
-                                            _half_height(self.obj_a)), rng.uniform(-0.4, 0.4))
+                                            object_half_height(self.obj_a)), rng.uniform(-0.4, 0.4))
         bx = rng.uniform(-0.16, -0.12)
-        set_layout_object(lay, self.obj_b, (bx, by, _half_height(self.obj_b)), 0.0)
+        set_layout_object(lay, self.obj_b, (bx, by, object_half_height(self.obj_b)), 0.0)
         set_layout_fixture(lay, "plate", (rng.uniform(0.14, 0.19), ay + rng.uniform(-0.02, 0.02),
                                           PLATE_HALF_HEIGHT))
         set_layout_fixture(lay, "zone", (rng.uniform(0.12, 0.16), by + rng.uniform(-0.015, 0.015),
@@ -628,22 +505,3 @@ class ChainTask(TaskFamily):
         start = layout_object(layout, self.obj_a)[:2]
         goal = layout_fixture(layout, "plate")[:2]
         return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
-
-    def _carry(self, obj, onto, layout):
-        start = layout_object(layout, obj)[:3]
-        goal = _place_target(layout_fixture(layout, onto)[:2], obj, onto)
-        return (
-            _grasp(obj)
-            + [Segment((start[0], start[1], LOW_CARRY_Z + 0.03), grip=1.0, tol=0.015),
-               Segment((goal[0], goal[1], LOW_CARRY_Z + 0.03), grip=1.0, tol=0.015)]
-            + _release_at(goal)
-        )
-
-    def plan(self, mode, layout):
-        self.mode_index(mode)
-        a = self._carry(self.obj_a, "plate", layout)
-        if mode == "a_then_b":
-            return a + self._carry(self.obj_b, "zone", layout)
-        if mode == "b_then_a":
-            return self._carry(self.obj_b, "zone", layout) + a
-        return a + self._sub_b.plan("push", layout)
