@@ -8,10 +8,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl_extoken.checkpoint import load_checkpoint
 from torchrl_extoken.envs import generate_demos
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.objectives import TokenBCLoss
-from torchrl_extoken.training import chunk_dataset, load_checkpoint, warmup
+from torchrl_extoken.training import chunk_dataset, warmup
 
 S, A = 31, 4
 
@@ -78,7 +79,7 @@ class TestChunkDataset:
 
         data = chunk_dataset(_demos([2, 2, 2]), 2, tokens=Book(), demo_indices=[0, 2])
         assert data["exploration_token"].squeeze(-1).tolist() == [0, 0, 1, 1]
-        with pytest.raises(ValueError, match=r"must be >= 0, got \[-1\]"):
+        with pytest.raises(ValueError, match=r"selected demos must be >= 0, got the value\(s\) \[-1\]"):
             chunk_dataset(_demos([2, 2, 2]), 2, tokens=Book())  # demo 1 has no token
 
     def test_bad_input(self):
@@ -89,7 +90,7 @@ class TestChunkDataset:
             chunk_dataset(demos, 2, tokens=torch.tensor([0.0, 1.0]))
         with pytest.raises(ValueError, match=r"demo_indices must lie in \[0, 2\).*\[5\]"):
             chunk_dataset(demos, 2, demo_indices=[0, 5])
-        with pytest.raises(ValueError, match="chunk_size must be >= 1, got 0"):
+        with pytest.raises(ValueError, match="chunk_size must be an integer >= 1, got 0"):
             chunk_dataset(demos, 0)
         del demos["length"]
         with pytest.raises(KeyError, match="no 'length' entry"):
@@ -207,7 +208,8 @@ def test_warmup_on_real_demos_decreases_the_loss(real_demos, tmp_path):
         assert first > 5.0  # ~log(256) = 5.55 at the near-uniform start
         assert last < first - 1.5, (use_token, losses)
         assert result.history[-1]["bin_accuracy"] > result.history[0]["bin_accuracy"] + 0.1
-        assert load_checkpoint(tmp_path / f"warmup_{use_token}.pt", actor)["step"] == 60
+        ckpt = load_checkpoint(tmp_path / f"warmup_{use_token}.pt", modules={"policy": actor})
+        assert ckpt.step == 60 and len(ckpt.extra["history"]) == len(result.history)
 
 
 def test_same_seed_same_weights_and_resume_is_exact(tmp_path):
@@ -230,7 +232,7 @@ def test_same_seed_same_weights_and_resume_is_exact(tmp_path):
     ckpt = tmp_path / "sub" / "warmup.pt"
     d = ExTokenActor(seed=0, **kw)
     warmup(d, data, steps=6, seed=3, checkpoint=ckpt, **common)
-    assert load_checkpoint(ckpt, ExTokenActor(seed=1, **kw))["step"] == 6
+    assert load_checkpoint(ckpt, modules={"policy": ExTokenActor(seed=1, **kw)}).step == 6
     e = ExTokenActor(seed=1, **kw)  # other initial weights: the checkpoint overrides them
     result = warmup(e, data, steps=12, seed=3, checkpoint=ckpt, **common)
     assert result.steps == 12 and result.history[-1]["step"] == 11

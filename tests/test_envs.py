@@ -214,7 +214,7 @@ def test_bad_input_errors():
     env = LiberoLikeEnv("spatial", num_envs=2)
     from tensordict import TensorDict
 
-    with pytest.raises(ValueError, match="reset_init_id 50 out of range"):
+    with pytest.raises(ValueError, match=r"reset_init_id must hold -1 .*\[0, 50\).*got \[50\]"):
         env.reset(TensorDict({"reset_init_id": torch.tensor([[50], [0]])}, batch_size=[2]))
     td = env.reset()
     with pytest.raises(ValueError, match=r"shape \(2, 4\).*got \(2, 3\)"):
@@ -239,8 +239,7 @@ def test_diverging_simulation_truncates_and_flags_without_crashing():
 
 
 def test_reset_targets_reach_the_env_through_wrappers():
-    from torchrl_extoken.modules import make_chunked_env
-    from torchrl_extoken.transforms import ExplorationTokenTransform
+    from torchrl_extoken.transforms import ExplorationTokenTransform, make_chunked_env
 
     env = make_chunked_env(LiberoLikeEnv("spatial", num_envs=3, init_state_mode="cycle"), 8)
     env.append_transform(ExplorationTokenTransform(6))
@@ -253,6 +252,26 @@ def test_reset_targets_reach_the_env_through_wrappers():
     assert td["task_id"].squeeze(-1).tolist() != [1, 1, 0] or td["init_id"].squeeze(-1).tolist()[:2] != [3, 4]
     with pytest.raises(ValueError, match=r"task_ids must hold one id per sub-env \(3\), got shape \(2,\)"):
         env.set_reset_targets([1, 2])
+
+
+def test_reset_targets_refuse_ids_the_env_does_not_have():
+    # -1 means "choose as usual"; any other negative id used to mean that too, silently
+    env = LiberoLikeEnv("spatial", num_envs=2, tasks=[0, 3], n_init_states=5)
+    env.set_reset_targets([-1, 3], [0, -1])  # both -1 forms stay valid
+    assert env.reset()["task_id"].squeeze(-1).tolist()[1] == 3
+    with pytest.raises(ValueError, match=r"task_ids must hold -1 \(choose as usual\) or one of "
+                                         r"this env's tasks \[0, 3\] .*got \[-2\] at sub-env\(s\) \[0\]"):
+        env.set_reset_targets([-2, 0], [0, 0])
+    with pytest.raises(ValueError, match=r"tasks \[0, 3\] .*got \[1\] at sub-env\(s\) \[1\]"):
+        env.set_reset_targets([0, 1])
+    with pytest.raises(ValueError, match=r"init_ids must hold -1 .*\[0, 5\) \('train' split\).*got \[-3, 5\]"):
+        env.set_reset_targets(None, [-3, 5])
+    with pytest.raises(TypeError, match="task_ids must be an integer tensor, got dtype torch.float32"):
+        env.set_reset_targets([0.0, 3.0])
+    from tensordict import TensorDict
+
+    with pytest.raises(ValueError, match=r"reset_task_id must hold -1 .*got \[-5\]"):
+        env.reset(TensorDict({"reset_task_id": torch.tensor([[-5], [0]])}, batch_size=[2]))
 
 
 def test_collected_step_entries_never_change_after_later_steps_and_resets():

@@ -11,9 +11,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_extoken.envs import generate_demos
-from torchrl_extoken.modules import ExTokenActor
-from torchrl_extoken.tokens import StatePathEncoder, fit_tokens
-from torchrl_extoken.training import (
+from torchrl_extoken.evaluation import (
     EvalResult,
     TokenSweep,
     evaluate,
@@ -21,6 +19,8 @@ from torchrl_extoken.training import (
     path_distance,
     token_distinctness,
 )
+from torchrl_extoken.modules import ExTokenActor
+from torchrl_extoken.tokens import StatePathEncoder, fit_tokens
 
 H, K = 8, 3
 SMALL = dict(tasks=[0, 1], n_init_states=3, max_steps=16, progress=False)
@@ -208,13 +208,13 @@ def test_baseline_and_errors(actor):
         evaluate(actor, "spatial", tokens=torch.tensor([3, -1]), **SMALL)
     with pytest.raises(ValueError, match=r"shape \[n_tasks\] = \[2\] .* \[2, 3\] .*got \[3\]"):
         evaluate(actor, "spatial", tokens=torch.tensor([0, 1, 2]), **SMALL)
-    with pytest.raises(TypeError, match="integers, got dtype torch.float32"):
+    with pytest.raises(TypeError, match="Exploration tokens must be an integer tensor, got dtype torch.float32"):
         evaluate(actor, "spatial", tokens=torch.tensor([0.0, 1.0]), **SMALL)
     with pytest.raises(ValueError, match="Unknown tokens 'argmax'"):
         evaluate(actor, "spatial", tokens="argmax", **SMALL)
     with pytest.raises(ValueError, match="n_init_states=51 exceeds the 50"):
         evaluate(actor, "spatial", n_init_states=51, tasks=[0], progress=False)
-    with pytest.raises(ValueError, match=r"Task id\(s\) \[99\] out of range"):
+    with pytest.raises(ValueError, match=r"Task id 99 out of range for suite 'spatial'"):
         evaluate(actor, "spatial", tasks=[99], progress=False)
     with pytest.raises(ValueError, match="Unknown task 'nope'"):
         evaluate(actor, "spatial", tasks=["nope"], progress=False)

@@ -17,13 +17,12 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl_extoken.envs import LiberoLikeEnv, generate_demos
 from torchrl_extoken.modules import (
     BinnedChunkDistribution,
-    ChunkedAction,
     ExTokenActor,
     ExTokenPolicyNet,
     HashedInstructionEmbedding,
-    make_chunked_env,
-    num_tokens_of,
 )
+from torchrl_extoken.transforms import ChunkedAction, make_chunked_env
+from torchrl_extoken.validation import TokenPolicy, num_tokens_of, policy_interface
 
 S, A, H, K = 31, 4, 4, 3
 INSTRUCTIONS = ["pick up the red cube and place it on the plate", "push the blue cube to the zone"]
@@ -226,6 +225,24 @@ class TestExTokenActor:
         assert num_tokens_of(Book()) == 5
         assert num_tokens_of(ExTokenActor(num_tokens=K, chunk_size=H).net) == K
 
+    def test_declared_interface(self):
+        # what the rollout and the warm-up read, instead of reaching into actor.net
+        actor = ExTokenActor(num_tokens=K, chunk_size=H, instruction="task_id", num_tasks=3,
+                             token_key="z")
+        assert isinstance(actor, TokenPolicy)
+        spec = policy_interface(actor)
+        assert (spec.chunk_size, spec.use_token, spec.num_tokens) == (H, True, K)
+        assert spec.token_key == "z" and spec.instruction_key is None and spec.task_table_size == 3
+        base = policy_interface(ExTokenActor(use_token=False, chunk_size=H))
+        assert not base.use_token and base.num_tokens == 0
+        assert base.instruction_key == "language_instruction" and base.task_table_size is None
+        with pytest.raises(TypeError, match="Linear is not a chunk policy: it must declare chunk_size"):
+            policy_interface(torch.nn.Linear(2, 2))
+        # the chunking transform's old import path still works
+        from torchrl_extoken import modules, transforms
+
+        assert modules.make_chunked_env is transforms.make_chunked_env
+
 
 # ----------------------------------------------------------------------------- bad input
 class TestBadInput:
@@ -290,6 +307,20 @@ class TestBadInput:
         td["task_id"][0] = 2
         with pytest.raises(ValueError, match=r"task id at key 'task_id' must lie in \[0, 2\).*\[2\]"):
             by_task(td)
+
+    def test_non_finite_inputs_name_their_key(self):
+        # a NaN state used to reach torch.multinomial ("probability tensor contains inf, nan")
+        actor = ExTokenActor(num_tokens=K, chunk_size=H, image_shape=(3, 64, 64))
+        td = _obs(3, image=True)
+        td["observation", "state"][1, 4] = float("nan")
+        with pytest.raises(ValueError, match=r"state at key \('observation', 'state'\) holds NaN "
+                                             r"or infinite values at batch row\(s\) \[1\] \(of 3\)"):
+            actor(td)
+        td = _obs(3, image=True)
+        td["observation", "image"] = td["observation", "image"].float()
+        td["observation", "image"][2, 0, 5, 5] = float("inf")
+        with pytest.raises(ValueError, match=r"image at key \('observation', 'image'\) .*row\(s\) \[2\]"):
+            actor(td)
 
     def test_bad_config(self):
         with pytest.raises(ValueError, match="action_head must be 'bins' or 'continuous', got 'x'"):

@@ -342,7 +342,7 @@ def test_nan_embeddings():
 
 def test_bad_fit_arguments(spatial):
     for k in (0, -1, 2.5, True):
-        with pytest.raises(ValueError, match="K must be a positive integer"):
+        with pytest.raises(ValueError, match="K must be an integer >= 1"):
             fit_tokens(spatial, K=k)
     with pytest.raises(TypeError, match="dataset must be a DemoDataset"):
         fit_tokens([1, 2, 3])
@@ -489,7 +489,7 @@ def test_warmup_bad_inputs(spatial, book3):
         sub = warmup_subset(book3, 30)
     assert sub.batch_size == (int(book3.fitted.sum()),)
     for n in (0, 1.5, True):
-        with pytest.raises(ValueError, match="n_per_cluster must be a positive integer"):
+        with pytest.raises(ValueError, match="n_per_cluster must be an integer >= 1"):
             warmup_subset(book3, n)
     with pytest.raises(ValueError, match="pass the dataset the book was fitted on"):
         warmup_subset(book3, 1, dataset=spatial.td[:10])

@@ -175,10 +175,12 @@ def test_selector_distribution_is_sampled_faithfully():
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match=r"fixed_token must be in \[0, 6\).*got 6"):
+    with pytest.raises(ValueError, match=r"fixed_token must lie in \[0, 6\) for source='fixed', got the value\(s\) \[6\]"):
         ExplorationTokenTransform(K, source="fixed", fixed_token=6)
-    with pytest.raises(ValueError, match=r"fixed_token must be in \[0, 6\).*got -1"):
+    with pytest.raises(ValueError, match=r"fixed_token must lie in \[0, 6\).*got the value\(s\) \[-1\]"):
         ExplorationTokenTransform(K, source="fixed", fixed_token=-1)
+    with pytest.raises(ValueError, match="needs a fixed_token in \\[0, 6\\), got None"):
+        ExplorationTokenTransform(K, source="fixed")
     with pytest.raises(ValueError, match="Unknown token source 'gaussian'"):
         ExplorationTokenTransform(K, source="gaussian")
     with pytest.raises(ValueError, match="Unknown assignment 'per_batch'"):
@@ -188,11 +190,11 @@ def test_bad_input():
     with pytest.raises(ValueError, match="num_tokens"):
         ExplorationTokenTransform(0)
     t = ExplorationTokenTransform(K)
-    with pytest.raises(ValueError, match=r"token must be in \[0, 6\), got 9"):
+    with pytest.raises(ValueError, match=r"token must lie in \[0, 6\), got the value\(s\) \[9\]"):
         t.set_fixed_token(9)
     # a selector over more tokens than the transform expects
     env = _env(num_envs=64, source="selector", selector=_selector(num_tokens=12))
-    with pytest.raises(ValueError, match=r"outside \[0, 6\)"):
+    with pytest.raises(ValueError, match=r"selector's tokens at 'exploration_token' must lie in \[0, 6\)"):
         env.reset()
     # per_group needs a group id
     from tensordict import TensorDict

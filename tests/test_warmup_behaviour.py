@@ -22,9 +22,10 @@ import pytest
 import torch
 
 from torchrl_extoken.envs import generate_demos
+from torchrl_extoken.evaluation import evaluate_tokens, token_distinctness
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.tokens import StatePathEncoder, fit_tokens, warmup_subset
-from torchrl_extoken.training import chunk_dataset, evaluate_tokens, token_distinctness, warmup
+from torchrl_extoken.training import chunk_dataset, warmup
 
 K, H, SEED = 3, 8, 0
 EVAL = dict(tasks=[0], split="eval", n_init_states=8, progress=False)

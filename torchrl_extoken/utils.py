@@ -1,4 +1,7 @@
-"""Small shared helpers: atomic file writes, argument checks."""
+"""Atomic file writes: every file the package writes goes through :func:`atomic_write`.
+
+Argument checks live in :mod:`torchrl_extoken.validation`.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +11,16 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["atomic_write", "atomic_write_json", "check_one_of", "num_tokens_of"]
+__all__ = ["atomic_write", "atomic_write_json"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
-    """Calls ``write(tmp_path)`` then renames ``tmp_path`` to ``path``.
+    """Calls ``write(tmp_path)``, flushes it to disk, then renames ``tmp_path`` to ``path``.
 
     A crash or an exception mid-write leaves any previous file at ``path`` intact, and
-    never a half-written one.
+    never a half-written one. The temporary file is fsync'ed before the rename and the
+    folder after it, so a power loss right after the call cannot leave an empty or
+    truncated file under the final name either.
 
     Args:
         path: final destination.
@@ -38,11 +43,15 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
     os.chmod(tmp, 0o666 & ~umask)
     try:
         write(tmp)
+        _fsync(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    # the rename lives in the folder's entries: flush them too (not possible on Windows)
+    if hasattr(os, "O_DIRECTORY"):
+        _fsync(path.parent, os.O_DIRECTORY)
     return path
 
 
@@ -68,48 +77,10 @@ def atomic_write_json(path: str | os.PathLike, obj) -> Path:
     return atomic_write(path, write)
 
 
-def check_one_of(what: str, value, choices) -> None:
-    """Raises a ``ValueError`` naming ``value`` unless it is one of ``choices``.
-
-    Args:
-        what: what the value is, for the message (e.g. ``"split"``).
-        value: the value given.
-        choices: the accepted values.
-
-    Example:
-        >>> check_one_of("split", "test", ("train", "eval"))
-        Traceback (most recent call last):
-        ...
-        ValueError: Unknown split 'test'; expected one of ('train', 'eval').
-    """
-    if value not in choices:
-        raise ValueError(f"Unknown {what} {value!r}; expected one of {tuple(choices)}.")
-
-
-def num_tokens_of(source) -> int:
-    """The number of exploration tokens ``K`` that ``source`` declares.
-
-    Accepts an ``int``, or any object with an integer ``K`` or ``num_tokens`` attribute
-    (a :class:`~torchrl_extoken.tokens.TokenBook`, an :class:`ExTokenPolicyNet`, an
-    :class:`ExTokenActor`, an exploration-token transform, ...).
-
-    Args:
-        source: an ``int`` or an object exposing ``num_tokens`` / ``K``.
-
-    Example:
-        >>> num_tokens_of(4)
-        4
-    """
-    if isinstance(source, bool):
-        raise TypeError(f"Expected a number of tokens, got the bool {source!r}.")
-    if isinstance(source, int):
-        return source
-    # a TokenBook's K is an attribute (its num_tokens(task) is a per-task method)
-    for attr in ("K", "num_tokens"):
-        value = getattr(source, attr, None)
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    raise TypeError(
-        f"Cannot read a number of exploration tokens from {type(source).__name__}: expected "
-        "an int or an object with an integer 'K' or 'num_tokens' attribute."
-    )
+def _fsync(path: str | os.PathLike, flags: int = 0) -> None:
+    # fsync on any descriptor of a file flushes its data, whoever wrote it
+    fd = os.open(path, os.O_RDONLY | flags)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -15,7 +15,7 @@ from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from ..utils import check_one_of
+from ..validation import check_integer, check_one_of
 from .layout import STATE_DIM
 from .scene import SceneConfig
 from .sim import ACTION_DIM, BatchedSim
@@ -229,20 +229,11 @@ class LiberoLikeEnv(EnvBase):
                 task = self.task_ids[rng.integers(len(self.task_ids))]
                 init = rng.integers(n_states)
             group = slot + seed_bits
+            # forced ids were checked by _target_ids: -1 or a valid id
             if forced_task is not None and forced_task[j] >= 0:
                 task = int(forced_task[j])
-                if task not in self._layouts:
-                    raise ValueError(
-                        f"reset_task_id {task} is not one of this env's tasks "
-                        f"{self.task_ids.tolist()}."
-                    )
             if forced_init is not None and forced_init[j] >= 0:
                 init = int(forced_init[j])
-                if init >= n_states:
-                    raise ValueError(
-                        f"reset_init_id {init} out of range: expected 0 <= id < {n_states} "
-                        f"({self.split!r} split)."
-                    )
             self._task[i], self._init[i] = task, init
             self._group[i] = self.group_id_offset + group
             self._episodes[i] += 1
@@ -287,8 +278,13 @@ class LiberoLikeEnv(EnvBase):
         this env.
 
         Args:
-            task_ids: ``[N]`` task ids (``-1``: choose as usual), or ``None``.
-            init_ids: ``[N]`` init-state ids (``-1``: choose as usual), or ``None``.
+            task_ids: ``[N]`` task ids of this env (``-1``: choose as usual), or ``None``.
+            init_ids: ``[N]`` init-state ids in ``[0, n_init_states)`` (``-1``: choose as
+                usual), or ``None``.
+
+        Raises:
+            ValueError: for a wrong shape, a task id that is not one of this env's tasks, an
+                init-state id out of range, or a negative id other than ``-1``.
 
         Example:
             >>> env = LiberoLikeEnv("spatial", num_envs=2)
@@ -296,30 +292,44 @@ class LiberoLikeEnv(EnvBase):
             >>> env.reset()["init_id"].squeeze(-1).tolist()
             [7, 8]
         """
-        def as_array(value, name):
-            if value is None:
-                return np.full(self.num_envs, -1)
-            arr = np.asarray(torch.as_tensor(value).reshape(-1).cpu(), dtype=np.int64)
-            if arr.shape != (self.num_envs,):
-                raise ValueError(
-                    f"{name} must hold one id per sub-env ({self.num_envs}), got shape "
-                    f"{tuple(torch.as_tensor(value).shape)}."
-                )
-            return arr
-
-        self._targets = (as_array(task_ids, "task_ids"), as_array(init_ids, "init_ids"))
+        self._targets = (self._target_ids(task_ids, "task_ids", "task"),
+                         self._target_ids(init_ids, "init_ids", "init"))
 
     def _forced(self, tensordict, key, env_ids):
         value = tensordict.get(key, None)
         if value is None:
             return None
-        value = torch.as_tensor(value).reshape(-1)
-        if value.numel() != self.num_envs:
+        kind = "task" if key == "reset_task_id" else "init"
+        return self._target_ids(value, key, kind)[env_ids]
+
+    def _target_ids(self, value, name: str, kind: str) -> np.ndarray:
+        """One forced id per sub-env: ``-1`` (choose as usual) or a valid task / init-state id.
+
+        Checked when it is given, not at the reset: any other negative value would
+        otherwise also mean "choose as usual", and silently start another task.
+        """
+        if value is None:
+            return np.full(self.num_envs, -1)
+        t = check_integer(value, what=name)
+        ids = t.reshape(-1).cpu().numpy()
+        if ids.shape != (self.num_envs,):
             raise ValueError(
-                f"{key!r} must hold one id per sub-env (shape [{self.num_envs}, 1]), "
-                f"got shape {tuple(torch.as_tensor(tensordict.get(key)).shape)}."
+                f"{name} must hold one id per sub-env ({self.num_envs}), got shape "
+                f"{tuple(t.shape)}."
             )
-        return value.cpu().numpy()[env_ids]
+        if kind == "task":
+            ok = np.isin(ids, self.task_ids)
+            expected = f"one of this env's tasks {self.task_ids.tolist()}"
+        else:
+            ok = (ids >= 0) & (ids < self.n_init_states)
+            expected = f"an init-state id in [0, {self.n_init_states}) ({self.split!r} split)"
+        ok |= ids == -1
+        if not ok.all():
+            raise ValueError(
+                f"{name} must hold -1 (choose as usual) or {expected} for every sub-env; got "
+                f"{np.unique(ids[~ok]).tolist()} at sub-env(s) {np.flatnonzero(~ok)[:10].tolist()}."
+            )
+        return ids
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")

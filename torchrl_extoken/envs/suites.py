@@ -26,7 +26,7 @@ from functools import cache
 
 import numpy as np
 
-from ..utils import check_one_of
+from ..validation import check_one_of
 from .tasks import ChainTask, PushPickTask, RouteTask, TaskFamily, WhichTask
 
 __all__ = ["Suite", "SUITES", "get_suite", "get_task", "init_states", "SPLITS", "N_INIT_STATES"]

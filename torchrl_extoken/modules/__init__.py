@@ -1,14 +1,17 @@
-"""The token-conditioned VLA-like policy, its chunk distributions, and the HF hook.
+"""The token-conditioned VLA-like policy, its input encoders, chunk distributions, HF hook.
 
 ``hf`` (the ``transformers`` hook) is not imported here: import
 ``torchrl_extoken.modules.hf`` explicitly; it needs ``transformers`` only for the objects
-passed to it.
+passed to it. The chunking transform lives in :mod:`torchrl_extoken.transforms` with the
+other TorchRL transforms; ``ChunkedAction`` and ``make_chunked_env`` stay importable from
+here for existing code.
 """
 
-from .chunking import ChunkedAction, make_chunked_env
+from ..transforms.chunking import ChunkedAction, make_chunked_env
+from ..validation import MissingKeyError, num_tokens_of
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal
-from .encoders import HashedInstructionEmbedding, ImageEncoder, instruction_strings
-from .policy import ExTokenActor, ExTokenPolicyNet, MissingKeyError, num_tokens_of
+from .policy import ExTokenActor, ExTokenPolicyNet
+from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 
 __all__ = [
     "BinnedChunkDistribution",

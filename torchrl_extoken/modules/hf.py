@@ -16,6 +16,8 @@ import re
 
 import torch
 
+from ..validation import check_index
+
 __all__ = [
     "add_exploration_tokens",
     "append_exploration_embedding",
@@ -150,19 +152,11 @@ def add_exploration_tokens(
 
 
 def _token_ids_for(token: torch.Tensor, token_ids: torch.Tensor, batch: int) -> torch.Tensor:
-    token = torch.as_tensor(token)
-    if token.dtype.is_floating_point or token.dtype == torch.bool:
-        raise TypeError(f"token must be an integer tensor of token indices, got dtype {token.dtype}.")
+    token = check_index(token, token_ids.shape[0], what="exploration tokens")
     token = token.reshape(-1) if token.ndim else token.expand(batch)
     if token.shape[0] != batch:
         raise ValueError(
             f"Expected one exploration token per sequence ({batch}), got {token.shape[0]}."
-        )
-    k = token_ids.shape[0]
-    bad = (token < 0) | (token >= k)
-    if bad.any():
-        raise ValueError(
-            f"exploration tokens must lie in [0, {k}), got the value(s) {token[bad].unique().tolist()}."
         )
     return token_ids.to(token.device)[token]
 

@@ -25,11 +25,11 @@ from torchrl.data.vla import UniformActionTokenizer
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 from torchrl.modules import ProbabilisticActor
 
-from ..utils import num_tokens_of
+from ..validation import MissingKeyError, check_finite, check_index, num_tokens_of
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal
-from .encoders import HashedInstructionEmbedding, ImageEncoder, instruction_strings
+from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 
-__all__ = ["ExTokenPolicyNet", "ExTokenActor", "MissingKeyError", "num_tokens_of"]
+__all__ = ["ExTokenPolicyNet", "ExTokenActor"]
 
 ActionHead = Literal["bins", "continuous"]
 Trunk = Literal["transformer", "mlp"]
@@ -37,13 +37,6 @@ InstructionMode = Literal["hash", "task_id", "none"]
 
 TOKEN_KEY: NestedKey = "exploration_token"
 TASK_ID_KEY: NestedKey = "task_id"
-
-
-class MissingKeyError(KeyError):
-    """A ``KeyError`` whose message prints as written (``KeyError`` quotes its message)."""
-
-    def __str__(self) -> str:
-        return str(self.args[0]) if self.args else ""
 
 
 def _present_keys(td: TensorDictBase) -> list[str]:
@@ -63,9 +56,8 @@ def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
     return value
 
 
-def _check_index(value: torch.Tensor, key: NestedKey, n: int, what: str, batch_shape) -> torch.Tensor:
-    if value.dtype.is_floating_point or value.dtype == torch.bool:
-        raise TypeError(f"{what} at key {key!r} must be an integer tensor, got dtype {value.dtype}.")
+def _index_entry(value: torch.Tensor, key: NestedKey, n: int, what: str, batch_shape) -> torch.Tensor:
+    """An id entry ``[*batch, 1]`` (or ``[*batch]``) checked to lie in ``[0, n)``, as ``[*batch]``."""
     if value.shape == batch_shape + (1,):
         value = value.squeeze(-1)
     elif value.shape != batch_shape:
@@ -73,13 +65,7 @@ def _check_index(value: torch.Tensor, key: NestedKey, n: int, what: str, batch_s
             f"{what} at key {key!r} must have shape [*batch, 1] = {list(batch_shape) + [1]}, "
             f"got {list(value.shape)}."
         )
-    bad = (value < 0) | (value >= n)
-    if bad.any():
-        raise ValueError(
-            f"{what} at key {key!r} must lie in [0, {n}), got the value(s) "
-            f"{value[bad].unique().tolist()}."
-        )
-    return value
+    return check_index(value, n, what=f"{what} at key {key!r}")
 
 
 class ExTokenPolicyNet(TensorDictModuleBase):
@@ -378,12 +364,15 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                 f"The state at key {k.state!r} must have shape [*batch, {self.state_dim}], "
                 f"got {list(state.shape)}."
             )
+        # a NaN would otherwise surface only in torch.multinomial, with no key to go by
+        check_finite(state, f"The state at key {k.state!r}")
         batch_shape = state.shape[:-1]
         n = batch_shape.numel()
         feats = [self.state_encoder(state.reshape(n, self.state_dim).float())]
         if self.image_encoder is not None:
             image = _get(td, k.image, "the camera image",
                          "Build the env with pixels, or the policy with image_shape=None.")
+            check_finite(image, f"The camera image at key {k.image!r}", event_dims=3)
             feats.append(self.image_encoder(image.reshape(n, *image.shape[len(batch_shape):])))
         if self.instruction == "hash":
             value = _get(td, k.instruction, "the language instruction",
@@ -391,7 +380,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             feats.append(self.text_embedding(instruction_strings(value, n)))
         elif self.instruction == "task_id":
             task = _get(td, k.task_id, "the task id")
-            task = _check_index(task, k.task_id, self.num_tasks, "The task id", batch_shape)
+            task = _index_entry(task, k.task_id, self.num_tasks, "The task id", batch_shape)
             feats.append(self.task_embedding(task.reshape(n)))
         if self.use_token:
             token = _get(
@@ -399,7 +388,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                 "Wrap the env in an exploration-token transform, or build the policy with "
                 "use_token=False for the baseline.",
             )
-            token = _check_index(
+            token = _index_entry(
                 token, k.exploration_token, self.num_tokens, "The exploration token", batch_shape
             )
             feats.append(self.token_embedding(token.reshape(n)))
@@ -563,6 +552,21 @@ class ExTokenActor(ProbabilisticActor):
     def chunk_size(self) -> int:
         """``H``, the number of env steps per decision."""
         return self.net.chunk_size
+
+    @property
+    def token_key(self) -> NestedKey:
+        """Where the policy reads its exploration token."""
+        return self.net.tensor_keys.exploration_token
+
+    @property
+    def instruction_key(self) -> NestedKey | None:
+        """Where the policy reads the instruction string, or ``None`` when it reads none."""
+        return self.net.tensor_keys.instruction if self.net.instruction == "hash" else None
+
+    @property
+    def task_table_size(self) -> int | None:
+        """Task ids the policy can look up (``instruction="task_id"``), else ``None``."""
+        return self.net.num_tasks if self.net.instruction == "task_id" else None
 
     def check_num_tokens(self, source) -> None:
         """See :meth:`ExTokenPolicyNet.check_num_tokens`."""

@@ -12,7 +12,7 @@ from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY
 from torchrl.objectives.common import LossModule
 
 from ..modules.distributions import BinnedChunkDistribution
-from ..modules.policy import MissingKeyError
+from ..validation import MissingKeyError
 
 __all__ = ["TokenBCLoss"]
 

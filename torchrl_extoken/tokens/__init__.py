@@ -27,8 +27,8 @@ from .encoders import (
 from .normalize import ALL_TASKS, TaskNormalizer
 from .paths import last_valid_index, resample, rotate_to_task_frame, to_task_frame
 from .quality import cluster_quality, format_quality_table, plot_embeddings, purity_score
+from .subset import DEFAULT_WARMUP_PER_CLUSTER, default_warmup_per_cluster, warmup_subset
 from .video import POOLINGS, VideoEncoder, module_fingerprint
-from .warmup import DEFAULT_WARMUP_PER_CLUSTER, default_warmup_per_cluster, warmup_subset
 
 __all__ = [
     "TrajectoryEncoder",

@@ -22,11 +22,9 @@ demos, the encoder and the seed.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -37,6 +35,8 @@ from sklearn.cluster import KMeans
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..utils import atomic_write
+from ..validation import check_int
 from .encoders import StatePathEncoder, TrajectoryEncoder, _get, check_encoder_type
 from .normalize import ALL_TASKS
 
@@ -254,7 +254,7 @@ class TokenBook:
         }
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Writes the book to ``path`` atomically: a temporary file, then ``os.replace``.
+        """Writes the book to ``path`` with :func:`~torchrl_extoken.utils.atomic_write`.
 
         A crash mid-write leaves any previous file at ``path`` intact.
 
@@ -269,24 +269,8 @@ class TokenBook:
             >>> TokenBook.load(p) == book
             True
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(self.state_dict(), f)
-                f.flush()
-                os.fsync(f.fileno())
-            # mkstemp creates the file owner-only; give it the usual permissions
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            raise
-        return path
+        state = self.state_dict()
+        return atomic_write(path, lambda tmp: torch.save(state, tmp))
 
     @classmethod
     def load(cls, path: str | os.PathLike, encoder: TrajectoryEncoder | None = None) -> TokenBook:
@@ -530,9 +514,7 @@ def fit_tokens(
         raise TypeError(
             f"dataset must be a DemoDataset (with .td) or a TensorDict, got {type(dataset).__name__}."
         )
-    if isinstance(K, bool) or int(K) != K or K < 1:
-        raise ValueError(f"K must be a positive integer, got {K!r}.")
-    K = int(K)
+    K = check_int("K", K)
     encoder = StatePathEncoder() if encoder is None else encoder
     check_encoder_type(encoder)
     if len(td.batch_size) != 1 or td.batch_size[0] == 0:

@@ -1,6 +1,11 @@
-"""Thin training helpers shared by examples/ and benchmarks/."""
+"""Training loops: the token-conditioned warm-up SFT (:func:`warmup` on :func:`chunk_dataset`).
 
-from .evaluate import (
+The evaluation functions now live in :mod:`torchrl_extoken.evaluation`; they are
+re-exported here so that existing ``from torchrl_extoken.training import evaluate`` code
+keeps working.
+"""
+
+from ..evaluation import (
     SUCCESS_METRIC,
     Distinctness,
     EvalResult,
@@ -11,13 +16,11 @@ from .evaluate import (
     token_distinctness,
     uniform_tokens,
 )
-from .warmup import WarmupResult, chunk_dataset, load_checkpoint, save_checkpoint, warmup
+from .warmup import WarmupResult, chunk_dataset, warmup
 
 __all__ = [
     "WarmupResult",
     "chunk_dataset",
-    "load_checkpoint",
-    "save_checkpoint",
     "warmup",
     "EvalResult",
     "TokenSweep",

@@ -21,13 +21,11 @@ from torch import nn
 from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, INSTRUCTION_KEY
 from tqdm.auto import tqdm
 
-from ..modules.policy import MissingKeyError
+from ..checkpoint import load_checkpoint, save_checkpoint
 from ..objectives.bc import TokenBCLoss
-from ..utils import atomic_write
+from ..validation import MissingKeyError, TokenPolicy, check_index, check_int
 
-__all__ = ["WarmupResult", "chunk_dataset", "load_checkpoint", "save_checkpoint", "warmup"]
-
-CHECKPOINT_FORMAT = 1
+__all__ = ["WarmupResult", "chunk_dataset", "warmup"]
 
 
 def chunk_dataset(
@@ -99,8 +97,7 @@ def chunk_dataset(
             "chunk_dataset expects a DemoDataset or a demo TensorDict with batch [D], got "
             f"{type(dataset).__name__}."
         )
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+    chunk_size = check_int("chunk_size", chunk_size)
     for key in ("length", "task_id", ("steps", "action"), ("steps", "observation", "state")):
         if td.get(key, None) is None:
             raise MissingKeyError(
@@ -114,32 +111,24 @@ def chunk_dataset(
     if demo_indices is None:
         demos = torch.arange(num_demos)
     else:
-        demos = torch.as_tensor(demo_indices, dtype=torch.long).reshape(-1)
-        bad = (demos < 0) | (demos >= num_demos)
-        if bad.any():
-            raise ValueError(
-                f"demo_indices must lie in [0, {num_demos}) (the dataset has {num_demos} demos), "
-                f"got {demos[bad].tolist()}."
-            )
+        demos = check_index(torch.as_tensor(demo_indices).reshape(-1), num_demos,
+                            what="demo_indices", hint=f" (the dataset has {num_demos} demos)")
     if tokens is not None and hasattr(tokens, "labels") and hasattr(tokens, "demo_index"):
         # a TokenBook: labels of the demos it was fitted on, -1 (no token) elsewhere
         book = tokens
         tokens = torch.full((num_demos,), -1, dtype=torch.long)
         tokens[torch.as_tensor(book.demo_index).long()] = torch.as_tensor(book.labels).long()
     if tokens is not None:
-        tokens = torch.as_tensor(tokens)
-        if tokens.dtype.is_floating_point or tokens.dtype == torch.bool:
-            raise TypeError(f"tokens must be an integer tensor, got dtype {tokens.dtype}.")
-        tokens = tokens.reshape(-1).long()
+        tokens = torch.as_tensor(tokens).reshape(-1)
         if tokens.shape[0] != num_demos:
             raise ValueError(
                 f"tokens must hold one token per demo of the dataset ({num_demos}), "
                 f"got {tokens.shape[0]}."
             )
-        if (tokens[demos] < 0).any():
-            raise ValueError(
-                f"tokens of the selected demos must be >= 0, got {tokens[demos][tokens[demos] < 0].unique().tolist()}."
-            )
+        # -1 marks demos without a token, so only the selected ones must have one; the
+        # upper bound is the policy's K, which warmup() checks
+        check_index(tokens[demos], None, what="tokens of the selected demos")
+        tokens = tokens.long()
     if successful_only and td.get("success", None) is not None:
         demos = demos[td["success"][demos].to(torch.bool)]
     if demos.numel() == 0:
@@ -196,52 +185,6 @@ class WarmupResult:
         return [h["loss_bc"] for h in self.history]
 
 
-def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
-    """Writes ``state`` with ``torch.save`` atomically: a temp file, then ``os.replace``.
-
-    A crash mid-write leaves the previous checkpoint intact.
-
-    Args:
-        path: destination file.
-        state (dict): what to save.
-
-    Example:
-        >>> save_checkpoint("/tmp/ckpt.pt", {"step": 0})  # doctest: +SKIP
-    """
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
-
-
-def load_checkpoint(
-    path: str | os.PathLike,
-    policy: nn.Module,
-    optimizer: torch.optim.Optimizer | None = None,
-) -> dict:
-    """Loads a :func:`warmup` checkpoint into ``policy`` (and ``optimizer``).
-
-    Args:
-        path: the checkpoint file.
-        policy (nn.Module): the policy to load the weights into.
-        optimizer (torch.optim.Optimizer, optional): restored too when given.
-
-    Returns:
-        the checkpoint dict (``step``, ``seed``, ``history``, ...).
-
-    Example:
-        >>> load_checkpoint("warmup.pt", actor)["step"]  # doctest: +SKIP
-        2000
-    """
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"{str(path)!r} is not a warm-up checkpoint of format {CHECKPOINT_FORMAT} "
-            f"(got format {state.get('format')!r})."
-        )
-    policy.load_state_dict(state["policy"])
-    if optimizer is not None:
-        optimizer.load_state_dict(state["optimizer"])
-    return state
-
-
 def _batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
     # the order is a pure function of (seed, step): a resumed run sees the very batches
     # an uninterrupted one would, with no sampler state to checkpoint
@@ -290,8 +233,11 @@ def warmup(
         max_grad_norm (float, optional): gradient-norm clip; ``None`` disables it.
             Defaults to ``1.0``.
         seed (int): seeds the minibatch order. Defaults to ``0``.
-        checkpoint (path, optional): checkpoint file, written atomically every
-            ``checkpoint_every`` steps and at the end.
+        checkpoint (path, optional): checkpoint file
+            (:func:`~torchrl_extoken.checkpoint.save_checkpoint`: the policy as
+            ``"policy"``, the optimiser as ``"optimizer"``, the RNG states, and ``seed``,
+            ``batch_size``, ``num_samples``, ``history`` in ``extra``), written atomically
+            every ``checkpoint_every`` steps and at the end.
         checkpoint_every (int): steps between checkpoints. Defaults to ``500``.
         resume (bool): continue from ``checkpoint`` when the file exists. Defaults to
             ``True``.
@@ -311,51 +257,43 @@ def warmup(
         >>> actor = ExTokenActor(num_tokens=3, chunk_size=8, seed=0)  # doctest: +SKIP
         >>> result = warmup(actor, data, steps=500, checkpoint="warmup.pt")  # doctest: +SKIP
     """
-    if steps < 0:
-        raise ValueError(f"steps must be >= 0, got {steps}.")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}.")
+    steps = check_int("steps", steps, low=0)
+    batch_size = check_int("batch_size", batch_size)
     if data.batch_dims != 1 or data.batch_size[0] == 0:
         raise ValueError(f"data must be a non-empty TensorDict with batch [M], got {data.batch_size}.")
-    net = getattr(policy, "net", None)
-    if getattr(net, "use_token", False):
-        key = net.tensor_keys.exploration_token
+    if isinstance(policy, TokenPolicy) and policy.use_token:
+        key = policy.token_key
         if data.get(key, None) is None:
             raise MissingKeyError(
-                f"The policy is token-conditioned (num_tokens={net.num_tokens}) but the samples "
-                f"have no {key!r} entry: pass tokens= to chunk_dataset, or train the "
+                f"The policy is token-conditioned (num_tokens={policy.num_tokens}) but the "
+                f"samples have no {key!r} entry: pass tokens= to chunk_dataset, or train the "
                 "use_token=False baseline."
             )
-        tok = data.get(key)
-        bad = (tok < 0) | (tok >= net.num_tokens)
-        if bad.any():
-            raise ValueError(
-                f"The samples' tokens at {key!r} must lie in [0, {net.num_tokens}) (the policy's "
-                f"num_tokens), got the value(s) {tok[bad].unique().tolist()}."
-            )
+        check_index(data.get(key), policy.num_tokens, what=f"The samples' tokens at {key!r}",
+                    hint=" (the policy's num_tokens)")
     loss_fn = TokenBCLoss(policy) if loss_module is None else loss_module
     optim = torch.optim.AdamW(loss_fn.parameters(), lr=lr, weight_decay=weight_decay)
     n = data.batch_size[0]
     batch_size = min(batch_size, n)
 
     start, history = 0, []
+    run = {"seed": seed, "batch_size": batch_size, "num_samples": n}
     if checkpoint is not None and resume and Path(checkpoint).exists():
-        state = load_checkpoint(checkpoint, policy, optim)
-        if state["seed"] != seed or state["batch_size"] != batch_size or state["num_samples"] != n:
+        ckpt = load_checkpoint(checkpoint, restore_rng=False)
+        saved = {k: ckpt.extra.get(k) for k in run}
+        if saved != run:
             raise ValueError(
-                f"The checkpoint at {str(checkpoint)!r} was made with seed={state['seed']}, "
-                f"batch_size={state['batch_size']}, {state['num_samples']} samples; this call has "
+                f"The checkpoint at {str(checkpoint)!r} was made with seed={saved['seed']}, "
+                f"batch_size={saved['batch_size']}, {saved['num_samples']} samples; this call has "
                 f"seed={seed}, batch_size={batch_size}, {n} samples. Resuming would change the "
                 "minibatch order: pass the same arguments, or resume=False to start over."
             )
-        start, history = int(state["step"]), list(state["history"])
+        ckpt.restore(modules={"policy": policy}, optimizers={"optimizer": optim})
+        start, history = ckpt.step, list(ckpt.extra["history"])
 
     def _save(step: int) -> None:
-        save_checkpoint(checkpoint, {
-            "format": CHECKPOINT_FORMAT, "step": step, "seed": seed, "batch_size": batch_size,
-            "num_samples": n, "policy": policy.state_dict(), "optimizer": optim.state_dict(),
-            "history": history,
-        })
+        save_checkpoint(checkpoint, step=step, modules={"policy": policy},
+                        optimizers={"optimizer": optim}, extra={**run, "history": history})
 
     policy.train()
     bar = tqdm(range(start, steps), desc="warm-up SFT", disable=not progress, initial=start,

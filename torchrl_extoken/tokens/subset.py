@@ -1,6 +1,6 @@
 """The warm-up subset: a few demos per token, each labelled with its token.
 
-Token-conditioned SFT on this subset teaches the policy what each token means, and the
+Token-conditioned SFT on this subset (:func:`torchrl_extoken.training.warmup`) teaches the policy what each token means, and the
 selector's cross-entropy warm-up learns (initial observation -> token) from it.
 """
 
@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.utils import NestedKey
 
+from ..validation import check_int
 from .book import TokenBook, TokenWarning
 
 __all__ = ["warmup_subset", "default_warmup_per_cluster", "DEFAULT_WARMUP_PER_CLUSTER"]
@@ -82,9 +83,7 @@ def warmup_subset(
     """
     if n_per_cluster is None:
         n_per_cluster = default_warmup_per_cluster(book.suite)
-    if isinstance(n_per_cluster, bool) or int(n_per_cluster) != n_per_cluster or n_per_cluster < 1:
-        raise ValueError(f"n_per_cluster must be a positive integer, got {n_per_cluster!r}.")
-    n_per_cluster = int(n_per_cluster)
+    n_per_cluster = check_int("n_per_cluster", n_per_cluster)
     emb = book.embeddings.double()
     picked, short = [], []
     for task in book.tasks:

@@ -16,7 +16,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from .utils import check_one_of, num_tokens_of
+from ..validation import check_index, check_int, check_one_of, num_tokens_of
 
 __all__ = ["ExplorationTokenTransform", "TOKEN_SOURCES", "TOKEN_ASSIGNMENTS"]
 
@@ -102,17 +102,13 @@ class ExplorationTokenTransform(Transform):
         group_key: NestedKey = "group_id",
         group_memory: int = 65536,
     ):
-        num_tokens = num_tokens_of(num_tokens)
-        if num_tokens < 1:
-            raise ValueError(f"num_tokens (K) must be >= 1, got {num_tokens}.")
+        num_tokens = check_int("num_tokens", num_tokens_of(num_tokens))
         check_one_of("token source", source, TOKEN_SOURCES)
         check_one_of("assignment", assignment, TOKEN_ASSIGNMENTS)
         if source == "fixed":
-            if fixed_token is None or not 0 <= int(fixed_token) < int(num_tokens):
-                raise ValueError(
-                    f"fixed_token must be in [0, {num_tokens}) for source='fixed', "
-                    f"got {fixed_token!r}."
-                )
+            if fixed_token is None:
+                raise ValueError(f"source='fixed' needs a fixed_token in [0, {num_tokens}), got None.")
+            check_index(fixed_token, num_tokens, what="fixed_token", hint=" for source='fixed'")
         if source == "selector" and selector is None:
             raise ValueError("source='selector' needs a selector module (got selector=None).")
         super().__init__(in_keys=[], out_keys=[token_key, log_prob_key])
@@ -154,8 +150,7 @@ class ExplorationTokenTransform(Transform):
 
     def set_fixed_token(self, token: int) -> None:
         """Switches to ``source="fixed"`` with ``token`` (e.g. to evaluate one mode)."""
-        if not 0 <= int(token) < self.num_tokens:
-            raise ValueError(f"token must be in [0, {self.num_tokens}), got {token!r}.")
+        check_index(token, self.num_tokens, what="token")
         self.source, self.fixed_token = "fixed", int(token)
 
     # ------------------------------------------------------------------ drawing
@@ -173,13 +168,9 @@ class ExplorationTokenTransform(Transform):
                 f"The selector must write {self.token_key!r} and {self.log_prob_key!r}; "
                 f"it wrote {sorted(map(str, out.keys(True, True)))}."
             )
-        tokens = out.get(self.token_key).reshape(n).to(torch.int64)
+        tokens = check_index(out.get(self.token_key).reshape(n), self.num_tokens,
+                             what=f"The selector's tokens at {self.token_key!r}")
         log_probs = out.get(self.log_prob_key).reshape(n).to(torch.float32)
-        bad = (tokens < 0) | (tokens >= self.num_tokens)
-        if bad.any():
-            raise ValueError(
-                f"The selector produced token {int(tokens[bad][0])}, outside [0, {self.num_tokens})."
-            )
         return tokens.detach(), log_probs.detach()
 
     def _assign(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:

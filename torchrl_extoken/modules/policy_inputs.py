@@ -1,4 +1,8 @@
-"""Small input encoders of the VLA-like policy: instruction text and camera image."""
+"""Policy-input encoders of the VLA-like policy: instruction text and camera image.
+
+Not to be confused with the trajectory encoders of :mod:`torchrl_extoken.tokens.encoders`,
+which embed whole demos for clustering.
+"""
 
 from __future__ import annotations
 

@@ -1,0 +1,37 @@
+"""Evaluation on the fixed init states of a suite, with or without exploration tokens.
+
+Three concepts, one module each:
+
+* :mod:`~torchrl_extoken.evaluation.rollout`: :func:`evaluate` (every (task, init state)
+  pair of a split once, in batched envs) and :func:`evaluate_tokens` (every fixed token);
+  a periodic evaluation during RL needs only this;
+* :mod:`~torchrl_extoken.evaluation.results`: :class:`EvalResult` and :class:`TokenSweep`
+  (the argmax-mode token per task, the best-of-K oracle), and :data:`SUCCESS_METRIC`;
+* :mod:`~torchrl_extoken.evaluation.behaviour`: :func:`token_distinctness`, whether tokens
+  change end-effector paths more than sampling noise does.
+
+Example:
+    >>> from torchrl_extoken.modules import ExTokenActor
+    >>> actor = ExTokenActor(num_tokens=2, instruction="none", chunk_size=8, seed=0)
+    >>> evaluate(actor, "spatial", tasks=[0], n_init_states=2, max_steps=8,
+    ...          progress=False).success.shape
+    torch.Size([1, 2])
+"""
+
+from .behaviour import Distinctness, path_distance, token_distinctness
+from .results import NO_TOKEN, SUCCESS_METRIC, EvalResult, TokenSweep, token_table
+from .rollout import evaluate, evaluate_tokens, uniform_tokens
+
+__all__ = [
+    "EvalResult",
+    "TokenSweep",
+    "Distinctness",
+    "evaluate",
+    "evaluate_tokens",
+    "token_distinctness",
+    "path_distance",
+    "uniform_tokens",
+    "token_table",
+    "SUCCESS_METRIC",
+    "NO_TOKEN",
+]

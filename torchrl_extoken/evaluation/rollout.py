@@ -1,0 +1,490 @@
+"""The evaluation rollout: every (task, init state) pair of a split once, in batched envs.
+
+:func:`evaluate` runs every pair exactly once, all in one natively batched
+:class:`~torchrl_extoken.envs.LiberoLikeEnv` (or a few batches), with the policy's argmax
+action by default; :func:`evaluate_tokens` repeats that for every fixed token. A periodic
+evaluation during RL needs this module only (and the result containers it returns).
+
+``split="eval"`` (the default) uses the eval init states, which are disjoint from the
+``"train"`` states that demos and RL use.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm.auto import tqdm
+
+from ..envs.batched_env import LiberoLikeEnv
+from ..envs.layout import STATE_DIM
+from ..envs.suites import N_INIT_STATES, SPLITS, Suite, get_suite, init_states
+from ..transforms import ExplorationTokenTransform, make_chunked_env
+from ..validation import PolicyInterface, check_int, check_one_of, num_tokens_of, policy_interface
+from .results import NO_TOKEN, EvalResult, TokenSweep, token_table
+
+__all__ = ["evaluate", "evaluate_tokens", "uniform_tokens"]
+
+
+def uniform_tokens(K: int, n_tasks: int, n_init_states: int, seed: int = 0) -> torch.Tensor:
+    """The uniform random tokens :func:`evaluate` uses for ``tokens="uniform"``.
+
+    One draw per (task row, init state), from a generator seeded with ``seed``, so the
+    tokens do not depend on how episodes are batched. Pass the result to
+    :meth:`~torchrl_extoken.evaluation.TokenSweep.select` to read the uniform-token episodes from a sweep.
+
+    Args:
+        K (int): number of tokens.
+        n_tasks (int): task rows.
+        n_init_states (int): init states per task.
+        seed (int): the evaluation seed. Defaults to ``0``.
+
+    Returns:
+        int64 ``[n_tasks, n_init_states]`` in ``[0, K)``.
+
+    Example:
+        >>> uniform_tokens(6, 2, 3, seed=0).shape
+        torch.Size([2, 3])
+    """
+    K = check_int("K", num_tokens_of(K))
+    gen = torch.Generator().manual_seed(int(seed))
+    return torch.randint(K, (check_int("n_tasks", n_tasks), check_int("n_init_states", n_init_states)),
+                         generator=gen)
+
+
+# ----------------------------------------------------------------------------- env pieces
+class _TokenTable(TensorDictModuleBase):
+    """A token selector that looks an episode's token up by ``(task_id, init_id)``.
+
+    It plugs a precomputed token table into :class:`ExplorationTokenTransform`'s selector
+    interface, so evaluation assigns tokens through the same transform RL uses.
+    """
+
+    def __init__(self, table: torch.Tensor, log_prob: float, token_key, log_prob_key):
+        super().__init__()
+        self.in_keys = ["task_id", "init_id"]
+        self.out_keys = [token_key, log_prob_key]
+        self.table = table  # [n_suite_tasks, n_init], -1 where a task is not evaluated
+        self.log_prob = float(log_prob)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        task = td.get("task_id").reshape(-1)
+        init = td.get("init_id").reshape(-1)
+        tok = self.table[task, init]
+        td.set(self.out_keys[0], tok.reshape(-1, 1))
+        td.set(self.out_keys[1], torch.full((tok.numel(), 1), self.log_prob))
+        return td
+
+
+class _EpisodeRecorder(Transform):
+    """Counts executed env steps (and optionally keeps the states) of every sub-env.
+
+    It sits *before* the chunking transform, so it runs once per env step, and reads the
+    partial-step mask (``"_step"``) that marks the sub-envs actually stepped. Its buffers
+    live in one dict that is mutated in place: TorchRL rebuilds a transform's parent env
+    from shallow copies of the preceding transforms, and the copies must share the buffers.
+    """
+
+    def __init__(self, record_states: bool):
+        super().__init__(in_keys=[], out_keys=[])
+        self.log = {"record": bool(record_states), "steps": None, "states": []}
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+        # evaluation always resets the whole batch at once
+        n = tensordict_reset.batch_size[0]
+        self.log["steps"] = torch.zeros(n, dtype=torch.int64)
+        self.log["states"].clear()
+        if self.log["record"]:
+            self.log["states"].append(tensordict_reset.get(("observation", "state")).clone())
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
+        active = tensordict.get("_step", None)
+        n = next_tensordict.batch_size[0]
+        active = (torch.ones(n, dtype=torch.bool) if active is None
+                  else active.reshape(n, -1).any(-1).cpu())
+        self.log["steps"] += active
+        if self.log["record"]:
+            # masked sub-envs are frozen by the env, so their state simply repeats
+            self.log["states"].append(next_tensordict.get(("observation", "state")).clone())
+        return next_tensordict
+
+
+
+@dataclass
+class _TokenPlan:
+    """How the episodes get their tokens: a table per (task row, init), or none."""
+
+    table: torch.Tensor | None  # int64 [n_tasks, n_init]; None for a policy without tokens
+    source: str  # EvalResult.token_source
+    log_prob: float
+
+
+@dataclass
+class _Episodes:
+    """The outcome of every (task row, init) episode, filled batch by batch."""
+
+    success: torch.Tensor
+    diverged: torch.Tensor
+    lengths: torch.Tensor
+    tokens: torch.Tensor
+    paths: torch.Tensor | None
+
+    @classmethod
+    def empty(cls, n_tasks: int, n_init: int, horizon: int, record_paths: bool) -> _Episodes:
+        def zeros(dtype):
+            return torch.zeros(n_tasks, n_init, dtype=dtype)
+
+        return cls(
+            success=zeros(torch.bool), diverged=zeros(torch.bool), lengths=zeros(torch.long),
+            tokens=torch.full((n_tasks, n_init), NO_TOKEN, dtype=torch.long),
+            paths=torch.zeros(n_tasks, n_init, horizon + 1, STATE_DIM) if record_paths else None,
+        )
+
+    def store(self, cells, ok, div, tok, log: dict) -> None:
+        """Writes batch episode ``j`` into cell ``cells[j] = (row, init)``."""
+        states = torch.stack(log["states"], 1) if self.paths is not None else None
+        for j, (r, i) in enumerate(cells):
+            self.success[r, i], self.diverged[r, i] = ok[j], div[j]
+            self.lengths[r, i], self.tokens[r, i] = log["steps"][j], tok[j]
+            if states is not None:
+                p = states[j, : self.paths.shape[2]]
+                self.paths[r, i, : p.shape[0]] = p
+                self.paths[r, i, p.shape[0]:] = p[-1]
+
+
+# ----------------------------------------------------------------------------- evaluate
+def _task_ids(s: Suite, tasks: Sequence[int | str] | None) -> list[int]:
+    """Suite-local ids of ``tasks`` (ids or names), in the given order."""
+    if tasks is None:
+        return list(range(len(s.tasks)))
+    task_ids = [s.resolve_task(t) for t in tasks]
+    if not task_ids:
+        raise ValueError("tasks must name at least one task.")
+    if len(set(task_ids)) != len(task_ids):
+        raise ValueError(f"tasks must be distinct, got {task_ids}.")
+    return task_ids
+
+
+def _check_policy(actor, s: Suite, task_ids: list[int]) -> PolicyInterface:
+    """The policy's declared interface, checked against the tasks it is evaluated on."""
+    policy = policy_interface(actor)
+    table = policy.task_table_size
+    if table is not None and max(task_ids) >= table:
+        raise ValueError(
+            f"The policy looks tasks up in a table of num_tasks={table}, but suite "
+            f"{s.name!r} task id {max(task_ids)} is evaluated: build it with num_tasks >= "
+            f"{max(task_ids) + 1} (the suite has {len(s.tasks)} tasks)."
+        )
+    return policy
+
+
+def _token_plan(tokens, policy: PolicyInterface, n_tasks: int, n_init: int, seed: int) -> _TokenPlan:
+    """Validates ``tokens`` against the policy, before any env is built."""
+    k = policy.num_tokens
+    if tokens is None:
+        if policy.use_token:
+            raise ValueError(
+                f"The policy is token-conditioned (K={k}) but tokens=None: pass tokens="
+                "'uniform', a token id, or a token tensor (tokens=None is for the "
+                "use_token=False baseline)."
+            )
+        return _TokenPlan(None, "none", 0.0)
+    if not policy.use_token:
+        raise ValueError(
+            f"The policy takes no exploration token (use_token=False) but tokens={tokens!r} "
+            "was given: pass tokens=None for the baseline."
+        )
+    if isinstance(tokens, str):
+        if tokens != "uniform":
+            raise ValueError(f"Unknown tokens {tokens!r}; expected None, 'uniform', an int or "
+                             "a LongTensor.")
+        return _TokenPlan(uniform_tokens(k, n_tasks, n_init, seed), "uniform", -math.log(k))
+    table = token_table(tokens, k, n_tasks, n_init)
+    source = {0: "fixed", 1: "per_task"}.get(torch.as_tensor(tokens).ndim, "per_episode")
+    return _TokenPlan(table, source, 0.0)
+
+
+def _make_env(s: Suite, task_ids, split, n_init, n_envs, max_steps, policy: PolicyInterface,
+              plan: _TokenPlan, seed: int, record_paths: bool):
+    """The chunked, token-assigning eval env and the recorder inside it."""
+    base = LiberoLikeEnv(
+        s.name, num_envs=n_envs, tasks=task_ids, split=split, init_state_mode="cycle",
+        n_init_states=n_init, instruction_key=policy.instruction_key, max_steps=max_steps,
+    )
+    recorder = _EpisodeRecorder(record_paths)
+    env = make_chunked_env(TransformedEnv(base, recorder), policy.chunk_size)
+    if plan.table is not None:
+        full = torch.full((len(s.tasks), n_init), NO_TOKEN, dtype=torch.long)
+        full[torch.tensor(task_ids)] = plan.table
+        env.append_transform(ExplorationTokenTransform(
+            policy.num_tokens, source="selector", seed=seed, token_key=policy.token_key,
+            selector=_TokenTable(full, plan.log_prob, policy.token_key,
+                                 "exploration_token_log_prob"),
+        ))
+    env.set_seed(int(seed))
+    return env, recorder, base.max_steps
+
+
+def _run_batch(env, actor, batch, n_real: int, *, token_key, with_tokens: bool,
+               max_decisions: int, chunk: int, bar) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rolls one batch of forced (task, init) pairs out until every episode has ended.
+
+    Returns ``(success, diverged, token)``, each ``[n_envs]``.
+    """
+    # a short last batch is padded with wrapped-around pairs that stay frozen from the
+    # start; set_reset_targets reaches the base env through the wrappers, and the check
+    # below makes sure every sub-env starts where it must
+    n_envs = len(batch)
+    want_task = torch.tensor([p[0] for p in batch])
+    want_init = torch.tensor([p[1] for p in batch])
+    env.set_reset_targets(want_task, want_init)
+    td = env.reset()
+    got_task, got_init = td["task_id"].reshape(-1), td["init_id"].reshape(-1)
+    if (got_task != want_task).any() or (got_init != want_init).any():
+        raise RuntimeError(
+            f"The env did not start from the forced (task, init) pairs {batch} but from "
+            f"{list(zip(got_task.tolist(), got_init.tolist()))}."
+        )
+    done = torch.zeros(n_envs, dtype=torch.bool)
+    done[n_real:] = True
+    ok = torch.zeros(n_envs, dtype=torch.bool)
+    div = torch.zeros(n_envs, dtype=torch.bool)
+    tok = td.get(token_key).reshape(-1) if with_tokens else torch.full((n_envs,), NO_TOKEN)
+    for _ in range(max_decisions):
+        if done.all():
+            break
+        td.set("_step", ~done)
+        td = env.step(actor(td))
+        nxt = td.get("next")
+        ended = nxt.get("done").reshape(-1) & ~done
+        ok |= nxt.get("success").reshape(-1) & ended
+        div |= nxt.get("diverged").reshape(-1) & ended
+        done |= ended
+        bar.update(int(ended[:n_real].sum()))
+        td = env.step_mdp(td)
+    if not done.all():
+        raise RuntimeError(
+            f"{int((~done).sum())} episodes did not end within {max_decisions} decisions "
+            f"of {chunk} steps."
+        )
+    return ok, div, tok
+
+
+@contextlib.contextmanager
+def _eval_mode(actor):
+    """Puts a module policy in eval mode, and back in train mode afterwards if it was."""
+    was_training = getattr(actor, "training", False)
+    if hasattr(actor, "eval"):
+        actor.eval()
+    try:
+        yield
+    finally:
+        if was_training and hasattr(actor, "train"):
+            actor.train()
+
+
+def _task_frames(s: Suite, task_ids, split: str, n_init: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each episode's task frame: origin ``[n_tasks, n_init, 3]`` and yaw ``[n_tasks, n_init]``."""
+    origin = torch.zeros(len(task_ids), n_init, 3)
+    yaw = torch.zeros(len(task_ids), n_init)
+    for r, t in enumerate(task_ids):
+        layouts = init_states(s.name, t, split, n_init)[0]
+        for i in range(n_init):
+            o, y = s.tasks[t].frame(layouts[i])
+            origin[r, i] = torch.as_tensor(np.asarray(o), dtype=torch.float32)
+            yaw[r, i] = float(y)
+    return origin, yaw
+
+
+def evaluate(
+    actor,
+    suite: str,
+    *,
+    tokens: str | int | torch.Tensor | None = "uniform",
+    split: str = "eval",
+    n_init_states: int = 50,
+    tasks: Sequence[int | str] | None = None,
+    seed: int = 0,
+    deterministic: bool = True,
+    record_paths: bool = False,
+    progress: bool = True,
+    num_envs: int | None = None,
+    max_steps: int | None = None,
+) -> EvalResult:
+    """Evaluates a policy once on every (task, init state) pair of a split.
+
+    One :class:`~torchrl_extoken.envs.LiberoLikeEnv` steps ``num_envs`` episodes together,
+    wrapped in :func:`~torchrl_extoken.transforms.make_chunked_env` (one decision executes
+    ``actor.chunk_size`` env steps) and an
+    :class:`~torchrl_extoken.transforms.ExplorationTokenTransform`. Every pair runs exactly
+    once: each batch is reset onto its pairs (:meth:`~torchrl_extoken.envs.LiberoLikeEnv.set_reset_targets`)
+    and the ids the env reports are checked. A batch runs until
+    every episode is done, with finished episodes frozen (TorchRL's ``"_step"`` mask), so
+    they cost no simulation; a short last batch is padded with episodes frozen from the
+    start.
+
+    Success is ``"success"`` at the episode's end, which equals success at any time (the
+    env terminates on success), see :data:`~torchrl_extoken.evaluation.SUCCESS_METRIC`.
+
+    **Reproducibility.** Init states are fixed per split; ``"uniform"`` tokens are drawn
+    from ``seed`` per (task, init) pair, independently of ``num_envs``. With
+    ``deterministic=True`` (default; per-element argmax bins) nothing else is random.
+    With ``deterministic=False`` actions are sampled from torch's generator seeded with
+    ``seed`` (the global RNG state is restored afterwards); the draws then also depend on
+    ``num_envs``.
+
+    Args:
+        actor: the policy, e.g. an :class:`~torchrl_extoken.modules.ExTokenActor`: a
+            :class:`~torchrl_extoken.validation.TokenPolicy`, or any
+            :class:`~torchrl_extoken.validation.ChunkPolicy` (a TensorDict module with
+            ``chunk_size`` that writes an action chunk ``[N, chunk_size, 4]``), which is
+            then run without tokens.
+        suite (str): ``"spatial"``, ``"object"``, ``"goal"`` or ``"long"``.
+
+    Keyword Args:
+        tokens: the exploration token of each episode:
+
+            * ``None``: no token (the ``use_token=False`` baseline);
+            * ``"uniform"``: a uniform random token in ``[0, K)`` per episode (default);
+            * an ``int`` ``k``: token ``k`` for every episode;
+            * an int64 tensor ``[n_tasks]``: one token per task (e.g. the argmax-mode
+              token from :meth:`~torchrl_extoken.evaluation.TokenSweep.best_token_per_task`);
+            * an int64 tensor ``[n_tasks, n_init_states]``: one token per episode.
+
+        split (str): ``"eval"`` (default; disjoint from the train states) or ``"train"``.
+        n_init_states (int): the first ``n`` init states of each task. Defaults to ``50``.
+        tasks (sequence of int or str, optional): task ids or names; default: every task.
+            Rows of the result follow this order.
+        seed (int): seeds the uniform tokens and action sampling. Defaults to ``0``.
+        deterministic (bool): argmax actions (``ExplorationType.DETERMINISTIC``) or
+            samples (``RANDOM``). Defaults to ``True``.
+        record_paths (bool): keep every state of every episode (for behaviour analysis,
+            :meth:`~torchrl_extoken.evaluation.EvalResult.task_frame_paths`, :meth:`~torchrl_extoken.evaluation.EvalResult.trajectories`).
+            Defaults to ``False``.
+        progress (bool): show a tqdm bar of finished episodes. Defaults to ``True``.
+        num_envs (int, optional): episodes stepped together; default: all pairs in one
+            batch. Smaller values run several balanced batches.
+        max_steps (int, optional): override the suite's episode length (tests, smoke runs).
+
+    Returns:
+        an :class:`~torchrl_extoken.evaluation.EvalResult`.
+
+    Raises:
+        ValueError: unknown suite or split, a token out of ``[0, K)``, a token tensor of the
+            wrong shape, tokens for a policy without tokens or none for one with tokens.
+
+    Examples:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> actor = ExTokenActor(num_tokens=3, instruction="none", chunk_size=8, seed=0)
+        >>> r = evaluate(actor, "spatial", tasks=[0, 1], n_init_states=3, max_steps=16,
+        ...              progress=False)
+        >>> r.success.shape, r.tokens.shape, r.lengths.max().item()
+        (torch.Size([2, 3]), torch.Size([2, 3]), 16)
+        >>> evaluate(actor, "spatial", tokens=torch.tensor([0, 2]), tasks=[0, 1],
+        ...          n_init_states=3, max_steps=16, progress=False).tokens[:, 0].tolist()
+        [0, 2]
+    """
+    t0 = time.perf_counter()
+    s = get_suite(suite)  # raises on an unknown suite
+    check_one_of("split", split, SPLITS)
+    n_init = check_int("n_init_states", n_init_states)
+    if n_init > N_INIT_STATES:
+        raise ValueError(
+            f"n_init_states={n_init} exceeds the {N_INIT_STATES} fixed init states per task "
+            "and split."
+        )
+    task_ids = _task_ids(s, tasks)
+    policy = _check_policy(actor, s, task_ids)
+    plan = _token_plan(tokens, policy, len(task_ids), n_init, seed)
+
+    # every (task, init) pair once, in balanced batches; sub-env j of batch b runs pair
+    # b * n_envs + j
+    pairs = [(r, t, i) for r, t in enumerate(task_ids) for i in range(n_init)]
+    n_pairs = len(pairs)
+    n_envs = n_pairs if num_envs is None else check_int("num_envs", num_envs)
+    n_batches = math.ceil(n_pairs / min(n_envs, n_pairs))
+    n_envs = math.ceil(n_pairs / n_batches)
+    env, recorder, horizon = _make_env(s, task_ids, split, n_init, n_envs, max_steps, policy,
+                                       plan, seed, record_paths)
+    episodes = _Episodes.empty(len(task_ids), n_init, horizon, record_paths)
+    max_decisions = math.ceil(horizon / policy.chunk_size) + 1
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    bar = tqdm(total=n_pairs, desc=f"eval[{suite}/{split}/{plan.source}]", disable=not progress,
+               leave=False)
+    try:
+        with (_eval_mode(actor), torch.random.fork_rng(devices=[]), torch.no_grad(),
+              set_exploration_type(mode)):
+            torch.manual_seed(int(seed))
+            for b in range(n_batches):
+                first = b * n_envs
+                n_real = min(n_envs, n_pairs - first)
+                batch = [pairs[(first + j) % n_pairs] for j in range(n_envs)]
+                ok, div, tok = _run_batch(
+                    env, actor, [(t, i) for _, t, i in batch], n_real,
+                    token_key=policy.token_key, with_tokens=plan.table is not None,
+                    max_decisions=max_decisions, chunk=policy.chunk_size, bar=bar,
+                )
+                episodes.store([(r, i) for r, _, i in batch[:n_real]], ok, div, tok,
+                               recorder.log)
+    finally:
+        bar.close()
+        env.close()
+
+    origin, yaw = _task_frames(s, task_ids, split, n_init)
+    return EvalResult(
+        suite=suite, split=split, task_ids=task_ids, task_names=[s.task_names[t] for t in task_ids],
+        success=episodes.success, tokens=episodes.tokens, lengths=episodes.lengths,
+        diverged=episodes.diverged, token_source=plan.source, deterministic=bool(deterministic),
+        seed=int(seed), max_steps=horizon, chunk_size=policy.chunk_size,
+        wall_time_s=time.perf_counter() - t0, state_paths=episodes.paths, frame_origin=origin,
+        frame_yaw=yaw,
+    )
+
+
+def evaluate_tokens(actor, suite: str, K: int | None = None, **kwargs) -> TokenSweep:
+    """Evaluates every fixed token ``k`` in ``0 .. K-1`` on the same init states.
+
+    Args:
+        actor: a token-conditioned policy (see :func:`evaluate`).
+        suite (str): the suite.
+        K (int or TokenBook, optional): tokens to sweep (an int, or a TokenBook-like
+            object to read ``K`` from); default: the actor's ``num_tokens``.
+
+    Keyword Args:
+        **kwargs: forwarded to :func:`evaluate` (``split``, ``n_init_states``, ``tasks``,
+            ``seed``, ``deterministic``, ``record_paths``, ``progress``, ``num_envs``,
+            ``max_steps``); not ``tokens``.
+
+    Returns:
+        a :class:`~torchrl_extoken.evaluation.TokenSweep`; ``.success`` is bool ``[K, n_tasks, n_init]``.
+
+    Example:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> actor = ExTokenActor(num_tokens=2, instruction="none", chunk_size=8, seed=0)
+        >>> evaluate_tokens(actor, "spatial", tasks=[0], n_init_states=2, max_steps=8,
+        ...                 progress=False).success.shape
+        torch.Size([2, 1, 2])
+    """
+    if "tokens" in kwargs:
+        raise TypeError("evaluate_tokens() sweeps every token itself: do not pass tokens=.")
+    policy = policy_interface(actor)
+    if not policy.use_token:
+        raise ValueError("evaluate_tokens() needs a token-conditioned policy (use_token=True).")
+    n_actor = policy.num_tokens
+    K = n_actor if K is None else check_int("K", num_tokens_of(K))
+    if K > n_actor:
+        raise ValueError(f"K={K} exceeds the policy's num_tokens={n_actor}: tokens lie in "
+                         f"[0, {n_actor}).")
+    return TokenSweep([evaluate(actor, suite, tokens=k, **kwargs) for k in range(K)])
+

@@ -1,0 +1,19 @@
+"""TorchRL transforms: exploration tokens per episode, and action chunks per decision.
+
+Both work on any TorchRL env (the embedded suite, ``LiberoEnv``, ...):
+
+* :class:`ExplorationTokenTransform` draws a token at reset and holds it for the episode;
+* :class:`ChunkedAction` / :func:`make_chunked_env` make one policy decision execute an
+  ``H``-step action chunk.
+"""
+
+from .chunking import ChunkedAction, make_chunked_env
+from .exploration_token import TOKEN_ASSIGNMENTS, TOKEN_SOURCES, ExplorationTokenTransform
+
+__all__ = [
+    "ExplorationTokenTransform",
+    "TOKEN_SOURCES",
+    "TOKEN_ASSIGNMENTS",
+    "ChunkedAction",
+    "make_chunked_env",
+]

@@ -1,0 +1,323 @@
+"""Argument checks, errors and the policy interface that several layers share.
+
+Every layer of the package (envs, tokens, modules, transforms, objectives, training,
+evaluation) validates its inputs with these helpers, so a bad value gets the same clear
+message wherever it enters: what the value is, what was given, what was expected.
+
+* :class:`MissingKeyError`: a tensordict lacks an entry a module reads.
+* :func:`check_index`: the one check that integer ids (exploration tokens, task ids) lie
+  in ``[0, n)``.
+* :func:`check_integer`, :func:`check_int`, :func:`check_one_of`, :func:`check_finite`,
+  :func:`num_tokens_of`: dtype, integer, choice and finiteness checks, and the reader of
+  ``K``.
+* :class:`ChunkPolicy`, :class:`TokenPolicy` and :func:`policy_interface`: what code that
+  runs a policy (the rollout, the warm-up) may read from it.
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import torch
+from tensordict.utils import NestedKey
+from torchrl.data.vla.schema import INSTRUCTION_KEY
+
+__all__ = [
+    "MissingKeyError",
+    "check_index",
+    "check_integer",
+    "check_int",
+    "check_one_of",
+    "check_finite",
+    "num_tokens_of",
+    "ChunkPolicy",
+    "TokenPolicy",
+    "PolicyInterface",
+    "policy_interface",
+]
+
+
+class MissingKeyError(KeyError):
+    """A ``KeyError`` whose message prints as written (``KeyError`` quotes its message).
+
+    Example:
+        >>> str(MissingKeyError("no 'action' entry"))
+        "no 'action' entry"
+    """
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def check_integer(values, *, what: str) -> torch.Tensor:
+    """Returns ``values`` as an int64 tensor, or raises a ``TypeError`` for non-integer dtypes.
+
+    Args:
+        values: an int, a sequence of ints or a tensor.
+
+    Keyword Args:
+        what (str): what the values are, for the message.
+
+    Example:
+        >>> check_integer([0.5], what="task ids")
+        Traceback (most recent call last):
+        ...
+        TypeError: task ids must be an integer tensor, got dtype torch.float32.
+    """
+    t = torch.as_tensor(values)
+    if t.dtype.is_floating_point or t.dtype == torch.bool or t.is_complex():
+        raise TypeError(f"{what} must be an integer tensor, got dtype {t.dtype}.")
+    return t.long()
+
+
+def check_index(values, size: int | None, *, what: str, hint: str = "") -> torch.Tensor:
+    """Checks that ``values`` are integer ids in ``[0, size)`` and returns them as int64.
+
+    This is the single "token in ``[0, K)``" check of the package; it serves task ids and
+    other table indices as well.
+
+    Args:
+        values: an int, a sequence of ints or an integer tensor.
+        size (int, optional): the exclusive upper bound (``K`` for exploration tokens);
+            ``None`` checks ``values >= 0`` only.
+
+    Keyword Args:
+        what (str): what the values are, for the message (e.g. ``"The exploration token
+            at key 'exploration_token'"``).
+        hint (str): appended to the bound in the message, e.g. ``" (the policy's K)"``.
+
+    Returns:
+        an int64 tensor of the same shape.
+
+    Raises:
+        TypeError: for a floating-point, complex or bool dtype.
+        ValueError: naming the values outside the range.
+
+    Examples:
+        >>> check_index([0, 2], 3, what="tokens").tolist()
+        [0, 2]
+        >>> check_index([3, -1], 3, what="tokens")
+        Traceback (most recent call last):
+        ...
+        ValueError: tokens must lie in [0, 3), got the value(s) [-1, 3].
+    """
+    t = check_integer(values, what=what)
+    bad = (t < 0) if size is None else (t < 0) | (t >= size)
+    if bad.any():
+        bound = "be >= 0" if size is None else f"lie in [0, {size})"
+        raise ValueError(f"{what} must {bound}{hint}, got the value(s) {t[bad].unique().tolist()}.")
+    return t
+
+
+def check_int(name: str, value, low: int = 1) -> int:
+    """Returns ``value`` as an ``int`` if it is an integer ``>= low``, else raises.
+
+    Args:
+        name (str): the argument's name, for the message.
+        value: the value given (``bool`` is refused; integral floats such as ``3.0`` pass).
+        low (int): the smallest accepted value. Defaults to ``1``.
+
+    Example:
+        >>> check_int("num_envs", 0)
+        Traceback (most recent call last):
+        ...
+        ValueError: num_envs must be an integer >= 1, got 0.
+    """
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not ok or int(value) != value or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}.")
+    return int(value)
+
+
+def check_one_of(what: str, value, choices) -> None:
+    """Raises a ``ValueError`` naming ``value`` unless it is one of ``choices``.
+
+    Args:
+        what (str): what the value is, for the message (e.g. ``"split"``).
+        value: the value given.
+        choices: the accepted values.
+
+    Example:
+        >>> check_one_of("split", "test", ("train", "eval"))
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown split 'test'; expected one of ('train', 'eval').
+    """
+    if value not in choices:
+        raise ValueError(f"Unknown {what} {value!r}; expected one of {tuple(choices)}.")
+
+
+def check_finite(value: torch.Tensor, what: str, *, event_dims: int = 1) -> torch.Tensor:
+    """Raises a ``ValueError`` naming the batch rows where ``value`` holds NaN or inf.
+
+    Integer tensors pass unchecked (they cannot hold either).
+
+    Args:
+        value (torch.Tensor): ``[*batch, *event]``.
+        what (str): what the value is, for the message (e.g. ``"The state at key
+            ('observation', 'state')"``).
+
+    Keyword Args:
+        event_dims (int): trailing dims of one element (``1`` for a state vector, ``3``
+            for an image). Defaults to ``1``.
+
+    Example:
+        >>> check_finite(torch.tensor([[0.0, float("nan")]]), "The state")
+        Traceback (most recent call last):
+        ...
+        ValueError: The state holds NaN or infinite values at batch row(s) [0] (of 1); expected finite values.
+    """
+    if not (value.is_floating_point() or value.is_complex()):
+        return value
+    finite = torch.isfinite(value)
+    if not bool(finite.all()):
+        n_batch = value.shape[: max(value.ndim - event_dims, 0)].numel()
+        rows = torch.nonzero(~finite.reshape(n_batch, -1).all(1)).flatten()
+        raise ValueError(
+            f"{what} holds NaN or infinite values at batch row(s) {rows[:10].tolist()} (of "
+            f"{n_batch}); expected finite values."
+        )
+    return value
+
+
+def num_tokens_of(source) -> int:
+    """The number of exploration tokens ``K`` that ``source`` declares.
+
+    Accepts an ``int``, or any object with an integer ``K`` or ``num_tokens`` attribute
+    (a :class:`~torchrl_extoken.tokens.TokenBook`, an
+    :class:`~torchrl_extoken.modules.ExTokenPolicyNet`, an
+    :class:`~torchrl_extoken.modules.ExTokenActor`, an exploration-token transform, ...).
+
+    Args:
+        source: an ``int`` or an object exposing ``num_tokens`` / ``K``.
+
+    Example:
+        >>> num_tokens_of(4)
+        4
+    """
+    if isinstance(source, bool):
+        raise TypeError(f"Expected a number of tokens, got the bool {source!r}.")
+    if isinstance(source, int):
+        return source
+    # a TokenBook's K is an attribute (its num_tokens(task) is a per-task method)
+    for attr in ("K", "num_tokens"):
+        value = getattr(source, attr, None)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    raise TypeError(
+        f"Cannot read a number of exploration tokens from {type(source).__name__}: expected "
+        "an int or an object with an integer 'K' or 'num_tokens' attribute."
+    )
+
+
+# ----------------------------------------------------------------------------- policies
+@runtime_checkable
+class ChunkPolicy(Protocol):
+    """A TensorDict policy that writes an action chunk of ``chunk_size`` env steps.
+
+    The least a policy needs to be rolled out by
+    :func:`~torchrl_extoken.evaluation.evaluate`: it reads ``in_keys`` and writes the chunk
+    ``[*batch, chunk_size, action_dim]``. A policy that reads
+    ``"language_instruction"`` lists it in ``in_keys``.
+
+    Example:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> isinstance(ExTokenActor(num_tokens=2, chunk_size=4), ChunkPolicy)
+        True
+    """
+
+    chunk_size: int
+    in_keys: Sequence[NestedKey]
+
+
+@runtime_checkable
+class TokenPolicy(ChunkPolicy, Protocol):
+    """A :class:`ChunkPolicy` that declares how it is conditioned.
+
+    :class:`~torchrl_extoken.modules.ExTokenActor` implements it. Code that runs a policy
+    reads these attributes instead of reaching into the policy's network.
+
+    Attributes:
+        use_token (bool): whether it reads an exploration token (``False``: the baseline).
+        num_tokens (int): ``K``, tokens it accepts, ``[0, K)`` (``0`` for the baseline).
+        token_key (NestedKey): where it reads the token.
+        instruction_key (NestedKey or None): where it reads the instruction string, or
+            ``None`` when it reads none.
+        task_table_size (int or None): rows of the table it looks ``"task_id"`` up in, or
+            ``None`` when it reads no task id.
+
+    Example:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> isinstance(ExTokenActor(num_tokens=2, chunk_size=4), TokenPolicy)
+        True
+    """
+
+    use_token: bool
+    num_tokens: int
+    token_key: NestedKey
+    instruction_key: NestedKey | None
+    task_table_size: int | None
+
+
+@dataclass(frozen=True)
+class PolicyInterface:
+    """What :func:`policy_interface` read from a policy, validated.
+
+    Attributes:
+        chunk_size (int): env steps per decision.
+        use_token (bool): whether it reads an exploration token.
+        num_tokens (int): ``K`` (``0`` when ``use_token`` is ``False``).
+        token_key (NestedKey): where it reads the token.
+        instruction_key (NestedKey or None): where it reads the instruction, or ``None``.
+        task_table_size (int or None): task ids it can look up, or ``None``.
+
+    Example:
+        >>> PolicyInterface(8, False, 0, "exploration_token", None, None).use_token
+        False
+    """
+
+    chunk_size: int
+    use_token: bool
+    num_tokens: int
+    token_key: NestedKey
+    instruction_key: NestedKey | None
+    task_table_size: int | None
+
+
+def policy_interface(actor) -> PolicyInterface:
+    """Reads the declared interface of a policy: a :class:`TokenPolicy` or a :class:`ChunkPolicy`.
+
+    A plain :class:`ChunkPolicy` is read as an unconditioned policy (no token, no task
+    table) that reads the instruction when ``"language_instruction"`` is in its
+    ``in_keys``.
+
+    Args:
+        actor: the policy.
+
+    Raises:
+        TypeError: when ``actor`` declares no ``chunk_size`` or ``in_keys``.
+        ValueError: for a ``chunk_size`` that is not a positive integer, or a
+            token-conditioned policy with ``num_tokens < 1``.
+
+    Example:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> policy_interface(ExTokenActor(num_tokens=3, instruction="none", chunk_size=4))
+        PolicyInterface(chunk_size=4, use_token=True, num_tokens=3, token_key='exploration_token', instruction_key=None, task_table_size=None)
+    """
+    if not isinstance(actor, ChunkPolicy):
+        raise TypeError(
+            f"{type(actor).__name__} is not a chunk policy: it must declare chunk_size (the env "
+            "steps one decision executes) and in_keys (see torchrl_extoken.validation.ChunkPolicy)."
+        )
+    chunk = check_int("chunk_size", actor.chunk_size)
+    if isinstance(actor, TokenPolicy):
+        use_token = bool(actor.use_token)
+        k = check_int("num_tokens", actor.num_tokens) if use_token else 0
+        return PolicyInterface(chunk, use_token, k, actor.token_key, actor.instruction_key,
+                               actor.task_table_size)
+    reads_text = INSTRUCTION_KEY in list(actor.in_keys or [])
+    return PolicyInterface(chunk, False, 0, "exploration_token",
+                           INSTRUCTION_KEY if reads_text else None, None)
