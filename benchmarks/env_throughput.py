@@ -3,7 +3,7 @@
 Measures env-steps/s (one env step = ``frame_skip`` MuJoCo steps) with random actions:
 
 * a raw ``mujoco.mj_step`` loop on the same scene (one MjData, no Python per sub-step);
-* :class:`~torchrl_extoken.envs.LiberoLikeEnv` at N = 1, 16, 64 and 256, with the
+* :class:`~torchrl_extoken.envs.LiberoLikeEnv` (:func:`~torchrl_extoken.recipes.make_env`) at N = 1, 16, 64 and 256, with the
   instruction strings (the default) and without them (``instruction_key=None``);
 * ``ParallelEnv(2)`` of batched envs at N = 64 and 256 per worker, with TorchRL's
   default shared buffers and with ``use_buffers=False``.
@@ -19,16 +19,16 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import platform
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import torch
 
-from torchrl_extoken.envs import LiberoLikeEnv, get_suite, init_states
+from torchrl_extoken.envs import get_suite, init_states
 from torchrl_extoken.envs.layout import apply_layout
 from torchrl_extoken.envs.scene import (
     SceneConfig,
@@ -36,7 +36,7 @@ from torchrl_extoken.envs.scene import (
     build_model,
 )
 from torchrl_extoken.envs.sim import set_control
-from torchrl_extoken.utils import atomic_write, atomic_write_json
+from torchrl_extoken.recipes import make_env, versions, write_results
 
 
 def raw_loop(seconds: float) -> float:
@@ -89,10 +89,9 @@ def main(argv=None) -> dict:
     configs = {"strings": {}, "ids": {"instruction_key": None}}
     for tag, kwargs in configs.items():
         for n in (1, 16, 64, 256):
-            env = LiberoLikeEnv("spatial", num_envs=n, **kwargs)
+            env = make_env("spatial", n, **kwargs)
             rows[f"LiberoLikeEnv N={n} [{tag}]"] = torchrl_env(env, args.seconds)
             env.close()
-    from torchrl.envs import ParallelEnv
 
     # TorchRL 0.14's ParallelEnv parent spin-polls shared-memory flags while workers
     # step (use_buffers=True, the default), so with W workers it wants W + 1 cores. With
@@ -101,8 +100,8 @@ def main(argv=None) -> dict:
     for tag, kwargs in configs.items():
         for n in (64, 256):
             for use_buffers in (True, False):
-                make = functools.partial(LiberoLikeEnv, "spatial", num_envs=n, **kwargs)
-                penv = ParallelEnv(2, make, use_buffers=use_buffers)
+                penv = make_env("spatial", 2 * n, num_workers=2,
+                                parallel_kwargs={"use_buffers": use_buffers}, **kwargs)
                 name = f"ParallelEnv(2, use_buffers={use_buffers}) x N={n} [{tag}]"
                 rows[name] = torchrl_env(penv, args.seconds)
                 penv.close()
@@ -130,15 +129,13 @@ def main(argv=None) -> dict:
         "env_steps_per_s": rows,
         "ratios": checks,
         "targets": targets,
-        "mujoco": mujoco.__version__,
-        "torch": torch.__version__,
+        "versions": versions(),
         "cpus": os.cpu_count(),
         "machine": platform.machine(),
         "seconds_per_setup": args.seconds,
         "load_average_after": os.getloadavg(),
         "suite": get_suite("spatial").name,
     }
-    atomic_write_json(args.out, result)
     lines = [f"mujoco {mujoco.__version__}, {os.cpu_count()} cores, {args.seconds:g} s per setup, "
              f"load average after the run {os.getloadavg()[0]:.2f}", "",
              "| setup | env-steps/s | vs raw |", "|---|---|---|"]
@@ -146,9 +143,9 @@ def main(argv=None) -> dict:
     lines += ["", "| check | value | target | |", "|---|---|---|---|"]
     lines += [f"| {k} | {v:.2f} | {targets[k]:.2f} | {'ok' if v >= targets[k] else 'below'} |"
               for k, v in checks.items()]
-    md = os.path.splitext(args.out)[0] + ".md"
-    atomic_write(md, lambda tmp: open(tmp, "w").write("\n".join(lines) + "\n"))
-    print(f"wrote {args.out} and {md}")
+    out = Path(args.out)
+    paths = write_results(out.parent, out.stem, result, table="\n".join(lines) + "\n")
+    print(f"wrote {paths['json']} and {paths['md']}")
     return result
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -20,7 +21,7 @@ from tqdm.auto import tqdm
 
 from torchrl_extoken.envs import SUITES, get_suite, init_states
 from torchrl_extoken.envs.experts import rollout_experts
-from torchrl_extoken.utils import atomic_write, atomic_write_json
+from torchrl_extoken.recipes import versions, write_results
 
 
 def main(argv=None) -> dict:
@@ -57,9 +58,8 @@ def main(argv=None) -> dict:
     total = sum(r["feasible_episodes"] for r in feasible)
     overall = sum(r["feasible_success"] * r["feasible_episodes"] for r in feasible) / total
     result = {"rows": rows, "overall_feasible_success": overall, "episodes": total,
-              "mujoco": mujoco.__version__, "seed": args.seed,
+              "versions": versions(), "seed": args.seed,
               "seconds": time.perf_counter() - t0}
-    atomic_write_json(args.out + ".json", result)
 
     def fmt(v):
         return "–" if v is None else f"{v:.2f}"
@@ -83,7 +83,8 @@ def main(argv=None) -> dict:
     lines.append(f"\nOverall feasible success: {overall:.4f} over {total} episodes "
                  f"(mujoco {mujoco.__version__}).")
     text = "\n".join(lines) + "\n"
-    atomic_write(args.out + ".md", lambda tmp: open(tmp, "w").write(text))
+    out = Path(args.out)
+    write_results(out.parent, out.name, result, table=text)
     print(text)
     return result
 

@@ -22,8 +22,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 from pathlib import Path
 
@@ -32,35 +30,11 @@ from tqdm.auto import tqdm
 
 from torchrl_extoken.envs.demos import generate_demos
 from torchrl_extoken.envs.suites import SUITES
+from torchrl_extoken.recipes import source_fingerprint, versions, write_results
 from torchrl_extoken.tokens import StatePathEncoder, cluster_quality, fit_tokens, plot_embeddings
 
 FRAMES = ("task", "world")
 KS = (6, 3)
-
-
-def _versions() -> dict:
-    import mujoco
-    import sklearn
-    import tensordict
-    import torch
-    import torchrl
-
-    return {"python": platform.python_version(), "torch": torch.__version__,
-            "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
-            "sklearn": sklearn.__version__, "mujoco": mujoco.__version__}
-
-
-def _suite_fingerprint() -> str:
-    """SHA-1 of the suite's source (torchrl_extoken/envs/*.py): ties numbers to a suite version."""
-    import hashlib
-
-    import torchrl_extoken.envs as envs
-
-    h = hashlib.sha1()
-    for f in sorted(Path(envs.__file__).parent.glob("*.py")):
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:12]
 
 
 def run(suites, demos_per_task, seeds, ks, frames, out: Path) -> dict:
@@ -112,12 +86,11 @@ def run(suites, demos_per_task, seeds, ks, frames, out: Path) -> dict:
         "ks": list(ks),
         "same_seed_identical_book": bool(deterministic),
         "seconds": round(time.perf_counter() - t0, 1),
-        "versions": _versions(),
-        "suite_source_sha1": _suite_fingerprint(),
+        "versions": versions(),
+        "suite_source_sha1": source_fingerprint("envs"),
         "results": results,
     }
-    (out / "quality.json").write_text(json.dumps(payload, indent=1))
-    (out / "quality.md").write_text(format_tables(payload))
+    write_results(out, "quality", payload, table=format_tables(payload))
     return payload
 
 

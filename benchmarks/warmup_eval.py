@@ -42,10 +42,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import hashlib
-import platform
-import shlex
-import sys
 import time
 from pathlib import Path
 
@@ -57,26 +53,27 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from torchrl_extoken.envs import generate_demos, get_suite  # noqa: E402
+from torchrl_extoken.envs import get_suite  # noqa: E402
 from torchrl_extoken.envs.suites import SUITES  # noqa: E402
-from torchrl_extoken.modules import ExTokenActor  # noqa: E402
-from torchrl_extoken.objectives import TokenBCLoss  # noqa: E402
-from torchrl_extoken.tokens import (  # noqa: E402
-    StatePathEncoder,
-    cluster_quality,
-    fit_tokens,
-    warmup_subset,
-)
-from torchrl_extoken.training import (  # noqa: E402
+from torchrl_extoken.evaluation import (  # noqa: E402
     SUCCESS_METRIC,
-    chunk_dataset,
     evaluate,
     evaluate_tokens,
     token_distinctness,
     uniform_tokens,
-    warmup,
 )
-from torchrl_extoken.utils import atomic_write, atomic_write_json  # noqa: E402
+from torchrl_extoken.objectives import TokenBCLoss  # noqa: E402
+from torchrl_extoken.recipes import (  # noqa: E402
+    argmax_mode_tokens,
+    command_line,
+    make_book,
+    make_demos,
+    make_warmup,
+    source_fingerprint,
+    versions,
+    write_results,
+)
+from torchrl_extoken.tokens import cluster_quality  # noqa: E402
 
 ROWS = ("uniform", "argmax_mode", "oracle", "baseline")
 LABELS = {
@@ -85,31 +82,6 @@ LABELS = {
     "oracle": "oracle best-of-K (upper bound)",
     "baseline": "baseline (no token)",
 }
-
-
-def _versions() -> dict:
-    from importlib.metadata import version
-
-    import mujoco
-    import sklearn
-    import tensordict
-    import torchrl
-
-    return {"python": platform.python_version(), "torch": torch.__version__,
-            "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
-            "mujoco": mujoco.__version__, "dm_control": version("dm-control"),
-            "sklearn": sklearn.__version__, "numpy": np.__version__}
-
-
-def _source_fingerprint() -> str:
-    """SHA-1 of the package source: ties the numbers to a code version."""
-    import torchrl_extoken
-
-    h = hashlib.sha1()
-    for f in sorted(Path(torchrl_extoken.__file__).parent.rglob("*.py")):
-        h.update(str(f.relative_to(Path(torchrl_extoken.__file__).parent)).encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:12]
 
 
 def _wrong_token_gap(actor, data, K: int, seed: int, n: int = 2048) -> float:
@@ -143,45 +115,42 @@ def run_suite(suite: str, args, bar: tqdm) -> dict:
         bar.update()
 
     stage("demos")
-    demos = generate_demos(suite, args.demos_per_task, seed=seed, progress=False)
+    demos = make_demos(suite, args.demos_per_task, seed=seed, progress=False)
     done("demos")
 
     stage("tokens")
-    book = fit_tokens(demos, StatePathEncoder(), K=args.K, seed=seed)
+    book = make_book(demos, args.K, seed=seed)
     quality = cluster_quality(book, demos)
-    per_cluster = args.warmup_per_cluster or s.warmup_per_cluster
-    subset = warmup_subset(book, per_cluster)
-    ids = subset["demo_index"]
-    # one sample set for both policies: the baseline ignores the token entry
-    data = chunk_dataset(demos, args.chunk_size, tokens=book, demo_indices=ids)
     done("tokens")
 
-    policies, sft = {}, {}
-    for name, use_token in (("extoken", True), ("baseline", False)):
-        stage(f"sft_{name}")
-        actor = ExTokenActor(num_tokens=args.K, use_token=use_token, chunk_size=args.chunk_size,
-                             instruction=args.instruction, num_tasks=len(s.tasks), seed=seed)
-        hist = warmup(actor, data, steps=args.warmup_steps, batch_size=args.batch_size,
-                      lr=args.lr, seed=seed, progress=args.inner_progress)
-        policies[name] = actor
-        tail = hist.history[-3:]
-        if use_token:
-            sft_gap = _wrong_token_gap(actor, data, args.K, seed)
+    # one sample set for both policies (the baseline ignores the token entry), the same
+    # steps, seed and optimiser
+    stage("sft")
+    run = make_warmup(demos, book, chunk_size=args.chunk_size,
+                      per_cluster=args.warmup_per_cluster, steps=args.warmup_steps,
+                      batch_size=args.batch_size, lr=args.lr, seed=seed,
+                      instruction=args.instruction, progress=args.inner_progress)
+    policies, data = run.policies, run.data
+    sft = {}
+    for name, hist in run.histories.items():
+        tail = hist[-3:]
         sft[name] = {"final_loss_bc": float(np.mean([h["loss_bc"] for h in tail])),
                      "final_bin_accuracy": float(np.mean([h["bin_accuracy"] for h in tail])),
-                     "first_loss_bc": hist.history[0]["loss_bc"]}
-        done(f"sft_{name}")
-    sft["extoken"]["wrong_token_loss_gap"] = sft_gap
+                     "first_loss_bc": hist[0]["loss_bc"]}
+    sft["extoken"]["wrong_token_loss_gap"] = _wrong_token_gap(policies["extoken"], data,
+                                                              args.K, seed)
+    done("sft")
+    times.pop("sft")
+    times.update(run.seconds)
 
     ev = dict(n_init_states=args.eval_init_states, seed=seed, progress=args.inner_progress)
     tok = policies["extoken"]
 
     stage("select_on_train")
     # the argmax-mode token is chosen on TRAIN init states: nothing is tuned on eval states
-    train_sweep = evaluate_tokens(tok, suite, args.K, split="train",
-                                  n_init_states=args.select_init_states, seed=seed,
-                                  progress=args.inner_progress)
-    best = train_sweep.best_token_per_task()
+    train_sweep, best = argmax_mode_tokens(tok, suite, args.K,
+                                           n_init_states=args.select_init_states, seed=seed,
+                                           progress=args.inner_progress)
     done("select_on_train")
 
     stage("eval")
@@ -236,7 +205,7 @@ def run_suite(suite: str, args, bar: tqdm) -> dict:
         "eval_sweep": eval_sweep.to_dict(),
         "distinctness": dist.to_dict(),
         "token_quality_nmi": quality["mean"]["nmi"],
-        "warmup": {"demos_per_cluster": per_cluster, "n_demos": int(ids.numel()),
+        "warmup": {"demos_per_cluster": run.per_cluster, "n_demos": int(run.subset.batch_size[0]),
                    "n_samples": int(data.batch_size[0]), **sft},
         "expert_success_train": float(demos.td["success"].float().mean()),
         "seconds": times,
@@ -271,7 +240,7 @@ def format_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
-def plot(payload: dict, path: Path) -> None:
+def plot(payload: dict):
     """Grouped bars: success per suite and evaluation; the oracle is hatched (upper bound)."""
     suites = list(payload["suites"])
     fig, (ax, ax_d) = plt.subplots(1, 2, figsize=(12, 4.2),
@@ -299,8 +268,7 @@ def plot(payload: dict, path: Path) -> None:
     ax_d.axhline(1.0, color="black", linestyle="--", linewidth=0.8)
     ax_d.set_title("EE-path distance: between / within token", fontsize=10)
     fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
-    plt.close(fig)
+    return fig
 
 
 def main(argv=None) -> None:
@@ -334,37 +302,36 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)  # tiny models on shared cores: more threads only contend
 
     out = Path(args.out)
-    command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *sys.argv[1:]])
     payload = {
         "benchmark": "warmup_eval",
-        "command": command,
+        "command": command_line(),
         "metric": SUCCESS_METRIC,
         "config": {k: v for k, v in vars(args).items() if k not in ("out", "inner_progress")},
         "seeds": {"demos": args.seed, "kmeans": args.seed, "policy_init": args.seed,
                   "sft_batches": args.seed, "eval_uniform_tokens": args.seed,
                   "distinctness_action_sampling": [args.seed, args.seed + 1]},
-        "versions": _versions(),
-        "source_sha1": _source_fingerprint(),
+        "versions": versions(),
+        "source_sha1": source_fingerprint(),
         "torch_threads": torch.get_num_threads(),
         "suites": {},
     }
     t0 = time.perf_counter()
-    stages = 7  # demos, tokens, 2 SFTs, selection, evaluation, distinctness
+    stages = 6  # demos, tokens, both SFTs, selection, evaluation, distinctness
     bar = tqdm(total=stages * len(args.suites), desc="warmup_eval", unit="stage")
     for suite in args.suites:
         payload["suites"][suite] = run_suite(suite, args, bar)
         payload["seconds"] = time.perf_counter() - t0
         # written after every suite: an interrupted run keeps what it measured
-        atomic_write_json(out / "warmup_eval.json", payload)
+        write_results(out, "warmup_eval", payload)
         tqdm.write(f"{suite}: " + ", ".join(
             f"{k} {v:.3f}" for k, v in payload["suites"][suite]["success"].items())
             + f", distinctness {payload['suites'][suite]['distinctness']['ratio']:.2f}")
     bar.close()
     payload["seconds"] = time.perf_counter() - t0
-    atomic_write_json(out / "warmup_eval.json", payload)
     table = format_table(payload)
-    atomic_write(out / "warmup_eval.md", lambda tmp: Path(tmp).write_text(table))
-    plot(payload, out / "warmup_eval.png")
+    fig = plot(payload)
+    write_results(out, "warmup_eval", payload, table=table, figure=fig, dpi=120)
+    plt.close(fig)
     print(table)
 
 

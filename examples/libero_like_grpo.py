@@ -1,9 +1,13 @@
-"""ExToken on the embedded LIBERO-like suite, top to bottom.
+"""ExToken on the embedded LIBERO-like suite, from demos to a warmed-up policy's evaluation.
 
     python examples/libero_like_grpo.py                  # small default: spatial suite
     python examples/libero_like_grpo.py --suite long --warmup-steps 3000
 
-Stages (each prints a table and lands in ``--out`` as JSON and PNG):
+It runs every ExToken stage that exists so far. **It runs no GRPO yet**: the name is
+the pipeline's, and the GRPO stage (structured exploration with a token held fixed per
+rollout, and the REINFORCE-trained selector) is the next issue, built on the same
+factories (:mod:`torchrl_extoken.recipes`). Stages (each prints a table and lands in
+``--out`` as JSON and PNG):
 
 1. expert demos from the scripted multimodal experts (train init states only);
 2. env throughput of the batched TorchRL env;
@@ -13,17 +17,12 @@ Stages (each prints a table and lands in ``--out`` as JSON and PNG):
    and the unconditioned baseline on the very same demos;
 5. evaluation on the disjoint eval init states: a uniform token, the argmax-mode token
    per task (chosen on train init states), and the baseline.
-
-The GRPO stage (structured exploration with a token held fixed per rollout, and the
-REINFORCE-trained selector) builds on exactly these pieces and comes in the next
-issues: see the README's roadmap.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -31,21 +30,20 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torchrl_extoken.envs import LiberoLikeEnv, generate_demos, get_suite  # noqa: E402
+from torchrl_extoken.envs import get_suite  # noqa: E402
 from torchrl_extoken.envs.demos import format_success_table  # noqa: E402
-from torchrl_extoken.modules import ExTokenActor  # noqa: E402
-from torchrl_extoken.tokens import (  # noqa: E402
-    StatePathEncoder,
-    cluster_quality,
-    fit_tokens,
-    format_quality_table,
-    warmup_subset,
+from torchrl_extoken.evaluation import evaluate  # noqa: E402
+from torchrl_extoken.recipes import (  # noqa: E402
+    argmax_mode_tokens,
+    make_book,
+    make_demos,
+    make_env,
+    make_warmup,
+    write_results,
 )
-from torchrl_extoken.training import chunk_dataset, evaluate, evaluate_tokens, warmup  # noqa: E402
-from torchrl_extoken.utils import atomic_write, atomic_write_json  # noqa: E402
+from torchrl_extoken.tokens import cluster_quality, format_quality_table  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -83,8 +81,7 @@ def parse_args() -> Args:
 
 
 def env_steps_per_second(suite: str, seconds: float, num_envs: int = 16) -> float:
-    env = LiberoLikeEnv(suite, num_envs=num_envs, instruction_key=None)
-    env.set_seed(0)
+    env = make_env(suite, num_envs, instruction_key=None, seed=0)
     td, steps, t0 = env.reset(), 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         td.set("action", torch.rand(num_envs, 4) * 2 - 1)
@@ -100,13 +97,11 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     suite = get_suite(args.suite)
-    n_per_cluster = args.warmup_per_cluster or suite.warmup_per_cluster
     report: dict = {"args": dataclasses.asdict(args), "tasks": suite.task_names}
     t_start = time.perf_counter()
 
     # 1. expert demos ------------------------------------------------------------------
-    demos = generate_demos(args.suite, args.demos_per_task, seed=args.seed,
-                           path=out / "demos")
+    demos = make_demos(args.suite, args.demos_per_task, seed=args.seed, path=out / "demos")
     print("\n## expert demos (train init states)\n" + format_success_table(demos))
     report["expert_success"] = float(demos.td["success"].float().mean())
 
@@ -115,43 +110,31 @@ def main() -> None:
     print(f"\n## env throughput: {sps:,.0f} env-steps/s (LiberoLikeEnv, N=16, one process)")
     report["env_steps_per_s_N16"] = sps
 
-    # 3. exploration tokens ------------------------------------------------------------
-    encoder = StatePathEncoder()  # task frame: embeddings capture behaviour, not layout
-    book = fit_tokens(demos, encoder, K=args.num_tokens, seed=args.seed)
-    book.save(out / "token_book.pt")
+    # 3. exploration tokens (task-frame encoder: embeddings capture behaviour, not layout)
+    book = make_book(demos, args.num_tokens, seed=args.seed, path=out / "token_book.pt")
     quality = cluster_quality(book, demos)
     print("\n## token quality vs the experts' true modes\n" + format_quality_table(quality))
     report["token_quality"] = quality
 
     # 4. warm-up SFT: token-conditioned, and the baseline on the very same demos ------
-    subset = warmup_subset(book, n_per_cluster)
-    demo_ids = subset["demo_index"]
-    token_data = chunk_dataset(demos, args.chunk_size, tokens=book, demo_indices=demo_ids)
-    base_data = chunk_dataset(demos, args.chunk_size, tokens=None, demo_indices=demo_ids)
-    print(f"\n## warm-up on {len(demo_ids)} demos ({n_per_cluster} per token), "
-          f"{len(token_data)} chunk samples")
-    policies, histories = {}, {}
-    for name, data, use_token in (("extoken", token_data, True), ("baseline", base_data, False)):
-        actor = ExTokenActor(num_tokens=book.K, use_token=use_token,
-                             chunk_size=args.chunk_size, seed=args.seed)
-        result = warmup(actor, data, steps=args.warmup_steps, batch_size=args.batch_size,
-                        lr=args.lr, seed=args.seed, checkpoint=out / f"warmup_{name}.pt")
-        policies[name], histories[name] = actor, result.history
+    run = make_warmup(demos, book, chunk_size=args.chunk_size, per_cluster=args.warmup_per_cluster,
+                      steps=args.warmup_steps, batch_size=args.batch_size, lr=args.lr,
+                      seed=args.seed, checkpoint_dir=out)
+    print(f"\n## warm-up on {run.subset.batch_size[0]} demos ({run.per_cluster} per token), "
+          f"{len(run.data)} chunk samples")
+    policies, histories = run.policies, run.histories
     report["warmup_history"] = histories
 
     # 5. evaluation on the eval init states --------------------------------------------
     # The argmax-mode token of each task is picked on train init states, so nothing is
     # chosen on the states it is then scored on.
-    sweep = evaluate_tokens(policies["extoken"], args.suite, book.K, split="train",
-                            n_init_states=args.select_init_states, seed=args.seed)
-    best = sweep.best_token_per_task()
+    _, best = argmax_mode_tokens(policies["extoken"], args.suite, book.K,
+                                 n_init_states=args.select_init_states, seed=args.seed)
+    ev = dict(n_init_states=args.eval_init_states, seed=args.seed)
     evals = {
-        "uniform token": evaluate(policies["extoken"], args.suite, tokens="uniform",
-                                  n_init_states=args.eval_init_states, seed=args.seed),
-        "argmax-mode token": evaluate(policies["extoken"], args.suite, tokens=best,
-                                      n_init_states=args.eval_init_states, seed=args.seed),
-        "baseline (no token)": evaluate(policies["baseline"], args.suite, tokens=None,
-                                        n_init_states=args.eval_init_states, seed=args.seed),
+        "uniform token": evaluate(policies["extoken"], args.suite, tokens="uniform", **ev),
+        "argmax-mode token": evaluate(policies["extoken"], args.suite, tokens=best, **ev),
+        "baseline (no token)": evaluate(policies["baseline"], args.suite, tokens=None, **ev),
     }
     print(f"\n## success on {args.eval_init_states} eval init states per task")
     print("| policy | " + " | ".join(suite.task_names) + " | mean |")
@@ -178,18 +161,9 @@ def main() -> None:
     ax_eval.set(ylabel="success rate", ylim=(0, 1),
                 title=f"{args.suite}: eval init states ({args.eval_init_states}/task)")
     fig.tight_layout()
-    atomic_write(out / "summary.png", lambda tmp: fig.savefig(tmp, format="png", dpi=110))
-    atomic_write_json(out / "summary.json", json.loads(json.dumps(report, default=_jsonable)))
+    write_results(out, "summary", report, figure=fig, dpi=110)
     print(f"\nwrote {out / 'summary.json'} and {out / 'summary.png'} "
           f"in {report['seconds']:.0f}s")
-
-
-def _jsonable(obj):
-    if isinstance(obj, torch.Tensor | np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return str(obj)
 
 
 if __name__ == "__main__":

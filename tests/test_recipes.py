@@ -1,0 +1,109 @@
+"""The recipe layer: env factory (one process and ParallelEnv), warm-up factory, reporting."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from torchrl.envs import ParallelEnv
+
+from torchrl_extoken.recipes import (
+    WORKER_GROUP_OFFSET,
+    make_actor,
+    make_book,
+    make_demos,
+    make_env,
+    make_warmup,
+    source_fingerprint,
+    versions,
+    write_results,
+)
+from torchrl_extoken.transforms import ExplorationTokenTransform
+from torchrl_extoken.validation import policy_interface
+
+
+def test_make_env_one_process_groups_share_a_token():
+    env = make_env("spatial", 4, group_repeats=2, chunk_size=8, tokens="uniform", num_tokens=6,
+                   instruction_key=None, seed=0)
+    td = env.reset()
+    assert env.action_spec.shape == (4, 8, 4) and "language_instruction" not in td.keys()
+    tok = td["exploration_token"].squeeze(-1)
+    assert tok[0] == tok[1] and tok[2] == tok[3]
+    assert torch.equal(td["group_id"][0], td["group_id"][1])
+    td = env.rollout(2, policy=make_actor(6, instruction="none", chunk_size=8, seed=0),
+                     auto_reset=False, tensordict=td)
+    assert (td["exploration_token"] == td["exploration_token"][:, :1]).all()
+    # a configured transform goes in as is; no chunking leaves one action per step
+    fixed = ExplorationTokenTransform(6, source="fixed", fixed_token=4)
+    env = make_env("spatial", 2, tokens=fixed, seed=0)
+    assert env.action_spec.shape == (2, 4)
+    assert (env.reset()["exploration_token"] == 4).all()
+
+
+def test_make_env_errors():
+    with pytest.raises(ValueError, match="needs num_tokens"):
+        make_env("spatial", 2, tokens="uniform")
+    with pytest.raises(ValueError, match="Unknown tokens 'gaussian'"):
+        make_env("spatial", 2, tokens="gaussian", num_tokens=3)
+    with pytest.raises(TypeError, match="tokens must be None, 'uniform' or a Transform, got int"):
+        make_env("spatial", 2, tokens=3)
+    with pytest.raises(ValueError, match="num_envs=3 must be a multiple of num_workers=2"):
+        make_env("spatial", 3, num_workers=2)
+    with pytest.raises(ValueError, match="num_workers must be an integer >= 0, got -1"):
+        make_env("spatial", 2, num_workers=-1)
+
+
+@pytest.mark.slow  # starts two worker processes
+def test_make_env_parallel_workers_get_disjoint_groups():
+    env = make_env("spatial", 4, num_workers=2, group_repeats=2, chunk_size=8, tokens="uniform",
+                   num_tokens=6, instruction_key=None, seed=0)
+    try:
+        assert isinstance(env.base_env, ParallelEnv) and env.batch_size == (2, 2)
+        td = env.reset()
+        groups = td["group_id"].reshape(2, 2)
+        assert (groups[:, 0] == groups[:, 1]).all(), "a group lives inside one worker"
+        # worker w's ids sit in [w, w + 1) * WORKER_GROUP_OFFSET, whatever its seed
+        assert (groups // WORKER_GROUP_OFFSET == torch.tensor([[0], [1]])).all()
+        tok = td["exploration_token"].reshape(2, 2)
+        assert (tok[:, 0] == tok[:, 1]).all()
+        assert env.action_spec.shape == (2, 2, 8, 4)
+        td = env.step(td.set("action", torch.zeros(2, 2, 8, 4)))
+        assert td["next", "observation", "state"].shape == (2, 2, 31)
+    finally:
+        env.close()
+
+
+def test_make_warmup_trains_both_policies_on_the_same_samples():
+    demos = make_demos("spatial", 6, tasks=[0, 1], progress=False)
+    book = make_book(demos, K=2, seed=0)
+    run = make_warmup(demos, book, chunk_size=4, per_cluster=1, steps=3, batch_size=16,
+                      instruction="task_id", progress=False)
+    tok, base = run.policies["extoken"], run.policies["baseline"]
+    assert policy_interface(tok).use_token and not policy_interface(base).use_token
+    assert policy_interface(tok).task_table_size == 10  # the spatial suite's tasks
+    assert run.subset.batch_size == (4,) and "exploration_token" in run.data.keys()
+    assert set(run.seconds) == {"sft_extoken", "sft_baseline"}
+    only = make_warmup(demos, book, chunk_size=4, per_cluster=1, steps=1, baseline=False,
+                       progress=False)
+    assert list(only.policies) == ["extoken"]
+
+
+def test_reporting(tmp_path):
+    assert {"python", "torch", "torchrl", "mujoco", "numpy"} <= set(versions())
+    assert source_fingerprint() != source_fingerprint("envs")
+    with pytest.raises(ValueError, match="no subpackage 'nope'"):
+        source_fingerprint("nope")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure()
+    paths = write_results(tmp_path / "r", "bench", {"t": torch.arange(3)}, table="| a |\n",
+                          figure=fig)
+    plt.close(fig)
+    assert json.loads(paths["json"].read_text()) == {"t": [0, 1, 2]}
+    assert paths["md"].read_text() == "| a |\n" and paths["png"].stat().st_size > 0
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["bench.json", "bench.md",
+                                                                   "bench.png"]

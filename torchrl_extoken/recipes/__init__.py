@@ -1,0 +1,38 @@
+"""Recipes: the factories and the reporting that examples, benchmarks and trainers share.
+
+* :mod:`~torchrl_extoken.recipes.factories`: :func:`make_demos`, :func:`make_book`,
+  :func:`make_actor`, :func:`make_env`, :func:`make_warmup`, :func:`argmax_mode_tokens`;
+* :mod:`~torchrl_extoken.recipes.reporting`: :func:`versions`,
+  :func:`source_fingerprint`, :func:`command_line`, :func:`write_results`.
+
+This is the top library layer: it may import every other one, and nothing in the
+package imports it (see docs/ARCHITECTURE.md).
+"""
+
+from .factories import (
+    WORKER_GROUP_OFFSET,
+    WarmupRun,
+    argmax_mode_tokens,
+    make_actor,
+    make_book,
+    make_demos,
+    make_env,
+    make_warmup,
+)
+from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
+
+__all__ = [
+    "make_demos",
+    "make_book",
+    "make_actor",
+    "make_env",
+    "make_warmup",
+    "WarmupRun",
+    "argmax_mode_tokens",
+    "WORKER_GROUP_OFFSET",
+    "versions",
+    "source_fingerprint",
+    "command_line",
+    "to_jsonable",
+    "write_results",
+]

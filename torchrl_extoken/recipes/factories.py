@@ -1,0 +1,379 @@
+"""Factories for the ExToken pipeline: demos, tokens, actor, env, warm-up, token choice.
+
+TorchRL's ``sota-implementations`` build every run from small ``make_*`` functions; these
+are ExToken's. The flagship example, the benchmarks and the trainers call them, so the
+pipeline from demos to the evaluation table is written once::
+
+    demos = make_demos("spatial", 50, seed=0)                 # scripted multimodal experts
+    book = make_book(demos, K=6, seed=0)                      # per-task K-means tokens
+    run = make_warmup(demos, book, chunk_size=8, steps=2000)  # SFT, token + baseline
+    sweep, best = argmax_mode_tokens(run.policies["extoken"], "spatial", book.K)
+    env = make_env("spatial", 64, group_repeats=8, chunk_size=8, tokens="uniform",
+                   num_tokens=book)                           # GRPO rollouts
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
+from torchrl.envs.transforms import Transform
+
+from ..envs import DemoDataset, LiberoLikeEnv, generate_demos, get_suite
+from ..evaluation import TokenSweep, evaluate_tokens
+from ..modules import ExTokenActor
+from ..tokens import TokenBook, default_warmup_per_cluster, fit_tokens, warmup_subset
+from ..tokens.encoders import TrajectoryEncoder
+from ..training import chunk_dataset, warmup
+from ..transforms import ExplorationTokenTransform, make_chunked_env
+from ..validation import check_int, num_tokens_of
+
+__all__ = [
+    "make_demos",
+    "make_book",
+    "make_actor",
+    "make_env",
+    "make_warmup",
+    "WarmupRun",
+    "argmax_mode_tokens",
+    "WORKER_GROUP_OFFSET",
+]
+
+#: ``group_id`` offset between the workers of a parallel :func:`make_env`: worker ``w``
+#: adds ``w * WORKER_GROUP_OFFSET``, above the seed bits (40..54) of LiberoLikeEnv's ids
+WORKER_GROUP_OFFSET = 1 << 55
+
+
+def make_demos(
+    suite: str,
+    demos_per_task: int = 50,
+    *,
+    seed: int = 0,
+    path: str | os.PathLike | None = None,
+    progress: bool = True,
+    **kwargs,
+) -> DemoDataset:
+    """Expert demos on the suite's train init states (:func:`~torchrl_extoken.envs.generate_demos`).
+
+    Args:
+        suite (str): the suite.
+        demos_per_task (int): demos per task. Defaults to ``50`` (LIBERO's count).
+
+    Keyword Args:
+        seed (int): seeds the mode draws and the expert noise. Defaults to ``0``.
+        path (path, optional): where the memory-mapped dataset is written; in memory
+            when ``None``.
+        progress (bool): show a tqdm bar. Defaults to ``True``.
+        **kwargs: forwarded to ``generate_demos`` (``tasks``, ``noise``, ``render``).
+
+    Example:
+        >>> make_demos("spatial", 2, tasks=[0], progress=False).td.batch_size
+        torch.Size([2])
+    """
+    return generate_demos(suite, demos_per_task, seed=seed, path=path, progress=progress,
+                          **kwargs)
+
+
+def make_book(
+    demos: DemoDataset,
+    K: int = 6,
+    *,
+    seed: int = 0,
+    encoder: TrajectoryEncoder | None = None,
+    path: str | os.PathLike | None = None,
+) -> TokenBook:
+    """Exploration tokens: per-task K-means over the demos' trajectory embeddings.
+
+    Args:
+        demos (DemoDataset): the demos (see :func:`make_demos`).
+        K (int): tokens per task. Defaults to ``6`` (the paper's).
+
+    Keyword Args:
+        seed (int): the K-means seed. Defaults to ``0``.
+        encoder (TrajectoryEncoder, optional): default: the task-frame
+            :class:`~torchrl_extoken.tokens.StatePathEncoder` (embeddings capture behaviour,
+            not layout).
+        path (path, optional): also save the book there.
+
+    Example:
+        >>> demos = make_demos("spatial", 4, tasks=[0], progress=False)
+        >>> make_book(demos, K=2).num_tokens(0)
+        2
+    """
+    book = fit_tokens(demos, encoder, K=K, seed=seed)
+    if path is not None:
+        book.save(path)
+    return book
+
+
+def make_actor(
+    num_tokens=0,
+    *,
+    use_token: bool = True,
+    chunk_size: int = 8,
+    seed: int = 0,
+    instruction: str = "hash",
+    num_tasks: int | None = None,
+    **net_kwargs,
+) -> ExTokenActor:
+    """The token-conditioned policy, or (``use_token=False``) the unconditioned baseline.
+
+    Args:
+        num_tokens (int or TokenBook): ``K``, or the book to read it from.
+
+    Keyword Args:
+        use_token (bool): read an exploration token. Defaults to ``True``.
+        chunk_size (int): ``H``, env steps per decision. Defaults to ``8``.
+        seed (int): seeds the initial weights. Defaults to ``0``.
+        instruction (str): ``"hash"``, ``"task_id"`` or ``"none"``. Defaults to ``"hash"``.
+        num_tasks (int, optional): the task table size for ``instruction="task_id"``.
+        **net_kwargs: forwarded to :class:`~torchrl_extoken.modules.ExTokenPolicyNet`.
+
+    Example:
+        >>> make_actor(3, chunk_size=4).num_tokens, make_actor(3, use_token=False).num_tokens
+        (3, 0)
+    """
+    return ExTokenActor(num_tokens=num_tokens_of(num_tokens), use_token=use_token,
+                        chunk_size=chunk_size, instruction=instruction, num_tasks=num_tasks,
+                        seed=seed, **net_kwargs)
+
+
+def _worker_env(suite: str, num_envs: int, chunk_size: int | None, **kwargs) -> EnvBase:
+    # module-level, so that ParallelEnv can pickle it for its worker processes
+    env = LiberoLikeEnv(suite, num_envs, **kwargs)
+    return env if chunk_size is None else make_chunked_env(env, chunk_size)
+
+
+def make_env(
+    suite: str = "spatial",
+    num_envs: int = 1,
+    *,
+    group_repeats: int | None = None,
+    chunk_size: int | None = None,
+    tokens: str | Transform | None = None,
+    num_tokens=None,
+    num_workers: int = 0,
+    split: str = "train",
+    instruction_key: str | None = "language_instruction",
+    seed: int | None = None,
+    parallel_kwargs: dict | None = None,
+    **env_kwargs,
+) -> EnvBase:
+    """The rollout env: batched LiberoLikeEnv, chunked actions, exploration tokens.
+
+    Layers, inside out: :class:`~torchrl_extoken.envs.LiberoLikeEnv` (``num_envs``
+    simulations in one process), :func:`~torchrl_extoken.transforms.make_chunked_env`
+    (one decision = ``chunk_size`` env steps), optionally a
+    :class:`~torchrl.envs.ParallelEnv` of ``num_workers`` such envs, and the token
+    transform on the outer env, in the main process (it needs no weight sync).
+
+    Args:
+        suite (str): the suite. Defaults to ``"spatial"``.
+        num_envs (int): simulations in total (split evenly over the workers).
+
+    Keyword Args:
+        group_repeats (int, optional): ``G``, rollouts per GRPO group (same init state,
+            same ``group_id``).
+        chunk_size (int, optional): ``H``; ``None`` leaves one action per step.
+        tokens: ``None`` (no token), ``"uniform"`` (an
+            :class:`~torchrl_extoken.transforms.ExplorationTokenTransform` drawing uniformly
+            from ``num_tokens``, one per group when ``group_repeats`` is set, else one per
+            rollout, seeded with ``seed``), or a transform to append as is.
+        num_tokens (int or TokenBook, optional): ``K``, required with ``tokens="uniform"``.
+        num_workers (int): ``0`` (default) for one process; ``W >= 1`` steps ``W`` worker
+            processes of ``num_envs / W`` simulations each (``group_id`` offset by
+            :data:`WORKER_GROUP_OFFSET` per worker).
+        split (str): init-state split. Defaults to ``"train"``.
+        instruction_key (str, optional): where the instruction goes; ``None`` leaves the
+            strings out (cheaper, for policies that read the task id).
+        seed (int, optional): seeds the env (``env.set_seed``) and the token draws.
+        parallel_kwargs (dict, optional): forwarded to ``ParallelEnv``; by default
+            ``use_buffers=False``, whose parent blocks on pipes instead of spin-polling
+            shared memory (see ``results/env_throughput.md``).
+        **env_kwargs: forwarded to ``LiberoLikeEnv`` (``tasks``, ``init_state_mode``,
+            ``max_steps``, ``from_pixels``, ...).
+
+    Example:
+        >>> env = make_env("spatial", 4, group_repeats=2, chunk_size=8, tokens="uniform",
+        ...                num_tokens=6, seed=0)
+        >>> td = env.reset()
+        >>> env.action_spec.shape, bool(td["exploration_token"][0] == td["exploration_token"][1])
+        (torch.Size([4, 8, 4]), True)
+    """
+    num_envs = check_int("num_envs", num_envs)
+    num_workers = check_int("num_workers", num_workers, low=0)
+    kwargs = dict(group_repeats=group_repeats, split=split, instruction_key=instruction_key,
+                  **env_kwargs)
+    if num_workers == 0:
+        env = _worker_env(suite, num_envs, chunk_size, **kwargs)
+    else:
+        if num_envs % num_workers:
+            raise ValueError(f"num_envs={num_envs} must be a multiple of num_workers={num_workers}.")
+        make = functools.partial(_worker_env, suite, num_envs // num_workers, chunk_size, **kwargs)
+        offsets = [{"group_id_offset": w * WORKER_GROUP_OFFSET} for w in range(num_workers)]
+        env = ParallelEnv(num_workers, make, create_env_kwargs=offsets,
+                          **{"use_buffers": False, **(parallel_kwargs or {})})
+    if tokens is not None:
+        if isinstance(tokens, str):
+            if tokens != "uniform":
+                raise ValueError(f"Unknown tokens {tokens!r}; expected None, 'uniform' or a "
+                                 "Transform.")
+            if num_tokens is None:
+                raise ValueError("tokens='uniform' needs num_tokens (an int K or a TokenBook).")
+            tokens = ExplorationTokenTransform(
+                num_tokens, assignment="per_group" if group_repeats else "per_rollout",
+                seed=0 if seed is None else seed)
+        elif not isinstance(tokens, Transform):
+            raise TypeError(f"tokens must be None, 'uniform' or a Transform, got "
+                            f"{type(tokens).__name__}.")
+        if isinstance(env, TransformedEnv):
+            env.append_transform(tokens)
+        else:
+            env = TransformedEnv(env, tokens)
+    if seed is not None:
+        env.set_seed(int(seed))
+    return env
+
+
+@dataclass
+class WarmupRun:
+    """What :func:`make_warmup` built: the warmed-up policies and how.
+
+    Attributes:
+        policies (dict): ``"extoken"`` (token-conditioned) and, unless left out,
+            ``"baseline"`` (``use_token=False``, the same demos), as ExTokenActor.
+        histories (dict): each policy's :attr:`~torchrl_extoken.training.WarmupResult.history`.
+        subset (TensorDict): the warm-up subset (:func:`~torchrl_extoken.tokens.warmup_subset`).
+        data (TensorDict): the chunk samples both policies were trained on (with tokens).
+        per_cluster (int): demos per token.
+        seconds (dict): wall time of each policy's SFT, keyed ``"sft_<name>"``.
+
+    Example:
+        >>> run = make_warmup(demos, book, steps=100)  # doctest: +SKIP
+        >>> run.policies["extoken"], run.histories["baseline"][-1]["loss_bc"]  # doctest: +SKIP
+    """
+
+    policies: dict[str, ExTokenActor]
+    histories: dict[str, list[dict]]
+    subset: TensorDictBase
+    data: TensorDictBase
+    per_cluster: int
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def make_warmup(
+    demos: DemoDataset,
+    book: TokenBook,
+    *,
+    chunk_size: int = 8,
+    per_cluster: int | None = None,
+    steps: int = 2000,
+    batch_size: int = 128,
+    lr: float = 3e-4,
+    seed: int = 0,
+    instruction: str = "hash",
+    baseline: bool = True,
+    checkpoint_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> WarmupRun:
+    """Token-conditioned warm-up SFT on a few demos per token, and the baseline on the same.
+
+    The warm-up subset holds ``per_cluster`` demos per token, closest to their centroid;
+    both policies train on the very same chunk samples with the same steps, seed and
+    optimiser (the baseline ignores the token entry).
+
+    Args:
+        demos (DemoDataset): the demos the book was fitted on.
+        book (TokenBook): the tokens.
+
+    Keyword Args:
+        chunk_size (int): ``H``. Defaults to ``8``.
+        per_cluster (int, optional): demos per token; default: the suite's (2, or 6 for
+            ``long``).
+        steps (int): SFT steps per policy. Defaults to ``2000``.
+        batch_size (int): minibatch size. Defaults to ``128``.
+        lr (float): learning rate. Defaults to ``3e-4``.
+        seed (int): seeds the policies' initial weights and the minibatch order.
+        instruction (str): the policies' instruction input (``"hash"``, ``"task_id"``,
+            ``"none"``). Defaults to ``"hash"``.
+        baseline (bool): also train the ``use_token=False`` baseline. Defaults to ``True``.
+        checkpoint_dir (path, optional): checkpoints ``warmup_<name>.pt`` there (and
+            resume from them).
+        progress (bool): show tqdm bars. Defaults to ``True``.
+
+    Returns:
+        a :class:`WarmupRun`.
+
+    Example:
+        >>> demos = make_demos("spatial", 4, tasks=[0], progress=False)
+        >>> run = make_warmup(demos, make_book(demos, K=2), per_cluster=1, steps=2,
+        ...                   progress=False)
+        >>> sorted(run.policies), run.subset.batch_size, len(run.histories["extoken"])
+        (['baseline', 'extoken'], torch.Size([2]), 2)
+    """
+    per_cluster = default_warmup_per_cluster(book.suite) if per_cluster is None else per_cluster
+    subset = warmup_subset(book, per_cluster)
+    data = chunk_dataset(demos, chunk_size, tokens=book, demo_indices=subset["demo_index"])
+    suite = book.suite or demos.meta.get("suite")
+    num_tasks = len(get_suite(suite).tasks) if instruction == "task_id" else None
+    run = WarmupRun({}, {}, subset, data, int(per_cluster))
+    for name, use_token in (("extoken", True), ("baseline", False))[: 2 if baseline else 1]:
+        t0 = time.perf_counter()
+        actor = make_actor(book, use_token=use_token, chunk_size=chunk_size, seed=seed,
+                           instruction=instruction, num_tasks=num_tasks)
+        ckpt = None if checkpoint_dir is None else Path(checkpoint_dir) / f"warmup_{name}.pt"
+        result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
+                        checkpoint=ckpt, progress=progress)
+        run.policies[name], run.histories[name] = actor, result.history
+        run.seconds[f"sft_{name}"] = round(time.perf_counter() - t0, 1)
+    return run
+
+
+def argmax_mode_tokens(
+    actor: ExTokenActor,
+    suite: str,
+    K=None,
+    *,
+    n_init_states: int = 10,
+    seed: int = 0,
+    progress: bool = True,
+    **kwargs,
+) -> tuple[TokenSweep, torch.Tensor]:
+    """The argmax-mode token of each task, chosen on *train* init states.
+
+    Every fixed token is evaluated on the first ``n_init_states`` train init states of
+    each task; the token with the best success rate wins (ties: the lowest id). Nothing
+    is chosen on the eval states it is then scored on.
+
+    Args:
+        actor (ExTokenActor): a token-conditioned policy.
+        suite (str): the suite.
+        K (int or TokenBook, optional): tokens to sweep; default: the actor's.
+
+    Keyword Args:
+        n_init_states (int): train init states per task. Defaults to ``10``.
+        seed (int): the evaluation seed. Defaults to ``0``.
+        progress (bool): show tqdm bars. Defaults to ``True``.
+        **kwargs: forwarded to :func:`~torchrl_extoken.evaluation.evaluate_tokens`
+            (``tasks``, ``num_envs``, ``max_steps``); not ``split``.
+
+    Returns:
+        ``(sweep, best)``: the train :class:`~torchrl_extoken.evaluation.TokenSweep` and
+        int64 ``[n_tasks]``.
+
+    Example:
+        >>> sweep, best = argmax_mode_tokens(make_actor(2, instruction="none"), "spatial",
+        ...                                  tasks=[0], n_init_states=1, max_steps=8,
+        ...                                  progress=False)
+        >>> sweep.results[0].split, best.tolist()
+        ('train', [0])
+    """
+    sweep = evaluate_tokens(actor, suite, K, split="train", n_init_states=n_init_states,
+                            seed=seed, progress=progress, **kwargs)
+    return sweep, sweep.best_token_per_task()
