@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from .tokens.book import TokenBook
-from .utils import atomic_write
+from .utils import atomic_write, load_torch_file
 from .validation import check_int
 
 __all__ = ["CHECKPOINT_VERSION", "Checkpoint", "save_checkpoint", "load_checkpoint",
@@ -237,15 +237,7 @@ def load_checkpoint(
         2000
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"No checkpoint file at {str(path)!r}.")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several types on garbage input
-        raise ValueError(
-            f"{str(path)!r} is not a readable checkpoint (corrupt or truncated?): "
-            f"{type(err).__name__}: {err}"
-        ) from err
+    state = load_torch_file(path, "checkpoint")
     if not isinstance(state, dict) or state.get("kind") != _KIND:
         # the warm-up wrote its own layout ({"format": 1, ...}) before this module existed
         old = isinstance(state, dict) and "format" in state

@@ -1,4 +1,5 @@
-"""Atomic file writes: every file the package writes goes through :func:`atomic_write`.
+"""File IO: every file the package writes goes through :func:`atomic_write`, and every
+``torch.save`` file it reads through :func:`load_torch_file`.
 
 Argument checks live in :mod:`torchrl_extoken.validation`.
 """
@@ -11,7 +12,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["atomic_write", "atomic_write_json"]
+__all__ = ["atomic_write", "atomic_write_json", "load_torch_file"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
@@ -75,6 +76,38 @@ def atomic_write_json(path: str | os.PathLike, obj) -> Path:
             f.write("\n")
 
     return atomic_write(path, write)
+
+
+def load_torch_file(path: str | os.PathLike, what: str):
+    """Reads a ``torch.save`` file with ``weights_only=True`` (no pickled code runs), on CPU.
+
+    Args:
+        path: the file.
+        what (str): what the file should be, for the messages (e.g. ``"TokenBook"``).
+
+    Raises:
+        FileNotFoundError: if ``path`` is not a file.
+        ValueError: if the file cannot be read (corrupt, truncated, not a torch file).
+
+    Example:
+        >>> import tempfile, os, torch
+        >>> p = os.path.join(tempfile.mkdtemp(), "x.pt")
+        >>> _ = atomic_write(p, lambda tmp: torch.save({"a": 1}, tmp))
+        >>> load_torch_file(p, "test")
+        {'a': 1}
+    """
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"No {what} file at {str(path)!r}.")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types on garbage input
+        raise ValueError(
+            f"{str(path)!r} is not a readable {what} file (corrupt or truncated?): "
+            f"{type(err).__name__}: {err}"
+        ) from err
 
 
 def _fsync(path: str | os.PathLike, flags: int = 0) -> None:

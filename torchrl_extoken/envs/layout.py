@@ -175,6 +175,12 @@ def read_states(datas, index: SceneIndex, out: np.ndarray | None = None) -> np.n
     return out
 
 
+def _xyz_slice(start: int, names: tuple[str, ...], name: str) -> slice:
+    # the state vector holds one xyz triple per object, then one per fixture
+    i = names.index(name)
+    return slice(start + 3 * i, start + 3 * i + 3)
+
+
 def state_object(states: np.ndarray, name: str) -> np.ndarray:
     """Object ``name``'s xyz columns of a state matrix ``[..., STATE_DIM]``.
 
@@ -182,8 +188,7 @@ def state_object(states: np.ndarray, name: str) -> np.ndarray:
         >>> state_object(np.zeros((2, 31)), "blue_cube").shape
         (2, 3)
     """
-    i = OBJECTS.index(name)
-    return states[..., _SOBJ0 + 3 * i : _SOBJ0 + 3 * i + 3]
+    return states[..., _xyz_slice(_SOBJ0, OBJECTS, name)]
 
 
 def state_fixture(states: np.ndarray, name: str) -> np.ndarray:
@@ -193,5 +198,4 @@ def state_fixture(states: np.ndarray, name: str) -> np.ndarray:
         >>> state_fixture(np.zeros((2, 31)), "plate").shape
         (2, 3)
     """
-    i = FIXTURES.index(name)
-    return states[..., _SFIX0 + 3 * i : _SFIX0 + 3 * i + 3]
+    return states[..., _xyz_slice(_SFIX0, FIXTURES, name)]

@@ -1,4 +1,4 @@
-"""Losses: token-conditioned behaviour cloning (and the GRPO wiring)."""
+"""Losses: token-conditioned behaviour cloning of action chunks (:class:`TokenBCLoss`)."""
 
 from .bc import TokenBCLoss
 

@@ -1,6 +1,6 @@
 """Exploration tokens: trajectory encoders, per-task K-means, the TokenBook, warm-up subsets.
 
-The pipeline (DESIGN.md, section 2)::
+The pipeline (the data flow is in docs/ARCHITECTURE.md)::
 
     demos --TrajectoryEncoder--> embeddings --KMeans per task--> TokenBook
     TokenBook --warmup_subset--> a few demos per token, labelled, for token-conditioned SFT

@@ -35,7 +35,7 @@ from sklearn.cluster import KMeans
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from ..utils import atomic_write
+from ..utils import atomic_write, load_torch_file
 from ..validation import check_int
 from .encoders import StatePathEncoder, TrajectoryEncoder, _get, check_encoder_type
 from .normalize import ALL_TASKS
@@ -301,16 +301,7 @@ class TokenBook:
             >>> bool((book.assign(enc(ds.td), ds.td["task_id"]) == book.labels).all())
             True
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"No TokenBook file at {str(path)!r}.")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises several types on garbage input
-            raise ValueError(
-                f"{str(path)!r} is not a readable TokenBook file (corrupt or truncated?): "
-                f"{type(err).__name__}: {err}"
-            ) from err
+        state = load_torch_file(path, "TokenBook")
         book = cls.from_state_dict(state, source=str(path))
         if encoder is not None:
             book.check_encoder(encoder, restore=True)

@@ -5,7 +5,7 @@ optional PCA) are statistics of the demos. The fitted state travels inside the
 :class:`~torchrl_extoken.tokens.book.TokenBook`, so new trajectories (e.g. RL rollouts)
 can be embedded in the very space the tokens were fitted in.
 
-Embeddings must capture *behaviour*, not *layout* (DESIGN.md, section 4): K-means on
+Embeddings must capture *behaviour*, not *layout*: K-means on
 world-frame paths clusters "where the block was" rather than "how the arm moved". The
 default :class:`StatePathEncoder` therefore expresses paths in the task frame.
 """
@@ -143,8 +143,8 @@ class StatePathEncoder(_NormalizedEncoder):
     x toward the goal). The end-effector path is relative to that origin; object paths
     are *displacements from their own start*, rotated into the task-frame axes, so an
     untouched object contributes zeros wherever it stands. ``frame="world"`` keeps raw
-    world coordinates for both, which is the layout-confounded baseline of DESIGN.md
-    section 4, offered so NMI can be reported both ways.
+    world coordinates for both: the layout-confounded baseline, offered so NMI can be
+    reported both ways.
 
     Normalisation (see :class:`~.normalize.TaskNormalizer`) is per task: positions
     (end-effector and objects, all in metres) share one scale, the gripper signal has

@@ -95,7 +95,7 @@ class VideoEncoder(_NormalizedEncoder):
     on clips instead of frames: ``num_frames`` clips of the model's ``num_frames``
     consecutive samples each, one feature vector per clip, pooled the same way.
 
-    Layout leaks into pixels as much as into world-frame paths (DESIGN.md section 4).
+    Layout leaks into pixels as much as into world-frame paths.
     ``relative_to_first=True`` subtracts the first frame's features from every frame's,
     which removes what does not move; report NMI with and without it.
 

@@ -1,0 +1,61 @@
+"""The import layers of docs/ARCHITECTURE.md: each package imports only the layers below it."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import torchrl_extoken
+
+ROOT = Path(torchrl_extoken.__file__).parent
+
+# what each top-level unit may import (docs/ARCHITECTURE.md, "Layers")
+ALLOWED = {
+    "utils": set(),
+    "validation": set(),
+    "envs": {"utils", "validation"},
+    "transforms": {"utils", "validation"},
+    "tokens": {"utils", "validation", "envs"},
+    "modules": {"utils", "validation", "transforms"},
+    "objectives": {"utils", "validation", "modules"},
+    "checkpoint": {"utils", "validation", "tokens"},
+    "evaluation": {"utils", "validation", "envs", "transforms", "tokens"},
+    "training": {"utils", "validation", "envs", "transforms", "tokens", "modules", "objectives",
+                 "checkpoint", "evaluation"},
+}
+
+
+def _unit(path: Path) -> str:
+    rel = path.relative_to(ROOT)
+    return rel.parts[0] if len(rel.parts) > 1 else rel.stem
+
+
+def _imports(path: Path) -> set[str]:
+    """Top-level units of torchrl_extoken that ``path`` imports."""
+    pkg = path.relative_to(ROOT).parent.parts
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = list(pkg[: len(pkg) - node.level + 1])
+            target = base + (node.module.split(".") if node.module else [])
+            out |= {target[0]} if target else {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("torchrl_extoken."):
+            out.add(node.module.split(".")[1])
+        elif isinstance(node, ast.Import):
+            out |= {a.name.split(".")[1] for a in node.names
+                    if a.name.startswith("torchrl_extoken.")}
+    return out
+
+
+def test_every_unit_imports_only_the_layers_below_it():
+    seen, bad = set(), []
+    for path in sorted(ROOT.rglob("*.py")):
+        unit = _unit(path)
+        if unit in ("__init__", "recipes"):  # recipes is the top layer: it may import all
+            continue
+        seen.add(unit)
+        for target in _imports(path) - {unit}:
+            if target not in ALLOWED.get(unit, set()):
+                bad.append(f"{path.relative_to(ROOT)} imports {target}")
+    assert not bad, "imports against docs/ARCHITECTURE.md:\n" + "\n".join(bad)
+    assert seen <= set(ALLOWED), f"units missing from the layer table: {seen - set(ALLOWED)}"
