@@ -71,6 +71,9 @@ def set_rng_state(state: dict) -> None:
 
     CUDA states are restored only on a machine with as many CUDA devices.
 
+    Args:
+        state (dict): what :func:`rng_state` returned.
+
     Example:
         >>> state = rng_state()
         >>> a = torch.rand(1)

@@ -73,6 +73,9 @@ LOW_WALL_TOP = 0.07
 def object_half_height(obj: str) -> float:
     """Half the height of object ``obj``: its centre's height when it rests on the table.
 
+    Args:
+        obj (str): an object name (``"red_cube"``, ..., ``"yellow_cylinder"``).
+
     Example:
         >>> object_half_height("red_cube") == CUBE_HALF
         True
@@ -171,6 +174,10 @@ def _gripper_start(rng: np.random.Generator) -> tuple[float, float, float]:
 
 def target_xy(layout: np.ndarray, onto: str) -> np.ndarray:
     """The xy of the target ``onto`` (``"plate"``, ``"zone"`` or an object) in ``layout``.
+
+    Args:
+        layout (np.ndarray): an init state (``[LAYOUT_DIM]``).
+        onto (str): ``"plate"``, ``"zone"`` or an object name.
 
     Example:
         >>> from torchrl_extoken.envs.layout import empty_layout

@@ -434,11 +434,15 @@ class ExTokenActor(ProbabilisticActor):
     as ``ClipPPOLoss`` needs, and ``ClipPPOLoss`` recomputes it exactly from the stored
     chunk through :meth:`get_dist`.
 
+    It implements :class:`~torchrl_extoken.validation.TokenPolicy`: ``chunk_size``,
+    ``use_token``, ``num_tokens``, ``token_key``, ``instruction_key`` and
+    ``task_table_size`` say how to run it, without reaching into :attr:`net`.
+
     Unlike ``ProbabilisticActor``, the default interaction type is ``RANDOM``: this actor
     is meant to explore. Evaluation wraps calls in
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` (per-element argmax bins).
 
-    Pair it with :func:`~torchrl_extoken.modules.make_chunked_env` so that one decision
+    Pair it with :func:`~torchrl_extoken.transforms.make_chunked_env` so that one decision
     executes ``H`` env steps.
 
     Args:

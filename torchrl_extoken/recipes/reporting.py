@@ -90,6 +90,9 @@ def to_jsonable(obj):
 
     Anything else becomes its ``str``.
 
+    Args:
+        obj: what ``json`` could not serialise.
+
     Example:
         >>> json.dumps({"x": torch.tensor([1, 2]), "y": np.float32(0.5)}, default=to_jsonable)
         '{"x": [1, 2], "y": 0.5}'
