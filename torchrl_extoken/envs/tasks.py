@@ -305,7 +305,6 @@ class RouteTask(TaskFamily):
         return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
 
 
-
 # ---------------------------------------------------------------------------------
 # push_pick: push it, drag it, or pick it up
 # ---------------------------------------------------------------------------------
@@ -375,7 +374,6 @@ class PushPickTask(TaskFamily):
         start = layout_object(layout, self.obj)[:2]
         goal = layout_fixture(layout, "zone")[:2]
         return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
-
 
 
 # ---------------------------------------------------------------------------------
@@ -449,7 +447,6 @@ class WhichTask(TaskFamily):
         # gripper's start: the three cubes then keep their slots in this frame.
         goal = layout_fixture(layout, self.onto)[:2]
         return np.array([goal[0], goal[1], 0.0]), _yaw_between(goal, layout[:2])
-
 
 
 # ---------------------------------------------------------------------------------

@@ -406,7 +406,6 @@ class TokenSweep:
         }
 
 
-
 def token_table(tokens, k: int, n_tasks: int, n_init: int) -> torch.Tensor:
     """Expands a token choice to one token per episode ``[n_tasks, n_init]``, validated.
 

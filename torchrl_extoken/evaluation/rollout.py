@@ -120,7 +120,6 @@ class _EpisodeRecorder(Transform):
         return next_tensordict
 
 
-
 @dataclass
 class _TokenPlan:
     """How the episodes get their tokens: a table per (task row, init), or none."""
