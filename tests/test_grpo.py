@@ -6,6 +6,7 @@ import pytest
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_extoken.checkpoint import load_checkpoint
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
 from torchrl_extoken.training.grpo import (
@@ -150,8 +151,11 @@ def test_resume_continues_exactly_and_same_seed_same_metrics(tmp_path):
     resumed_actor = _actor()
     resumed = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "c"), **base), resumed_actor)
     assert _metrics(resumed.history) == _metrics(full.history)
+    with pytest.raises(ValueError, match="other settings"):
+        train_grpo(GRPOConfig(steps=3, out=str(tmp_path / "c"), **{**base, "lr": 1e-4}),
+                   _actor())
     final = _actor()
-    final.load_state_dict(torch.load(tmp_path / "a" / "checkpoint.pt")["actor"])
+    load_checkpoint(tmp_path / "a" / "checkpoint.pt", modules={"policy": final})
     for a, b in zip(final.parameters(), resumed_actor.parameters()):
         assert torch.equal(a, b)
 

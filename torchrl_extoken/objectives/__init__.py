@@ -1,5 +1,8 @@
-"""Losses: token-conditioned behaviour cloning of action chunks (:class:`TokenBCLoss`)."""
+"""Losses: token-conditioned behaviour cloning (:class:`TokenBCLoss`) and GRPO's wiring on
+TorchRL's ``ClipPPOLoss`` and ``MCAdvantage`` (:mod:`~torchrl_extoken.objectives.grpo`)."""
 
 from .bc import TokenBCLoss
+from .grpo import DEFAULT_CLIP_EPSILON, GRPOLoss, ReferenceKL, make_grpo_buffer, make_grpo_loss
 
-__all__ = ["TokenBCLoss"]
+__all__ = ["TokenBCLoss", "GRPOLoss", "ReferenceKL", "make_grpo_buffer", "make_grpo_loss",
+           "DEFAULT_CLIP_EPSILON"]

@@ -34,7 +34,7 @@ from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.llm import MCAdvantage
 
-from ..modules.policy import MissingKeyError
+from ..validation import MissingKeyError
 
 __all__ = ["GRPOLoss", "make_grpo_loss", "make_grpo_buffer", "ReferenceKL",
            "DEFAULT_CLIP_EPSILON"]

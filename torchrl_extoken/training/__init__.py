@@ -1,4 +1,5 @@
-"""Training loops: the token-conditioned warm-up SFT (:func:`warmup` on :func:`chunk_dataset`).
+"""Training loops: the token-conditioned warm-up SFT (:func:`warmup` on :func:`chunk_dataset`)
+and GRPO fine-tuning (:func:`train_grpo` with a :class:`GRPOConfig`).
 
 The evaluation functions now live in :mod:`torchrl_extoken.evaluation`; they are
 re-exported here so that existing ``from torchrl_extoken.training import evaluate`` code
@@ -16,9 +17,13 @@ from ..evaluation import (
     token_distinctness,
     uniform_tokens,
 )
+from .grpo import GRPOConfig, GRPOResult, train_grpo
 from .warmup import WarmupResult, chunk_dataset, warmup
 
 __all__ = [
+    "GRPOConfig",
+    "GRPOResult",
+    "train_grpo",
     "WarmupResult",
     "chunk_dataset",
     "warmup",

@@ -41,19 +41,19 @@ from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
+from ..checkpoint import load_checkpoint, save_checkpoint
 from ..envs import LiberoLikeEnv, get_suite
-from ..modules import make_chunked_env
+from ..evaluation.rollout import evaluate
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
-from ..transforms import ExplorationTokenTransform
-from ..utils import atomic_write, atomic_write_json
-from .evaluate import evaluate
+from ..transforms import ExplorationTokenTransform, make_chunked_env
+from ..utils import atomic_write_json
+from ..validation import PolicyInterface, policy_interface
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary", "COLLECTORS"]
 
 COLLECTORS = ("single", "parallel", "multisync")
 ENV_STEPS_KEY = "env_steps"
-_CHECKPOINT_VERSION = 1
 
 
 @dataclass
@@ -206,12 +206,11 @@ class GRPOResult:
 
 
 # ---------------------------------------------------------------------------- factories
-def _reads_task_id(actor) -> bool:
-    net = getattr(actor, "net", None)
-    return getattr(net, "instruction", "hash") != "hash"
+def _interface(policy) -> PolicyInterface:
+    return policy if isinstance(policy, PolicyInterface) else policy_interface(policy)
 
 
-def make_grpo_env(config: GRPOConfig, actor, *, num_envs: int | None = None,
+def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
                   group_id_offset: int = 0) -> TransformedEnv:
     """The training env of a GRPO step: train split, groups of G, chunked, with tokens.
 
@@ -220,7 +219,8 @@ def make_grpo_env(config: GRPOConfig, actor, *, num_envs: int | None = None,
 
     Args:
         config (GRPOConfig): the run's config.
-        actor: the policy (its ``chunk_size``, ``num_tokens`` and instruction input).
+        policy: the policy, or its :class:`~torchrl_extoken.validation.PolicyInterface`
+            (its chunk size, tokens and instruction input are read).
 
     Keyword Args:
         num_envs (int, optional): sub-envs; default ``config.rollouts_per_step``.
@@ -237,24 +237,25 @@ def make_grpo_env(config: GRPOConfig, actor, *, num_envs: int | None = None,
         (torch.Size([16]), 'train', None)
     """
     n = config.rollouts_per_step if num_envs is None else int(num_envs)
+    iface = _interface(policy)
     base = LiberoLikeEnv(
         config.suite, num_envs=n, tasks=config.tasks, split="train",
         group_repeats=config.group_size, group_id_offset=group_id_offset,
-        instruction_key=None if _reads_task_id(actor) else "language_instruction",
+        instruction_key=iface.instruction_key,
     )
     # counts env steps, not decisions: an episode stops inside its last chunk
     env = make_chunked_env(TransformedEnv(base, StepCounter(step_count_key=ENV_STEPS_KEY)),
-                           actor.chunk_size)
+                           iface.chunk_size)
     if config.tokens is not None:
-        if not getattr(actor, "use_token", False):
+        if not iface.use_token:
             raise ValueError(
                 f"tokens={config.tokens!r} needs a token-conditioned actor (use_token=True); "
                 "use tokens=None for the plain GRPO baseline."
             )
         env.append_transform(ExplorationTokenTransform(
-            actor.num_tokens, source=config.tokens, assignment=config.token_assignment,
-            seed=config.seed))
-    elif getattr(actor, "use_token", False):
+            iface.num_tokens, source=config.tokens, assignment=config.token_assignment,
+            seed=config.seed, token_key=iface.token_key))
+    elif iface.use_token:
         raise ValueError(
             "The actor reads an exploration token, but tokens=None: set tokens='uniform' "
             "(structured exploration) or train the use_token=False baseline."
@@ -293,7 +294,7 @@ def make_grpo_collector(config: GRPOConfig, actor):
     """
     config.validate()
     B = config.rollouts_per_step
-    frames = B * _max_decisions(config, actor.chunk_size)
+    frames = B * _max_decisions(config, _interface(actor).chunk_size)
     common = dict(total_frames=-1, trajs_per_batch=B, traj_format="cat",
                   reset_at_each_iter=True)
     if config.collector == "multisync":
@@ -317,9 +318,10 @@ def make_grpo_collector(config: GRPOConfig, actor):
 
 def _with_tokens(env, config, actor):
     if config.tokens is not None:
+        iface = _interface(actor)
         env.append_transform(ExplorationTokenTransform(
-            actor.num_tokens, source=config.tokens, assignment=config.token_assignment,
-            seed=config.seed))
+            iface.num_tokens, source=config.tokens, assignment=config.token_assignment,
+            seed=config.seed, token_key=iface.token_key))
     return env
 
 
@@ -381,24 +383,14 @@ class GRPOEnvFactory:
 
     def __init__(self, config, actor, num_envs, offset, tokens=True):
         self.config = dataclasses.replace(config, tokens=config.tokens if tokens else None)
-        self.chunk_size = actor.chunk_size
-        self.num_tokens = actor.num_tokens
-        self.use_token = actor.use_token and tokens
-        self.reads_task_id = _reads_task_id(actor)
-        self.num_envs, self.offset = num_envs, offset
+        iface = _interface(actor)
+        # the workers need the policy's shape only, never its weights
+        self.interface = dataclasses.replace(iface, use_token=iface.use_token and tokens)
+        self.num_envs, self.offset = int(num_envs), int(offset)
 
     def __call__(self):
-        actor = _ActorShape(self.chunk_size, self.num_tokens, self.use_token, self.reads_task_id)
-        return make_grpo_env(self.config, actor, num_envs=self.num_envs,
+        return make_grpo_env(self.config, self.interface, num_envs=self.num_envs,
                              group_id_offset=self.offset)
-
-
-class _ActorShape:
-    """What :func:`make_grpo_env` reads of an actor, without its weights."""
-
-    def __init__(self, chunk_size, num_tokens, use_token, reads_task_id):
-        self.chunk_size, self.num_tokens, self.use_token = chunk_size, num_tokens, use_token
-        self.net = type("Net", (), {"instruction": "task_id" if reads_task_id else "hash"})()
 
 
 # ---------------------------------------------------------------------------- metrics
@@ -500,20 +492,29 @@ def _run_eval(actor, config: GRPOConfig):
                    seed=config.seed, deterministic=True, progress=False)
 
 
-def _checkpoint(path: Path, actor, optim, step, history, evals, wall):
-    state = {"version": _CHECKPOINT_VERSION, "step": step, "actor": actor.state_dict(),
-             "optim": optim.state_dict(), "history": history, "evals": evals, "wall": wall}
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
+def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config):
+    save_checkpoint(path, step=step, modules={"policy": actor}, optimizers={"optimizer": optim},
+                    extra={"history": history, "evals": evals, "wall": wall,
+                           "config": _jsonable_config(config)})
 
 
-def _load_checkpoint(path: Path, actor, optim):
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if state.get("version") != _CHECKPOINT_VERSION:
-        raise ValueError(f"{path} is a GRPO checkpoint of version {state.get('version')!r}; "
-                         f"this library reads version {_CHECKPOINT_VERSION}.")
-    actor.load_state_dict(state["actor"])
-    optim.load_state_dict(state["optim"])
-    return state["step"], state["history"], state["evals"], state["wall"]
+def _jsonable_config(config: GRPOConfig) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(config).items()}
+
+
+def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig):
+    ckpt = load_checkpoint(path, restore_rng=False)
+    saved = ckpt.extra.get("config", {})
+    # a resumed run must be the same run: only its length and bookkeeping may change
+    free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger"}
+    now = _jsonable_config(config)
+    changed = sorted(k for k in now if k not in free and saved.get(k) != now[k])
+    if changed:
+        raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "
+                         "resume with the same config, or use another out directory.")
+    ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
+    return ckpt.step, ckpt.extra["history"], ckpt.extra["evals"], ckpt.extra["wall"]
 
 
 def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
@@ -560,7 +561,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
     history, evals, wall = [], [], {"collect": 0.0, "update": 0.0, "eval": 0.0}
     start = 0
     if ckpt is not None and config.resume and ckpt.exists():
-        start, history, evals, wall = _load_checkpoint(ckpt, actor, optim)
+        start, history, evals, wall = _load_checkpoint(ckpt, actor, optim, config)
     logger = _make_logger(config)
     interactions = history[-1]["charts/interactions"] if history else 0
 
@@ -571,7 +572,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
         _log(logger, {"eval/success": evals[-1]["success"]}, 0)
 
     collector, env = make_grpo_collector(config, actor)
-    chunk = actor.chunk_size
+    chunk = _interface(actor).chunk_size
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
                           keep_return_bounds=config.keep_return_bounds)
@@ -624,7 +625,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
                             eval=f"{evals[-1]['success']:.2f}")
             if ckpt is not None and ((step + 1) % config.checkpoint_every == 0
                                      or step + 1 == config.steps):
-                _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall)
+                _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config)
     finally:
         collector.shutdown()
     result = GRPOResult(history, evals, config, wall)
