@@ -13,13 +13,17 @@ def test_flagship_example_runs_small(tmp_path):
     cmd = [
         sys.executable, str(ROOT / "examples" / "libero_like_grpo.py"),
         "--demos-per-task", "4", "--warmup-steps", "10", "--eval-init-states", "1",
-        "--select-init-states", "1", "--throughput-seconds", "0.2", "--out", str(out),
+        "--rl-steps", "1", "--budget", "16", "--out", str(out),
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "## success on 1 eval init states per task" in proc.stdout
+    assert "## greedy success on 1 eval init states per task" in proc.stdout
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["eval"]) == {"uniform token", "argmax-mode token", "baseline (no token)"}
+    assert set(summary["eval"]) == {"grpo: warm-up", "grpo: after RL", "uniform: warm-up",
+                                    "uniform: after RL"}
+    assert set(summary["grpo"]) == {"grpo", "uniform"}
+    assert len(summary["grpo"]["uniform"]["history"]) == 1
+    assert (out / "grpo_uniform" / "checkpoint.pt").is_file()
     assert 0.0 <= summary["expert_success"] <= 1.0
     assert (out / "summary.png").stat().st_size > 0
     assert (out / "token_book.pt").is_file() and (out / "demos" / "meta.json").is_file()

@@ -32,7 +32,7 @@ from ..tokens import TokenBook, default_warmup_per_cluster, fit_tokens, warmup_s
 from ..tokens.encoders import TrajectoryEncoder
 from ..training import chunk_dataset, warmup
 from ..transforms import ExplorationTokenTransform, make_chunked_env
-from ..validation import check_int, num_tokens_of
+from ..validation import check_int, check_one_of, num_tokens_of
 
 __all__ = [
     "make_demos",
@@ -133,15 +133,19 @@ def make_actor(
         seed (int): seeds the initial weights. Defaults to ``0``.
         instruction (str): ``"hash"``, ``"task_id"`` or ``"none"``. Defaults to ``"hash"``.
         num_tasks (int, optional): the task table size for ``instruction="task_id"``.
-        **net_kwargs: forwarded to :class:`~torchrl_extoken.modules.ExTokenPolicyNet`.
+        **net_kwargs: ``decoding``, ``temperature`` and ``log_prob_level`` go to the
+            actor (:class:`~torchrl_extoken.modules.ExTokenActor`), the rest to
+            :class:`~torchrl_extoken.modules.ExTokenPolicyNet`.
 
     Example:
         >>> make_actor(3, chunk_size=4).num_tokens, make_actor(3, use_token=False).num_tokens
         (3, 0)
     """
+    actor_kwargs = {k: net_kwargs.pop(k) for k in ("decoding", "temperature", "log_prob_level")
+                    if k in net_kwargs}
     return ExTokenActor(num_tokens=num_tokens_of(num_tokens), use_token=use_token,
                         chunk_size=chunk_size, instruction=instruction, num_tasks=num_tasks,
-                        seed=seed, **net_kwargs)
+                        seed=seed, **actor_kwargs, **net_kwargs)
 
 
 def _worker_env(suite: str, num_envs: int, chunk_size: int | None, **kwargs) -> EnvBase:
@@ -279,6 +283,9 @@ def make_warmup(
     seed: int = 0,
     instruction: str = "hash",
     baseline: bool = True,
+    token_policy: bool = True,
+    demos_used: str = "subset",
+    decoding: str = "argmax",
     checkpoint_dir: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> WarmupRun:
@@ -303,6 +310,13 @@ def make_warmup(
         instruction (str): the policies' instruction input (``"hash"``, ``"task_id"``,
             ``"none"``). Defaults to ``"hash"``.
         baseline (bool): also train the ``use_token=False`` baseline. Defaults to ``True``.
+        token_policy (bool): train the token-conditioned policy. Defaults to ``True``
+            (``False`` with ``baseline=True`` trains the baseline alone).
+        demos_used (str): ``"subset"`` (default; the paper's ``per_cluster`` demos per
+            token) or ``"all"`` (every successful demo, each with its cluster's token: a
+            base SFT as strong as the demos allow, the starting point GRPO needs).
+        decoding (str): the policies' deterministic action, ``"argmax"`` or ``"mean"``
+            (see :class:`~torchrl_extoken.modules.BinnedChunkDistribution`).
         checkpoint_dir (path, optional): checkpoints ``warmup_<name>.pt`` there (and
             resume from them).
         progress (bool): show tqdm bars. Defaults to ``True``.
@@ -317,16 +331,23 @@ def make_warmup(
         >>> sorted(run.policies), run.subset.batch_size, len(run.histories["extoken"])
         (['baseline', 'extoken'], torch.Size([2]), 2)
     """
+    check_one_of("demos_used", demos_used, ("subset", "all"))
     per_cluster = default_warmup_per_cluster(book.suite) if per_cluster is None else per_cluster
     subset = warmup_subset(book, per_cluster)
-    data = chunk_dataset(demos, chunk_size, tokens=book, demo_indices=subset["demo_index"])
+    # "all": every demo with its cluster's token, the way the peers' RL starts from an
+    # SFT on the full demo set; "subset": the paper's few demos per token only
+    data = chunk_dataset(demos, chunk_size, tokens=book,
+                         demo_indices=subset["demo_index"] if demos_used == "subset" else None)
     suite = book.suite or demos.meta.get("suite")
     num_tasks = len(get_suite(suite).tasks) if instruction == "task_id" else None
     run = WarmupRun({}, {}, subset, data, int(per_cluster))
-    for name, use_token in (("extoken", True), ("baseline", False))[: 2 if baseline else 1]:
+    if not (token_policy or baseline):
+        raise ValueError("make_warmup with token_policy=False and baseline=False trains nothing.")
+    wanted = [("extoken", True)] * token_policy + [("baseline", False)] * baseline
+    for name, use_token in wanted:
         t0 = time.perf_counter()
         actor = make_actor(book, use_token=use_token, chunk_size=chunk_size, seed=seed,
-                           instruction=instruction, num_tasks=num_tasks)
+                           instruction=instruction, num_tasks=num_tasks, decoding=decoding)
         ckpt = None if checkpoint_dir is None else Path(checkpoint_dir) / f"warmup_{name}.pt"
         result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
                         checkpoint=ckpt, progress=progress)
