@@ -197,6 +197,7 @@ def test_reference_kl_is_zero_at_the_start_and_grows():
         (dict(tokens="selectorr"), "tokens"),
         (dict(collector="ray"), "collector"),
         (dict(suite="spatail"), "spatail"),
+        (dict(train_init_states=0), "train_init_states"),
     ],
 )
 def test_bad_config_errors(change, match):
@@ -260,28 +261,32 @@ def test_config_is_a_plain_dataclass_with_a_paper_preset():
 
 @pytest.mark.slow
 def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
+    # one task, its first 4 train init states: small enough for CI, and a weak warm-up
+    # (800 SFT steps on 20 demos) whose sampled success leaves GRPO room and signal
     from torchrl_extoken.envs import generate_demos
     from torchrl_extoken.training import chunk_dataset, evaluate, warmup
 
+    n_states = 4
     demos = generate_demos("spatial", 20, seed=0, tasks=[0], progress=False)
     actor = _actor()
-    warmup(actor, chunk_dataset(demos, 8), steps=LEARN_WARMUP_STEPS, batch_size=64, lr=1e-3,
-           seed=0, progress=False)
+    warmup(actor, chunk_dataset(demos, 8), steps=800, batch_size=64, lr=1e-3, seed=0,
+           progress=False)
 
-    def sampled_success():
-        return sum(evaluate(actor, "spatial", tokens=None, split="train", tasks=[0],
-                            n_init_states=50, deterministic=False, seed=s, progress=False).mean
-                   for s in (0, 1)) / 2
+    def sampled_success(episodes=100):
+        runs = [evaluate(actor, "spatial", tokens=None, split="train", tasks=[0],
+                         n_init_states=n_states, num_envs=n_states, deterministic=False,
+                         seed=s, progress=False).mean for s in range(episodes // n_states)]
+        return sum(runs) / len(runs)
 
     before = sampled_success()
-    cfg = GRPOConfig(rollouts_per_step=64, steps=LEARN_STEPS, tasks=[0], lr=LEARN_LR,
-                     eval_every=0, eval_init_states=1, progress=False, seed=0)
+    cfg = GRPOConfig(rollouts_per_step=64, steps=10, tasks=[0], train_init_states=n_states,
+                     lr=3e-4, epochs=4, minibatch_size=256, eval_every=0, eval_init_states=1,
+                     progress=False, seed=0)
     result = train_grpo(cfg, actor)
     after = sampled_success()
     kept = [row["train/groups_kept"] for row in result.history]
     print(f"sampled train success {before:.2f} -> {after:.2f}; groups kept {kept}")
-    assert 0.05 < before < 0.6, "the warm-up must be weak but not hopeless"
-    assert after > before + 0.15, (before, after)
-
-
-LEARN_WARMUP_STEPS, LEARN_STEPS, LEARN_LR = 300, 8, 3e-4
+    assert 0.02 < before < 0.5, "the warm-up must be weak but not hopeless"
+    assert sum(kept) >= 20, "GRPO needs kept groups to learn from"
+    # measured 0.12 -> 0.31 (100 episodes each); the margin is about 2 standard errors
+    assert after > before + 0.08, (before, after)

@@ -75,6 +75,8 @@ class GRPOConfig:
     """suite of the embedded benchmark: spatial, object, goal or long"""
     tasks: list[int] | None = None
     """task ids to train and evaluate on (default: every task of the suite)"""
+    train_init_states: int | None = None
+    """train on the first n train init states of each task (default: all 50)"""
     group_size: int = 8
     """G, rollouts per initial state (the peers' 8)"""
     rollouts_per_step: int = 128
@@ -153,6 +155,9 @@ class GRPOConfig:
         for name in ("steps", "epochs", "minibatch_size", "eval_init_states", "num_workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if self.train_init_states is not None and not 1 <= self.train_init_states <= 50:
+            raise ValueError(f"train_init_states must be in [1, 50] (the train split holds 50 "
+                             f"per task) or None, got {self.train_init_states}.")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}.")
         if self.lr <= 0:
@@ -242,6 +247,8 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
         config.suite, num_envs=n, tasks=config.tasks, split="train",
         group_repeats=config.group_size, group_id_offset=group_id_offset,
         instruction_key=iface.instruction_key,
+        **({} if config.train_init_states is None
+           else {"n_init_states": config.train_init_states}),
     )
     # counts env steps, not decisions: an episode stops inside its last chunk
     env = make_chunked_env(TransformedEnv(base, StepCounter(step_count_key=ENV_STEPS_KEY)),
