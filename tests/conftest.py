@@ -1,10 +1,23 @@
 import os
 
-# offscreen rendering on headless machines; must be set before mujoco/dm_control import
-os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("RL_WARNINGS", "0")
 
+import pytest  # noqa: E402
 import torch  # noqa: E402
 
 # Two intra-op threads on two shared cores make the small models here ~10x slower.
 torch.set_num_threads(1)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skips ``@pytest.mark.rendering`` tests, with the renderer's own error as the reason,
+    where no offscreen GL backend works; the state-only tests run everywhere."""
+    rendering = [item for item in items if item.get_closest_marker("rendering")]
+    if not rendering:
+        return
+    from torchrl_extoken.envs.rendering import rendering_unavailable_reason
+
+    reason = rendering_unavailable_reason()
+    if reason is not None:
+        for item in rendering:
+            item.add_marker(pytest.mark.skip(reason=reason))

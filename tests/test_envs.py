@@ -60,9 +60,20 @@ def test_specs_in_parallel_env():
 
 def test_gymnasium_env_checker():
     env = gym.make(gym_id("object", "red_cube_to_zone"))
-    check_env(env.unwrapped)
+    check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=3, options={"init_id": 7})
     assert info["init_id"] == 7 and obs.shape == (31,)
+
+
+@pytest.mark.rendering
+def test_gymnasium_env_checker_renders():
+    # check_env makes and renders every declared render mode through the env's spec
+    env = gym.make(gym_id("object", "red_cube_to_zone"), render_mode="rgb_array")
+    check_env(env.unwrapped)
+    env.reset(seed=3)
+    frame = env.render()
+    assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8 and frame.std() > 5
+    env.close()
 
 
 def test_same_seed_same_trajectory():

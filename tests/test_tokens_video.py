@@ -5,10 +5,6 @@ local folder, and frames rendered from the embedded suite.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-import textwrap
 
 import pytest
 import torch
@@ -247,43 +243,18 @@ def test_videomae_runs_on_clips(tmp_path):
 
 
 # -- frames rendered from the embedded suite ------------------------------------------------
-_RENDER_SCRIPT = textwrap.dedent(
-    """
-    import sys
-    from torchrl_extoken.envs.demos import generate_demos
-    ds = generate_demos("spatial", demos_per_task=4, seed=0, tasks=[0], render=True,
-                        progress=False, path=sys.argv[1])
-    print(tuple(ds.td["steps", "observation", "image"].shape))
-    """
-)
-
-
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    """Demos with 64x64 frames, rendered in a subprocess.
-
-    MuJoCo picks its GL backend when it is first imported, and other tests import it
-    without one, so rendering runs in a fresh interpreter with ``MUJOCO_GL`` set.
-    """
-    from torchrl_extoken.envs.demos import load_demos
+    """Demos with 64x64 frames, rendered in this process: the GL backend is chosen when the
+    first renderer is made, so it need not be set before mujoco is imported."""
+    from torchrl_extoken.envs.demos import generate_demos
 
     path = tmp_path_factory.mktemp("rendered") / "spatial"
-    user = os.environ.get("MUJOCO_GL")
-    errors = []
-    for backend in [user] if user else ["osmesa", "egl"]:
-        env = dict(os.environ, MUJOCO_GL=backend, OMP_NUM_THREADS="1")
-        env.pop("PYOPENGL_PLATFORM", None)
-        proc = subprocess.run([sys.executable, "-c", _RENDER_SCRIPT, str(path)], env=env,
-                              capture_output=True, text=True, timeout=300)
-        if proc.returncode == 0:
-            return load_demos(path)
-        errors.append(f"MUJOCO_GL={backend}: {proc.stderr.strip().splitlines()[-1:]}")
-    pytest.skip(
-        "offscreen rendering is unavailable here (install libosmesa6 / libegl1 and set "
-        f"MUJOCO_GL=egl or osmesa): {errors}"
-    )
+    return generate_demos("spatial", demos_per_task=4, seed=0, tasks=[0], render=True,
+                          progress=False, path=path)
 
 
+@pytest.mark.rendering
 def test_rendered_suite_frames(rendered, tmp_path):
     images = rendered.td["steps", "observation", "image"]
     assert images.shape[0] == 4 and images.shape[2:] == (3, 64, 64) and images.dtype == torch.uint8
@@ -299,6 +270,7 @@ def test_rendered_suite_frames(rendered, tmp_path):
     assert again == book
 
 
+@pytest.mark.rendering
 def test_rendered_suite_frames_through_siglip(rendered, tmp_path):
     folder = _tiny_siglip_folder(tmp_path)
     enc = VideoEncoder.from_pretrained(folder, num_frames=4, num_segments=2, grayscale=True)

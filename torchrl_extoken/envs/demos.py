@@ -183,7 +183,8 @@ def generate_demos(
         tasks: task ids or names to include (default: all).
         noise: expert action noise (std).
         render: also store 64x64 ``("observation", "image")`` frames (needs
-            ``MUJOCO_GL=egl|osmesa``; about 12 kB per step).
+            an offscreen GL backend, EGL or OSMesa, see :mod:`.rendering`; about 12 kB
+            per step).
         progress: show a tqdm bar.
 
     Returns:

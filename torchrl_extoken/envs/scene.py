@@ -20,17 +20,18 @@ Layout of the scene (metres, table top at ``z = 0``):
 from __future__ import annotations
 
 import dataclasses
-import os
+import warnings
 from functools import lru_cache
 
-# dm_control imports a windowing backend at import time; headless machines have no
-# display, so default to OSMesa (software, works on any CPU machine) unless the user
-# chose a backend; MUJOCO_GL=egl is faster where a GPU EGL device exists.
-os.environ.setdefault("MUJOCO_GL", "osmesa")
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from dm_control import mjcf  # noqa: E402
+# Importing dm_control probes a rendering backend, GLFW first, whose init warns that
+# DISPLAY is missing on every headless machine. Nothing here renders through dm_control
+# (see .rendering), so that warning is noise.
+with warnings.catch_warnings():
+    warnings.filterwarnings("ignore", module="glfw")
+    from dm_control import mjcf
 
 __all__ = [
     "OBJECTS",

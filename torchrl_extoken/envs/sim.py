@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 
 from .layout import EE_OFFSET, apply_layout, read_states
+from .rendering import make_renderer
 from .scene import (
     FINGER_MAX_OPEN,
     WORKSPACE_HIGH,
@@ -132,11 +133,13 @@ class BatchedSim:
     def render(self, ids=None) -> np.ndarray:
         """Offscreen RGB frames ``[len(ids), 3, H, W]`` uint8 from the ``agentview`` camera.
 
-        Needs an offscreen GL backend (``MUJOCO_GL=egl`` or ``osmesa``).
+        The first call picks the GL backend (:func:`~.rendering.make_renderer`: the
+        user's ``MUJOCO_GL``, else EGL or OSMesa, whichever works) and raises
+        :class:`~.rendering.RenderingUnavailableError` when there is none.
         """
         if self._renderer is None:
             size = self.config.image_size
-            self._renderer = mujoco.Renderer(self.model, height=size, width=size)
+            self._renderer = make_renderer(self.model, height=size, width=size)
         ids = range(self.n) if ids is None else ids
         frames = []
         for i in ids:
