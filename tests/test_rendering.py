@@ -69,6 +69,7 @@ def test_backend_chosen_at_first_renderer_after_mujoco_import():
 def test_no_backend_raises_clear_error(monkeypatch):
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
+    monkeypatch.delitem(sys.modules, "mujoco.egl", raising=False)  # an earlier test's
     calls = []
     monkeypatch.setattr(rendering, "_load", lambda lib: calls.append(lib) or (None, "gone"))
     with pytest.raises(RenderingUnavailableError, match="EGL: gone; OSMesa: gone"):
