@@ -94,8 +94,8 @@ def main(argv=None) -> dict:
             env.close()
     from torchrl.envs import ParallelEnv
 
-    # TorchRL 0.14's ParallelEnv parent spin-polls shared-memory flags while workers
-    # step (use_buffers=True, the default), so with W workers it wants W + 1 cores. With
+    # TorchRL's ParallelEnv parent (0.14 and 0.15) spin-polls shared-memory flags while
+    # workers step (use_buffers=True, the default), so with W workers it wants W + 1 cores. With
     # use_buffers=False it blocks on the pipes and leaves the cores to the workers. Its
     # per-step cost in the parent is amortised by a larger batch per worker.
     for tag, kwargs in configs.items():

@@ -34,10 +34,12 @@ class ChunkedAction(MultiAction):
         chunk_key (NestedKey, optional): the key the policy writes the chunk to. Defaults
             to ``action_key``.
         reward_reduction (str): how the ``H`` rewards of a chunk become the decision's
-            reward: ``"sum"`` (default; ``[*batch, 1]``: a sparse success reward earned
-            inside the chunk is kept, and an episode's return equals its per-step one), ``"last"``
-            (MultiAction's ``stack_rewards=False``: the last executed step's reward only,
-            which drops a reward earned mid-chunk) or ``"stack"`` (``[*batch, H, 1]``;
+            reward: ``"sum"`` (default, MultiAction's ``reward_aggregation="sum"``;
+            ``[*batch, 1]``: a sparse success reward earned inside the chunk is kept, and
+            an episode's return equals its per-step one), ``"last"`` (MultiAction's
+            ``stack_rewards=False``: the chunk's final step's reward only, which is 0 for
+            an episode that ended earlier in the chunk, so a success earned mid-chunk is
+            dropped) or ``"stack"`` (``[*batch, H, 1]``;
             ragged when an episode ends mid-chunk).
         stack_observations (bool): see ``MultiAction``. Defaults to ``False``.
 
@@ -67,7 +69,10 @@ class ChunkedAction(MultiAction):
         self.reward_reduction = reward_reduction
         super().__init__(
             dim=1,
-            stack_rewards=reward_reduction != "last",
+            # "last" stays MultiAction's plain stack_rewards=False, as documented above;
+            # its reward_aggregation="last" would keep the last *executed* step instead
+            stack_rewards=reward_reduction == "stack",
+            reward_aggregation="sum" if reward_reduction == "sum" else None,
             stack_observations=stack_observations,
             action_key=action_key,
             chunk_key=action_key if chunk_key is None else chunk_key,
@@ -87,22 +92,6 @@ class ChunkedAction(MultiAction):
             action_spec[chunk_key] = leaf.expand(shape)
         input_spec["full_action_spec"] = action_spec
         return input_spec
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict = super()._step(tensordict, next_tensordict)
-        if self.reward_reduction == "sum":
-            # MultiAction stacked the executed steps' rewards (zeros for skipped ones)
-            dim = next_tensordict.ndim
-            for key in self.parent.reward_keys:
-                reward = next_tensordict.get(key)
-                if reward.ndim > self.parent.full_reward_spec[key].ndim:
-                    next_tensordict.set(key, reward.sum(dim))
-        return next_tensordict
-
-    def _transform_reward_spec(self, reward_spec: TensorSpec, ndim) -> TensorSpec:
-        if self.reward_reduction == "sum":
-            return reward_spec
-        return super()._transform_reward_spec(reward_spec, ndim)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         for key in self.out_keys_inv:
