@@ -16,6 +16,13 @@ matching ``GLContext`` class in its ``gl_context`` module; ``mujoco.Renderer`` t
 context argument and instantiates that class. Setting the variable after the import
 therefore changes nothing, so :func:`make_renderer` imports the chosen backend's
 ``GLContext`` itself and hands it to that one ``Renderer``.
+
+Example:
+    >>> from torchrl_extoken.envs import LiberoLikeEnv
+    >>> if rendering_unavailable_reason() is None:  # else the reason says what to install
+    ...     env = LiberoLikeEnv("spatial", num_envs=1, from_pixels=True)
+    ...     assert env.reset()["observation", "image"].shape == (1, 3, 64, 64)
+    ...     env.close()
 """
 
 from __future__ import annotations
