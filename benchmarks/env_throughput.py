@@ -26,7 +26,9 @@ import time
 
 import mujoco
 import numpy as np
+import tensordict
 import torch
+import torchrl
 
 from torchrl_extoken.envs import LiberoLikeEnv, get_suite, init_states
 from torchrl_extoken.envs.layout import apply_layout
@@ -132,6 +134,8 @@ def main(argv=None) -> dict:
         "targets": targets,
         "mujoco": mujoco.__version__,
         "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
         "cpus": os.cpu_count(),
         "machine": platform.machine(),
         "seconds_per_setup": args.seconds,
@@ -139,7 +143,8 @@ def main(argv=None) -> dict:
         "suite": get_suite("spatial").name,
     }
     atomic_write_json(args.out, result)
-    lines = [f"mujoco {mujoco.__version__}, {os.cpu_count()} cores, {args.seconds:g} s per setup, "
+    lines = [f"mujoco {mujoco.__version__}, torchrl {torchrl.__version__}, tensordict "
+             f"{tensordict.__version__}, {os.cpu_count()} cores, {args.seconds:g} s per setup, "
              f"load average after the run {os.getloadavg()[0]:.2f}", "",
              "| setup | env-steps/s | vs raw |", "|---|---|---|"]
     lines += [f"| {name} | {value:.0f} | {value / raw:.2f} |" for name, value in rows.items()]
