@@ -26,7 +26,9 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+import tensordict
 import torch
+import torchrl
 
 from torchrl_extoken.envs import get_suite, init_states
 from torchrl_extoken.envs.layout import apply_layout
@@ -93,8 +95,8 @@ def main(argv=None) -> dict:
             rows[f"LiberoLikeEnv N={n} [{tag}]"] = torchrl_env(env, args.seconds)
             env.close()
 
-    # TorchRL 0.14's ParallelEnv parent spin-polls shared-memory flags while workers
-    # step (use_buffers=True, the default), so with W workers it wants W + 1 cores. With
+    # TorchRL's ParallelEnv parent (0.14 and 0.15) spin-polls shared-memory flags while
+    # workers step (use_buffers=True, the default), so with W workers it wants W + 1 cores. With
     # use_buffers=False it blocks on the pipes and leaves the cores to the workers. Its
     # per-step cost in the parent is amortised by a larger batch per worker.
     for tag, kwargs in configs.items():
@@ -136,7 +138,8 @@ def main(argv=None) -> dict:
         "load_average_after": os.getloadavg(),
         "suite": get_suite("spatial").name,
     }
-    lines = [f"mujoco {mujoco.__version__}, {os.cpu_count()} cores, {args.seconds:g} s per setup, "
+    lines = [f"mujoco {mujoco.__version__}, torchrl {torchrl.__version__}, tensordict "
+             f"{tensordict.__version__}, {os.cpu_count()} cores, {args.seconds:g} s per setup, "
              f"load average after the run {os.getloadavg()[0]:.2f}", "",
              "| setup | env-steps/s | vs raw |", "|---|---|---|"]
     lines += [f"| {name} | {value:.0f} | {value / raw:.2f} |" for name, value in rows.items()]
