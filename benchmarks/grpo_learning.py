@@ -46,10 +46,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default="results/grpo_learning")
     for f in dataclasses.fields(GRPOConfig):
         if f.name in ("suite", "tokens", "out", "metrics", "tasks", "keep_return_bounds",
-                      "clip_epsilon", "max_grad_norm"):
+                      "clip_epsilon", "max_grad_norm", "train_init_states"):
             continue
         kind = type(f.default) if f.default is not None else str
         if kind is bool:
+            parser.add_argument("--" + f.name.replace("_", "-"), default=None,
+                                type=lambda v: v.lower() in ("1", "true", "yes"))
             continue
         parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=None)
     args = parser.parse_args(argv)
@@ -57,7 +59,7 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(GRPOConfig)
-                 if getattr(args, f.name, None) is not None}
+                 if f.name != "out" and getattr(args, f.name, None) is not None}
     config = GRPOConfig(**{**dict(suite=args.suite, tokens=None if args.mode == "grpo"
                                   else "uniform", out=str(out / "grpo"), eval_decoding="mean",
                                   lr=1e-4, epochs=4, minibatch_size=256), **overrides})

@@ -290,3 +290,10 @@ def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
     assert sum(kept) >= 20, "GRPO needs kept groups to learn from"
     # measured 0.12 -> 0.31 (100 episodes each); the margin is about 2 standard errors
     assert after > before + 0.08, (before, after)
+
+
+def test_anneal_lr_decays_linearly_to_zero():
+    cfg = GRPOConfig(rollouts_per_step=8, group_size=G, steps=2, tasks=[0], eval_every=0,
+                     eval_init_states=1, progress=False, lr=1e-4, anneal_lr=True)
+    history = train_grpo(cfg, _actor()).history
+    assert [row["charts/lr"] for row in history] == pytest.approx([1e-4, 5e-5])

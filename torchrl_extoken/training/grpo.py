@@ -89,6 +89,8 @@ class GRPOConfig:
     """"element": one PPO ratio per action token (SimpleVLA-RL); "chunk": one per decision"""
     lr: float = 1e-4
     """policy learning rate (Adam)"""
+    anneal_lr: bool = False
+    """decay the learning rate linearly to 0 at the last step (CleanRL's anneal_lr)"""
     epochs: int = 1
     """PPO passes over each step's kept decisions"""
     minibatch_size: int = 512
@@ -589,6 +591,10 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
         iterator = iter(collector)
         for step in bar:
             row = {"step": step + 1}
+            if config.anneal_lr:
+                for group in optim.param_groups:
+                    group["lr"] = config.lr * (1.0 - step / config.steps)
+            row["charts/lr"] = optim.param_groups[0]["lr"]
             # ---- collect
             _seed_step(collector, env, config, step)
             t0 = time.perf_counter()
@@ -668,7 +674,7 @@ def _update(rb, loss_module, optim, params, config: GRPOConfig, kl_term) -> dict
         if kl_term is not None:
             ref_kl = kl_term(mb)
             loss = loss + config.kl_coef * ref_kl
-            stats["ref_kl"].append(float(ref_kl))
+            stats["ref_kl"].append(float(ref_kl.detach()))
         if not torch.isfinite(loss):
             raise FloatingPointError(
                 f"The GRPO loss is {float(loss)} at update {it}: refusing to step the "
