@@ -7,7 +7,11 @@ For each collection setup, at the same batch size B (sub-envs = rollouts per ste
   collection of B whole episodes with the policy in the loop, then the MCAdvantage +
   ClipPPOLoss update (every group kept, so the update is as large as it gets);
 * the ratio of collection env-steps/s to the bare env's;
-* peak RSS of the process (children included for the multi-process setups).
+* peak RSS of the setup's process (each setup runs in a fresh process; its worker
+  processes' peak is added for the multi-process setups).
+
+The "single", "parallel" and "multisync" setups read the task id; "strings" is "single"
+with the per-sub-env instruction strings a hashed-instruction policy needs.
 
 Targets (issue): collection >= 60% of the bare env's env-steps/s, one RL step at
 B = 512 <= 30 s on 2 cores, peak RSS < 4 GiB. Writes ``results/grpo_step.json`` and
@@ -22,9 +26,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import platform
 import resource
+import subprocess
+import sys
 import time
 
 import torch
@@ -91,6 +98,19 @@ def rl_step(config: GRPOConfig, actor) -> dict:
             "collect_env_steps_per_s": env_steps / collect}
 
 
+def measure(name: str, B: int, seconds: float) -> dict:
+    """Bare env and one RL step of setup ``name`` (run in its own process)."""
+    setup = SETUPS[name]
+    actor = ExTokenActor(instruction=setup["instruction"], num_tasks=10, seed=0,
+                         log_prob_level="element")
+    config = GRPOConfig(rollouts_per_step=B, collector=setup["collector"], num_workers=2,
+                        keep_return_bounds=None)
+    bare = bare_env_steps_per_s(dataclasses.replace(config, collector="single"), actor, seconds)
+    step = rl_step(config, actor)
+    return {"setup": name, **setup, "B": B, "bare_env_steps_per_s": bare, **step,
+            "vs_bare": step["collect_env_steps_per_s"] / bare, "peak_rss_gib": peak_rss_gib()}
+
+
 def peak_rss_gib() -> float:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
@@ -111,24 +131,24 @@ def main(argv=None) -> dict:
     parser.add_argument("--setups", default="single,strings,parallel,multisync")
     parser.add_argument("--seconds", type=float, default=5.0, help="bare-env timing window")
     parser.add_argument("--out", default="results/grpo_step.json")
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if args.one is not None:  # one setup in a fresh process: its own peak RSS
+        print(json.dumps(measure(args.one, args.B, args.seconds)))
+        return {}
     rows = []
     for name in args.setups.split(","):
-        setup = SETUPS[name]
-        actor = ExTokenActor(instruction=setup["instruction"], num_tasks=10, seed=0,
-                             log_prob_level="element")
-        config = GRPOConfig(rollouts_per_step=args.B, collector=setup["collector"],
-                            num_workers=2, keep_return_bounds=None)
-        bare = bare_env_steps_per_s(dataclasses.replace(config, collector="single"), actor,
-                                    args.seconds)
-        step = rl_step(config, actor)
-        rows.append({"setup": name, **setup, "B": args.B, "bare_env_steps_per_s": bare,
-                     **step, "vs_bare": step["collect_env_steps_per_s"] / bare})
+        proc = subprocess.run([sys.executable, __file__, "--one", name, "--B", str(args.B),
+                               "--seconds", str(args.seconds)], capture_output=True, text=True,
+                              check=True)
+        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(rows[-1], flush=True)
     payload = {
         "rows": rows,
-        "peak_rss_gib": peak_rss_gib(),
+        "peak_rss_gib": max(r["peak_rss_gib"] for r in rows),
+        "config": {k: v for k, v in dataclasses.asdict(GRPOConfig()).items()
+                   if k in ("epochs", "minibatch_size", "log_prob_level", "group_size")},
         "targets": {"vs_bare": 0.6, "step_s_at_512": 30.0, "peak_rss_gib": 4.0},
         "machine": {"cores": os.cpu_count(), "platform": platform.platform(),
                     "torch": torch.__version__},
@@ -147,12 +167,16 @@ def format_table(payload: dict) -> str:
     lines = [f"One GRPO step, {payload['machine']['cores']} cores, torch "
              f"{payload['machine']['torch']}; peak RSS {payload['peak_rss_gib']:.2f} GiB "
              f"(target < {payload['targets']['peak_rss_gib']:.0f})", "",
+             f"Update: {payload['config']['epochs']} epochs of "
+             f"{payload['config']['minibatch_size']}-decision minibatches, every group kept.",
+             "",
              "| setup | B | bare env-steps/s | collect env-steps/s | vs bare | collect s | "
-             "update s | step s |", "|---|---|---|---|---|---|---|---|"]
+             "update s | step s | peak RSS GiB |", "|---|---|---|---|---|---|---|---|---|"]
     for r in payload["rows"]:
         lines.append(f"| {r['setup']} | {r['B']} | {r['bare_env_steps_per_s']:,.0f} | "
                      f"{r['collect_env_steps_per_s']:,.0f} | {r['vs_bare']:.2f} | "
-                     f"{r['collect_s']:.1f} | {r['update_s']:.1f} | {r['step_s']:.1f} |")
+                     f"{r['collect_s']:.1f} | {r['update_s']:.1f} | {r['step_s']:.1f} | "
+                     f"{r['peak_rss_gib']:.2f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -24,7 +24,8 @@ def _actor(**kw):
 
 
 def _collect(actor, B=16, tasks=(0, 1), max_steps=None, seed=0, **cfg):
-    config = GRPOConfig(rollouts_per_step=B, group_size=G, tasks=list(tasks), **cfg)
+    config = GRPOConfig(rollouts_per_step=B, group_size=G, tasks=list(tasks),
+                        collector="single", **cfg)
     collector, env = make_grpo_collector(config, actor)
     if max_steps is not None:
         env.base_env.max_steps = max_steps
@@ -122,7 +123,7 @@ def test_all_dropped_step_is_skipped_and_logged(tmp_path):
     # an untrained policy never succeeds: every group is all-fail and dropped
     actor = _actor()
     before = [p.clone() for p in actor.parameters()]
-    cfg = GRPOConfig(rollouts_per_step=8, group_size=G, steps=1, tasks=[0],
+    cfg = GRPOConfig(collector="single", rollouts_per_step=8, group_size=G, steps=1, tasks=[0],
                      eval_init_states=1, progress=False, out=str(tmp_path))
     result = train_grpo(cfg, actor)
     row = result.history[0]
@@ -139,7 +140,8 @@ def _metrics(history):
 
 
 def test_resume_continues_exactly_and_same_seed_same_metrics(tmp_path):
-    base = dict(rollouts_per_step=8, group_size=G, tasks=[0], eval_init_states=1,
+    base = dict(collector="single", rollouts_per_step=8, group_size=G, tasks=[0],
+                eval_init_states=1,
                 eval_every=0, progress=False, keep_return_bounds=None, lr=1e-3,
                 checkpoint_every=1)
     full = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "a"), **base), _actor())
@@ -202,17 +204,17 @@ def test_reference_kl_is_zero_at_the_start_and_grows():
 )
 def test_bad_config_errors(change, match):
     with pytest.raises(ValueError, match=match):
-        GRPOConfig(**change).validate()
+        GRPOConfig(**{"collector": "single", **change}).validate()
 
 
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="tasks"):
-        make_grpo_collector(GRPOConfig(tasks=[], rollouts_per_step=8, group_size=4), _actor())
+        make_grpo_collector(GRPOConfig(collector="single", tasks=[], rollouts_per_step=8, group_size=4), _actor())
     with pytest.raises(ValueError, match="token-conditioned"):
-        make_grpo_collector(GRPOConfig(tokens="uniform", rollouts_per_step=8, group_size=4),
+        make_grpo_collector(GRPOConfig(collector="single", tokens="uniform", rollouts_per_step=8, group_size=4),
                             _actor())
     with pytest.raises(ValueError, match="exploration token"):
-        make_grpo_collector(GRPOConfig(rollouts_per_step=8, group_size=4),
+        make_grpo_collector(GRPOConfig(collector="single", rollouts_per_step=8, group_size=4),
                             _actor(num_tokens=3))
     batch = _collect(_actor(), B=8, tasks=(0,))
     batch["next", "reward"][0] = float("nan")
@@ -279,7 +281,7 @@ def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
         return sum(runs) / len(runs)
 
     before = sampled_success()
-    cfg = GRPOConfig(rollouts_per_step=64, steps=10, tasks=[0], train_init_states=n_states,
+    cfg = GRPOConfig(collector="single", rollouts_per_step=64, steps=10, tasks=[0], train_init_states=n_states,
                      lr=3e-4, epochs=4, minibatch_size=256, eval_every=0, eval_init_states=1,
                      progress=False, seed=0)
     result = train_grpo(cfg, actor)
@@ -293,7 +295,16 @@ def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
 
 
 def test_anneal_lr_decays_linearly_to_zero():
-    cfg = GRPOConfig(rollouts_per_step=8, group_size=G, steps=2, tasks=[0], eval_every=0,
+    cfg = GRPOConfig(collector="single", rollouts_per_step=8, group_size=G, steps=2, tasks=[0], eval_every=0,
                      eval_init_states=1, progress=False, lr=1e-4, anneal_lr=True)
     history = train_grpo(cfg, _actor()).history
     assert [row["charts/lr"] for row in history] == pytest.approx([1e-4, 5e-5])
+
+
+def test_multisync_runs_are_reproducible_with_the_same_seed():
+    # workers seed their env, token transform and sampling RNG from the collector's seed
+    cfg = dict(rollouts_per_step=16, group_size=G, steps=1, tasks=[0], eval_every=0,
+               eval_init_states=1, progress=False, keep_return_bounds=None,
+               collector="multisync", num_workers=2)
+    runs = [train_grpo(GRPOConfig(**cfg), _actor()).history for _ in range(2)]
+    assert _metrics(runs[0]) == _metrics(runs[1])

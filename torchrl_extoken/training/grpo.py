@@ -50,6 +50,7 @@ from ..utils import atomic_write_json
 from ..validation import PolicyInterface, policy_interface
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
+           "GRPOTrainingEnv",
            "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary", "COLLECTORS"]
 
 COLLECTORS = ("single", "parallel", "multisync")
@@ -91,9 +92,9 @@ class GRPOConfig:
     """policy learning rate (Adam)"""
     anneal_lr: bool = False
     """decay the learning rate linearly to 0 at the last step (CleanRL's anneal_lr)"""
-    epochs: int = 1
+    epochs: int = 4
     """PPO passes over each step's kept decisions"""
-    minibatch_size: int = 512
+    minibatch_size: int = 256
     """decisions per gradient step"""
     clip_epsilon: tuple[float, float] = (0.2, 0.28)
     """asymmetric ratio clip (low, high)"""
@@ -113,11 +114,11 @@ class GRPOConfig:
     """RL steps between greedy evaluations on the eval init states (0: only at the end)"""
     eval_init_states: int = 10
     """eval init states per task (from the eval split, disjoint from train)"""
-    eval_decoding: str = "argmax"
-    """greedy decoding of the bin head at evaluation: argmax or mean"""
-    collector: str = "single"
-    """single: one batched env in this process; parallel: ParallelEnv(num_workers);
-    multisync: MultiSyncCollector(num_workers)"""
+    eval_decoding: str = "mean"
+    """greedy decoding of the bin head at evaluation: mean (expected bin) or argmax"""
+    collector: str = "multisync"
+    """multisync: MultiSyncCollector(num_workers), the fastest on 2 cores; single: one
+    batched env in this process; parallel: ParallelEnv(num_workers)"""
     num_workers: int = 2
     """worker processes for the parallel and multisync collectors"""
     seed: int = 0
@@ -213,6 +214,35 @@ class GRPOResult:
 
 
 # ---------------------------------------------------------------------------- factories
+class GRPOTrainingEnv(TransformedEnv):
+    """The training env of a GRPO step: ``set_seed`` also seeds the process's sampling.
+
+    ``TransformedEnv.set_seed`` seeds the base env only; TorchRL does not seed
+    transforms, and the policy samples from the global torch generator of whichever
+    process runs it. Seeding all three here is what makes a step reproducible in one
+    process, inside ``ParallelEnv`` workers and inside ``MultiSyncCollector`` workers
+    (whose seeds TorchRL derives per worker from the one given to the collector).
+
+    Examples:
+        >>> from torchrl_extoken.envs import LiberoLikeEnv
+        >>> env = GRPOTrainingEnv(LiberoLikeEnv("spatial", 2))
+        >>> _ = env.set_seed(3)
+        >>> a = torch.rand(1); _ = env.set_seed(3)
+        >>> bool(a == torch.rand(1))
+        True
+    """
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False):
+        """Seeds the base env, the exploration-token transforms and torch's generator."""
+        out = super().set_seed(seed, static_seed=static_seed)
+        if seed is not None:
+            torch.manual_seed(int(seed))
+            for t in _transforms(self):
+                if isinstance(t, ExplorationTokenTransform):
+                    t.set_seed(int(seed))
+        return out
+
+
 def _interface(policy) -> PolicyInterface:
     return policy if isinstance(policy, PolicyInterface) else policy_interface(policy)
 
@@ -253,7 +283,7 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
            else {"n_init_states": config.train_init_states}),
     )
     # counts env steps, not decisions: an episode stops inside its last chunk
-    env = make_chunked_env(TransformedEnv(base, StepCounter(step_count_key=ENV_STEPS_KEY)),
+    env = make_chunked_env(GRPOTrainingEnv(base, StepCounter(step_count_key=ENV_STEPS_KEY)),
                            iface.chunk_size)
     if config.tokens is not None:
         if not iface.use_token:
@@ -296,7 +326,8 @@ def make_grpo_collector(config: GRPOConfig, actor):
     Examples:
         >>> from torchrl_extoken.modules import ExTokenActor
         >>> actor = ExTokenActor(instruction="task_id", num_tasks=10, seed=0)
-        >>> collector, env = make_grpo_collector(GRPOConfig(rollouts_per_step=16), actor)
+        >>> cfg = GRPOConfig(rollouts_per_step=16, collector="single")
+        >>> collector, env = make_grpo_collector(cfg, actor)
         >>> collector.trajs_per_batch
         16
         >>> collector.shutdown()
@@ -316,7 +347,7 @@ def make_grpo_collector(config: GRPOConfig, actor):
         fns = grpo_env_factories(config, actor, tokens=False)
         # use_buffers=False: TorchRL's shared-buffer mode spin-polls, which costs a core
         env = ParallelEnv(len(fns), fns, use_buffers=False)
-        env = TransformedEnv(env)
+        env = GRPOTrainingEnv(env)
         env = _with_tokens(env, config, actor)
     else:
         env = make_grpo_env(config, actor)
@@ -456,14 +487,12 @@ def _step_seed(seed: int, step: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(step)]).generate_state(1)[0])
 
 
-def _seed_step(collector, env, config, step):
+def _seed_step(collector, config, step):
+    # GRPOTrainingEnv.set_seed seeds the env, the token transform and the sampling RNG
+    # of the process it lives in; multi-process collectors pass per-worker seeds on
     s = _step_seed(config.seed, step)
     torch.manual_seed(s)
-    collector.set_seed(s, static_seed=True)
-    if env is not None:
-        for t in _transforms(env):
-            if isinstance(t, ExplorationTokenTransform):
-                t.set_seed(s)
+    collector.set_seed(s)
 
 
 def _transforms(env):
@@ -555,7 +584,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
         >>> from torchrl_extoken.modules import ExTokenActor
         >>> actor = ExTokenActor(instruction="task_id", num_tasks=10, seed=0)
         >>> cfg = GRPOConfig(rollouts_per_step=16, steps=1, tasks=[0], eval_init_states=2,
-        ...                  progress=False)
+        ...                  collector="single", progress=False)
         >>> result = train_grpo(cfg, actor)  # doctest: +SKIP
     """
     config.validate()
@@ -596,7 +625,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
                     group["lr"] = config.lr * (1.0 - step / config.steps)
             row["charts/lr"] = optim.param_groups[0]["lr"]
             # ---- collect
-            _seed_step(collector, env, config, step)
+            _seed_step(collector, config, step)
             t0 = time.perf_counter()
             with set_exploration_type(ExplorationType.RANDOM):
                 batch = next(iterator)
