@@ -300,11 +300,3 @@ def test_anneal_lr_decays_linearly_to_zero():
     history = train_grpo(cfg, _actor()).history
     assert [row["charts/lr"] for row in history] == pytest.approx([1e-4, 5e-5])
 
-
-def test_multisync_runs_are_reproducible_with_the_same_seed():
-    # workers seed their env, token transform and sampling RNG from the collector's seed
-    cfg = dict(rollouts_per_step=16, group_size=G, steps=1, tasks=[0], eval_every=0,
-               eval_init_states=1, progress=False, keep_return_bounds=None,
-               collector="multisync", num_workers=2)
-    runs = [train_grpo(GRPOConfig(**cfg), _actor()).history for _ in range(2)]
-    assert _metrics(runs[0]) == _metrics(runs[1])

@@ -1,0 +1,169 @@
+"""The settings of a GRPO run (:class:`GRPOConfig`) and what a run returns (:class:`GRPOResult`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..envs import get_suite
+
+__all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS"]
+
+COLLECTORS = ("single", "parallel", "multisync")
+
+
+@dataclass
+class GRPOConfig:
+    """Every setting of a GRPO run (CleanRL style: one flat dataclass, documented fields).
+
+    The defaults are the small setting that learns visibly in minutes on 2 CPU cores;
+    :meth:`paper` gives the peers' scale (B = 512, 100 steps).
+
+    Example:
+        >>> cfg = GRPOConfig(rollouts_per_step=64, group_size=8)
+        >>> cfg.groups_per_step
+        8
+        >>> GRPOConfig.paper().rollouts_per_step
+        512
+    """
+
+    suite: str = "spatial"
+    """suite of the embedded benchmark: spatial, object, goal or long"""
+    tasks: list[int] | None = None
+    """task ids to train and evaluate on (default: every task of the suite)"""
+    train_init_states: int | None = None
+    """train on the first n train init states of each task (default: all 50)"""
+    group_size: int = 8
+    """G, rollouts per initial state (the peers' 8)"""
+    rollouts_per_step: int = 128
+    """B, trajectories per RL step; a multiple of group_size"""
+    steps: int = 40
+    """RL steps"""
+    temperature: float = 1.0
+    """sampling temperature of the rollouts (also in the loss: the ratio starts at 1)"""
+    log_prob_level: str = "element"
+    """"element": one PPO ratio per action token (SimpleVLA-RL); "chunk": one per decision"""
+    lr: float = 1e-4
+    """policy learning rate (Adam)"""
+    anneal_lr: bool = False
+    """decay the learning rate linearly to 0 at the last step (CleanRL's anneal_lr)"""
+    epochs: int = 4
+    """PPO passes over each step's kept decisions"""
+    minibatch_size: int = 256
+    """decisions per gradient step"""
+    clip_epsilon: tuple[float, float] = (0.2, 0.28)
+    """asymmetric ratio clip (low, high)"""
+    max_grad_norm: float | None = 1.0
+    """gradient-norm clip (None: off)"""
+    entropy_coef: float = 0.0
+    """entropy bonus weight (the peers use none)"""
+    kl_coef: float = 0.0
+    """weight of KL(pi || warm-up policy) (the peers use none)"""
+    keep_return_bounds: tuple[float, float] | None = (0.1, 0.9)
+    """dynamic sampling: keep groups whose mean success is inside (low, high)"""
+    tokens: str | None = None
+    """None: plain GRPO; "uniform": a uniform exploration token per rollout"""
+    token_assignment: str = "per_group"
+    """per_group: one token per GRPO group; per_rollout: one per rollout"""
+    eval_every: int = 10
+    """RL steps between greedy evaluations on the eval init states (0: only at the end)"""
+    eval_init_states: int = 10
+    """eval init states per task (from the eval split, disjoint from train)"""
+    eval_decoding: str = "mean"
+    """greedy decoding of the bin head at evaluation: mean (expected bin) or argmax"""
+    collector: str = "single"
+    """single: one batched env in this process (exactly reproducible, the default);
+    multisync: MultiSyncCollector(num_workers), the fastest on 2 cores but not yet
+    reproducible run to run; parallel: ParallelEnv(num_workers)"""
+    num_workers: int = 2
+    """worker processes for the parallel and multisync collectors"""
+    seed: int = 0
+    """seeds the init states, the tokens and the action sampling of every step"""
+    out: str | None = None
+    """directory for the CSV log, checkpoints and the result JSON (None: none)"""
+    checkpoint_every: int = 10
+    """RL steps between checkpoints (needs out)"""
+    resume: bool = True
+    """continue from out/checkpoint.pt when it exists"""
+    logger: str = "csv"
+    """csv or tensorboard (needs out)"""
+    progress: bool = True
+    """tqdm bar with success in its postfix"""
+    metrics: list[str] = field(default_factory=list)
+    """reserved for extra metric names written by callers"""
+
+    @classmethod
+    def paper(cls, **overrides) -> GRPOConfig:
+        """The peers' scale: 64 initial states x 8 = 512 rollouts per step, 100 steps."""
+        return cls(**{"rollouts_per_step": 512, "steps": 100, **overrides})
+
+    @property
+    def groups_per_step(self) -> int:
+        """Initial states per step, ``rollouts_per_step // group_size``."""
+        return self.rollouts_per_step // self.group_size
+
+    def validate(self) -> GRPOConfig:
+        """Raises a ``ValueError`` naming the first bad setting; returns ``self``."""
+        if int(self.group_size) < 2:
+            raise ValueError(f"group_size (G) must be >= 2, got {self.group_size}.")
+        if self.rollouts_per_step < 1 or self.rollouts_per_step % self.group_size:
+            raise ValueError(
+                f"rollouts_per_step (B) must be a positive multiple of group_size "
+                f"(G={self.group_size}): B = groups x G, got {self.rollouts_per_step}."
+            )
+        for name in ("steps", "epochs", "minibatch_size", "eval_init_states", "num_workers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if self.train_init_states is not None and not 1 <= self.train_init_states <= 50:
+            raise ValueError(f"train_init_states must be in [1, 50] (the train split holds 50 "
+                             f"per task) or None, got {self.train_init_states}.")
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}.")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}.")
+        choices = {"log_prob_level": ("element", "chunk"), "tokens": (None, "uniform"),
+                   "token_assignment": ("per_group", "per_rollout"),
+                   "eval_decoding": ("argmax", "mean"), "collector": COLLECTORS,
+                   "logger": ("csv", "tensorboard")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got "
+                                 f"{getattr(self, name)!r}.")
+        if self.collector != "single" and self.groups_per_step % self.num_workers:
+            raise ValueError(
+                f"collector={self.collector!r} splits the {self.groups_per_step} groups of a "
+                f"step over num_workers={self.num_workers} workers: make groups_per_step a "
+                "multiple of num_workers."
+            )
+        suite = get_suite(self.suite)  # raises on an unknown suite
+        if self.tasks is not None:
+            if len(self.tasks) == 0:
+                raise ValueError(
+                    f"tasks is empty: no train init states to sample. Give task ids of suite "
+                    f"{self.suite!r} (0..{len(suite.tasks) - 1}) or None for all of them.")
+            for t in self.tasks:
+                suite.resolve_task(t)
+        return self
+
+
+@dataclass
+class GRPOResult:
+    """What :func:`train_grpo` returns.
+
+    Attributes:
+        history (list of dict): one row of metrics per RL step (the CSV log's rows).
+        evals (list of dict): ``{"step", "interactions", "success", "per_task"}`` per
+            evaluation, the first one before any update.
+        config (GRPOConfig): the config that ran.
+        wall_time (dict): seconds per phase: ``collect``, ``update``, ``eval``.
+    """
+
+    history: list[dict]
+    evals: list[dict]
+    config: GRPOConfig
+    wall_time: dict
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict."""
+        return {"config": dataclasses.asdict(self.config), "history": self.history,
+                "evals": self.evals, "wall_time": self.wall_time}
