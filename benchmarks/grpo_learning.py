@@ -45,7 +45,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--final-eval-states", type=int, default=50)
     parser.add_argument("--out", default="results/grpo_learning")
     for f in dataclasses.fields(GRPOConfig):
-        if f.name in ("suite", "tokens", "out", "metrics", "tasks", "keep_return_bounds",
+        if f.name in ("suite", "tokens", "out", "tasks", "keep_return_bounds",
                       "clip_epsilon", "max_grad_norm", "train_init_states"):
             continue
         kind = type(f.default) if f.default is not None else str

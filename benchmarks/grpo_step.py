@@ -41,6 +41,7 @@ from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.objectives.grpo import make_grpo_buffer, make_grpo_loss
 from torchrl_extoken.training.grpo import (
     GRPOConfig,
+    grpo_update,
     make_grpo_collector,
     make_grpo_env,
     trajectory_summary,
@@ -83,14 +84,11 @@ def rl_step(config: GRPOConfig, actor) -> dict:
                           keep_return_bounds=None)
     batch.set(("next", "reward"), torch.rand_like(batch["next", "reward"]))
     loss = make_grpo_loss(actor)
-    optim = torch.optim.Adam(actor.parameters(), lr=1e-5)
+    params = list(actor.parameters())
+    optim = torch.optim.Adam(params, lr=1e-5)
     t0 = time.perf_counter()
     rb.extend(batch)
-    for _ in range(config.epochs * -(-len(rb) // config.minibatch_size)):
-        out = loss(rb.sample())
-        optim.zero_grad()
-        out["loss_objective"].backward()
-        optim.step()
+    grpo_update(rb, loss, optim, params, config)  # the trainer's own update
     update = time.perf_counter() - t0
     env_steps = int(summary["env_steps"].sum())
     return {"collect_s": collect, "update_s": update, "step_s": collect + update,

@@ -58,7 +58,7 @@ from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
-           "COLLECTORS", "ENV_STEPS_KEY"]
+           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY"]
 
 
 def _make_logger(config: GRPOConfig):
@@ -203,7 +203,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
             if len(rb) == 0:
                 row["train/skipped"] = 1
             else:
-                row.update(_update(rb, loss_module, optim, params, config, kl_term))
+                row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
                 row["train/skipped"] = 0
             row["time/update"] = time.perf_counter() - t0
             # ---- evaluate
@@ -247,7 +247,28 @@ def _kept_groups(rb) -> int:
     return int(rb[:].get("group_id").unique().numel())
 
 
-def _update(rb, loss_module, optim, params, config: GRPOConfig, kl_term) -> dict:
+def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None) -> dict:
+    """One step's update: ``config.epochs`` passes over the buffer in minibatches.
+
+    Each minibatch: the GRPO loss (plus ``config.kl_coef`` times ``kl_term`` when given),
+    a NaN check before the optimiser sees anything, gradient-norm clipping, an optimiser
+    step. The mean ratio of the first minibatch is measured (1 for on-policy data).
+
+    Args:
+        rb: the step's buffer (:func:`~torchrl_extoken.objectives.make_grpo_buffer`).
+        loss_module: :func:`~torchrl_extoken.objectives.make_grpo_loss`'s loss.
+        optim: the optimiser of ``params``.
+        params: the trained parameters (for gradient clipping).
+        config (GRPOConfig): ``epochs``, ``minibatch_size``, ``max_grad_norm``, ``kl_coef``.
+        kl_term (ReferenceKL, optional): the KL to the reference policy.
+
+    Returns:
+        a dict of ``losses/*`` diagnostics and ``train/decisions_kept``,
+        ``train/optim_steps``.
+
+    Example:
+        >>> stats = grpo_update(rb, loss, optim, params, config)  # doctest: +SKIP
+    """
     n = len(rb)
     per_epoch = math.ceil(n / config.minibatch_size)
     stats = {"clip": [], "kl": [], "ent": [], "ref_kl": []}

@@ -99,15 +99,12 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
                 f"tokens={config.tokens!r} needs a token-conditioned actor (use_token=True); "
                 "use tokens=None for the plain GRPO baseline."
             )
-        env.append_transform(ExplorationTokenTransform(
-            iface.num_tokens, source=config.tokens, assignment=config.token_assignment,
-            seed=config.seed, token_key=iface.token_key))
     elif iface.use_token:
         raise ValueError(
             "The actor reads an exploration token, but tokens=None: set tokens='uniform' "
             "(structured exploration) or train the use_token=False baseline."
         )
-    return env
+    return _with_tokens(env, config, iface)
 
 
 def _max_decisions(config: GRPOConfig, chunk_size: int) -> int:
@@ -274,10 +271,9 @@ def trajectory_summary(batch, group_key="group_id") -> dict:
                          "(the suite's reward is a binary success).")
     ends = torch.nonzero(done).squeeze(-1)
     starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
-    traj = torch.zeros(len(done), dtype=torch.long)
-    traj[ends[:-1] + 1] = 1
-    traj = traj.cumsum(0)[: int(ends[-1]) + 1] if len(ends) else traj[:0]
-    returns = torch.zeros(len(ends)).index_add_(0, traj, reward[: len(traj)])
+    # a trajectory's return: the running sum at its end minus the one before its start
+    total = torch.cat([reward.new_zeros(1), reward.cumsum(0)])
+    returns = total[ends + 1] - total[starts]
     out = {
         "success": (returns > 0).float(),
         "decisions": (ends - starts + 1),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from ..envs import get_suite
 
@@ -89,8 +89,6 @@ class GRPOConfig:
     """csv or tensorboard (needs out)"""
     progress: bool = True
     """tqdm bar with success in its postfix"""
-    metrics: list[str] = field(default_factory=list)
-    """reserved for extra metric names written by callers"""
 
     @classmethod
     def paper(cls, **overrides) -> GRPOConfig:
