@@ -2,8 +2,9 @@
 
 Builds (or resumes) the recipe's warm-up policy (``make_warmup(demos_used="all")``, the
 starting point of ``benchmarks/grpo_learning.py``) and evaluates it on the eval init
-states with each decoding: ``argmax`` and ``mean`` greedy actions, and sampling at
-temperatures 1.0, 0.5 and 0.3. Writes ``<out>/decoding.json`` and ``<out>/decoding.md``.
+states with each decoding: ``argmax`` and ``mean`` greedy actions, sampling the bins at
+temperatures 1.0, 0.5 and 0.3, and Gaussian sampling around the ``mean`` action
+(``sampling="gaussian"``) at noise std 0.05, 0.1 and 0.2. Writes ``<out>/decoding.json`` and ``<out>/decoding.md``.
 
 Usage::
 
@@ -21,9 +22,14 @@ from torchrl_extoken.evaluation import evaluate
 from torchrl_extoken.recipes import make_book, make_demos, make_warmup, write_results
 from torchrl_extoken.recipes.reporting import command_line, versions
 
-DECODINGS = [("argmax", "argmax", 1.0, True), ("mean", "mean", 1.0, True),
-             ("sample T=1.0", "argmax", 1.0, False), ("sample T=0.5", "argmax", 0.5, False),
-             ("sample T=0.3", "argmax", 0.3, False)]
+# (name, actor.set_distribution kwargs, greedy?)
+DECODINGS = [("argmax", dict(decoding="argmax"), True),
+             ("mean", dict(decoding="mean"), True),
+             *[(f"sample bins T={t}", dict(sampling="bins", temperature=t), False)
+               for t in (1.0, 0.5, 0.3)],
+             *[(f"sample gaussian std={s}", dict(sampling="gaussian", temperature=1.0,
+                                                  noise_std=s), False)
+               for s in (0.05, 0.1, 0.2)]]
 
 
 def main(argv=None) -> dict:
@@ -44,8 +50,8 @@ def main(argv=None) -> dict:
                       token_policy=False, checkpoint_dir=out / "warmup")
     actor = run.policies["baseline"]
     rows = []
-    for name, decoding, temperature, greedy in DECODINGS:
-        actor.set_distribution(decoding=decoding, temperature=temperature)
+    for name, settings, greedy in DECODINGS:
+        actor.set_distribution(**settings)
         res = evaluate(actor, args.suite, tokens=None, n_init_states=args.eval_init_states,
                        deterministic=greedy, seed=args.seed, progress=False)
         rows.append({"decoding": name, "success": res.mean, "episodes": int(res.success.numel())})

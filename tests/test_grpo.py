@@ -57,9 +57,11 @@ def test_collector_yields_B_whole_fresh_episodes_from_train_states():
 
 
 def test_ratio_is_exactly_one_at_the_first_minibatch():
-    for level, temperature in (("element", 0.7), ("chunk", 1.3)):
+    for level, temperature, sampling in (("element", 0.7, "bins"), ("chunk", 1.3, "bins"),
+                                         ("element", 1.0, "gaussian")):
         actor = _actor()
-        actor.set_distribution(temperature=temperature, log_prob_level=level)
+        actor.set_distribution(temperature=temperature, log_prob_level=level,
+                               sampling=sampling, noise_std=0.1)
         batch = _collect(actor, B=8, tasks=(0,))
         loss = make_grpo_loss(actor)
         batch.set("advantage", torch.randn(batch.shape[0], 1))
@@ -200,6 +202,8 @@ def test_reference_kl_is_zero_at_the_start_and_grows():
         (dict(collector="ray"), "collector"),
         (dict(suite="spatail"), "spatail"),
         (dict(train_init_states=0), "train_init_states"),
+        (dict(sampling="beta"), "sampling must be one of"),
+        (dict(noise_std=-0.1), "noise_std must be > 0, got -0.1"),
     ],
 )
 def test_bad_config_errors(change, match):

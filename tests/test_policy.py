@@ -95,6 +95,30 @@ class TestBinnedChunkDistribution:
         chunk = dist.sample()
         torch.testing.assert_close(dist.log_prob(chunk), _manual_log_prob(logits / 0.5, chunk, 8))
 
+    def test_gaussian_sampling_is_centred_on_the_mean_decoding(self):
+        logits = torch.randn(3, H, A, 8, generator=torch.Generator().manual_seed(3))
+        dist = BinnedChunkDistribution(logits, sampling="gaussian", noise_std=0.05,
+                                       decoding="mean", log_prob_level="element")
+        torch.manual_seed(0)
+        draws = dist.sample((4000,))
+        assert draws.shape == (4000, 3, H, A)
+        # continuous draws, not bin centres, spread by noise_std around the mean
+        torch.testing.assert_close(draws.mean(0), dist.mean, atol=5e-3, rtol=0)
+        torch.testing.assert_close(draws.std(0), torch.full((3, H, A), 0.05), atol=5e-3, rtol=0)
+        assert torch.equal(dist.deterministic_sample, dist.mean)
+        one = dist.sample()
+        expected = torch.distributions.Normal(dist.mean, 0.05).log_prob(one)
+        torch.testing.assert_close(dist.log_prob(one), expected)
+        # the log-prob's gradient reaches the logits through the expected bin value
+        logits.requires_grad_(True)
+        lp = BinnedChunkDistribution(logits, sampling="gaussian").log_prob(one).sum()
+        lp.backward()
+        assert logits.grad.abs().sum() > 0
+        with pytest.raises(ValueError, match="noise_std must be > 0, got 0"):
+            BinnedChunkDistribution(logits, sampling="gaussian", noise_std=0)
+        with pytest.raises(ValueError, match="sampling must be one of"):
+            BinnedChunkDistribution(logits, sampling="beta")
+
     def test_bad_logits(self):
         with pytest.raises(ValueError, match=r"\[\*batch, H, action_dim, n_bins\]"):
             BinnedChunkDistribution(torch.zeros(4, 8))

@@ -17,10 +17,12 @@ from torch import distributions as D
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.modules import TanhNormal
 
-__all__ = ["BinnedChunkDistribution", "ChunkTanhNormal", "LOG_PROB_LEVELS", "DECODINGS"]
+__all__ = ["BinnedChunkDistribution", "ChunkTanhNormal", "LOG_PROB_LEVELS", "DECODINGS",
+           "SAMPLINGS"]
 
 LOG_PROB_LEVELS = ("chunk", "element")
 DECODINGS = ("argmax", "mean")
+SAMPLINGS = ("bins", "gaussian")
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
@@ -66,6 +68,15 @@ class BinnedChunkDistribution(D.Distribution):
         decoding (str): what :attr:`deterministic_sample` returns: ``"argmax"`` (default;
             the most likely bin of every element) or ``"mean"`` (the expected value of
             the tempered bin distribution, a smoother greedy action).
+        sampling (str): the exploration distribution that :meth:`sample` draws from and
+            :meth:`log_prob` scores. ``"bins"`` (default): the categoricals themselves.
+            ``"gaussian"``: a Normal centred on :attr:`mean` with standard deviation
+            ``noise_std`` per element, so exploration is centred on the ``"mean"``
+            decoding that evaluation deploys and shrinks to it as ``noise_std -> 0``;
+            its gradient moves the expected bin value (through the softmax) towards
+            the chunks that succeeded. Behaviour cloning should keep ``"bins"``.
+        noise_std (float): the Normal's standard deviation with ``sampling="gaussian"``,
+            in action units (the box is ``[low, high]``). Defaults to ``0.1``.
 
     Examples:
         >>> import torch
@@ -90,9 +101,15 @@ class BinnedChunkDistribution(D.Distribution):
         tokenizer: UniformActionTokenizer | None = None,
         log_prob_level: str = "chunk",
         decoding: str = "argmax",
+        sampling: str = "bins",
+        noise_std: float = 0.1,
     ) -> None:
         self.log_prob_level = _check_choice("log_prob_level", log_prob_level, LOG_PROB_LEVELS)
         self.decoding = _check_choice("decoding", decoding, DECODINGS)
+        self.sampling = _check_choice("sampling", sampling, SAMPLINGS)
+        if not noise_std > 0:
+            raise ValueError(f"noise_std must be > 0, got {noise_std}.")
+        self.noise_std = float(noise_std)
         if logits.ndim < 3:
             raise ValueError(
                 "BinnedChunkDistribution expects logits of shape [*batch, H, action_dim, n_bins], "
@@ -135,9 +152,16 @@ class BinnedChunkDistribution(D.Distribution):
         """Maps bin indices to bin centres (continuous actions)."""
         return self.tokenizer.decode(bins).to(self.logits.dtype)
 
+    def _normal(self) -> D.Normal:
+        mean = self.mean
+        return D.Normal(mean, torch.full_like(mean, self.noise_std))
+
     def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
-        """Draws chunks of bin centres, shape ``[*sample_shape, *batch, H, action_dim]``."""
+        """Draws chunks, shape ``[*sample_shape, *batch, H, action_dim]``: bin centres
+        (``sampling="bins"``) or Normal draws around :attr:`mean` (``"gaussian"``)."""
         with torch.no_grad():
+            if self.sampling == "gaussian":
+                return self._normal().sample(torch.Size(sample_shape))
             flat = self.logits.reshape(-1, self.num_bins)
             n = int(torch.Size(sample_shape).numel())
             idx = torch.multinomial(flat.exp(), n, replacement=True)  # [B*H*A, n]
@@ -163,8 +187,11 @@ class BinnedChunkDistribution(D.Distribution):
     def log_prob_elements(self, action: torch.Tensor) -> torch.Tensor:
         """Per-element log-probs of ``action``, shape ``[*batch, H, action_dim]``.
 
-        Actions outside ``[low, high]`` fall into the edge bins (the tokenizer clamps).
+        With ``sampling="bins"``, actions outside ``[low, high]`` fall into the edge bins
+        (the tokenizer clamps); with ``"gaussian"`` these are the Normal's log-densities.
         """
+        if self.sampling == "gaussian":
+            return self._normal().log_prob(action)
         bins = self.bins(action)
         logits = self.logits
         if bins.shape != logits.shape[:-1]:
@@ -179,8 +206,14 @@ class BinnedChunkDistribution(D.Distribution):
         return elements if self.log_prob_level == "element" else elements.sum((-2, -1))
 
     def entropy(self) -> torch.Tensor:
-        """Entropy, reduced like :meth:`log_prob` (a sum of element entropies per chunk)."""
-        elements = -(self.logits.exp() * self.logits).sum(-1)
+        """Entropy, reduced like :meth:`log_prob` (a sum of element entropies per chunk).
+
+        With ``sampling="gaussian"`` it is the Normal's, which does not depend on the
+        logits: an entropy bonus has no effect there."""
+        if self.sampling == "gaussian":
+            elements = self._normal().entropy()
+        else:
+            elements = -(self.logits.exp() * self.logits).sum(-1)
         return elements if self.log_prob_level == "element" else elements.sum((-2, -1))
 
 

@@ -463,6 +463,10 @@ class ExTokenActor(ProbabilisticActor):
         decoding (str): the deterministic action of the bin head: ``"argmax"``
             (default) or ``"mean"`` (expected bin centre). See
             :class:`~torchrl_extoken.modules.BinnedChunkDistribution`.
+        sampling (str): the bin head's exploration distribution: ``"bins"`` (default,
+            the categoricals) or ``"gaussian"`` (a Normal of std ``noise_std`` around the
+            expected bin centre, i.e. around the ``"mean"`` decoding).
+        noise_std (float): std of the ``"gaussian"`` sampling. Defaults to ``0.1``.
         default_interaction_type (InteractionType): used when no exploration context is
             set. Defaults to ``InteractionType.RANDOM``.
         **net_kwargs: forwarded to :class:`ExTokenPolicyNet` when ``net`` is omitted.
@@ -492,6 +496,8 @@ class ExTokenActor(ProbabilisticActor):
         temperature: float = 1.0,
         log_prob_level: str = "chunk",
         decoding: str = "argmax",
+        sampling: str = "bins",
+        noise_std: float = 0.1,
         default_interaction_type: InteractionType = InteractionType.RANDOM,
         return_dist_params: bool = False,
         **net_kwargs,
@@ -507,7 +513,8 @@ class ExTokenActor(ProbabilisticActor):
             in_keys = {"logits": keys.logits}
             dist_cls = BinnedChunkDistribution
             dist_kwargs = {"tokenizer": net.tokenizer, "temperature": temperature,
-                           "log_prob_level": log_prob_level, "decoding": decoding}
+                           "log_prob_level": log_prob_level, "decoding": decoding,
+                           "sampling": sampling, "noise_std": noise_std}
         else:
             if temperature != 1.0:
                 raise ValueError(
@@ -516,10 +523,11 @@ class ExTokenActor(ProbabilisticActor):
                 )
             in_keys = {"loc": keys.loc, "scale": keys.scale}
             dist_cls = ChunkTanhNormal
-            if decoding != "argmax":
+            if decoding != "argmax" or sampling != "bins":
                 raise ValueError(
-                    f"decoding applies to the 'bins' head only, got decoding={decoding!r} "
-                    "with action_head='continuous' (its deterministic action is the mode)."
+                    f"decoding and sampling apply to the 'bins' head only, got "
+                    f"decoding={decoding!r}, sampling={sampling!r} with "
+                    "action_head='continuous' (its deterministic action is the mode)."
                 )
             dist_kwargs = {"low": float(net.tokenizer.low), "high": float(net.tokenizer.high),
                            "log_prob_level": log_prob_level}
@@ -536,6 +544,8 @@ class ExTokenActor(ProbabilisticActor):
         self.temperature = float(temperature)
         self.log_prob_level = log_prob_level
         self.decoding = decoding
+        self.sampling = sampling
+        self.noise_std = float(noise_std)
         self.return_dist_params = bool(return_dist_params)
         self._dist_param_keys = list(in_keys.values())
         if not self.return_dist_params:
@@ -561,6 +571,8 @@ class ExTokenActor(ProbabilisticActor):
         temperature: float | None = None,
         log_prob_level: str | None = None,
         decoding: str | None = None,
+        sampling: str | None = None,
+        noise_std: float | None = None,
     ) -> ExTokenActor:
         """Changes the action distribution in place; ``None`` keeps a setting.
 
@@ -571,6 +583,8 @@ class ExTokenActor(ProbabilisticActor):
             temperature (float, optional): the bin head's temperature.
             log_prob_level (str, optional): ``"chunk"`` or ``"element"``.
             decoding (str, optional): ``"argmax"`` or ``"mean"``.
+            sampling (str, optional): ``"bins"`` or ``"gaussian"`` (bins head only).
+            noise_std (float, optional): std of ``"gaussian"`` sampling.
 
         Returns:
             ``self``.
@@ -604,6 +618,19 @@ class ExTokenActor(ProbabilisticActor):
             if binned:
                 kwargs["decoding"] = decoding
             self.decoding = decoding
+        if sampling is not None:
+            if sampling not in ("bins", "gaussian") or (not binned and sampling != "bins"):
+                raise ValueError(f"sampling must be 'bins' or 'gaussian' (bins head only), got "
+                                 f"{sampling!r}.")
+            if binned:
+                kwargs["sampling"] = sampling
+            self.sampling = sampling
+        if noise_std is not None:
+            if not float(noise_std) > 0:
+                raise ValueError(f"noise_std must be > 0, got {noise_std}.")
+            if binned:
+                kwargs["noise_std"] = float(noise_std)
+            self.noise_std = float(noise_std)
         return self
 
     @property

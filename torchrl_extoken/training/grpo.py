@@ -238,7 +238,8 @@ def _configure_actor(actor, config: GRPOConfig) -> None:
         raise TypeError(f"train_grpo needs an ExTokenActor-like actor with set_distribution(); "
                         f"got {type(actor).__name__}.")
     actor.set_distribution(temperature=config.temperature,
-                           log_prob_level=config.log_prob_level)
+                           log_prob_level=config.log_prob_level,
+                           sampling=config.sampling, noise_std=config.noise_std)
 
 
 def _kept_groups(rb) -> int:

@@ -41,6 +41,11 @@ class GRPOConfig:
     """RL steps"""
     temperature: float = 1.0
     """sampling temperature of the rollouts (also in the loss: the ratio starts at 1)"""
+    sampling: str = "bins"
+    """rollout distribution of the bin head: "bins" (the categoricals) or "gaussian"
+    (a Normal of std noise_std around the expected bin value, the "mean" decoding)"""
+    noise_std: float = 0.1
+    """std of the "gaussian" rollout distribution, in action units of the [-1, 1] box"""
     log_prob_level: str = "element"
     """"element": one PPO ratio per action token (SimpleVLA-RL); "chunk": one per decision"""
     lr: float = 1e-4
@@ -117,9 +122,12 @@ class GRPOConfig:
                              f"per task) or None, got {self.train_init_states}.")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}.")
+        if not self.noise_std > 0:
+            raise ValueError(f"noise_std must be > 0, got {self.noise_std}.")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}.")
         choices = {"log_prob_level": ("element", "chunk"), "tokens": (None, "uniform"),
+                   "sampling": ("bins", "gaussian"),
                    "token_assignment": ("per_group", "per_rollout"),
                    "eval_decoding": ("argmax", "mean"), "collector": COLLECTORS,
                    "logger": ("csv", "tensorboard")}
