@@ -20,8 +20,9 @@ ALLOWED = {
     "objectives": {"utils", "validation", "modules"},
     "checkpoint": {"utils", "validation", "tokens"},
     "evaluation": {"utils", "validation", "envs", "transforms", "tokens"},
+    "analysis": {"utils", "validation", "envs", "transforms", "tokens", "modules", "evaluation"},
     "training": {"utils", "validation", "envs", "transforms", "tokens", "modules", "objectives",
-                 "checkpoint", "evaluation"},
+                 "checkpoint", "evaluation", "analysis"},
 }
 
 

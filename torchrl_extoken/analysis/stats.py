@@ -1,0 +1,229 @@
+"""Statistics over seeds: confidence intervals, learning-curve bands, interactions to a threshold.
+
+Every benchmark reports a number per seed; these helpers turn those into what a results
+table prints: a mean with a Student-t interval (:func:`mean_ci`), a band over seeds'
+learning curves on a common x grid (:func:`curve_bands`), the interactions a run needs to
+reach a success threshold (:func:`interactions_to_threshold`) and how many times fewer
+one method needs than another (:func:`interactions_ratio`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from scipy import stats as _scipy_stats
+
+from ..validation import check_int
+from ._inputs import as_vector
+
+__all__ = ["MeanCI", "CurveBand", "mean_ci", "curve_bands", "interactions_to_threshold",
+           "interactions_ratio"]
+
+
+class MeanCI(NamedTuple):
+    """A mean and its confidence interval: ``(mean, lo, hi, n)``.
+
+    Example:
+        >>> MeanCI(0.5, 0.4, 0.6, 3).hi
+        0.6
+    """
+
+    mean: float
+    lo: float
+    hi: float
+    n: int
+
+
+class CurveBand(NamedTuple):
+    """Seeds' curves on a common grid: ``x`` and, per point, ``mean``, ``lo``, ``hi`` (``[P]`` each).
+
+    ``n`` is the number of curves.
+    """
+
+    x: np.ndarray
+    mean: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    n: int
+
+
+def _check_confidence(confidence) -> float:
+    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0 < confidence < 1:
+        raise ValueError(f"confidence must be a number in (0, 1), got {confidence!r}.")
+    return float(confidence)
+
+
+def _t_half_width(std: np.ndarray, n: int, confidence: float) -> np.ndarray:
+    # n = 1: no spread can be estimated from one value; the interval is the point itself
+    if n < 2:
+        return np.zeros_like(std)
+    return _scipy_stats.t.ppf(0.5 + confidence / 2, df=n - 1) * std / math.sqrt(n)
+
+
+def mean_ci(values, confidence: float = 0.95) -> MeanCI:
+    """The mean of ``values`` with a two-sided Student-t confidence interval.
+
+    ``mean +- t_{(1 + confidence) / 2, n - 1} * s / sqrt(n)``, ``s`` the sample standard
+    deviation (``ddof=1``). The t quantile, not the normal one, because benchmarks run a
+    handful of seeds. With a single value (``n = 1``) nothing estimates the spread: the
+    interval is degenerate, ``lo == hi == mean``; read it as "one seed", not as certainty.
+
+    Args:
+        values: one number per seed (a 1-D tensor, array or list, finite, non-empty).
+        confidence (float): the coverage in ``(0, 1)``. Defaults to ``0.95``.
+
+    Returns:
+        a :class:`MeanCI` ``(mean, lo, hi, n)``.
+
+    Example:
+        >>> m = mean_ci([0.6, 0.7, 0.8])
+        >>> round(m.mean, 3), round(m.lo, 3), round(m.hi, 3), m.n
+        (0.7, 0.452, 0.948, 3)
+        >>> mean_ci([0.5])
+        MeanCI(mean=0.5, lo=0.5, hi=0.5, n=1)
+    """
+    confidence = _check_confidence(confidence)
+    x = as_vector(values, "mean_ci() values")
+    n = x.size
+    mean = float(x.mean())
+    half = float(_t_half_width(np.asarray(x.std(ddof=1) if n > 1 else 0.0), n, confidence))
+    return MeanCI(mean, mean - half, mean + half, n)
+
+
+def curve_bands(
+    curves_x: Sequence,
+    curves_y: Sequence,
+    *,
+    num_points: int | None = None,
+    confidence: float = 0.95,
+) -> CurveBand:
+    """Interpolates several seeds' curves on one x grid; per point the mean and its t interval.
+
+    The grid covers only the x range *every* curve spans (from the largest first x to the
+    smallest last x): no curve is extrapolated. Its points are every x value of every
+    curve inside that range (the seeds' own evaluation points: with a shared evaluation
+    schedule nothing is interpolated at all), or ``num_points`` evenly spaced ones. Each
+    curve is linearly interpolated on the grid, and each point gets :func:`mean_ci` over
+    the curves (``lo == hi == mean`` for a single curve).
+
+    Args:
+        curves_x: one x sequence per curve (e.g. interactions), strictly increasing.
+        curves_y: the matching y sequences (e.g. eval success), same lengths.
+
+    Keyword Args:
+        num_points (int, optional): an evenly spaced grid of this many points instead.
+        confidence (float): the interval's coverage. Defaults to ``0.95``.
+
+    Returns:
+        a :class:`CurveBand`.
+
+    Example:
+        >>> band = curve_bands([[0, 10, 20], [0, 20]], [[0.0, 0.5, 1.0], [0.0, 0.6]])
+        >>> band.x.tolist(), band.mean.tolist()
+        ([0.0, 10.0, 20.0], [0.0, 0.4, 0.8])
+    """
+    confidence = _check_confidence(confidence)
+    if len(curves_x) != len(curves_y) or len(curves_x) == 0:
+        raise ValueError(f"curve_bands() needs as many x as y curves, at least one; got "
+                         f"{len(curves_x)} x and {len(curves_y)} y curves.")
+    xs, ys = [], []
+    for i, (cx, cy) in enumerate(zip(curves_x, curves_y)):
+        x = as_vector(cx, f"curves_x[{i}]")
+        y = as_vector(cy, f"curves_y[{i}]")
+        if x.size != y.size:
+            raise ValueError(f"curve {i} has {x.size} x values and {y.size} y values.")
+        if (np.diff(x) <= 0).any():
+            raise ValueError(f"curves_x[{i}] must be strictly increasing.")
+        xs.append(x)
+        ys.append(y)
+    start, stop = max(x[0] for x in xs), min(x[-1] for x in xs)
+    if start > stop:
+        raise ValueError(f"The curves share no x range (the latest start {start} is after "
+                         f"the earliest end {stop}).")
+    if num_points is not None:
+        grid = np.linspace(start, stop, check_int("num_points", num_points))
+    else:
+        grid = np.unique(np.concatenate(xs))
+        grid = grid[(grid >= start) & (grid <= stop)]
+    on_grid = np.stack([np.interp(grid, x, y) for x, y in zip(xs, ys)])  # [curves, P]
+    n = on_grid.shape[0]
+    mean = on_grid.mean(0)
+    std = on_grid.std(0, ddof=1) if n > 1 else np.zeros_like(mean)
+    half = _t_half_width(std, n, confidence)
+    return CurveBand(grid, mean, mean - half, mean + half, n)
+
+
+def interactions_to_threshold(x, y, threshold: float, *, window: int = 1) -> float | None:
+    """The first ``x`` at which the curve, smoothed, reaches ``threshold``; ``None`` if it never does.
+
+    Smoothing is a *trailing* mean over the last ``window`` points (fewer at the start):
+    the value at point ``i`` uses points ``i - window + 1 .. i`` only, so a run counts as
+    having reached the threshold only from data it had by then, and one lucky evaluation
+    does not count with ``window > 1``. ``window=1`` reads the raw curve. The answer is an
+    evaluated ``x`` (no interpolation between evaluations: nothing is known in between).
+
+    Args:
+        x: the interactions (env steps or episodes) at each evaluation, strictly increasing.
+        y: the metric there (e.g. eval success rate).
+        threshold (float): the level to reach (``>=``).
+
+    Keyword Args:
+        window (int): points in the trailing mean. Defaults to ``1``.
+
+    Returns:
+        the first such ``x`` as a float, or ``None``.
+
+    Example:
+        >>> interactions_to_threshold([0, 100, 200, 300], [0.1, 0.6, 0.4, 0.7], 0.55)
+        100.0
+        >>> # trailing means: 0.1, 0.35, 0.5, 0.55
+        >>> interactions_to_threshold([0, 100, 200, 300], [0.1, 0.6, 0.4, 0.7], 0.55, window=2)
+        300.0
+        >>> interactions_to_threshold([0, 1], [0.0, 0.1], 0.5) is None
+        True
+    """
+    xv, yv = as_vector(x, "x"), as_vector(y, "y")
+    if xv.size != yv.size:
+        raise ValueError(f"x and y must have the same length, got {xv.size} and {yv.size}.")
+    if (np.diff(xv) <= 0).any():
+        raise ValueError("x must be strictly increasing.")
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not math.isfinite(threshold):
+        raise ValueError(f"threshold must be a finite number, got {threshold!r}.")
+    window = check_int("window", window)
+    csum = np.concatenate([[0.0], np.cumsum(yv)])
+    idx = np.arange(yv.size)
+    lo = np.maximum(idx + 1 - window, 0)
+    smoothed = (csum[idx + 1] - csum[lo]) / (idx + 1 - lo)
+    hit = np.flatnonzero(smoothed >= threshold)
+    return float(xv[hit[0]]) if hit.size else None
+
+
+def interactions_ratio(reference: float | None, candidate: float | None) -> float | None:
+    """How many times fewer interactions ``candidate`` needs than ``reference``: ``reference / candidate``.
+
+    Above 1: the candidate reaches the threshold sooner. ``None`` when either run never
+    reached it (:func:`interactions_to_threshold` gave ``None``): a ratio against a run
+    that did not get there is not a number, and the table says "not reached" instead.
+
+    Args:
+        reference (float or None): interactions of the reference method (e.g. plain GRPO).
+        candidate (float or None): interactions of the compared method.
+
+    Example:
+        >>> interactions_ratio(3000.0, 1000.0)
+        3.0
+        >>> interactions_ratio(None, 1000.0) is None
+        True
+    """
+    if reference is None or candidate is None:
+        return None
+    for name, v in (("reference", reference), ("candidate", candidate)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"{name} must be a finite number >= 0 or None, got {v!r}.")
+    if candidate == 0:
+        # reached at the very first evaluation (x = 0): no finite speed-up is measured
+        return math.inf if reference > 0 else 1.0
+    return float(reference) / float(candidate)
