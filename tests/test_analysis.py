@@ -176,3 +176,179 @@ def test_plot_token_scatter_writes_a_png_atomically(tmp_path):
     with pytest.raises(ValueError, match="3-D"):
         plot_token_scatter({0: np.zeros((3, 2))}, tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
+
+
+# ---------------------------------------------------------------- cell runner
+
+import importlib.util  # noqa: E402
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from torchrl_extoken.recipes.cells import CELL_SCHEMA, Grid, load_cells, run_cells  # noqa: E402
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+def test_cell_runner_writes_records_and_skips_finished_cells(tmp_path):
+    grid = Grid("demo", {"method": ["a", "b"], "seed": [0, 1]}, {"steps": 2})
+    calls = []
+
+    def cell_fn(cell):
+        calls.append(cell.name)
+        return {"x": np.float32(cell.seed) + 0.5, "v": torch.arange(2)}
+
+    records = run_cells(grid, cell_fn, tmp_path, scale="small", argv=["bench.py"],
+                        progress=False)
+    assert calls == ["method=a__seed=0", "method=a__seed=1", "method=b__seed=0",
+                     "method=b__seed=1"]
+    assert _files(tmp_path / "cells") == [f"{n}.json" for n in calls]
+    rec = json.loads((tmp_path / "cells" / "method=b__seed=1.json").read_text())
+    assert rec["schema"] == CELL_SCHEMA and rec["seed"] == 1 and rec["scale"] == "small"
+    assert rec["params"] == {"method": "b", "seed": 1} and rec["settings"] == {"steps": 2}
+    assert rec["result"] == {"x": 1.5, "v": [0, 1]}
+    assert rec["provenance"]["command"] == "python bench.py"
+    assert {"torch", "torchrl"} <= set(rec["provenance"]["versions"])
+    assert len(rec["provenance"]["source_fingerprint"]) == 12
+    assert rec["wall_time_s"] >= 0 and "cpu_count" in rec["provenance"]["machine"]
+    assert records[-1] == rec
+    # a rerun runs nothing and returns the same records
+    calls.clear()
+    assert run_cells(grid, cell_fn, tmp_path, progress=False) == records and calls == []
+    assert load_cells(tmp_path) == records
+    # a record from other settings is refused, not mixed in
+    with pytest.raises(ValueError, match="other parameters or settings"):
+        run_cells(Grid("demo", grid.axes, {"steps": 3}), cell_fn, tmp_path, progress=False)
+
+
+@pytest.mark.parametrize("error", [RuntimeError, KeyboardInterrupt])
+def test_a_crash_mid_cell_leaves_no_cell_file_and_a_rerun_resumes(tmp_path, error):
+    grid = Grid("demo", {"seed": [0, 1, 2]})
+    calls = []
+
+    def crashing(cell):
+        calls.append(cell.seed)
+        if cell.seed == 1:
+            raise error("cut")
+        return {"x": cell.seed}
+
+    with pytest.raises(error, match="cut"):
+        run_cells(grid, crashing, tmp_path, progress=False)
+    assert calls == [0, 1]
+    assert _files(tmp_path / "cells") == ["seed=0.json"]  # no cell 1, no temp file
+    # a temp file a killed writer left is not a cell, and the rerun clears it
+    (tmp_path / "cells" / ".seed=1.json.abc123.tmp").write_text("{")
+    calls.clear()
+    records = run_cells(grid, lambda c: calls.append(c.seed) or {"x": c.seed}, tmp_path,
+                        progress=False)
+    assert calls == [1, 2] and [r["result"]["x"] for r in records] == [0, 1, 2]
+    assert _files(tmp_path / "cells") == ["seed=0.json", "seed=1.json", "seed=2.json"]
+
+
+def test_cell_runner_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="non-empty list"):
+        Grid("demo", {"seed": []})
+    with pytest.raises(TypeError, match="str, int, float or bool"):
+        Grid("demo", {"seed": [[0]]})
+    with pytest.raises(ValueError, match="collide"):
+        Grid("demo", {"m": ["a b", "a-b"]}).cells("small", tmp_path)
+    with pytest.raises(ValueError, match="scale"):
+        run_cells(Grid("demo", {"seed": [0]}), lambda c: {}, tmp_path, scale="huge")
+    with pytest.raises(TypeError, match="must return a dict"):
+        run_cells(Grid("demo", {"seed": [0]}), lambda c: 1.0, tmp_path, progress=False)
+    assert _files(tmp_path / "cells") == []
+    (tmp_path / "cells" / "junk.json").write_text("[1]")
+    with pytest.raises(ValueError, match="not a cell record"):
+        load_cells(tmp_path)
+
+
+# ---------------------------------------------------------------- make_results
+
+
+def _make_results():
+    path = Path(__file__).parents[1] / "benchmarks" / "make_results.py"
+    spec = importlib.util.spec_from_file_location("make_results", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _record_all_benchmarks(results: Path) -> None:
+    """Small real grids of every reported benchmark, through the cell runner."""
+    x = [0, 100, 200, 300, 400]
+
+    def sample_efficiency(c):
+        speed = {"grpo": 1.0, "extoken": 2.0}[c.params["method"]] * c.params["budget"] / 8
+        y = [min(1.0, speed * xi / 800 + 0.02 * c.seed) for xi in x]
+        return {"final_success": y[-1], "curve": {"interactions": x, "success": y}}
+
+    def diversity(c):
+        level = {"B": 0.8, "diverse_B": 0.4, "2B": 0.6}[c.params["method"]]
+        return {"final_success": 0.5 + 0.01 * c.seed, "mode_entropy_unit": "nats",
+                "curve": {"interactions": x, "similarity": [level + 0.01 * c.seed] * 5,
+                          "mode_entropy": [1 - level] * 5}}
+
+    def coverage(c):
+        rng = np.random.default_rng(c.seed)
+        pts = {0: rng.normal(size=(20, 3)), 1: rng.normal(size=(20, 3)) + 2}
+        return {"hull_volume": convex_hull_volume(np.concatenate(list(pts.values()))),
+                "hull_volume_per_token": {str(t): convex_hull_volume(p) for t, p in pts.items()},
+                "points_by_token": {str(t): p for t, p in pts.items()}}
+
+    def k_ablation(c):
+        return {"final_success": 0.1 * c.params["K"] + 0.01 * c.seed,
+                "oracle_success": 0.15 * c.params["K"]}
+
+    grids = [(Grid("sample_efficiency", {"method": ["grpo", "extoken"], "budget": [8, 16],
+                                         "seed": [0, 1]}), sample_efficiency),
+             (Grid("diversity", {"method": ["B", "diverse_B", "2B"], "seed": [0, 1]}), diversity),
+             (Grid("coverage", {"method": ["extoken"], "seed": [0, 1]}), coverage),
+             (Grid("k_ablation", {"K": [2, 4], "seed": [0]}), k_ablation)]
+    for grid, fn in grids:
+        run_cells(grid, fn, results / grid.benchmark / "small", argv=["x.py"], progress=False)
+
+
+def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
+    make_results = _make_results()
+    results = tmp_path / "results"
+    _record_all_benchmarks(results)
+    out = tmp_path / "bench" / "RESULTS.md"
+    argv = ["--results", str(results), "--out", str(out), "--threshold", "0.5"]
+    make_results.main(argv)
+    first = out.read_bytes()
+    pngs = {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()}
+    assert sorted(pngs) == ["coverage_extoken.png", "diversity.png", "k_ablation.png",
+                            "sample_efficiency.png"]
+    make_results.main(argv)
+    assert out.read_bytes() == first
+    assert {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()} == pngs
+    page = first.decode()
+    assert "No results yet" not in page
+    for name in pngs:
+        assert f"](plots/{name})" in page
+    # extoken learns twice as fast: threshold 0.5 at x=400 (grpo, budget 8) vs 200
+    assert "| extoken | 8 | 200 | 2/2 | 2.00 |" in page
+    assert "| grpo | 8 | 400 | 2/2 | 1.00 |" in page
+    # the k-ablation means and intervals: K=2 -> 0.200, one seed -> degenerate
+    assert "| 2 | 0.200 [0.200, 0.200] (n=1) |" in page
+
+
+def test_make_results_skips_absent_sections(tmp_path):
+    make_results = _make_results()
+    results = tmp_path / "results"
+    run_cells(Grid("k_ablation", {"K": [2], "seed": [0, 1]}),
+              lambda c: {"final_success": 0.25 + 0.1 * c.seed}, results / "k" / "small",
+              progress=False)
+    out = tmp_path / "RESULTS.md"
+    (tmp_path / "plots").mkdir()
+    (tmp_path / "plots" / "diversity.png").write_bytes(b"old")  # from records now gone
+    make_results.main(["--results", str(results), "--out", str(out)])
+    page = out.read_text()
+    for bench in ("sample_efficiency", "diversity", "coverage"):
+        assert f"No results yet: no `{bench}` cell records." in page
+    assert "| 2 | 0.300 [" in page and "(n=2) | n/a |" in page  # no oracle recorded
+    assert _files(tmp_path / "plots") == ["k_ablation.png"]
+    # nothing at all: every section says so
+    make_results.main(["--results", str(tmp_path / "none"), "--out", str(out)])
+    assert out.read_text().count("No results yet") == 4

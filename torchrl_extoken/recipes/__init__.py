@@ -3,12 +3,15 @@
 * :mod:`~torchrl_extoken.recipes.factories`: :func:`make_demos`, :func:`make_book`,
   :func:`make_actor`, :func:`make_env`, :func:`make_warmup`, :func:`argmax_mode_tokens`;
 * :mod:`~torchrl_extoken.recipes.reporting`: :func:`versions`,
-  :func:`source_fingerprint`, :func:`command_line`, :func:`write_results`.
+  :func:`source_fingerprint`, :func:`command_line`, :func:`write_results`;
+* :mod:`~torchrl_extoken.recipes.cells`: benchmark grids run cell by cell, one JSON
+  record per finished cell (:class:`Grid`, :func:`run_cells`, :func:`load_cells`).
 
 This is the top library layer: it may import every other one, and nothing in the
 package imports it (see docs/ARCHITECTURE.md).
 """
 
+from .cells import SCALES, Cell, Grid, add_cell_arguments, default_out, load_cells, run_cells
 from .factories import (
     WORKER_GROUP_OFFSET,
     WarmupRun,
@@ -35,4 +38,11 @@ __all__ = [
     "command_line",
     "to_jsonable",
     "write_results",
+    "Grid",
+    "Cell",
+    "run_cells",
+    "load_cells",
+    "add_cell_arguments",
+    "default_out",
+    "SCALES",
 ]

@@ -1,0 +1,361 @@
+"""Builds ``benchmarks/RESULTS.md`` and its plots from the benchmark cell records alone.
+
+Nothing in RESULTS.md is typed by hand: every number comes from the cell records
+(``<results>/**/cells/*.json``, written by :func:`torchrl_extoken.recipes.run_cells`;
+schema in docs/CONTRACTS.md, "Benchmark cells"). The output is deterministic: the same
+records and options give byte-identical Markdown and PNGs (sorted keys, fixed float
+formats, no clock reads; the only timestamps are those the records store).
+
+One section per benchmark, each "no results yet" while its records are absent:
+
+* ``sample_efficiency`` (method x budget x seed): final success with 95% t intervals over
+  seeds, interactions to the success threshold on the seed-mean curve, and the ratio
+  against the reference method at the same budget;
+* ``diversity`` (method x seed, e.g. ``B``, ``diverse_B``, ``2B``): within-group embedding
+  similarity and mode entropy at the end of training, and over training;
+* ``coverage`` (method x seed): convex-hull volumes of the visited end-effector points;
+* ``k_ablation`` (K x seed): final success per number of tokens.
+
+Where a benchmark has records at several scales, the largest one is reported.
+
+Usage::
+
+    python benchmarks/make_results.py --results results --out benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from torchrl_extoken.analysis import (
+    curve_bands,
+    interactions_ratio,
+    interactions_to_threshold,
+    mean_ci,
+    plot_token_scatter,
+)
+from torchrl_extoken.recipes.cells import SCALES, load_cells
+from torchrl_extoken.utils import atomic_write
+
+#: the sections, in page order: benchmark name -> title
+SECTIONS = {
+    "sample_efficiency": "Sample efficiency",
+    "diversity": "Diversity of rollout groups",
+    "coverage": "Coverage",
+    "k_ablation": "Number of tokens K",
+}
+
+NA = "n/a"
+
+
+# ---------------------------------------------------------------- formatting
+
+
+def _f(x, digits: int = 3) -> str:
+    """A fixed-format number; ``n/a`` for None or NaN."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return NA
+    if isinstance(x, float) and math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return f"{x:.{digits}f}"
+
+
+def _ci(values, digits: int = 3) -> str:
+    """``mean [lo, hi] (n=N)`` for a list of per-seed values."""
+    values = [v for v in values if v is not None]
+    if not values:
+        return NA
+    m = mean_ci(values)
+    return f"{_f(m.mean, digits)} [{_f(m.lo, digits)}, {_f(m.hi, digits)}] (n={m.n})"
+
+
+def _order(value):
+    # numbers before strings, numbers numerically: budgets 8 < 64 < 512; JSON object
+    # keys are strings, so token ids "2" < "10" are read as the integers they are
+    if isinstance(value, str) and value.lstrip("-").isdigit():
+        value = int(value)
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return (0, value, "")
+    return (1, 0, str(value))
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def _group(cells: list[dict], *axes: str) -> dict[tuple, list[dict]]:
+    """Records by their values on ``axes``, keys in display order, records by seed."""
+    out = defaultdict(list)
+    for c in cells:
+        missing = [a for a in axes if a not in c["params"]]
+        if missing:
+            raise ValueError(f"Cell {c['name']!r} of {c['benchmark']!r} has no axis {missing}.")
+        out[tuple(c["params"][a] for a in axes)].append(c)
+    return {k: sorted(out[k], key=lambda c: (c["seed"], c["name"]))
+            for k in sorted(out, key=lambda k: tuple(_order(v) for v in k))}
+
+
+def _result(cell: dict, key: str, required: bool = True):
+    if key not in cell["result"]:
+        if required:
+            raise ValueError(f"Cell {cell['name']!r} of {cell['benchmark']!r} has no result "
+                             f"{key!r} (docs/CONTRACTS.md, 'Benchmark cells').")
+        return None
+    return cell["result"][key]
+
+
+def _save(fig: Figure, path: Path) -> None:
+    # no "Software" stamp: PNG bytes then depend on the data and the renderer only
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100,
+                                               metadata={"Software": None}))
+
+
+# ---------------------------------------------------------------- sections
+
+
+class Context:
+    """What every section reads: the options and where plots go."""
+
+    def __init__(self, plots: Path, plots_rel: str, threshold: float, window: int, reference: str):
+        self.plots, self.plots_rel = plots, plots_rel
+        self.threshold, self.window, self.reference = threshold, window, reference
+        self.written: list[Path] = []
+
+    def plot(self, fig: Figure, name: str) -> str:
+        path = self.plots / name
+        _save(fig, path)
+        self.written.append(path)
+        return f"![{name}]({self.plots_rel}/{name})"
+
+
+def _curve(cell: dict, y_key: str) -> tuple[list, list]:
+    curve = _result(cell, "curve")
+    for k in ("interactions", y_key):
+        if k not in curve:
+            raise ValueError(f"Cell {cell['name']!r}: result['curve'] has no {k!r}.")
+    return curve["interactions"], curve[y_key]
+
+
+def _band_axes(ax, groups: dict, y_key: str, label_of) -> None:
+    for key, cells in groups.items():
+        xs, ys = zip(*(_curve(c, y_key) for c in cells))
+        band = curve_bands(xs, ys)
+        line, = ax.plot(band.x, band.mean, label=label_of(key))
+        ax.fill_between(band.x, band.lo, band.hi, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("interactions")
+    ax.legend(fontsize="small")
+
+
+def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
+    groups = _group(cells, "method", "budget")
+    methods = sorted({k[0] for k in groups}, key=_order)
+    budgets = sorted({k[1] for k in groups}, key=_order)
+    lines = ["Final eval success (mean [95% t interval] over seeds):", ""]
+    rows = [[str(m)] + [_ci([_result(c, "final_success") for c in groups[(m, b)]])
+                        if (m, b) in groups else NA for b in budgets] for m in methods]
+    lines += _table(["method"] + [f"budget={b}" for b in budgets], rows)
+    lines += ["", f"Interactions to reach success >= {_f(ctx.threshold, 2)} on the seed-mean "
+              f"curve (trailing mean over {ctx.window} evaluation(s)); ratio = reference "
+              f"({ctx.reference}) interactions / method interactions at the same budget "
+              "(> 1: fewer interactions than the reference):", ""]
+    reached = {}
+    for key, group in groups.items():
+        xs, ys = zip(*(_curve(c, "success") for c in group))
+        band = curve_bands(xs, ys)
+        reached[key] = interactions_to_threshold(band.x, band.mean, ctx.threshold,
+                                                 window=ctx.window)
+    rows = []
+    for (m, b), group in groups.items():
+        per_seed = [interactions_to_threshold(*_curve(c, "success"), ctx.threshold,
+                                              window=ctx.window) for c in group]
+        ref = reached.get((ctx.reference, b))
+        ratio = interactions_ratio(ref, reached[(m, b)]) if (ctx.reference, b) in groups else None
+        rows.append([str(m), str(b), _f(reached[(m, b)], 0) if reached[(m, b)] is not None
+                     else "not reached", f"{sum(p is not None for p in per_seed)}/{len(group)}",
+                     _f(ratio, 2)])
+    lines += _table(["method", "budget", "interactions", "seeds reaching", "ratio"], rows)
+    fig = Figure(figsize=(5 * len(budgets), 3.6))
+    for i, b in enumerate(budgets):
+        ax = fig.add_subplot(1, len(budgets), i + 1)
+        _band_axes(ax, {k: v for k, v in groups.items() if k[1] == b}, "success",
+                   lambda k: str(k[0]))
+        ax.axhline(ctx.threshold, color="grey", lw=0.8, ls="--")
+        ax.set_title(f"budget={b}")
+        ax.set_ylabel("eval success")
+    fig.tight_layout()
+    lines += ["", ctx.plot(fig, "sample_efficiency.png")]
+    return lines
+
+
+def diversity(cells: list[dict], ctx: Context) -> list[str]:
+    groups = _group(cells, "method")
+    units = sorted({str(c["result"].get("mode_entropy_unit", "nats")) for c in cells})
+    lines = ["At the end of training (last evaluation), mean [95% t interval] over seeds. "
+             "Similarity: mean cosine similarity of trajectory embeddings within each group "
+             f"(lower: more diverse); mode entropy in {', '.join(units)} per init state "
+             "(higher: more modes executed).", ""]
+    rows = []
+    for (m,), group in groups.items():
+        last = {key: [_curve(c, key)[1][-1] for c in group]
+                for key in ("similarity", "mode_entropy")}
+        success = [_result(c, "final_success", required=False) for c in group]
+        rows.append([str(m), _ci(last["similarity"]), _ci(last["mode_entropy"]), _ci(success)])
+    lines += _table(["method", "similarity", "mode entropy", "final success"], rows)
+    fig = Figure(figsize=(10, 3.6))
+    for i, (key, label) in enumerate((("similarity", "pairwise similarity"),
+                                      ("mode_entropy", "mode entropy"))):
+        ax = fig.add_subplot(1, 2, i + 1)
+        _band_axes(ax, groups, key, lambda k: str(k[0]))
+        ax.set_ylabel(label)
+    fig.tight_layout()
+    lines += ["", ctx.plot(fig, "diversity.png")]
+    return lines
+
+
+def coverage(cells: list[dict], ctx: Context) -> list[str]:
+    groups = _group(cells, "method")
+    lines = ["Convex-hull volume of the visited end-effector points (m^3), mean [95% t "
+             "interval] over seeds; per token: the mean over seeds of each token's hull.", ""]
+    rows = []
+    for (m,), group in groups.items():
+        per_token = defaultdict(list)
+        for c in group:
+            for tok, vol in (_result(c, "hull_volume_per_token", required=False) or {}).items():
+                per_token[tok].append(vol)
+        tokens = ", ".join(f"{t}: {_f(float(np.mean(v)), 5)}"
+                           for t, v in sorted(per_token.items(), key=lambda kv: _order(kv[0])))
+        rows.append([str(m), _ci([_result(c, "hull_volume") for c in group], 5), tokens or NA])
+    lines += _table(["method", "hull volume", "per token"], rows)
+    for (m,), group in groups.items():
+        points = _result(group[0], "points_by_token", required=False)
+        if points:
+            name = f"coverage_{m}.png"
+            plot_token_scatter(points, ctx.plots / name,
+                               title=f"{m}, seed {group[0]['seed']}")
+            ctx.written.append(ctx.plots / name)
+            lines += ["", f"![{name}]({ctx.plots_rel}/{name})"]
+    return lines
+
+
+def k_ablation(cells: list[dict], ctx: Context) -> list[str]:
+    groups = _group(cells, "K")
+    lines = ["Final eval success per number of tokens K, mean [95% t interval] over seeds; "
+             "oracle: best-of-K per init state (an upper bound, chosen after the outcomes).", ""]
+    rows, ks, means, los, his = [], [], [], [], []
+    for (k,), group in groups.items():
+        success = [_result(c, "final_success") for c in group]
+        oracle = [_result(c, "oracle_success", required=False) for c in group]
+        rows.append([str(k), _ci(success), _ci(oracle)])
+        m = mean_ci(success)
+        ks.append(k)
+        means.append(m.mean)
+        los.append(m.mean - m.lo)
+        his.append(m.hi - m.mean)
+    lines += _table(["K", "final success", "oracle"], rows)
+    fig = Figure(figsize=(4.5, 3.4))
+    ax = fig.add_subplot()
+    ax.errorbar([str(k) for k in ks], means, yerr=[los, his], fmt="o-", capsize=3)
+    ax.set_xlabel("K")
+    ax.set_ylabel("final eval success")
+    fig.tight_layout()
+    lines += ["", ctx.plot(fig, "k_ablation.png")]
+    return lines
+
+
+RENDERERS = {"sample_efficiency": sample_efficiency, "diversity": diversity,
+             "coverage": coverage, "k_ablation": k_ablation}
+
+
+# ---------------------------------------------------------------- page
+
+
+def _largest_scale(cells: list[dict]) -> tuple[str, list[str]]:
+    present = sorted({c["scale"] for c in cells}, key=lambda s: SCALES.index(s)
+                     if s in SCALES else len(SCALES))
+    return present[-1], present
+
+
+def _provenance(cells: list[dict]) -> list[str]:
+    def distinct(get):
+        return ", ".join(sorted({str(get(c)) for c in cells}))
+
+    return [
+        f"- code: `torchrl_extoken` source {distinct(lambda c: c['provenance']['source_fingerprint'])}; "
+        f"torch {distinct(lambda c: c['provenance']['versions'].get('torch'))}, "
+        f"torchrl {distinct(lambda c: c['provenance']['versions'].get('torchrl'))}",
+        f"- machines: {distinct(lambda c: c['provenance']['machine'].get('gpu') or 'CPU')}; "
+        f"cell wall time {_f(sum(c['wall_time_s'] for c in cells), 1)} s in all",
+        f"- finished: {min(c['provenance']['finished_at'] for c in cells)} to "
+        f"{max(c['provenance']['finished_at'] for c in cells)}",
+        f"- commands: {distinct(lambda c: '`' + c['provenance']['command'] + '`')}",
+    ]
+
+
+def render(records: list[dict], ctx: Context, results_label: str) -> str:
+    """The Markdown page for ``records``; writes the plots through ``ctx``."""
+    by_benchmark = defaultdict(list)
+    for r in records:
+        by_benchmark[r["benchmark"]].append(r)
+    lines = ["# Benchmark results", "",
+             f"Generated by `python benchmarks/make_results.py` from the cell records under "
+             f"`{results_label}` (`**/cells/*.json`); do not edit by hand. Intervals are "
+             "two-sided 95% Student-t intervals over seeds (a single seed gives a degenerate "
+             "one).", ""]
+    for bench, title in SECTIONS.items():
+        lines += [f"## {title} (`{bench}`)", ""]
+        cells = by_benchmark.get(bench)
+        if not cells:
+            lines += [f"No results yet: no `{bench}` cell records.", ""]
+            continue
+        scale, present = _largest_scale(cells)
+        cells = sorted((c for c in cells if c["scale"] == scale), key=lambda c: c["name"])
+        others = [s for s in present if s != scale]
+        lines += [f"Scale `{scale}`: {len(cells)} cells, seeds "
+                  f"{sorted({c['seed'] for c in cells})}"
+                  + (f" (also recorded at: {', '.join(others)}; not shown)" if others else "")
+                  + ".", ""]
+        lines += RENDERERS[bench](cells, ctx)
+        lines += ["", *_provenance(cells), ""]
+    unknown = sorted(set(by_benchmark) - set(SECTIONS))
+    if unknown:
+        lines += ["## Other records", "",
+                  *(f"- `{b}`: {len(by_benchmark[b])} cells (no section renders it)"
+                    for b in unknown), ""]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def main(argv=None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--results", default="results", help="folder searched for cells/*.json")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "RESULTS.md"))
+    parser.add_argument("--threshold", type=float, default=0.5,
+                        help="success level for interactions-to-threshold")
+    parser.add_argument("--window", type=int, default=1,
+                        help="trailing mean over this many evaluations before the threshold test")
+    parser.add_argument("--reference", default="grpo",
+                        help="the sample-efficiency method the ratios compare against")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    ctx = Context(out.parent / "plots", "plots", args.threshold, args.window, args.reference)
+    records = load_cells(args.results)
+    page = render(records, ctx, Path(args.results).as_posix())
+    # a section that lost its records must not keep showing an old figure
+    if ctx.plots.is_dir():
+        for png in ctx.plots.glob("*.png"):
+            if png not in ctx.written and png.name.startswith(tuple(SECTIONS)):
+                png.unlink()
+    atomic_write(out, lambda tmp: Path(tmp).write_text(page))
+    print(f"wrote {out} ({len(records)} cell records, {len(ctx.written)} plots)", file=sys.stderr)
+    return out
+
+
+if __name__ == "__main__":
+    main()
