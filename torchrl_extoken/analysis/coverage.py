@@ -89,6 +89,12 @@ def hull_volume_per_group(points, groups) -> dict[int, float]:
     return {int(label): round(convex_hull_volume(x[g == label]), 12) for label in np.unique(g)}
 
 
+def _token_order(token):
+    # JSON object keys are strings: read "2" < "10" as the token ids they are
+    text = str(token)
+    return (0, int(text), "") if text.lstrip("-").isdigit() else (1, 0, text)
+
+
 def plot_token_scatter(
     points_by_token: Mapping,
     path: str | os.PathLike,
@@ -105,7 +111,8 @@ def plot_token_scatter(
 
     Args:
         points_by_token (mapping): ``{token: [N, 3] points}``; tokens are drawn in
-            sorted order, so the colours are stable.
+            ascending order (integer strings such as JSON keys ``"10"`` as integers), so
+            the colours are stable.
         path: the PNG to write.
 
     Keyword Args:
@@ -129,7 +136,7 @@ def plot_token_scatter(
     if not isinstance(points_by_token, Mapping) or not points_by_token:
         raise ValueError("points_by_token must be a non-empty {token: [N, 3] points} mapping.")
     clouds = {}
-    for token in sorted(points_by_token):
+    for token in sorted(points_by_token, key=_token_order):
         x = as_matrix(points_by_token[token], f"points of token {token!r}")
         if x.shape[1] != 3:
             raise ValueError(f"plot_token_scatter() draws 3-D points; token {token!r} has "
