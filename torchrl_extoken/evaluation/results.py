@@ -52,8 +52,8 @@ class EvalResult:
         lengths (torch.Tensor): int64 ``[n_tasks, n_init]``, env steps (actions) executed.
         diverged (torch.Tensor): bool ``[n_tasks, n_init]``, episodes cut by a simulation
             blow-up (counted as failures).
-        token_source (str): ``"none"``, ``"uniform"``, ``"fixed"``, ``"per_task"`` or
-            ``"per_episode"``.
+        token_source (str): ``"none"``, ``"uniform"``, ``"fixed"``, ``"per_task"``,
+            ``"per_episode"`` or ``"selector"``.
         deterministic (bool): whether the argmax action was used.
         seed (int): the evaluation seed.
         max_steps (int): episode horizon in env steps.

@@ -127,6 +127,7 @@ class _TokenPlan:
     table: torch.Tensor | None  # int64 [n_tasks, n_init]; None for a policy without tokens
     source: str  # EvalResult.token_source
     log_prob: float
+    selector: TensorDictModuleBase | None = None  # chooses the token from the reset obs
 
 
 @dataclass
@@ -204,6 +205,10 @@ def _token_plan(tokens, policy: PolicyInterface, n_tasks: int, n_init: int, seed
             f"The policy takes no exploration token (use_token=False) but tokens={tokens!r} "
             "was given: pass tokens=None for the baseline."
         )
+    if isinstance(tokens, TensorDictModuleBase):
+        # a token selector: called on each reset observation, under evaluate()'s
+        # exploration type (DETERMINISTIC: its argmax token)
+        return _TokenPlan(None, "selector", 0.0, selector=tokens)
     if isinstance(tokens, str):
         if tokens != "uniform":
             raise ValueError(f"Unknown tokens {tokens!r}; expected None, 'uniform', an int or "
@@ -223,7 +228,11 @@ def _make_env(s: Suite, task_ids, split, n_init, n_envs, max_steps, policy: Poli
     )
     recorder = _EpisodeRecorder(record_paths)
     env = make_chunked_env(TransformedEnv(base, recorder), policy.chunk_size)
-    if plan.table is not None:
+    if plan.selector is not None:
+        env.append_transform(ExplorationTokenTransform(
+            policy.num_tokens, source="selector", seed=seed, token_key=policy.token_key,
+            selector=plan.selector))
+    elif plan.table is not None:
         full = torch.full((len(s.tasks), n_init), NO_TOKEN, dtype=torch.long)
         full[torch.tensor(task_ids)] = plan.table
         env.append_transform(ExplorationTokenTransform(
@@ -310,7 +319,7 @@ def evaluate(
     actor,
     suite: str,
     *,
-    tokens: str | int | torch.Tensor | None = "uniform",
+    tokens: str | int | torch.Tensor | TensorDictModuleBase | None = "uniform",
     split: str = "eval",
     n_init_states: int = 50,
     tasks: Sequence[int | str] | None = None,
@@ -359,7 +368,10 @@ def evaluate(
             * an ``int`` ``k``: token ``k`` for every episode;
             * an int64 tensor ``[n_tasks]``: one token per task (e.g. the argmax-mode
               token from :meth:`~torchrl_extoken.evaluation.TokenSweep.best_token_per_task`);
-            * an int64 tensor ``[n_tasks, n_init_states]``: one token per episode.
+            * an int64 tensor ``[n_tasks, n_init_states]``: one token per episode;
+            * a token selector (a TensorDict module, e.g.
+              :class:`~torchrl_extoken.modules.TokenSelector`): called on each episode's
+              initial observation; with ``deterministic=True`` it picks its argmax token.
 
         split (str): ``"eval"`` (default; disjoint from the train states) or ``"train"``.
         n_init_states (int): the first ``n`` init states of each task. Defaults to ``50``.
@@ -431,7 +443,8 @@ def evaluate(
                 batch = [pairs[(first + j) % n_pairs] for j in range(n_envs)]
                 ok, div, tok = _run_batch(
                     env, actor, [(t, i) for _, t, i in batch], n_real,
-                    token_key=policy.token_key, with_tokens=plan.table is not None,
+                    token_key=policy.token_key,
+                    with_tokens=plan.table is not None or plan.selector is not None,
                     max_decisions=max_decisions, chunk=policy.chunk_size, bar=bar,
                 )
                 episodes.store([(r, i) for r, _, i in batch[:n_real]], ok, div, tok,
