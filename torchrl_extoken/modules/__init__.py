@@ -1,17 +1,20 @@
-"""The token-conditioned VLA-like policy, its input encoders, chunk distributions, HF hook.
+"""The token-conditioned VLA-like policy, its input encoders, chunk distributions, the
+token selector, HF hooks.
 
-``hf`` (the ``transformers`` hook) is not imported here: import
-``torchrl_extoken.modules.hf`` explicitly; it needs ``transformers`` only for the objects
-passed to it. The chunking transform lives in :mod:`torchrl_extoken.transforms` with the
+``hf`` (the ``transformers`` hook) and ``hf_vision`` (a vision tower for the selector) are
+not imported here: import ``torchrl_extoken.modules.hf`` / ``.hf_vision`` explicitly;
+they need ``transformers`` only for the objects passed to them (or, for
+``HFVisionEncoder.from_pretrained``, when called). The chunking transform lives in :mod:`torchrl_extoken.transforms` with the
 other TorchRL transforms; ``ChunkedAction`` and ``make_chunked_env`` stay importable from
 here for existing code.
 """
 
 from ..transforms.chunking import ChunkedAction, make_chunked_env
 from ..validation import MissingKeyError, num_tokens_of
-from .distributions import BinnedChunkDistribution, ChunkTanhNormal
+from .distributions import BinnedChunkDistribution, ChunkTanhNormal, TemperedCategorical
 from .policy import ExTokenActor, ExTokenPolicyNet
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
+from .selector import DEFAULT_SELECTOR_TEMPERATURE, TokenSelector, TokenSelectorNet
 
 __all__ = [
     "BinnedChunkDistribution",
@@ -25,4 +28,8 @@ __all__ = [
     "make_chunked_env",
     "MissingKeyError",
     "num_tokens_of",
+    "TemperedCategorical",
+    "TokenSelector",
+    "TokenSelectorNet",
+    "DEFAULT_SELECTOR_TEMPERATURE",
 ]

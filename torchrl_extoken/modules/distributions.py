@@ -17,7 +17,13 @@ from torch import distributions as D
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.modules import TanhNormal
 
-__all__ = ["BinnedChunkDistribution", "ChunkTanhNormal", "LOG_PROB_LEVELS", "DECODINGS"]
+__all__ = [
+    "BinnedChunkDistribution",
+    "ChunkTanhNormal",
+    "TemperedCategorical",
+    "LOG_PROB_LEVELS",
+    "DECODINGS",
+]
 
 LOG_PROB_LEVELS = ("chunk", "element")
 DECODINGS = ("argmax", "mean")
@@ -234,3 +240,67 @@ class ChunkTanhNormal(TanhNormal):
             event_dims=0,
         )
         return per_elem.log_prob(action)
+
+
+class TemperedCategorical(D.Categorical):
+    """A categorical over ``K`` ids at a temperature, with samples shaped ``[*batch, 1]``.
+
+    The distribution of :class:`~torchrl_extoken.modules.TokenSelector`. The temperature
+    divides the logits both when sampling and in :meth:`log_prob`, so the log-prob stored
+    at collection is the one a REINFORCE or PPO update recomputes (an exact ratio).
+    Samples, the mode and :meth:`log_prob` carry a trailing singleton dim, the layout of
+    ``"exploration_token"`` and ``"exploration_token_log_prob"`` (``int64 [..., 1]``,
+    ``float32 [..., 1]``); :meth:`entropy` does too. The deterministic sample is the
+    argmax of the logits (the temperature does not move it).
+
+    Args:
+        logits (torch.Tensor): unnormalised log-probabilities ``[*batch, K]``.
+
+    Keyword Args:
+        temperature (float): divides the logits; ``> 1`` flattens the distribution.
+            Defaults to ``1.0``.
+
+    Examples:
+        >>> logits = torch.tensor([[2.0, 0.0, 0.0]])
+        >>> dist = TemperedCategorical(logits, temperature=2.0)
+        >>> dist.deterministic_sample
+        tensor([[0]])
+        >>> dist.log_prob(torch.tensor([[0]])).shape
+        torch.Size([1, 1])
+        >>> bool(torch.allclose(dist.log_prob(torch.tensor([[0]])),
+        ...                     (logits / 2).log_softmax(-1)[:, :1]))
+        True
+    """
+
+    def __init__(self, logits: torch.Tensor, *, temperature: float = 1.0, validate_args=None):
+        temperature = float(temperature)
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}.")
+        self.temperature = temperature
+        self.raw_logits = logits
+        super().__init__(logits=logits / temperature, validate_args=validate_args)
+
+    def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
+        """Draws ids ``[*sample_shape, *batch, 1]`` (int64)."""
+        return super().sample(sample_shape).unsqueeze(-1)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        """The most likely id ``[*batch, 1]``: the argmax of the logits."""
+        return self.raw_logits.argmax(-1, keepdim=True)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """What ``ExplorationType.DETERMINISTIC`` returns: :attr:`mode`."""
+        return self.mode
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        """Log-probability ``[*batch, 1]`` of ids ``[*batch, 1]`` (or ``[*batch]``)."""
+        value = torch.as_tensor(value)
+        if value.ndim == self.logits.ndim:  # [*batch, 1]: drop the trailing id dim
+            value = value.squeeze(-1)
+        return super().log_prob(value.long()).unsqueeze(-1)
+
+    def entropy(self) -> torch.Tensor:
+        """Entropy ``[*batch, 1]`` of the tempered distribution (nats)."""
+        return super().entropy().unsqueeze(-1)

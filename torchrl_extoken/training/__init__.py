@@ -1,5 +1,6 @@
-"""Training loops: the token-conditioned warm-up SFT (:func:`warmup` on :func:`chunk_dataset`)
-and GRPO fine-tuning (:func:`train_grpo` with a :class:`GRPOConfig`).
+"""Training loops: the token-conditioned warm-up SFT (:func:`warmup` on :func:`chunk_dataset`),
+GRPO fine-tuning (:func:`train_grpo` with a :class:`GRPOConfig`), and the token selector's
+warm-up (:func:`warmup_selector`) and REINFORCE schedule (:class:`SelectorTrainer`).
 
 The evaluation functions now live in :mod:`torchrl_extoken.evaluation`; they are
 re-exported here so that existing ``from torchrl_extoken.training import evaluate`` code
@@ -18,6 +19,8 @@ from ..evaluation import (
     uniform_tokens,
 )
 from .grpo import GRPOConfig, GRPOResult, train_grpo
+from .selector import SelectorTrainer, token_records
+from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .warmup import WarmupResult, chunk_dataset, warmup
 
 __all__ = [
@@ -27,6 +30,11 @@ __all__ = [
     "WarmupResult",
     "chunk_dataset",
     "warmup",
+    "SelectorTrainer",
+    "token_records",
+    "SelectorWarmupResult",
+    "selector_samples",
+    "warmup_selector",
     "EvalResult",
     "TokenSweep",
     "Distinctness",
