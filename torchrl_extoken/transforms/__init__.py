@@ -4,11 +4,14 @@ Both work on any TorchRL env (the embedded suite, ``LiberoEnv``, ...):
 
 * :class:`ExplorationTokenTransform` draws a token at reset and holds it for the episode;
 * :class:`ChunkedAction` / :func:`make_chunked_env` make one policy decision execute an
-  ``H``-step action chunk.
+  ``H``-step action chunk;
+* :class:`TokenInState` appends the token, one-hot, to a state vector: the token input of
+  a policy that has none (e.g. TorchRL's ``TinyVLA``).
 """
 
 from .chunking import ChunkedAction, make_chunked_env
 from .exploration_token import TOKEN_ASSIGNMENTS, TOKEN_SOURCES, ExplorationTokenTransform
+from .token_state import TokenInState
 
 __all__ = [
     "ExplorationTokenTransform",
@@ -16,4 +19,5 @@ __all__ = [
     "TOKEN_ASSIGNMENTS",
     "ChunkedAction",
     "make_chunked_env",
+    "TokenInState",
 ]
