@@ -339,3 +339,25 @@ def test_token_records_from_a_rollout():
     torch.testing.assert_close(records["observation", "state"], td["observation", "state"][::2, 0])
     loss = TokenReinforceLoss(selector, num_tasks=num_tasks)
     assert torch.isfinite(loss(records)["loss_reinforce"])
+
+
+def test_records_with_instruction_strings_queue_and_checkpoint():
+    from tensordict import NonTensorStack
+
+    def records():
+        return TensorDict({("observation", "state"): torch.zeros(2, S),
+                           "task_id": torch.tensor([[0], [1]]),
+                           "language_instruction": NonTensorStack("pick a", "open b"),
+                           "exploration_token": torch.tensor([[0], [2]]),
+                           "reward": torch.tensor([[1.0], [0.0]])}, [2])
+
+    trainer = SelectorTrainer(TokenSelector(num_tokens=3, seed=0), update_every=2, num_tasks=2)
+    trainer.add_records(records())
+    trainer.add_records(records())
+    buffer = io.BytesIO()
+    torch.save(trainer.state_dict(), buffer)
+    buffer.seek(0)
+    twin = SelectorTrainer(TokenSelector(num_tokens=3, seed=1), update_every=2, num_tasks=2)
+    twin.load_state_dict(torch.load(buffer, weights_only=True))
+    assert trainer.step(1) == twin.step(1)
+    assert trainer.history[0]["num_records"] == 4
