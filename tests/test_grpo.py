@@ -304,3 +304,67 @@ def test_anneal_lr_decays_linearly_to_zero():
     history = train_grpo(cfg, _actor()).history
     assert [row["charts/lr"] for row in history] == pytest.approx([1e-4, 5e-5])
 
+
+
+def _biased_selector(token=2, K=3):
+    from torchrl_extoken.modules import TokenSelector
+
+    selector = TokenSelector(num_tokens=K, instruction="task_id", num_tasks=10, seed=0)
+    last = [m for m in selector.net.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.bias.zero_()
+        last.bias[token] = 50.0  # dominant even at temperature 2
+    return selector
+
+
+def test_extoken_mode_draws_group_tokens_from_the_selector_and_resumes_exactly(tmp_path):
+    base = dict(collector="single", rollouts_per_step=8, group_size=G, tasks=[0, 1],
+                eval_init_states=2, eval_every=0, progress=False, lr=1e-3,
+                tokens="selector", selector_every=1, checkpoint_every=1)
+    selector = _biased_selector()
+    full = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "a"), **base),
+                      _actor(num_tokens=3), selector=selector)
+    # the selector was updated every step on one record per group (2 groups of 4)
+    assert [h["selector/num_records"] for h in full.history] == [2, 2]
+    # evaluation runs the selector's argmax token on every eval episode
+    assert all(t == 2 for row in full.evals[-1]["tokens"] for t in row)
+    # resume: the selector's state (weights, optimiser, baseline) is checkpointed too
+    train_grpo(GRPOConfig(steps=1, out=str(tmp_path / "b"), **base), _actor(num_tokens=3),
+               selector=_biased_selector())
+    resumed_selector = _biased_selector()
+    resumed = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "b"), **base),
+                         _actor(num_tokens=3), selector=resumed_selector)
+    assert _metrics(resumed.history) == _metrics(full.history)
+    for a, b in zip(selector.parameters(), resumed_selector.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_extoken_collection_uses_the_selectors_token_per_group():
+    collector_cfg = dict(tokens="selector", token_assignment="per_group")
+    config = GRPOConfig(rollouts_per_step=16, group_size=G, tasks=[0, 1], collector="single",
+                        **collector_cfg)
+    collector, _ = make_grpo_collector(config, _actor(num_tokens=3),
+                                       selector=_biased_selector(token=1))
+    try:
+        with set_exploration_type(ExplorationType.RANDOM):
+            batch = next(iter(collector)).reshape(-1)
+    finally:
+        collector.shutdown()
+    assert (batch["exploration_token"] == 1).all()
+
+
+def test_extoken_mode_bad_input():
+    actor = _actor(num_tokens=3)
+    cfg = dict(collector="single", rollouts_per_step=8, group_size=G, tasks=[0], steps=1,
+               progress=False)
+    with pytest.raises(ValueError, match="needs selector="):
+        train_grpo(GRPOConfig(tokens="selector", **cfg), actor)
+    with pytest.raises(ValueError, match="set tokens='selector'"):
+        train_grpo(GRPOConfig(tokens="uniform", **cfg), actor, selector=_biased_selector())
+    with pytest.raises(ValueError, match="per_group"):
+        GRPOConfig(tokens="selector", token_assignment="per_rollout").validate()
+    with pytest.raises(ValueError, match="multisync"):
+        GRPOConfig(tokens="selector", collector="multisync").validate()
+    with pytest.raises(ValueError, match="K"):
+        train_grpo(GRPOConfig(tokens="selector", **cfg), actor,
+                   selector=_biased_selector(K=4, token=0))

@@ -18,7 +18,7 @@ from ..evaluation import (
     token_distinctness,
     uniform_tokens,
 )
-from .grpo import GRPOConfig, GRPOResult, train_grpo
+from .grpo import MODES, GRPOConfig, GRPOResult, train_grpo
 from .selector import SelectorTrainer, token_records
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .warmup import WarmupResult, chunk_dataset, warmup
@@ -27,6 +27,7 @@ __all__ = [
     "GRPOConfig",
     "GRPOResult",
     "train_grpo",
+    "MODES",
     "WarmupResult",
     "chunk_dataset",
     "warmup",

@@ -23,8 +23,19 @@ exactly like an uninterrupted one.
 With ``tokens=None`` this is the plain GRPO baseline; with ``tokens="uniform"`` each
 rollout is conditioned on an exploration token held fixed for its episode (ExToken's
 structured exploration), through :class:`~torchrl_extoken.transforms.ExplorationTokenTransform`
-slotted in unchanged.
+slotted in unchanged. With ``tokens="selector"`` (ExToken complete, mode ``extoken``) a
+:class:`~torchrl_extoken.modules.TokenSelector` draws each group's token from its
+initial observation, and learns by REINFORCE from the groups' mean successes.
+
+=========  ==================  ==========================================================
+mode       ``config.tokens``   token of each GRPO group; at evaluation
+=========  ==================  ==========================================================
+grpo       ``None``            none (the ``use_token=False`` baseline policy)
+uniform    ``"uniform"``       uniform in ``0..K-1``; uniform
+extoken    ``"selector"``      the selector's draw at temperature 2; its argmax
+=========  ==================  ==========================================================
 """
+
 
 from __future__ import annotations
 
@@ -39,6 +50,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from ..checkpoint import load_checkpoint, save_checkpoint
+from ..envs.suites import get_suite
 from ..evaluation.rollout import evaluate
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
 from ..utils import atomic_write_json
@@ -55,10 +67,14 @@ from .grpo_collection import (
     trajectory_summary,
 )
 from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult
+from .selector import SelectorTrainer, token_records
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
-           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY"]
+           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY", "MODES"]
+
+#: the trainer's modes and the ``GRPOConfig.tokens`` each one sets
+MODES = {"grpo": None, "uniform": "uniform", "extoken": "selector"}
 
 
 def _make_logger(config: GRPOConfig):
@@ -70,26 +86,35 @@ def _make_logger(config: GRPOConfig):
     return cls(exp_name="grpo", log_dir=str(Path(config.out) / "logs"))
 
 
-def _evaluate(actor, config: GRPOConfig, step: int):
+def _evaluate(actor, config: GRPOConfig, step: int, selector=None):
     previous = actor.decoding
     actor.set_distribution(decoding=config.eval_decoding)
     try:
-        res = _run_eval(actor, config)
+        res = _run_eval(actor, config, selector)
     finally:
         actor.set_distribution(decoding=previous)
-    return {"step": step, "success": res.mean, "per_task": res.per_task()}
+    row = {"step": step, "success": res.mean, "per_task": res.per_task()}
+    if selector is not None:
+        # the selector's argmax token per eval episode: what it learned to choose
+        row["tokens"] = res.tokens.tolist()
+    return row
 
 
-def _run_eval(actor, config: GRPOConfig):
-    return evaluate(actor, config.suite, tokens=config.tokens, split="eval",
+def _run_eval(actor, config: GRPOConfig, selector=None):
+    tokens = selector if config.tokens == "selector" else config.tokens
+    return evaluate(actor, config.suite, tokens=tokens, split="eval",
                    n_init_states=config.eval_init_states, tasks=config.tasks,
                    seed=config.seed, deterministic=True, progress=False)
 
 
-def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config):
+def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
+                selector_trainer=None):
+    extra = {"history": history, "evals": evals, "wall": wall,
+             "config": _jsonable_config(config)}
+    if selector_trainer is not None:
+        extra["selector_trainer"] = selector_trainer.state_dict()
     save_checkpoint(path, step=step, modules={"policy": actor}, optimizers={"optimizer": optim},
-                    extra={"history": history, "evals": evals, "wall": wall,
-                           "config": _jsonable_config(config)})
+                    extra=extra)
 
 
 def _jsonable_config(config: GRPOConfig) -> dict:
@@ -97,7 +122,7 @@ def _jsonable_config(config: GRPOConfig) -> dict:
             for k, v in dataclasses.asdict(config).items()}
 
 
-def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig):
+def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None):
     ckpt = load_checkpoint(path, restore_rng=False)
     saved = ckpt.extra.get("config", {})
     # a resumed run must be the same run: only its length and bookkeeping may change
@@ -108,10 +133,38 @@ def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig):
         raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "
                          "resume with the same config, or use another out directory.")
     ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
+    if selector_trainer is not None:
+        selector_trainer.load_state_dict(ckpt.extra["selector_trainer"])
     return ckpt.step, ckpt.extra["history"], ckpt.extra["evals"], ckpt.extra["wall"]
 
 
-def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
+def _make_selector_trainer(config: GRPOConfig, actor, selector):
+    if config.tokens != "selector":
+        if selector is not None:
+            raise ValueError(f"A selector was given but tokens={config.tokens!r}: set "
+                             "tokens='selector' (mode extoken) to train it.")
+        return None
+    if selector is None:
+        raise ValueError("tokens='selector' (mode extoken) needs selector= (a TokenSelector).")
+    selector.check_num_tokens(_interface(actor).num_tokens)
+    selector.set_temperature(config.selector_temperature)
+    return SelectorTrainer(selector, update_every=config.selector_every, lr=config.selector_lr,
+                           num_tasks=len(get_suite(config.suite).tasks),
+                           baseline_decay=config.selector_baseline_decay,
+                           entropy_coef=config.selector_entropy_coef,
+                           num_tokens=_interface(actor).num_tokens)
+
+
+def _selector_step(trainer, batch, step: int, token_key) -> dict:
+    """Adds this step's (group, token, mean success) records; updates when due."""
+    keys = list(dict.fromkeys([*trainer.selector.in_keys, "task_id"]))
+    trainer.add_records(token_records(batch, in_keys=keys, token_key=token_key))
+    metrics = trainer.step(step)
+    return {} if metrics is None else {f"selector/{k}": v for k, v in metrics.items()
+                                       if k != "rl_step"}
+
+
+def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None) -> GRPOResult:
     """Fine-tunes ``actor`` with GRPO on the embedded suite (see the module docstring).
 
     The actor is trained in place. Its sampling temperature and log-prob level are set
@@ -132,6 +185,12 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
     Keyword Args:
         reference: the frozen policy of the KL term (default: a copy of ``actor`` as given;
             only used when ``config.kl_coef > 0``).
+        selector (TokenSelector, optional): with ``config.tokens="selector"`` (mode
+            ``extoken``), the token selector: it draws each group's token at reset (at
+            ``config.selector_temperature``), is updated by REINFORCE on (s0, task,
+            token, group mean success) records every ``config.selector_every`` steps
+            (:class:`~torchrl_extoken.training.SelectorTrainer`), and picks its argmax
+            token at evaluation. Trained in place; its state is checkpointed.
 
     Returns:
         a :class:`GRPOResult`.
@@ -145,6 +204,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
     """
     config.validate()
     _configure_actor(actor, config)
+    selector_trainer = _make_selector_trainer(config, actor, selector)
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=config.lr)
     kl_term = ReferenceKL(actor, reference=reference) if config.kl_coef > 0 else None
@@ -155,17 +215,18 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
     history, evals, wall = [], [], {"collect": 0.0, "update": 0.0, "eval": 0.0}
     start = 0
     if ckpt is not None and config.resume and ckpt.exists():
-        start, history, evals, wall = _load_checkpoint(ckpt, actor, optim, config)
+        start, history, evals, wall = _load_checkpoint(ckpt, actor, optim, config,
+                                                       selector_trainer)
     logger = _make_logger(config)
     interactions = history[-1]["charts/interactions"] if history else 0
 
     if not evals:
         t0 = time.perf_counter()
-        evals.append({**_evaluate(actor, config, 0), "interactions": 0})
+        evals.append({**_evaluate(actor, config, 0, selector), "interactions": 0})
         wall["eval"] += time.perf_counter() - t0
         _log(logger, {"eval/success": evals[-1]["success"]}, 0)
 
-    collector, env = make_grpo_collector(config, actor)
+    collector, env = make_grpo_collector(config, actor, selector=selector)
     chunk = _interface(actor).chunk_size
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
@@ -205,12 +266,15 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
             else:
                 row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
                 row["train/skipped"] = 0
+            if selector_trainer is not None:
+                row.update(_selector_step(selector_trainer, batch, step,
+                                          _interface(actor).token_key))
             row["time/update"] = time.perf_counter() - t0
             # ---- evaluate
             if (config.eval_every and (step + 1) % config.eval_every == 0) or \
                     step + 1 == config.steps:
                 t0 = time.perf_counter()
-                evals.append({**_evaluate(actor, config, step + 1),
+                evals.append({**_evaluate(actor, config, step + 1, selector),
                               "interactions": int(interactions)})
                 row["time/eval"] = time.perf_counter() - t0
                 row["eval/success"] = evals[-1]["success"]
@@ -223,7 +287,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None) -> GRPOResult:
                             eval=f"{evals[-1]['success']:.2f}")
             if ckpt is not None and ((step + 1) % config.checkpoint_every == 0
                                      or step + 1 == config.steps):
-                _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config)
+                _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config,
+                            selector_trainer)
     finally:
         collector.shutdown()
     result = GRPOResult(history, evals, config, wall)

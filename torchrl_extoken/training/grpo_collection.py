@@ -56,7 +56,7 @@ def _interface(policy) -> PolicyInterface:
 
 
 def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
-                  group_id_offset: int = 0) -> TransformedEnv:
+                  group_id_offset: int = 0, selector=None) -> TransformedEnv:
     """The training env of a GRPO step: train split, groups of G, chunked, with tokens.
 
     Per-sub-env instruction strings cost about a third of collection time, so the env
@@ -70,6 +70,8 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
     Keyword Args:
         num_envs (int, optional): sub-envs; default ``config.rollouts_per_step``.
         group_id_offset (int): added to the env's group ids (workers must not collide).
+        selector (TokenSelector, optional): draws each group's token at reset with
+            ``config.tokens="selector"``.
 
     Returns:
         a :class:`~torchrl.envs.TransformedEnv`.
@@ -104,14 +106,14 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
             "The actor reads an exploration token, but tokens=None: set tokens='uniform' "
             "(structured exploration) or train the use_token=False baseline."
         )
-    return _with_tokens(env, config, iface)
+    return _with_tokens(env, config, iface, selector)
 
 
 def _max_decisions(config: GRPOConfig, chunk_size: int) -> int:
     return math.ceil(get_suite(config.suite).max_steps / chunk_size)
 
 
-def make_grpo_collector(config: GRPOConfig, actor):
+def make_grpo_collector(config: GRPOConfig, actor, *, selector=None):
     """The collector of whole, fresh episodes: ``B`` trajectories per yield.
 
     ``frames_per_batch`` covers one full episode of every sub-env, and
@@ -123,6 +125,10 @@ def make_grpo_collector(config: GRPOConfig, actor):
         config (GRPOConfig): ``collector`` picks one process, ``ParallelEnv`` or
             ``MultiSyncCollector``.
         actor: the policy.
+
+    Keyword Args:
+        selector (TokenSelector, optional): the token selector of
+            ``config.tokens="selector"``, run on the outer env in this process.
 
     Returns:
         ``(collector, env)``: ``env`` is the env of this process (``None`` for
@@ -153,20 +159,24 @@ def make_grpo_collector(config: GRPOConfig, actor):
         # use_buffers=False: TorchRL's shared-buffer mode spin-polls, which costs a core
         env = ParallelEnv(len(fns), fns, use_buffers=False)
         env = GRPOTrainingEnv(env)
-        env = _with_tokens(env, config, actor)
+        env = _with_tokens(env, config, actor, selector)
     else:
-        env = make_grpo_env(config, actor)
+        env = make_grpo_env(config, actor, selector=selector)
     collector = Collector(env, actor, frames_per_batch=frames,
                           auto_register_policy_transforms=False, **common)
     return collector, env
 
 
-def _with_tokens(env, config, actor):
+def _with_tokens(env, config, actor, selector=None):
     if config.tokens is not None:
         iface = _interface(actor)
+        if config.tokens == "selector" and selector is None:
+            raise ValueError("tokens='selector' needs the token selector: pass selector= "
+                             "(a TokenSelector).")
         env.append_transform(ExplorationTokenTransform(
             iface.num_tokens, source=config.tokens, assignment=config.token_assignment,
-            seed=config.seed, token_key=iface.token_key))
+            seed=config.seed, token_key=iface.token_key,
+            selector=selector if config.tokens == "selector" else None))
     return env
 
 

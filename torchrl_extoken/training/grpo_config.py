@@ -67,9 +67,21 @@ class GRPOConfig:
     keep_return_bounds: tuple[float, float] | None = (0.1, 0.9)
     """dynamic sampling: keep groups whose mean success is inside (low, high)"""
     tokens: str | None = None
-    """None: plain GRPO; "uniform": a uniform exploration token per rollout"""
+    """None: plain GRPO (mode grpo); "uniform": a uniform exploration token per group
+    (mode uniform); "selector": the token selector's draw per group, trained by
+    REINFORCE next to the policy, argmax at evaluation (mode extoken)"""
     token_assignment: str = "per_group"
     """per_group: one token per GRPO group; per_rollout: one per rollout"""
+    selector_every: int = 5
+    """tokens="selector": RL steps between selector updates (on the records since the last)"""
+    selector_lr: float = 3e-3
+    """tokens="selector": the selector's Adam learning rate"""
+    selector_temperature: float = 2.0
+    """tokens="selector": sampling temperature of the selector during RL"""
+    selector_entropy_coef: float = 0.0
+    """tokens="selector": entropy bonus of the selector's REINFORCE loss"""
+    selector_baseline_decay: float = 0.9
+    """tokens="selector": decay of the per-task running-mean reward baseline"""
     eval_every: int = 10
     """RL steps between greedy evaluations on the eval init states (0: only at the end)"""
     eval_init_states: int = 10
@@ -122,11 +134,26 @@ class GRPOConfig:
                              f"per task) or None, got {self.train_init_states}.")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}.")
+        if self.tokens == "selector":
+            if self.token_assignment != "per_group":
+                raise ValueError("tokens='selector' needs token_assignment='per_group' (a "
+                                 "token's reward is its group's mean success), got "
+                                 f"{self.token_assignment!r}.")
+            if self.collector == "multisync":
+                raise ValueError("tokens='selector' runs the selector on the outer env, in "
+                                 "this process: use collector='single' or 'parallel', not "
+                                 "'multisync' (its workers would hold stale selector weights).")
+            if not self.selector_lr > 0 or not self.selector_temperature > 0:
+                raise ValueError(f"selector_lr and selector_temperature must be > 0, got "
+                                 f"{self.selector_lr} and {self.selector_temperature}.")
+            if int(self.selector_every) < 1:
+                raise ValueError(f"selector_every must be >= 1, got {self.selector_every}.")
         if not self.noise_std > 0:
             raise ValueError(f"noise_std must be > 0, got {self.noise_std}.")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}.")
-        choices = {"log_prob_level": ("element", "chunk"), "tokens": (None, "uniform"),
+        choices = {"log_prob_level": ("element", "chunk"),
+                   "tokens": (None, "uniform", "selector"),
                    "sampling": ("bins", "gaussian"),
                    "token_assignment": ("per_group", "per_rollout"),
                    "eval_decoding": ("argmax", "mean"), "collector": COLLECTORS,
