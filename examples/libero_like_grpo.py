@@ -10,12 +10,13 @@ Stages, top to bottom (each prints a table; everything lands in ``--out`` as JSO
    their NMI against the experts' true modes;
 3. warm-up SFT on every demo, each paired with its cluster's token, and the
    unconditioned baseline on the very same demos;
-4. GRPO from each warm-up policy, for each ``--modes`` entry: ``grpo`` (no token, the
-   baseline) and ``uniform`` (ExToken's structured exploration: a uniform token per
-   GRPO group, held fixed for the episode);
-5. greedy evaluation on the disjoint eval init states, after warm-up and after RL.
-
-The REINFORCE-trained token selector (the ``extoken`` mode) is the next issue.
+   The token selector is warmed up on (each demo's initial observation -> its token);
+4. GRPO from copies of the warm-up policies, for each ``--modes`` entry: ``grpo`` (no
+   token, the baseline), ``uniform`` (ExToken's structured exploration: a uniform token
+   per GRPO group, held fixed for the episode) and ``extoken`` (the selector's token per
+   group, the selector trained by REINFORCE on the groups' mean successes);
+5. greedy evaluation on the disjoint eval init states, after warm-up and after RL
+   (``extoken``: the selector's argmax token), plus the selector's choice per layout.
 """
 
 from __future__ import annotations
@@ -34,7 +35,15 @@ import torch  # noqa: E402
 from torchrl_extoken.envs import get_suite  # noqa: E402
 from torchrl_extoken.envs.demos import format_success_table  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
-from torchrl_extoken.recipes import make_book, make_demos, make_warmup, write_results  # noqa: E402
+from torchrl_extoken.recipes import (  # noqa: E402
+    make_book,
+    make_demos,
+    make_selector,
+    make_warmup,
+    mode_policy,
+    run_mode,
+    write_results,
+)
 from torchrl_extoken.tokens import cluster_quality, format_quality_table  # noqa: E402
 from torchrl_extoken.training import GRPOConfig, train_grpo  # noqa: E402
 
@@ -52,14 +61,19 @@ class Args:
     """H, env steps per policy decision"""
     warmup_steps: int = 3000
     """SFT steps per policy (batch 128, lr 3e-4)"""
-    modes: str = "grpo,uniform"
-    """comma-separated RL modes: grpo (no token), uniform (uniform token per group)"""
+    modes: str = "grpo,uniform,extoken"
+    """comma-separated RL modes: grpo (no token), uniform (uniform token per group),
+    extoken (the selector's token per group, trained by REINFORCE)"""
+    selector_warmup_steps: int = 300
+    """cross-entropy steps of the token selector on the demos' tokens"""
     budget: int = 64
     """B, rollouts per RL step (groups of 8)"""
     rl_steps: int = 10
     """GRPO steps per mode"""
-    lr: float = 1e-4
+    lr: float = 3e-5
     """GRPO learning rate"""
+    noise_std: float = 0.1
+    """std of the Gaussian rollout noise around the policy's mean action"""
     token_assignment: str = "per_group"
     """per_group or per_rollout"""
     eval_init_states: int = 20
@@ -111,24 +125,36 @@ def main() -> None:
                       decoding="mean", checkpoint_dir=out)
     print(f"\n## warm-up on {len(run.data)} chunk samples of every demo")
     report["warmup_history"] = run.histories
+    # the selector learns which token the demos used from each initial observation
+    selector, selector_warmup = make_selector(demos, book, steps=args.selector_warmup_steps,
+                                              seed=args.seed)
+    print(f"selector warm-up: {selector_warmup.summary()}")
+    report["selector_warmup"] = {"train_accuracy": selector_warmup.train_accuracy,
+                                 "held_out_accuracy": selector_warmup.held_out_accuracy,
+                                 "chance": selector_warmup.chance}
     lap("warmup")
 
-    # 4./5. GRPO per mode, evaluated greedily on the eval init states before and after -
-    policy_of = {"grpo": "baseline", "uniform": "extoken"}
-    tokens_of = {"grpo": None, "uniform": "uniform"}
-    results, evals = {}, {}
-    for mode in args.modes.split(","):
-        actor = run.policies[policy_of[mode]]
-        ev = dict(tokens=tokens_of[mode], n_init_states=args.eval_init_states, seed=args.seed)
-        evals[f"{mode}: warm-up"] = evaluate(actor, args.suite, **ev)
-        config = GRPOConfig(suite=args.suite, tokens=tokens_of[mode], steps=args.rl_steps,
-                            rollouts_per_step=args.budget, lr=args.lr, epochs=4,
-                            minibatch_size=256, token_assignment=args.token_assignment,
-                            eval_every=max(args.rl_steps // 2, 1), eval_init_states=5,
-                            eval_decoding="mean", seed=args.seed, out=str(out / f"grpo_{mode}"))
-        results[mode] = train_grpo(config, actor)
+    # 4./5. GRPO per mode, from copies of the same warm-up, evaluated greedily on the
+    # eval init states before and after (extoken: the selector's argmax token)
+    modes = args.modes.split(",")
+    results, evals, chosen = {}, {}, {}
+    for mode in modes:
+        config = GRPOConfig(suite=args.suite, steps=args.rl_steps, rollouts_per_step=args.budget,
+                            lr=args.lr, sampling="gaussian", noise_std=args.noise_std,
+                            token_assignment="per_group", eval_every=max(args.rl_steps // 2, 1),
+                            eval_init_states=5, eval_decoding="mean", seed=args.seed,
+                            out=str(out / f"grpo_{mode}"))
+        tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
+        ev = dict(n_init_states=args.eval_init_states, seed=args.seed)
+        evals[f"{mode}: warm-up"] = evaluate(mode_policy(mode, run), args.suite, tokens=tokens,
+                                             **ev)
+        results[mode], actor, trained_selector = run_mode(mode, run, config, selector=selector)
         actor.set_distribution(decoding="mean")
-        evals[f"{mode}: after RL"] = evaluate(actor, args.suite, **ev)
+        tokens = trained_selector if mode == "extoken" else tokens
+        evals[f"{mode}: after RL"] = evaluate(actor, args.suite, tokens=tokens, **ev)
+        if mode == "extoken":
+            chosen = {"warm-up": evals["extoken: warm-up"].tokens,
+                      "after RL": evals["extoken: after RL"].tokens}
         lap(f"grpo_{mode}")
 
     print(f"\n## greedy success on {args.eval_init_states} eval init states per task")
@@ -142,7 +168,8 @@ def main() -> None:
     report["grpo"] = {mode: r.to_dict() for mode, r in results.items()}
 
     # plots and JSON -------------------------------------------------------------------
-    fig, (ax_curve, ax_task) = plt.subplots(1, 2, figsize=(12, 4))
+    fig, axes = plt.subplots(1, 3 if chosen else 2, figsize=(18 if chosen else 12, 4))
+    ax_curve, ax_task = axes[0], axes[1]
     for mode, r in results.items():
         steps = [h["step"] for h in r.history]
         ax_curve.plot(steps, [h["train/success"] for h in r.history], label=f"{mode} (sampled)")
@@ -159,6 +186,15 @@ def main() -> None:
                        fontsize=7)
     ax_task.set(ylabel="success rate", ylim=(0, 1), title="success per task (eval states)")
     ax_task.legend(fontsize=7)
+    if chosen:
+        # which token the selector picks for each task (row) and layout (column)
+        image = axes[2].imshow(chosen["after RL"], cmap="tab10", vmin=0, vmax=9,
+                               aspect="auto", interpolation="nearest")
+        axes[2].set_yticks(range(len(suite.task_names)), suite.task_names, fontsize=7)
+        axes[2].set(xlabel="eval init state (layout)",
+                    title="selector's argmax token after RL")
+        fig.colorbar(image, ax=axes[2], label="token")
+        report["selector_tokens"] = {k: v.tolist() for k, v in chosen.items()}
     fig.tight_layout()
     lap("eval")
     write_results(out, "summary", report, figure=fig, dpi=110)

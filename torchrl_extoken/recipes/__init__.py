@@ -2,6 +2,8 @@
 
 * :mod:`~torchrl_extoken.recipes.factories`: :func:`make_demos`, :func:`make_book`,
   :func:`make_actor`, :func:`make_env`, :func:`make_warmup`, :func:`argmax_mode_tokens`;
+* :mod:`~torchrl_extoken.recipes.rl`: :func:`make_selector` (the token selector's
+  warm-up) and :func:`run_mode` (one GRPO run per trainer mode, on copies);
 * :mod:`~torchrl_extoken.recipes.reporting`: :func:`versions`,
   :func:`source_fingerprint`, :func:`command_line`, :func:`write_results`;
 * :mod:`~torchrl_extoken.recipes.cells`: benchmark grids run cell by cell, one JSON
@@ -23,6 +25,7 @@ from .factories import (
     make_warmup,
 )
 from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
+from .rl import make_selector, mode_policy, run_mode
 
 __all__ = [
     "make_demos",
@@ -32,6 +35,9 @@ __all__ = [
     "make_warmup",
     "WarmupRun",
     "argmax_mode_tokens",
+    "make_selector",
+    "mode_policy",
+    "run_mode",
     "WORKER_GROUP_OFFSET",
     "versions",
     "source_fingerprint",
