@@ -25,7 +25,7 @@ from .factories import (
     make_warmup,
 )
 from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
-from .rl import make_selector, mode_policy, run_mode
+from .rl import RLStart, make_selector, mode_policy, prepare_rl, run_mode
 
 __all__ = [
     "make_demos",
@@ -38,6 +38,8 @@ __all__ = [
     "make_selector",
     "mode_policy",
     "run_mode",
+    "prepare_rl",
+    "RLStart",
     "WORKER_GROUP_OFFSET",
     "versions",
     "source_fingerprint",

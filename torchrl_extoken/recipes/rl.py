@@ -24,7 +24,7 @@ from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..validation import check_one_of
 from .factories import WarmupRun
 
-__all__ = ["make_selector", "run_mode", "mode_policy"]
+__all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart"]
 
 
 def make_selector(
@@ -133,3 +133,85 @@ def run_mode(
         trained_selector = copy.deepcopy(selector)
     result = train_grpo(config, actor, selector=trained_selector)
     return result, actor, trained_selector
+
+
+@dataclasses.dataclass
+class RLStart:
+    """Everything every RL mode starts from: demos, tokens, warm-up policies, selector.
+
+    Attributes:
+        demos (DemoDataset): the expert demos (train init states).
+        book (TokenBook): their tokens.
+        warmup (WarmupRun): the token-conditioned policy and the baseline.
+        selector (TokenSelector): the warmed-up token selector.
+        selector_warmup (SelectorWarmupResult): its accuracies.
+
+    Example:
+        >>> start = prepare_rl("spatial", tasks=[0], demos_per_task=4, warmup_steps=2,
+        ...                    selector_warmup_steps=2, K=2, progress=False)  # doctest: +SKIP
+    """
+
+    demos: object
+    book: object
+    warmup: WarmupRun
+    selector: TokenSelector
+    selector_warmup: SelectorWarmupResult
+
+
+def prepare_rl(
+    suite: str,
+    *,
+    tasks=None,
+    demos_per_task: int = 50,
+    K: int = 6,
+    warmup_steps: int = 3000,
+    selector_warmup_steps: int = 300,
+    seed: int = 0,
+    path=None,
+    progress: bool = True,
+) -> RLStart:
+    """Demos, tokens, warm-up (both policies) and the selector, cached under ``path``.
+
+    The recipe's starting point for :func:`run_mode`: a base SFT on every demo with its
+    cluster's token (``demos_used="all"``, expected-value decoding, task-id
+    instructions) and the ``use_token=False`` baseline on the same samples. With
+    ``path``, demos, the book and the SFT checkpoints are reused by later calls, so
+    benchmark cells share one warm-up.
+
+    Args:
+        suite (str): the embedded suite.
+
+    Keyword Args:
+        tasks (list of int, optional): task ids (default: every task of the suite).
+        demos_per_task (int): expert demos per task. Defaults to ``50``.
+        K (int): tokens per task. Defaults to ``6``.
+        warmup_steps (int): SFT steps per policy. Defaults to ``3000``.
+        selector_warmup_steps (int): the selector's cross-entropy steps. Defaults to ``300``.
+        seed (int): seeds demos, tokens, warm-up and selector. Defaults to ``0``.
+        path (path, optional): cache folder.
+        progress (bool): tqdm bars. Defaults to ``True``.
+
+    Returns:
+        an :class:`RLStart`.
+
+    Example:
+        >>> start = prepare_rl("spatial", tasks=[0], demos_per_task=4, warmup_steps=2,
+        ...                    selector_warmup_steps=2, K=2, progress=False)
+        >>> sorted(start.warmup.policies), start.selector.num_tokens
+        (['baseline', 'extoken'], 2)
+    """
+    from pathlib import Path
+
+    from .factories import make_book, make_demos, make_warmup
+
+    path = None if path is None else Path(path)
+    demos = make_demos(suite, demos_per_task, seed=seed, tasks=tasks, progress=progress,
+                       path=None if path is None else path / "demos")
+    book = make_book(demos, K, seed=seed,
+                     path=None if path is None else path / f"token_book_K{K}.pt")
+    warmup = make_warmup(demos, book, steps=warmup_steps, seed=seed, instruction="task_id",
+                         demos_used="all", decoding="mean", progress=progress,
+                         checkpoint_dir=None if path is None else path / f"warmup_K{K}")
+    selector, selector_result = make_selector(demos, book, steps=selector_warmup_steps,
+                                              seed=seed)
+    return RLStart(demos, book, warmup, selector, selector_result)

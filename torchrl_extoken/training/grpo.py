@@ -67,6 +67,7 @@ from .grpo_collection import (
     trajectory_summary,
 )
 from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult
+from .rollout_filter import RandomRolloutFilter
 from .selector import SelectorTrainer, token_records
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
@@ -128,7 +129,9 @@ def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trai
     # a resumed run must be the same run: only its length and bookkeeping may change
     free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger"}
     now = _jsonable_config(config)
-    changed = sorted(k for k in now if k not in free and saved.get(k) != now[k])
+    # a field added after the checkpoint was written ran at its default value then
+    defaults = _jsonable_config(GRPOConfig())
+    changed = sorted(k for k in now if k not in free and saved.get(k, defaults[k]) != now[k])
     if changed:
         raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "
                          "resume with the same config, or use another out directory.")
@@ -164,7 +167,39 @@ def _selector_step(trainer, batch, step: int, token_key) -> dict:
                                        if k != "rl_step"}
 
 
-def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None) -> GRPOResult:
+def _rollout_filter(config: GRPOConfig, rollout_filter):
+    """The filter of ``config.candidates_per_group``, checked against ``config.rollout_filter``."""
+    if config.candidates_per_group is None:
+        if rollout_filter is not None:
+            raise ValueError("A rollout_filter was given but candidates_per_group is None: set "
+                             "candidates_per_group > group_size (and rollout_filter) in the config.")
+        return None
+    if rollout_filter is None:
+        if config.rollout_filter != "random":
+            raise ValueError(f"rollout_filter={config.rollout_filter!r} needs the filter: pass "
+                             "train_grpo(..., rollout_filter=...) (e.g. a DiverseRolloutFilter).")
+        return RandomRolloutFilter()
+    if not callable(rollout_filter):
+        raise TypeError(f"rollout_filter must be a callable (batch, keep) -> batch, got "
+                        f"{type(rollout_filter).__name__}.")
+    name = getattr(rollout_filter, "name", "custom")
+    if name != config.rollout_filter:
+        raise ValueError(f"The rollout filter given is {name!r} but config.rollout_filter is "
+                         f"{config.rollout_filter!r}: they must agree (the config is the record).")
+    return rollout_filter
+
+
+def _collection_config(config: GRPOConfig) -> GRPOConfig:
+    # the collector sees groups of C candidates: same init states, C/G times the rollouts
+    if config.candidates_per_group is None:
+        return config
+    c = int(config.candidates_per_group)
+    return dataclasses.replace(config, group_size=c, rollouts_per_step=config.groups_per_step * c,
+                               candidates_per_group=None, rollout_filter=None)
+
+
+def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
+               rollout_filter=None) -> GRPOResult:
     """Fine-tunes ``actor`` with GRPO on the embedded suite (see the module docstring).
 
     The actor is trained in place. Its sampling temperature and log-prob level are set
@@ -191,6 +226,14 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None) -> G
             token, group mean success) records every ``config.selector_every`` steps
             (:class:`~torchrl_extoken.training.SelectorTrainer`), and picks its argmax
             token at evaluation. Trained in place; its state is checkpointed.
+        rollout_filter (callable, optional): with ``config.candidates_per_group = C``,
+            ``rollout_filter(batch, G) -> batch`` keeps ``G`` whole trajectories of each
+            group of ``C`` before the advantages (e.g.
+            :class:`~torchrl_extoken.training.rollout_filter.DiverseRolloutFilter`); its
+            ``name`` must equal ``config.rollout_filter``. Default with
+            ``rollout_filter="random"``: a
+            :class:`~torchrl_extoken.training.rollout_filter.RandomRolloutFilter`.
+            ``charts/interactions`` and ``train/success`` count all ``C`` candidates.
 
     Returns:
         a :class:`GRPOResult`.
@@ -203,6 +246,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None) -> G
         >>> result = train_grpo(cfg, actor)  # doctest: +SKIP
     """
     config.validate()
+    rollout_filter = _rollout_filter(config, rollout_filter)
     _configure_actor(actor, config)
     selector_trainer = _make_selector_trainer(config, actor, selector)
     params = [p for p in actor.parameters() if p.requires_grad]
@@ -226,7 +270,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None) -> G
         wall["eval"] += time.perf_counter() - t0
         _log(logger, {"eval/success": evals[-1]["success"]}, 0)
 
-    collector, env = make_grpo_collector(config, actor, selector=selector)
+    collector, env = make_grpo_collector(_collection_config(config), actor, selector=selector)
     chunk = _interface(actor).chunk_size
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
@@ -253,6 +297,15 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None) -> G
             row["train/success"] = float(summary["success"].mean())
             row["charts/env_decisions"] = int(batch.numel())
             row["charts/interactions"] = int(interactions)
+            if rollout_filter is not None:
+                # candidates cost interactions; only the kept ones enter the advantages
+                batch = rollout_filter(batch, config.group_size)
+                kept_summary = trajectory_summary(batch)
+                _, per_group = kept_summary["group"].unique(return_counts=True)
+                if (per_group != config.group_size).any():
+                    raise ValueError(f"The rollout filter must keep group_size={config.group_size} "
+                                     f"whole trajectories per group, kept {per_group.tolist()}.")
+                row["train/success_kept"] = float(kept_summary["success"].mean())
             # ---- advantage (MCAdvantage, dynamic sampling) and update
             t0 = time.perf_counter()
             rb.empty()
