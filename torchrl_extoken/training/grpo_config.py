@@ -37,6 +37,13 @@ class GRPOConfig:
     """G, rollouts per initial state (the peers' 8)"""
     rollouts_per_step: int = 128
     """B, trajectories per RL step; a multiple of group_size"""
+    candidates_per_group: int | None = None
+    """C > G: roll each init state out C times and keep G per group through a rollout
+    filter before the advantages (interactions count all C); None: collect G"""
+    rollout_filter: str | None = None
+    """with candidates_per_group: "random" (built by train_grpo), "diverse" or "custom"
+    (pass the filter as train_grpo(rollout_filter=...); its name is checked, and
+    recorded so that a resume with another filter is refused)"""
     steps: int = 40
     """RL steps"""
     temperature: float = 1.0
@@ -126,6 +133,17 @@ class GRPOConfig:
                 f"rollouts_per_step (B) must be a positive multiple of group_size "
                 f"(G={self.group_size}): B = groups x G, got {self.rollouts_per_step}."
             )
+        if self.candidates_per_group is not None:
+            if int(self.candidates_per_group) <= self.group_size:
+                raise ValueError(f"candidates_per_group must be > group_size (G={self.group_size}) "
+                                 f"or None, got {self.candidates_per_group}.")
+            if self.rollout_filter not in ("random", "diverse", "custom"):
+                raise ValueError(f"candidates_per_group={self.candidates_per_group} needs "
+                                 "rollout_filter 'random', 'diverse' or 'custom', got "
+                                 f"{self.rollout_filter!r}.")
+        elif self.rollout_filter is not None:
+            raise ValueError(f"rollout_filter={self.rollout_filter!r} filters candidates: set "
+                             "candidates_per_group (> group_size), or rollout_filter=None.")
         for name in ("steps", "epochs", "minibatch_size", "eval_init_states", "num_workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
