@@ -167,6 +167,7 @@ def prepare_rl(
     warmup_steps: int = 3000,
     selector_warmup_steps: int = 300,
     seed: int = 0,
+    baseline: bool = True,
     path=None,
     progress: bool = True,
 ) -> RLStart:
@@ -188,6 +189,8 @@ def prepare_rl(
         warmup_steps (int): SFT steps per policy. Defaults to ``3000``.
         selector_warmup_steps (int): the selector's cross-entropy steps. Defaults to ``300``.
         seed (int): seeds demos, tokens, warm-up and selector. Defaults to ``0``.
+        baseline (bool): also warm up the ``use_token=False`` policy (mode ``grpo``).
+            Defaults to ``True``.
         path (path, optional): cache folder.
         progress (bool): tqdm bars. Defaults to ``True``.
 
@@ -211,6 +214,7 @@ def prepare_rl(
                      path=None if path is None else path / f"token_book_K{K}.pt")
     warmup = make_warmup(demos, book, steps=warmup_steps, seed=seed, instruction="task_id",
                          demos_used="all", decoding="mean", progress=progress,
+                         baseline=baseline,
                          checkpoint_dir=None if path is None else path / f"warmup_K{K}")
     selector, selector_result = make_selector(demos, book, steps=selector_warmup_steps,
                                               seed=seed)
