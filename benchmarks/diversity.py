@@ -41,7 +41,7 @@ cell resumes from its GRPO checkpoint and the measurements it already saved
 
 Scales::
 
-    small   spatial, tasks 0 and 5, B = 32 (4 init states x 8), 10 steps, 1 seed (~25 min, 1 core)
+    small   spatial, tasks 0 and 5, B = 64 (8 init states x 8), 10 steps, 2 seeds (~25 min, 1 core)
     medium  spatial, 4 tasks, B = 128, 40 steps, 3 seeds
     paper   spatial, all tasks, B = 256, 100 steps, 3 seeds
 
@@ -105,9 +105,9 @@ COVERAGE_METHODS = ["uniform", "baseline"]
 #: what every cell of a scale shares (recorded in each cell)
 SCALES = {
     "small": dict(suite="spatial", tasks=[0, 5], demos_per_task=50, K=6, warmup_steps=3000,
-                  selector_warmup_steps=300, budget=32, group_size=8, steps=10,
+                  selector_warmup_steps=300, budget=64, group_size=8, steps=10,
                   measure_every=5, measure_init_states=4, measure_seeds=4,
-                  eval_init_states=10, seeds=[0], coverage_init_states=4,
+                  eval_init_states=10, seeds=[0, 1], coverage_init_states=4,
                   coverage_seeds=4),
     "medium": dict(suite="spatial", tasks=[0, 2, 5, 9], demos_per_task=50, K=6,
                    warmup_steps=6000, selector_warmup_steps=300, budget=128, group_size=8,
@@ -402,6 +402,11 @@ def run(settings: dict, out, *, scale: str = "small", methods=None, coverage_met
         return cache["start"]
 
     diversity, coverage = make_grids(settings, methods, coverage_methods)
+    pending = [c for grid, folder in ((diversity, out), (coverage, out / "coverage"))
+               for c in grid.cells(scale, folder)
+               if not (folder / "cells" / f"{c.name}.json").exists()]
+    if pending:  # before the first cell, so that no cell's wall time includes the warm-up
+        start_of(settings)
     cov = run_cells(coverage, make_coverage_fn(start_of, out / "plots", progress),
                     out / "coverage", scale=scale, argv=argv, progress=progress)
     div = run_cells(diversity, make_diversity_fn(start_of, progress), out, scale=scale,

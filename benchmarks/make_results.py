@@ -13,7 +13,10 @@ One section per benchmark, each "no results yet" while its records are absent:
   against the reference method at the same budget;
 * ``diversity`` (method x seed, e.g. ``B``, ``diverse_B``, ``2B``): within-group embedding
   similarity and mode entropy at the end of training, and over training;
-* ``coverage`` (method x seed): convex-hull volumes of the visited end-effector points;
+* ``diversity`` arms that record ``arm`` (how many rollouts they collect and keep per
+  step): final success and interactions of B vs 2B vs diverse-B-of-2B, success curves;
+* ``coverage`` (method x seed): convex-hull volumes of the visited end-effector points
+  (pooled, and the mean per init state where recorded);
 * ``k_ablation`` (K x seed): final success per number of tokens.
 
 Where a benchmark has records at several scales, the largest one is reported.
@@ -198,16 +201,19 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
 def diversity(cells: list[dict], ctx: Context) -> list[str]:
     groups = _group(cells, "method")
     units = sorted({str(c["result"].get("mode_entropy_unit", "nats")) for c in cells})
-    lines = ["At the end of training (last evaluation), mean [95% t interval] over seeds. "
-             "Similarity: mean cosine similarity of trajectory embeddings within each group "
-             f"(lower: more diverse); mode entropy in {', '.join(units)} per init state "
-             "(higher: more modes executed).", ""]
+    lines = ["Within-group diversity of sampled rollouts, at the first and the last measurement "
+             "(start -> end of training), mean [95% t interval] over seeds. Similarity: mean "
+             "cosine similarity of trajectory embeddings within each group (lower: more "
+             f"diverse); mode entropy in {', '.join(units)} per init state (higher: more modes "
+             "executed); final success: greedy eval success at the end.", ""]
     rows = []
     for (m,), group in groups.items():
-        last = {key: [_curve(c, key)[1][-1] for c in group]
+        ends = {key: ([_curve(c, key)[1][0] for c in group], [_curve(c, key)[1][-1] for c in group])
                 for key in ("similarity", "mode_entropy")}
         success = [_result(c, "final_success", required=False) for c in group]
-        rows.append([str(m), _ci(last["similarity"]), _ci(last["mode_entropy"]), _ci(success)])
+        rows.append([str(m), f"{_ci(ends['similarity'][0])} -> {_ci(ends['similarity'][1])}",
+                     f"{_ci(ends['mode_entropy'][0])} -> {_ci(ends['mode_entropy'][1])}",
+                     _ci(success)])
     lines += _table(["method", "similarity", "mode entropy", "final success"], rows)
     fig = Figure(figsize=(10, 3.6))
     for i, (key, label) in enumerate((("similarity", "pairwise similarity"),
@@ -217,13 +223,46 @@ def diversity(cells: list[dict], ctx: Context) -> list[str]:
         ax.set_ylabel(label)
     fig.tight_layout()
     lines += ["", ctx.plot(fig, "diversity.png")]
+    lines += _diversity_arms(groups, ctx)
+    return lines
+
+
+def _diversity_arms(groups: dict, ctx: Context) -> list[str]:
+    """"Diversity beats quantity": the arms that record how they collect and keep rollouts."""
+    arms = {k: g for k, g in groups.items() if all("arm" in c["result"] for c in g)}
+    if not arms:
+        return []
+    lines = ["", "Rollouts collected and kept per step (same init states per step in every "
+             "arm; interactions count every collected rollout), greedy final success and the "
+             "interactions spent, mean [95% t interval] over seeds:", ""]
+    rows = []
+    for (m,), group in arms.items():
+        arm = group[0]["result"]["arm"]
+        kept = arm["rollouts_per_step"]
+        rows.append([str(m), str(arm["mode"]), str(arm["collected_per_step"]), str(kept),
+                     str(arm["group_size"]), str(arm.get("rollout_filter") or "-"),
+                     _ci([_result(c, "final_success") for c in group]),
+                     _f(float(np.mean([_curve(c, "similarity")[0][-1] for c in group])), 0)])
+    lines += _table(["method", "mode", "collected/step", "trained/step", "G", "filter",
+                     "final success", "interactions"], rows)
+    with_success = {k: g for k, g in arms.items()
+                    if all(None not in c["result"]["curve"].get("success", [None]) for c in g)}
+    if with_success:
+        fig = Figure(figsize=(5.5, 3.6))
+        ax = fig.add_subplot()
+        _band_axes(ax, with_success, "success", lambda k: str(k[0]))
+        ax.set_ylabel("eval success")
+        fig.tight_layout()
+        lines += ["", ctx.plot(fig, "diversity_success.png")]
     return lines
 
 
 def coverage(cells: list[dict], ctx: Context) -> list[str]:
     groups = _group(cells, "method")
     lines = ["Convex-hull volume of the visited end-effector points (m^3), mean [95% t "
-             "interval] over seeds; per token: the mean over seeds of each token's hull.", ""]
+             "interval] over seeds; per init state: the mean over init states of each one's "
+             "own hull (where recorded); per token: the mean over seeds of each token's hull.",
+             ""]
     rows = []
     for (m,), group in groups.items():
         per_token = defaultdict(list)
@@ -232,8 +271,10 @@ def coverage(cells: list[dict], ctx: Context) -> list[str]:
                 per_token[tok].append(vol)
         tokens = ", ".join(f"{t}: {_f(float(np.mean(v)), 5)}"
                            for t, v in sorted(per_token.items(), key=lambda kv: _order(kv[0])))
-        rows.append([str(m), _ci([_result(c, "hull_volume") for c in group], 5), tokens or NA])
-    lines += _table(["method", "hull volume", "per token"], rows)
+        per_init = [_result(c, "mean_hull_volume_per_init_state", required=False) for c in group]
+        rows.append([str(m), _ci([_result(c, "hull_volume") for c in group], 5),
+                     _ci(per_init, 5), tokens or NA])
+    lines += _table(["method", "hull volume", "per init state", "per token"], rows)
     for (m,), group in groups.items():
         points = _result(group[0], "points_by_token", required=False)
         if points:
