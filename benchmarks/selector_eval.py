@@ -95,7 +95,10 @@ def main(argv=None) -> dict:
     table += [f"| {k} | {v:.3f} |" for k, v in summary.items()]
     table += ["", "| task | distinct tokens chosen | distinct best tokens | selector hit rate "
               "| uniform hit rate |", "|---|---|---|---|---|"]
-    fmt = (lambda v: "n/a" if v is None else f"{v:.2f}")
+
+    def fmt(v):
+        return "n/a" if v is None else f"{v:.2f}"
+
     table += [f"| {t['task']} | {t['distinct_tokens_chosen']} | {t['distinct_best_tokens']} | "
               f"{fmt(t['selector_hit_rate'])} | {fmt(t['uniform_hit_rate'])} |" for t in per_task]
     table += ["", f"{payload['episodes']} eval episodes per row (greedy, mean decoding); "

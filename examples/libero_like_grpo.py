@@ -45,7 +45,7 @@ from torchrl_extoken.recipes import (  # noqa: E402
     write_results,
 )
 from torchrl_extoken.tokens import cluster_quality, format_quality_table  # noqa: E402
-from torchrl_extoken.training import GRPOConfig, train_grpo  # noqa: E402
+from torchrl_extoken.training import GRPOConfig  # noqa: E402
 
 
 @dataclasses.dataclass
