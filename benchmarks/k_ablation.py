@@ -22,6 +22,7 @@ import torch
 
 from torchrl_extoken.evaluation import evaluate_tokens
 from torchrl_extoken.recipes import (
+    RECIPE_GRPO,
     Grid,
     add_cell_arguments,
     default_out,
@@ -42,9 +43,7 @@ SCALES = {
     "paper": dict(suite="spatial", tasks=None, budget=512, steps=100, seeds=[0, 1, 2],
                   eval_every=10, eval_init_states=50, demos_per_task=50, warmup_steps=6000),
 }
-GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
-            minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
-            selector_every=5)
+GRPO = RECIPE_GRPO  # shared with every recipe benchmark
 
 
 def make_grid(scale: str, spec: dict | None = None) -> Grid:

@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 
 from torchrl_extoken.recipes import (
+    RECIPE_GRPO,
     Grid,
     add_cell_arguments,
     default_out,
@@ -56,10 +57,7 @@ SCALES = {
                   seeds=[0, 1, 2], eval_every=10, eval_init_states=50, demos_per_task=50,
                   warmup_steps=6000),
 }
-#: GRPO settings of every method (the recipe's: Gaussian rollouts around the mean action)
-GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
-            minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
-            selector_every=5)
+GRPO = RECIPE_GRPO  # shared with every recipe benchmark
 
 
 def make_grid(scale: str, spec: dict | None = None) -> Grid:

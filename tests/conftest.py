@@ -21,3 +21,21 @@ def pytest_collection_modifyitems(config, items):
     if reason is not None:
         for item in rendering:
             item.add_marker(pytest.mark.skip(reason=reason))
+
+
+@pytest.fixture
+def load_benchmark():
+    """Imports ``benchmarks/<name>.py`` as a module (the folder is not a package)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    def load(name: str):
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+        return module
+
+    return load

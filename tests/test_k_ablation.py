@@ -1,22 +1,11 @@
 """benchmarks/k_ablation.py end to end at a tiny scale."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
-def test_k_ablation_cells_hold_success_and_an_oracle_bound(tmp_path):
-    bench = _load("k_ablation")
+def test_k_ablation_cells_hold_success_and_an_oracle_bound(tmp_path, load_benchmark):
+    bench = load_benchmark("k_ablation")
     from torchrl_extoken.recipes import run_cells
 
     spec = dict(suite="spatial", tasks=[0], budget=8, steps=1, seeds=[0], Ks=[2, 3],

@@ -1,27 +1,13 @@
 """benchmarks/sample_efficiency.py end to end at a tiny scale: cells, budgets, CIs."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
 
 TINY = dict(suite="spatial", tasks=[0], budgets=[8, 16], steps=2, seeds=[0, 1], eval_every=1,
             eval_init_states=1, demos_per_task=4, warmup_steps=5)
 
 
-def test_sample_efficiency_cells_respect_budgets_and_resume(tmp_path):
-    bench = _load("sample_efficiency")
+def test_sample_efficiency_cells_respect_budgets_and_resume(tmp_path, load_benchmark):
+    bench = load_benchmark("sample_efficiency")
     from torchrl_extoken.recipes import load_cells, run_cells
 
     grid = bench.make_grid("small", spec=TINY)
@@ -49,7 +35,7 @@ def test_sample_efficiency_cells_respect_budgets_and_resume(tmp_path):
     assert stamps == {p: p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")}
     assert len(load_cells(tmp_path)) == 12
     # the generated report's CIs contain their means
-    make_results = _load("make_results")
+    make_results = load_benchmark("make_results")
     md = tmp_path / "RESULTS.md"
     make_results.main(["--results", str(tmp_path), "--out", str(md)])
     text = md.read_text()

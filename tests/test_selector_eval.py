@@ -1,17 +1,10 @@
 """benchmarks/selector_eval.py end to end at a tiny scale."""
 
-import importlib.util
 import json
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_selector_eval_tiny(tmp_path):
-    spec = importlib.util.spec_from_file_location("selector_eval",
-                                                  ROOT / "benchmarks" / "selector_eval.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+def test_selector_eval_tiny(tmp_path, load_benchmark):
+    bench = load_benchmark("selector_eval")
     payload = bench.main(["--tasks", "0", "--K", "2", "--warmup-steps", "5",
                           "--demos-per-task", "6", "--eval-init-states", "2",
                           "--out", str(tmp_path)])

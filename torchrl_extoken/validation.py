@@ -52,6 +52,52 @@ class MissingKeyError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+def present_keys(td) -> list[str]:
+    """The entries of a tensordict, nested and non-tensor ones included, as sorted strings.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> present_keys(TensorDict({("a", "b"): torch.zeros(1), "c": torch.zeros(1)}, [1]))
+        ["('a', 'b')", 'c']
+    """
+    from tensordict import TensorDictBase
+    from tensordict.utils import is_non_tensor
+
+    # non-tensor entries (an instruction string) are not leaves for keys(leaves_only=True)
+    return sorted(str(k) for k in td.keys(True) if not isinstance(td.get(k), TensorDictBase)
+                  or is_non_tensor(td.get(k)))
+
+
+def require_entry(td, key, what: str, *, owner: str, source: str = "the input tensordict",
+                  hint: str = ""):
+    """``td[key]``, or a :class:`MissingKeyError` naming the owner, the key and what is there.
+
+    Args:
+        td (TensorDictBase): where to read.
+        key (NestedKey): the entry.
+        what (str): what the entry holds, for the message ("the task id").
+
+    Keyword Args:
+        owner (str): who needs it ("ExTokenPolicyNet").
+        source (str): what ``td`` is, for the message. Defaults to "the input tensordict".
+        hint (str): appended to the message (how to fix it).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> require_entry(TensorDict({}, []), "task_id", "the task id", owner="me")
+        Traceback (most recent call last):
+        ...
+        torchrl_extoken.validation.MissingKeyError: me expected the task id at key 'task_id', but the input tensordict has no such entry. Present keys: [].
+    """
+    value = td.get(key, None)
+    if value is None:
+        raise MissingKeyError(
+            f"{owner} expected {what} at key {key!r}, but {source} has no such entry. "
+            f"Present keys: {present_keys(td)}.{(' ' + hint) if hint else ''}"
+        )
+    return value
+
+
 def check_integer(values, *, what: str) -> torch.Tensor:
     """Returns ``values`` as an int64 tensor, or raises a ``TypeError`` for non-integer dtypes.
 

@@ -19,13 +19,13 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModuleBase
-from tensordict.utils import NestedKey, is_non_tensor
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 from torchrl.modules import ProbabilisticActor
 
-from ..validation import MissingKeyError, check_finite, check_index, num_tokens_of
+from ..validation import check_finite, check_index, num_tokens_of, require_entry
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 
@@ -39,21 +39,8 @@ TOKEN_KEY: NestedKey = "exploration_token"
 TASK_ID_KEY: NestedKey = "task_id"
 
 
-def _present_keys(td: TensorDictBase) -> list[str]:
-    # non-tensor entries (the instruction) are not leaves for keys(leaves_only=True)
-    return sorted(str(k) for k in td.keys(True) if not isinstance(td.get(k), TensorDictBase)
-                  or is_non_tensor(td.get(k)))
-
-
 def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
-    value = td.get(key, None)
-    if value is None:
-        present = _present_keys(td)
-        raise MissingKeyError(
-            f"ExTokenPolicyNet expected {what} at key {key!r}, but the input tensordict has "
-            f"no such entry. Present keys: {present}.{(' ' + hint) if hint else ''}"
-        )
-    return value
+    return require_entry(td, key, what, owner="ExTokenPolicyNet", hint=hint)
 
 
 def _index_entry(value: torch.Tensor, key: NestedKey, n: int, what: str, batch_shape) -> torch.Tensor:

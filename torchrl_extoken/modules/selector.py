@@ -25,9 +25,9 @@ from torch import nn
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 from torchrl.modules import ProbabilisticActor
 
-from ..validation import MissingKeyError, check_finite, check_int, num_tokens_of
+from ..validation import check_finite, check_int, num_tokens_of, require_entry
 from .distributions import TemperedCategorical
-from .policy import _index_entry, _present_keys
+from .policy import _index_entry
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 
 __all__ = ["TokenSelectorNet", "TokenSelector", "DEFAULT_SELECTOR_TEMPERATURE"]
@@ -40,13 +40,7 @@ DEFAULT_SELECTOR_TEMPERATURE = 2.0
 
 
 def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
-    value = td.get(key, None)
-    if value is None:
-        raise MissingKeyError(
-            f"TokenSelectorNet expected {what} at key {key!r}, but the input tensordict has "
-            f"no such entry. Present keys: {_present_keys(td)}.{(' ' + hint) if hint else ''}"
-        )
-    return value
+    return require_entry(td, key, what, owner="TokenSelectorNet", hint=hint)
 
 
 class TokenSelectorNet(TensorDictModuleBase):

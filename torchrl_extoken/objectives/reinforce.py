@@ -16,13 +16,9 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, d
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from ..validation import MissingKeyError, check_finite, check_index, num_tokens_of
+from ..validation import check_finite, check_index, num_tokens_of, require_entry
 
 __all__ = ["TokenReinforceLoss"]
-
-
-def _present(td: TensorDictBase) -> list[str]:
-    return sorted(str(k) for k in td.keys(True, True))
 
 
 class TokenReinforceLoss(LossModule):
@@ -179,13 +175,7 @@ class TokenReinforceLoss(LossModule):
 
     # ------------------------------------------------------------------ validation
     def _entry(self, td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise MissingKeyError(
-                f"TokenReinforceLoss expected {what} at key {key!r}; the records have no such "
-                f"entry. Present keys: {_present(td)}."
-            )
-        return value
+        return require_entry(td, key, what, owner="TokenReinforceLoss", source="the records")
 
     def check_records(self, records: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor,
                                                              torch.Tensor]:

@@ -25,7 +25,7 @@ from .factories import (
     make_warmup,
 )
 from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
-from .rl import RLStart, make_selector, mode_policy, prepare_rl, run_mode
+from .rl import RECIPE_GRPO, RLStart, make_selector, mode_policy, prepare_rl, run_mode
 
 __all__ = [
     "make_demos",
@@ -40,6 +40,7 @@ __all__ = [
     "run_mode",
     "prepare_rl",
     "RLStart",
+    "RECIPE_GRPO",
     "WORKER_GROUP_OFFSET",
     "versions",
     "source_fingerprint",

@@ -24,7 +24,16 @@ from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..validation import check_one_of
 from .factories import WarmupRun
 
-__all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart"]
+__all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
+           "RECIPE_GRPO"]
+
+#: The GRPO settings the recipe's benchmarks share (every mode alike): G = 8, Gaussian
+#: rollouts of std 0.1 around the expected bin value at lr 3e-5, 4 epochs of 256-decision
+#: minibatches, greedy evaluation with the expected value, one token per group, and the
+#: selector updated every 5 steps. Pass as ``GRPOConfig(**RECIPE_GRPO, ...)``.
+RECIPE_GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
+                   minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
+                   selector_every=5)
 
 
 def make_selector(

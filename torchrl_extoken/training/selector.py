@@ -18,19 +18,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from ..objectives.reinforce import TokenReinforceLoss
-from ..validation import MissingKeyError, check_index, check_int, num_tokens_of
+from ..validation import check_index, check_int, num_tokens_of, require_entry
 
 __all__ = ["SelectorTrainer", "token_records"]
 
 
 def _need(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
-    value = td.get(key, None)
-    if value is None:
-        raise MissingKeyError(
-            f"token_records expected {what} at key {key!r}; the batch has no such entry. "
-            f"Present keys: {sorted(str(k) for k in td.keys(True, True))}."
-        )
-    return value
+    return require_entry(td, key, what, owner="token_records", source="the batch")
 
 
 def token_records(
