@@ -35,7 +35,9 @@ from torchrl_extoken.tokens import (
     last_valid_index,
     plot_embeddings,
     purity_score,
+    arc_length_times,
     resample,
+    resample_at,
     rotate_to_task_frame,
     to_task_frame,
     warmup_subset,
@@ -208,6 +210,7 @@ def test_state_encoder_feature_blocks_and_weights(spatial):
         ({"features": ()}, "features must be distinct names"),
         ({"features": ("ee",), "weights": {"gripper": 1.0}}, "weights for \\['gripper'\\]"),
         ({"weights": {"ee": 0.0}}, "weights must be > 0"),
+        ({"resample": "dtw"}, "Unknown resample 'dtw'; expected one of \\('time', 'arc_length'\\)"),
     ],
 )
 def test_state_encoder_bad_arguments(kwargs, match):
@@ -237,6 +240,74 @@ def test_state_encoder_fit_state_round_trip(spatial):
     enc = StatePathEncoder(pca_dim=4).fit(td)
     fresh = StatePathEncoder(pca_dim=4).load_fit_state(enc.fit_state())
     assert torch.equal(fresh(td), enc(td))
+
+
+def _slowed(td: TensorDict, factor: int) -> TensorDict:
+    """The same demos driven ``factor`` times slower: every step repeated ``factor`` times.
+
+    Holding each state for ``factor`` steps keeps the route and changes only the speed.
+    """
+    steps = td["steps"]
+    n, t = steps.batch_size
+    slow = TensorDict({k: steps[k].repeat_interleave(factor, dim=1)
+                       for k in ("ee_pos", "gripper", "object_pos")}, batch_size=[n, t * factor])
+    slow["mask"] = torch.arange(t * factor)[None] <= (td["length"] * factor)[:, None]
+    out = td.exclude("steps").clone()
+    out["length"] = td["length"] * factor
+    out["steps"] = slow
+    return out
+
+
+def test_arc_length_times_pause_and_zero_length():
+    # 1 m in the first step, a pause of two steps, 1 m more: the pause takes no arc length
+    p = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0], [2, 0, 0], [2, 0, 0]]])
+    times = arc_length_times(p, torch.tensor([4]), 5)
+    assert torch.allclose(times, torch.tensor([[0.0, 0.5, 1.0, 3.5, 4.0]], dtype=torch.float64))
+    assert resample_at(p, times)[0, :, 0].tolist() == [0.0, 0.5, 1.0, 1.5, 2.0]
+    # a path that never moves falls back to time resampling, without NaN
+    still = arc_length_times(torch.zeros(2, 6, 3), torch.tensor([5, 0]), 3)
+    assert torch.isfinite(still).all() and still.tolist() == [[0.0, 2.5, 5.0], [0.0, 0.0, 0.0]]
+    with pytest.raises(ValueError, match="num_points must be >= 2, got 1"):
+        arc_length_times(p, torch.tensor([4]), 1)
+
+
+def test_arc_length_encoder_is_speed_invariant(spatial):
+    """Twice as slow, the same route: arc-length descriptors agree, time descriptors do not."""
+    td = _td(spatial, 6)
+    slow = _slowed(td, 2)
+    arc = StatePathEncoder(resample="arc_length")
+    time_ = StatePathEncoder(resample="time")
+    a, b = arc.descriptors(td), arc.descriptors(slow)
+    assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+    # a partly slowed demo (only its first half repeated) changes the time descriptor
+    half = td.clone()
+    n_t = td["steps"].batch_size[1]
+    idx = torch.cat([torch.arange(n_t // 2).repeat_interleave(2), torch.arange(n_t // 2, n_t)])
+    idx = idx[:n_t]
+    for key in ("ee_pos", "gripper", "object_pos"):
+        half["steps", key] = td["steps", key][:, idx]
+    assert not torch.allclose(time_.descriptors(td), time_.descriptors(half), atol=1e-2)
+    # zero-length (never moving) trajectories stay finite
+    still = td.clone()
+    still["steps", "ee_pos"] = torch.zeros_like(still["steps", "ee_pos"])
+    assert torch.isfinite(arc.descriptors(still)).all()
+
+
+def test_arc_length_config_round_trips_through_the_book(tmp_path, spatial):
+    td = _td(spatial, 24)
+    enc = StatePathEncoder(resample="arc_length")
+    book = fit_tokens(td, enc, K=3, seed=0)
+    assert book.encoder_config["resample"] == "arc_length"
+    # the default leaves the config as it was before the option existed
+    assert "resample" not in StatePathEncoder().config
+    path = book.save(tmp_path / "arc.pt")
+    fresh = StatePathEncoder.from_config(book.encoder_config)
+    loaded = TokenBook.load(path, encoder=fresh)
+    assert torch.equal(loaded.assign(fresh(td), td["task_id"]), book.labels)
+    with pytest.raises(ValueError, match="resample: 'arc_length' \\(book\\) vs '<missing>'"):
+        TokenBook.load(path, encoder=StatePathEncoder())
+    with pytest.raises(ValueError, match="is not a StatePathEncoder config"):
+        StatePathEncoder.from_config(PrecomputedEncoder().config)
 
 
 # -- fit_tokens and TokenBook ---------------------------------------------------------------

@@ -17,6 +17,7 @@ Example:
 from .book import FORMAT_VERSION, TokenBook, TokenWarning, fit_tokens
 from .encoders import (
     FRAMES,
+    RESAMPLINGS,
     STATE_FEATURES,
     NotFittedError,
     PrecomputedEncoder,
@@ -25,7 +26,15 @@ from .encoders import (
     check_encoder_type,
 )
 from .normalize import ALL_TASKS, TaskNormalizer
-from .paths import last_valid_index, resample, rotate_to_task_frame, to_task_frame
+from .paths import (
+    arc_length_times,
+    last_valid_index,
+    resample,
+    resample_at,
+    rotate_to_task_frame,
+    time_grid,
+    to_task_frame,
+)
 from .quality import cluster_quality, format_quality_table, plot_embeddings, purity_score
 from .subset import DEFAULT_WARMUP_PER_CLUSTER, default_warmup_per_cluster, warmup_subset
 from .video import POOLINGS, VideoEncoder, module_fingerprint
@@ -50,9 +59,13 @@ __all__ = [
     "module_fingerprint",
     "last_valid_index",
     "resample",
+    "resample_at",
+    "arc_length_times",
+    "time_grid",
     "to_task_frame",
     "rotate_to_task_frame",
     "FRAMES",
+    "RESAMPLINGS",
     "STATE_FEATURES",
     "POOLINGS",
     "ALL_TASKS",

@@ -20,7 +20,14 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from .normalize import TaskNormalizer
-from .paths import last_valid_index, resample, rotate_to_task_frame, to_task_frame
+from .paths import (
+    arc_length_times,
+    last_valid_index,
+    resample_at,
+    rotate_to_task_frame,
+    time_grid,
+    to_task_frame,
+)
 
 __all__ = [
     "TrajectoryEncoder",
@@ -29,10 +36,13 @@ __all__ = [
     "NotFittedError",
     "check_encoder_type",
     "FRAMES",
+    "RESAMPLINGS",
     "STATE_FEATURES",
 ]
 
 FRAMES = ("task", "world")
+#: resampling axes of :class:`StatePathEncoder`
+RESAMPLINGS = ("time", "arc_length")
 #: descriptor blocks of :class:`StatePathEncoder`
 STATE_FEATURES = ("ee", "gripper", "objects")
 
@@ -130,8 +140,8 @@ class _NormalizedEncoder:
 class StatePathEncoder(_NormalizedEncoder):
     """The fast default encoder: a spatio-temporal descriptor of the state trajectory.
 
-    Per trajectory, the valid steps (``mask``) are resampled in time to ``num_points``
-    points, giving three blocks:
+    Per trajectory, the valid steps (``mask``) are resampled to ``num_points`` points,
+    giving three blocks:
 
     * ``"ee"``: the end-effector path;
     * ``"gripper"``: the finger-opening signal (grasps, releases and their timing);
@@ -146,6 +156,15 @@ class StatePathEncoder(_NormalizedEncoder):
     world coordinates for both: the layout-confounded baseline, offered so NMI can be
     reported both ways.
 
+    **Resampling axis.** ``resample="time"`` (default) takes points evenly spaced in
+    time: the timing of grasps, releases and pauses is part of the descriptor, and two
+    demos of one route driven at different speeds differ. ``resample="arc_length"``
+    takes them evenly spaced along the end-effector path (its cumulative length, see
+    :func:`~.paths.arc_length_times`), and samples every block at those same times, so
+    the descriptor depends on the route, not on how fast it was driven; pauses vanish.
+    A path that does not move falls back to time resampling. ``benchmarks/encoder_nmi.py``
+    compares the two by NMI against the experts' modes.
+
     Normalisation (see :class:`~.normalize.TaskNormalizer`) is per task: positions
     (end-effector and objects, all in metres) share one scale, the gripper signal has
     its own, so every resampled point weighs alike within a unit. ``weights`` then
@@ -159,6 +178,7 @@ class StatePathEncoder(_NormalizedEncoder):
             ``w**2`` times as much in squared distances.
         per_task: normalise (and PCA) per task; otherwise with shared statistics.
         pca_dim: optional number of principal components (sklearn ``PCA``).
+        resample: ``"time"`` or ``"arc_length"`` (see above).
 
     Keyword Args:
         mask_key, ee_key, gripper_key, object_key: per-step entries
@@ -172,6 +192,8 @@ class StatePathEncoder(_NormalizedEncoder):
         >>> enc = StatePathEncoder(num_points=16).fit(ds.td)
         >>> enc(ds.td).shape, enc.embedding_dim
         (torch.Size([2, 256]), 256)
+        >>> StatePathEncoder(resample="arc_length").config["resample"]
+        'arc_length'
     """
 
     _CONFIG_VERSION = 1
@@ -184,6 +206,7 @@ class StatePathEncoder(_NormalizedEncoder):
         weights: Mapping[str, float] | None = None,
         per_task: bool = True,
         pca_dim: int | None = None,
+        resample: str = "time",
         *,
         mask_key: NestedKey = ("steps", "mask"),
         ee_key: NestedKey = ("steps", "ee_pos"),
@@ -195,6 +218,8 @@ class StatePathEncoder(_NormalizedEncoder):
     ):
         if frame not in FRAMES:
             raise ValueError(f"Unknown frame {frame!r}; expected one of {FRAMES}.")
+        if resample not in RESAMPLINGS:
+            raise ValueError(f"Unknown resample {resample!r}; expected one of {RESAMPLINGS}.")
         if int(num_points) < 2:
             raise ValueError(f"num_points must be >= 2, got {num_points}.")
         features = tuple(features)
@@ -217,6 +242,7 @@ class StatePathEncoder(_NormalizedEncoder):
         self.weights = {f: float(weights.get(f, 1.0)) for f in self.features}
         self.per_task = bool(per_task)
         self.pca_dim = None if pca_dim is None else int(pca_dim)
+        self.resample = resample
         self.mask_key, self.ee_key, self.gripper_key = mask_key, ee_key, gripper_key
         self.object_key, self.task_key = object_key, task_key
         self.origin_key, self.yaw_key = origin_key, yaw_key
@@ -226,8 +252,12 @@ class StatePathEncoder(_NormalizedEncoder):
     # -- the protocol ----------------------------------------------------------------
     @property
     def config(self) -> dict:
-        """Settings that define the embedding space (JSON-serialisable)."""
-        return {
+        """Settings that define the embedding space (JSON-serialisable).
+
+        ``"resample"`` is listed only when it is not the default ``"time"``, so books
+        fitted before the option existed still load with a default encoder.
+        """
+        config = {
             "name": type(self).__name__,
             "version": self._CONFIG_VERSION,
             "num_points": self.num_points,
@@ -237,6 +267,41 @@ class StatePathEncoder(_NormalizedEncoder):
             "per_task": self.per_task,
             "pca_dim": self.pca_dim,
         }
+        if self.resample != "time":
+            config["resample"] = self.resample
+        return config
+
+    @classmethod
+    def from_config(cls, config: Mapping, **keys) -> StatePathEncoder:
+        """An unfitted encoder with the settings of ``config`` (e.g. ``book.encoder_config``).
+
+        Restore its fitted statistics with ``book.check_encoder(encoder, restore=True)``.
+
+        Args:
+            config: a :attr:`config` dict.
+            **keys: the keyword-only key arguments (``mask_key``, ...), which the config
+                does not record.
+
+        Raises:
+            ValueError: for a config of another encoder or version.
+
+        Example:
+            >>> enc = StatePathEncoder(num_points=8, resample="arc_length")
+            >>> StatePathEncoder.from_config(enc.config).config == enc.config
+            True
+        """
+        config = dict(config)
+        if config.get("name") != cls.__name__ or config.get("version") != cls._CONFIG_VERSION:
+            raise ValueError(
+                f"Config {config.get('name')!r} version {config.get('version')!r} is not a "
+                f"{cls.__name__} config (version {cls._CONFIG_VERSION})."
+            )
+        return cls(
+            num_points=config["num_points"], frame=config["frame"],
+            features=config["features"], weights=config["weights"],
+            per_task=config["per_task"], pca_dim=config["pca_dim"],
+            resample=config.get("resample", "time"), **keys,
+        )
 
     def _feature_layout(self, n_objects: int | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Unit group and weight of every descriptor feature, in descriptor order."""
@@ -260,19 +325,20 @@ class StatePathEncoder(_NormalizedEncoder):
             torch.Size([1, 128])
         """
         last = last_valid_index(_get(td, self.mask_key, "mask"))
+        times = self._times(td, last)
         blocks = []
         if "ee" in self.features:
-            ee = resample(_get(td, self.ee_key, "end-effector"), last, self.num_points)
+            ee = resample_at(_get(td, self.ee_key, "end-effector"), times)
             if self.frame == "task":
                 ee = to_task_frame(ee, _get(td, self.origin_key, "frame origin"),
                                    _get(td, self.yaw_key, "frame yaw"))
             blocks.append(ee.flatten(1))
         if "gripper" in self.features:
-            grip = resample(_get(td, self.gripper_key, "gripper"), last, self.num_points)
+            grip = resample_at(_get(td, self.gripper_key, "gripper"), times)
             blocks.append(grip.flatten(1))
         if "objects" in self.features:
             obj = self._objects(td)
-            obj = resample(obj, last, self.num_points)
+            obj = resample_at(obj, times)
             if self.frame == "task":
                 # displacement from each object's own start: where an object stands is
                 # layout, how it moved is behaviour
@@ -286,6 +352,15 @@ class StatePathEncoder(_NormalizedEncoder):
                 "valid steps; expected finite states."
             )
         return x
+
+    def _times(self, td: TensorDictBase, last: torch.Tensor) -> torch.Tensor:
+        """Fractional step indices ``[N, num_points]`` every block is sampled at."""
+        if self.resample == "time":
+            return time_grid(last, self.num_points)
+        # the end-effector path sets the arc length (rotations and translations of the
+        # task frame preserve it, so world and task frames give the same times)
+        ee = torch.as_tensor(_get(td, self.ee_key, "end-effector"))
+        return arc_length_times(ee, last, self.num_points)
 
     def _objects(self, td: TensorDictBase) -> torch.Tensor:
         obj = _get(td, self.object_key, "object position")
@@ -359,7 +434,8 @@ class StatePathEncoder(_NormalizedEncoder):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(num_points={self.num_points}, frame={self.frame!r}, "
-            f"features={self.features}, per_task={self.per_task}, pca_dim={self.pca_dim})"
+            f"features={self.features}, per_task={self.per_task}, pca_dim={self.pca_dim}, "
+            f"resample={self.resample!r})"
         )
 
 

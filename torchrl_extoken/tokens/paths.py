@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["last_valid_index", "resample", "to_task_frame", "rotate_to_task_frame"]
+__all__ = [
+    "last_valid_index",
+    "resample",
+    "resample_at",
+    "arc_length_times",
+    "time_grid",
+    "to_task_frame",
+    "rotate_to_task_frame",
+]
 
 
 def last_valid_index(mask: torch.Tensor) -> torch.Tensor:
@@ -36,12 +44,122 @@ def last_valid_index(mask: torch.Tensor) -> torch.Tensor:
     return n_valid - 1
 
 
+def time_grid(last: torch.Tensor, num_points: int) -> torch.Tensor:
+    """Evenly spaced fractional step indices ``0 .. last`` per trajectory.
+
+    Args:
+        last: ``[N]`` index of each trajectory's last valid step.
+        num_points: points per trajectory (``>= 2``).
+
+    Returns:
+        float64 ``[N, num_points]``.
+
+    Example:
+        >>> time_grid(torch.tensor([4, 2]), 3).tolist()
+        [[0.0, 2.0, 4.0], [0.0, 1.0, 2.0]]
+    """
+    if num_points < 2:
+        raise ValueError(f"num_points must be >= 2, got {num_points}.")
+    last = torch.as_tensor(last, dtype=torch.int64)
+    return torch.linspace(0.0, 1.0, num_points, dtype=torch.float64)[None] * last[:, None]
+
+
+def arc_length_times(path: torch.Tensor, last: torch.Tensor, num_points: int,
+                     eps: float = 1e-9) -> torch.Tensor:
+    """Fractional step indices at which ``path`` has covered equally spaced arc lengths.
+
+    The cumulative length of each trajectory's valid prefix (piecewise linear between
+    steps) is split into ``num_points - 1`` equal parts; the returned times are where the
+    path reaches each part's end, so resampling at them (:func:`resample_at`) gives
+    points evenly spaced *along the path*, whatever the speed it was driven at. Steps
+    where the path stands still take no arc length, so pauses vanish. A trajectory whose
+    path does not move (total length ``<= eps``) falls back to evenly spaced times
+    (:func:`time_grid`), so the result is always finite.
+
+    Args:
+        path: ``[N, T, d]`` positions (e.g. the end-effector path, in metres).
+        last: ``[N]`` index of each trajectory's last valid step.
+        num_points: points per trajectory (``>= 2``).
+        eps: total length below which a path counts as not moving.
+
+    Returns:
+        float64 ``[N, num_points]``, non-decreasing from ``0`` to ``last`` per row.
+
+    Example:
+        >>> # moves 1 m in one step, then stands still for two steps
+        >>> p = torch.tensor([[[0.0], [1.0], [1.0], [1.0]]])
+        >>> arc_length_times(p, torch.tensor([3]), 3).tolist()
+        [[0.0, 0.5, 1.0]]
+        >>> arc_length_times(torch.zeros(1, 4, 1), torch.tensor([3]), 3).tolist()
+        [[0.0, 1.5, 3.0]]
+    """
+    grid = time_grid(last, num_points)  # validates num_points
+    path = torch.as_tensor(path).to(torch.float64)
+    if path.ndim != 3:
+        raise ValueError(f"Expected a path of shape [N, T, d], got {tuple(path.shape)}.")
+    n, t = path.shape[:2]
+    last = torch.as_tensor(last, dtype=torch.int64).clamp(0, t - 1)
+    seg = torch.linalg.vector_norm(path[:, 1:] - path[:, :-1], dim=-1)  # [N, T-1]
+    # segment i joins steps i and i+1: only those inside the valid prefix count
+    seg = seg * (torch.arange(1, t)[None, :] <= last[:, None])
+    cum = torch.cat([torch.zeros(n, 1, dtype=torch.float64), seg.cumsum(1)], dim=1)  # [N, T]
+    total = cum.gather(1, last[:, None])  # [N, 1]
+    target = torch.linspace(0.0, 1.0, num_points, dtype=torch.float64)[None] * total
+    # first step whose cumulative length reaches the target; cum[i0] < target <= cum[i1]
+    i1 = torch.searchsorted(cum.contiguous(), target.contiguous(), side="left")
+    i1 = torch.minimum(i1, last[:, None])
+    i0 = (i1 - 1).clamp(min=0)
+    c0, c1 = cum.gather(1, i0), cum.gather(1, i1)
+    denom = c1 - c0
+    frac = torch.where(denom > 0, (target - c0) / torch.where(denom > 0, denom, 1.0), 0.0)
+    times = torch.where(i1 > 0, i0 + frac.clamp(0.0, 1.0), torch.zeros_like(frac))
+    moving = total > eps
+    return torch.where(moving, times, grid)
+
+
+def resample_at(x: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """Values of per-step data at fractional step indices, linearly interpolated.
+
+    Args:
+        x: ``[N, T, ...]`` per-step values.
+        times: ``[N, P]`` fractional step indices in ``[0, T - 1]`` (e.g. from
+            :func:`time_grid` or :func:`arc_length_times`).
+
+    Returns:
+        ``[N, P, ...]`` float64.
+
+    Example:
+        >>> x = torch.arange(5.0)[None, :, None]
+        >>> resample_at(x, torch.tensor([[0.0, 1.5, 4.0]])).flatten().tolist()
+        [0.0, 1.5, 4.0]
+    """
+    x = torch.as_tensor(x).to(torch.float64)
+    times = torch.as_tensor(times, dtype=torch.float64)
+    n, t = x.shape[:2]
+    if times.ndim != 2 or times.shape[0] != n:
+        raise ValueError(f"Expected times of shape [{n}, P], got {tuple(times.shape)}.")
+    p = times.shape[1]
+    times = times.clamp(0.0, t - 1)
+    i0 = times.floor().long().clamp(0, t - 1)
+    i1 = (i0 + 1).clamp(max=t - 1)
+    w = times - i0
+    tail = x.shape[2:]
+    shape = (n, p) + (1,) * len(tail)
+
+    def take(idx):
+        return torch.gather(x, 1, idx.view(shape).expand((n, p) + tail))
+
+    w = w.view(shape)
+    return take(i0) * (1 - w) + take(i1) * w
+
+
 def resample(x: torch.Tensor, last: torch.Tensor, num_points: int) -> torch.Tensor:
     """Resamples each trajectory's valid prefix to ``num_points`` evenly spaced times.
 
-    Time, not arc length, is the resampling axis: pauses (grasping, releasing) and the
-    order of sub-goals are part of the behaviour, and arc length would erase them.
-    Values between steps are linearly interpolated.
+    Time is the resampling axis here: pauses (grasping, releasing) and the order of
+    sub-goals are part of the behaviour. For speed-invariant descriptors, resample at
+    :func:`arc_length_times` with :func:`resample_at` instead. Values between steps are
+    linearly interpolated.
 
     Args:
         x: ``[N, T, ...]`` per-step values.
@@ -59,20 +177,9 @@ def resample(x: torch.Tensor, last: torch.Tensor, num_points: int) -> torch.Tens
     if num_points < 2:
         raise ValueError(f"num_points must be >= 2, got {num_points}.")
     x = torch.as_tensor(x).to(torch.float64)
-    n, t = x.shape[:2]
+    t = x.shape[1]
     last = torch.as_tensor(last, dtype=torch.int64).clamp(0, t - 1)
-    s = torch.linspace(0.0, 1.0, num_points, dtype=torch.float64)[None] * last[:, None]
-    i0 = s.floor().long().clamp(0, t - 1)
-    i1 = torch.minimum(i0 + 1, last[:, None])
-    w = s - i0
-    tail = x.shape[2:]
-    shape = (n, num_points) + (1,) * len(tail)
-
-    def take(idx):
-        return torch.gather(x, 1, idx.view(shape).expand((n, num_points) + tail))
-
-    w = w.view(shape)
-    return take(i0) * (1 - w) + take(i1) * w
+    return resample_at(x, time_grid(last, num_points))
 
 
 def rotate_to_task_frame(vec: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
