@@ -8,7 +8,8 @@ Three concepts, one module each:
 * :mod:`~torchrl_extoken.evaluation.results`: :class:`EvalResult` and :class:`TokenSweep`
   (the argmax-mode token per task, the best-of-K oracle), and :data:`SUCCESS_METRIC`;
 * :mod:`~torchrl_extoken.evaluation.behaviour`: :func:`token_distinctness`, whether tokens
-  change end-effector paths more than sampling noise does.
+  change end-effector paths more than sampling noise does, and :func:`token_following`,
+  whether episodes execute the mode their token stands for.
 
 Example:
     >>> from torchrl_extoken.modules import ExTokenActor
@@ -18,7 +19,7 @@ Example:
     torch.Size([1, 2])
 """
 
-from .behaviour import Distinctness, path_distance, token_distinctness
+from .behaviour import Distinctness, Following, path_distance, token_distinctness, token_following
 from .results import NO_TOKEN, SUCCESS_METRIC, EvalResult, TokenSweep, token_table
 from .rollout import evaluate, evaluate_tokens, uniform_tokens
 
@@ -26,9 +27,11 @@ __all__ = [
     "EvalResult",
     "TokenSweep",
     "Distinctness",
+    "Following",
     "evaluate",
     "evaluate_tokens",
     "token_distinctness",
+    "token_following",
     "path_distance",
     "uniform_tokens",
     "token_table",

@@ -1,8 +1,10 @@
-"""Behaviour analytics: do tokens change *how* the arm moves, beyond sampling noise?
+"""Behaviour analytics: do tokens change *how* the arm moves, and in the token's way?
 
-:func:`token_distinctness` compares end-effector paths (task frame, resampled in time)
-between episodes with different tokens and between two sampled episodes with the same
-token, on the same init states; :func:`path_distance` is the distance it uses.
+* :func:`token_distinctness` compares end-effector paths (task frame, resampled in time)
+  between episodes with different tokens and between two sampled episodes with the same
+  token, on the same init states; :func:`path_distance` is the distance it uses;
+* :func:`token_following` asks whether an episode *executed the mode its token stands
+  for*, classifying the executed mode with the token book itself.
 """
 
 from __future__ import annotations
@@ -11,12 +13,17 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from ..validation import num_tokens_of, policy_interface
+from ..envs.suites import get_suite, init_states
+from ..tokens import StatePathEncoder, TokenBook, cluster_modes
+from ..validation import check_one_of, num_tokens_of, policy_interface
+from .results import NO_TOKEN, EvalResult, TokenSweep
 from .rollout import evaluate_tokens
 
-__all__ = ["Distinctness", "path_distance", "token_distinctness"]
+__all__ = ["Distinctness", "Following", "path_distance", "token_distinctness",
+           "token_following"]
 
 
 def path_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -172,4 +179,186 @@ def token_distinctness(
         config={"K": sweeps[0].K, "split": split, "n_init_states": n_init_states,
                 "tasks": names, "seeds": [seed, seed + 1], "num_points": num_points,
                 "frame": "task", "distance": "RMS over resampled points"},
+    )
+
+
+@dataclass
+class Following:
+    """Do episodes execute the mode of their token? (:func:`token_following`)
+
+    Attributes:
+        following (float): the fraction of counted episodes whose executed mode equals
+            their token's mode (``nan`` when none is counted).
+        n_counted (int): episodes counted: on init states with two or more feasible
+            modes (and, with ``episodes="success"``, successful ones).
+        n_followed (int): counted episodes that followed their token.
+        n_skipped_single_mode (int): episodes left out because their init state has a
+            single feasible mode (there is nothing to follow there).
+        per_task (dict): ``{task name: {"following", "n_counted", "n_followed"}}``.
+        per_mode (dict): ``{task name: {token mode name: {executed mode name: count}}}``,
+            the confusion of token mode vs executed mode over counted episodes.
+        config (dict): how it was measured.
+
+    Example:
+        >>> f = Following(0.75, 4, 3, 0, {}, {}, {})
+        >>> f.to_dict()["following"]
+        0.75
+    """
+
+    following: float
+    n_counted: int
+    n_followed: int
+    n_skipped_single_mode: int
+    per_task: dict
+    per_mode: dict
+    config: dict
+
+    def to_dict(self) -> dict:
+        """JSON-ready."""
+        return {"following": self.following, "n_counted": self.n_counted,
+                "n_followed": self.n_followed, "n_skipped_single_mode": self.n_skipped_single_mode,
+                "per_task": self.per_task, "per_mode": self.per_mode, **self.config}
+
+
+def _book_encoder(book: TokenBook, encoder):
+    """The encoder of the book's embedding space, with the book's fitted statistics."""
+    if encoder is None:
+        if book.encoder_config.get("name") != StatePathEncoder.__name__:
+            raise ValueError(
+                f"The book was fitted with a {book.encoder_config.get('name')!r} encoder; pass "
+                "that encoder as encoder= (only StatePathEncoder is rebuilt from the config)."
+            )
+        encoder = StatePathEncoder.from_config(book.encoder_config)
+    book.check_encoder(encoder, restore=True)
+    return encoder
+
+
+def _multimodal(suite: str, task_ids, split: str, n_init: int) -> torch.Tensor:
+    """bool ``[n_tasks, n_init]``: init states from which two or more modes are feasible."""
+    s = get_suite(suite)
+    out = torch.zeros(len(task_ids), n_init, dtype=torch.bool)
+    for r, t in enumerate(task_ids):
+        layouts, variants = init_states(suite, t, split, n_init)
+        out[r] = torch.tensor([int(np.sum(s.tasks[t].feasible_modes(layouts[i], variants[i]))) >= 2
+                               for i in range(n_init)])
+    return out
+
+
+def token_following(
+    results: EvalResult | TokenSweep,
+    book: TokenBook,
+    demos,
+    *,
+    encoder=None,
+    episodes: str = "all",
+    mode_key="mode",
+) -> Following:
+    """The fraction of episodes whose executed mode is their token's mode.
+
+    * **The token's mode**: the majority expert mode of the token's own cluster
+      (:func:`~torchrl_extoken.tokens.cluster_modes`, from the demos' mode labels).
+    * **The executed mode**: the episode's trajectory is embedded with the book's
+      encoder (in the space the tokens were fitted in), assigned to the nearest centroid
+      of its task (:meth:`~torchrl_extoken.tokens.TokenBook.assign`), and that cluster's
+      majority mode is read.
+
+    Only episodes on init states where two or more modes are feasible
+    (:meth:`~torchrl_extoken.envs.tasks.TaskFamily.feasible_modes`) count: with one
+    feasible mode there is no choice to follow. Two tokens of the same mode (``K`` above
+    the number of modes) count as the same behaviour.
+
+    Args:
+        results (EvalResult or TokenSweep): rollouts with tokens, recorded with
+            ``record_paths=True`` (a sweep counts every token's episodes).
+        book (TokenBook): the tokens the policy was conditioned on.
+        demos: the demo dataset the book was fitted on, or its ``[D]`` mode labels.
+
+    Keyword Args:
+        encoder (TrajectoryEncoder, optional): the encoder the book was fitted with;
+            default: rebuilt from ``book.encoder_config`` (StatePathEncoder books).
+        episodes (str): ``"all"`` (default) or ``"success"``: count successful episodes
+            only (their executed mode is unambiguous).
+        mode_key: the demos' ground-truth mode entry.
+
+    Returns:
+        a :class:`Following`.
+
+    Raises:
+        ValueError: for results without recorded paths or without tokens, tasks the
+            book does not cover, or an unknown ``episodes``.
+
+    Example:
+        >>> from torchrl_extoken.envs import generate_demos
+        >>> from torchrl_extoken.evaluation import evaluate_tokens
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> from torchrl_extoken.tokens import fit_tokens
+        >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
+        >>> book = fit_tokens(ds, K=2, seed=0)
+        >>> actor = ExTokenActor(num_tokens=2, instruction="none", chunk_size=8, seed=0)
+        >>> sweep = evaluate_tokens(actor, "spatial", 2, tasks=[0], n_init_states=2,
+        ...                         max_steps=16, record_paths=True, progress=False)
+        >>> f = token_following(sweep, book, ds)
+        >>> 0.0 <= f.following <= 1.0 or math.isnan(f.following)
+        True
+    """
+    check_one_of("episodes", episodes, ("all", "success"))
+    parts = results.results if isinstance(results, TokenSweep) else [results]
+    if not parts or not all(isinstance(r, EvalResult) for r in parts):
+        raise TypeError(f"results must be an EvalResult or a TokenSweep, got "
+                        f"{type(results).__name__}.")
+    for r in parts:
+        if r.state_paths is None:
+            raise ValueError("token_following() reads the executed trajectories: evaluate with "
+                             "record_paths=True.")
+        if (r.tokens == NO_TOKEN).any():
+            raise ValueError(f"The results hold episodes without a token (token_source="
+                             f"{r.token_source!r}): following is defined for token-conditioned "
+                             "episodes.")
+    first = parts[0]
+    missing = sorted(set(first.task_ids) - set(book.tasks))
+    if missing:
+        raise ValueError(f"The results cover task ids {missing} that the book does not "
+                         f"(book tasks: {book.tasks}).")
+    encoder = _book_encoder(book, encoder)
+    meaning = cluster_modes(book, demos, mode_key=mode_key)
+    families = get_suite(first.suite).tasks
+    multi = _multimodal(first.suite, first.task_ids, first.split, first.n_init_states)
+
+    counted = torch.zeros(first.n_tasks, dtype=torch.long)
+    followed = torch.zeros(first.n_tasks, dtype=torch.long)
+    confusion: dict = {}
+    n_single = 0
+    for r in parts:
+        traj = r.trajectories()
+        executed_token = book.assign(encoder(traj), traj["task_id"]).reshape(r.n_tasks, -1)
+        for row, t in enumerate(r.task_ids):
+            token_mode = meaning[t][r.tokens[row]]
+            executed = meaning[t][executed_token[row]]
+            keep = multi[row].clone()
+            n_single += int((~keep).sum())
+            if episodes == "success":
+                keep &= r.success[row]
+            counted[row] += int(keep.sum())
+            followed[row] += int((keep & (token_mode == executed)).sum())
+            modes = families[t].modes
+            table = confusion.setdefault(r.task_names[row], {})
+            for a, b in zip(token_mode[keep].tolist(), executed[keep].tolist()):
+                cell = table.setdefault(modes[a], {})
+                cell[modes[b]] = cell.get(modes[b], 0) + 1
+
+    def frac(a, b):
+        return float(a) / float(b) if b else math.nan
+
+    per_task = {name: {"following": frac(followed[i], counted[i]),
+                       "n_counted": int(counted[i]), "n_followed": int(followed[i])}
+                for i, name in enumerate(first.task_names)}
+    return Following(
+        following=frac(followed.sum(), counted.sum()), n_counted=int(counted.sum()),
+        n_followed=int(followed.sum()), n_skipped_single_mode=n_single, per_task=per_task,
+        per_mode=confusion,
+        config={"suite": first.suite, "split": first.split, "episodes": episodes,
+                "n_init_states": first.n_init_states, "tasks": first.task_names,
+                "executed_mode": "majority mode of the nearest centroid (book encoder)",
+                "token_mode": "majority mode of the token's cluster",
+                "encoder": dict(book.encoder_config)},
     )

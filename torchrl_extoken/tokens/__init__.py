@@ -35,7 +35,13 @@ from .paths import (
     time_grid,
     to_task_frame,
 )
-from .quality import cluster_quality, format_quality_table, plot_embeddings, purity_score
+from .quality import (
+    cluster_modes,
+    cluster_quality,
+    format_quality_table,
+    plot_embeddings,
+    purity_score,
+)
 from .subset import DEFAULT_WARMUP_PER_CLUSTER, default_warmup_per_cluster, warmup_subset
 from .video import POOLINGS, VideoEncoder, module_fingerprint
 
@@ -53,6 +59,7 @@ __all__ = [
     "warmup_subset",
     "default_warmup_per_cluster",
     "cluster_quality",
+    "cluster_modes",
     "purity_score",
     "format_quality_table",
     "plot_embeddings",

@@ -23,7 +23,13 @@ from sklearn.metrics import normalized_mutual_info_score
 from .book import TokenBook
 from .encoders import _get
 
-__all__ = ["purity_score", "cluster_quality", "format_quality_table", "plot_embeddings"]
+__all__ = [
+    "purity_score",
+    "cluster_quality",
+    "cluster_modes",
+    "format_quality_table",
+    "plot_embeddings",
+]
 
 
 def purity_score(true_labels, cluster_labels) -> float:
@@ -108,6 +114,46 @@ def cluster_quality(book: TokenBook, modes, *, mode_key="mode", fitted_only: boo
         m: float(np.mean([v[m] for v in per_task.values()])) for m in ("nmi", "purity")
     }
     return {"per_task": per_task, "mean": mean}
+
+
+def cluster_modes(book: TokenBook, modes, *, mode_key="mode", fitted_only: bool = True
+                  ) -> dict[int, torch.Tensor]:
+    """The majority expert mode of every token: what each token "means", per task.
+
+    Args:
+        book: the fitted :class:`~.book.TokenBook`.
+        modes: the demo dataset the book was fitted on (its ``mode_key`` entry is
+            read), or the true mode of every dataset row, ``[D]``.
+
+    Keyword Args:
+        mode_key: the ground-truth entry of the dataset.
+        fitted_only: count only the demos K-means was fitted on.
+
+    Returns:
+        ``{task id: int64 [num_tokens(task)]}``: the most frequent true mode among each
+        token's demos (ties: the lowest mode id; ``-1`` for a token without demos).
+
+    Example:
+        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.tokens import fit_tokens
+        >>> ds = generate_demos("spatial", demos_per_task=9, tasks=[0], progress=False)
+        >>> sorted(cluster_modes(fit_tokens(ds, K=3), ds)[0].tolist())
+        [0, 1, 2]
+    """
+    true = _true_modes(book, modes, mode_key)
+    out = {}
+    for t in book.tasks:
+        rows = book.task_ids == t
+        if fitted_only:
+            rows &= book.fitted
+        majority = torch.full((book.num_tokens(t),), -1, dtype=torch.int64)
+        for k in range(book.num_tokens(t)):
+            members = true[rows & (book.labels == k)]
+            if members.numel():
+                counts = torch.bincount(members)
+                majority[k] = int(counts.argmax())  # the first maximum: the lowest mode id
+        out[int(t)] = majority
+    return out
 
 
 def format_quality_table(report: dict, title: str | None = None) -> str:
