@@ -167,12 +167,17 @@ def generate_demos(
     noise: float = 0.05,
     render: bool = False,
     progress: bool = True,
+    modes: str = "sample",
 ) -> DemoDataset:
-    """Generates expert demos for a suite, with modes sampled among the feasible ones.
+    """Generates expert demos for a suite, with modes among the feasible ones.
 
-    Demo ``j`` of a task starts from train init state ``j % 50``; its mode is drawn
-    uniformly among the modes feasible from that state. Evaluation init states are
-    never used.
+    With ``modes="sample"`` (default), demo ``j`` of a task starts from train init state
+    ``j % 50`` and its mode is drawn uniformly among the modes feasible from that state:
+    each init state shows one mode, so a policy can read the mode off the state. With
+    ``modes="all"``, the expert runs *every* feasible mode from each init state in turn
+    (init state 0's modes, then init state 1's, ...) until the task has
+    ``demos_per_task`` demos: the same state shows several modes, and only the token
+    tells them apart. Evaluation init states are never used.
 
     Args:
         suite: suite name.
@@ -186,6 +191,8 @@ def generate_demos(
             an offscreen GL backend, EGL or OSMesa, see :mod:`.rendering`; about 12 kB
             per step).
         progress: show a tqdm bar.
+        modes: ``"sample"`` (one random feasible mode per init state) or ``"all"``
+            (every feasible mode of each init state, see above).
 
     Returns:
         The :class:`DemoDataset`.
@@ -194,7 +201,12 @@ def generate_demos(
         >>> ds = generate_demos("object", demos_per_task=3, progress=False)
         >>> bool(ds.td["success"].all())
         True
+        >>> ds = generate_demos("spatial", demos_per_task=4, tasks=[0], modes="all", progress=False)
+        >>> ds.td["init_id"].tolist()[:2], len(set(ds.td["mode"][:2].tolist()))
+        ([0, 0], 2)
     """
+    if modes not in ("sample", "all"):
+        raise ValueError(f"Unknown modes {modes!r}; expected one of ('sample', 'all').")
     if demos_per_task < 1:
         raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}.")
     s = get_suite(suite)
@@ -205,19 +217,26 @@ def generate_demos(
     for task_id in tqdm(task_ids, desc=f"demos[{suite}]", disable=not progress):
         task = s.tasks[task_id]
         layouts, variants = init_states(suite, task_id, "train")
-        inits = np.arange(demos_per_task) % len(layouts)
-        modes = np.array([
-            rng.choice(np.flatnonzero(task.feasible_modes(layouts[i], variants[i])))
-            for i in inits
-        ])
+        if modes == "sample":
+            inits = np.arange(demos_per_task) % len(layouts)
+            mode_ids = np.array([
+                rng.choice(np.flatnonzero(task.feasible_modes(layouts[i], variants[i])))
+                for i in inits
+            ])
+        else:
+            pairs = [(i, m) for i in range(len(layouts))
+                     for m in np.flatnonzero(task.feasible_modes(layouts[i], variants[i]))]
+            pairs = [pairs[j % len(pairs)] for j in range(demos_per_task)]
+            inits = np.array([p[0] for p in pairs])
+            mode_ids = np.array([p[1] for p in pairs])
         rollout = rollout_experts(
-            suite, task_id, inits, modes, noise=noise, rng=rng, render=render
+            suite, task_id, inits, mode_ids, noise=noise, rng=rng, render=render
         )
         states, actions, images = rollout["states"], rollout["actions"], rollout["images"]
         length, success = rollout["length"], rollout["success"]
         frames = [task.frame(layouts[i]) for i in inits]
         parts.append(dict(
-            task_id=np.full(len(inits), task_id), init_id=inits, mode=modes, success=success,
+            task_id=np.full(len(inits), task_id), init_id=inits, mode=mode_ids, success=success,
             length=length, frame_origin=np.stack([f[0] for f in frames]),
             frame_yaw=np.array([f[1] for f in frames]), states=states, actions=actions,
             images=images,
@@ -257,6 +276,7 @@ def generate_demos(
         "seed": seed,
         "noise": noise,
         "render": render,
+        "modes": modes,
     }
     ds = DemoDataset(td, meta)
     return ds.save(path) if path is not None else ds

@@ -33,6 +33,8 @@ __all__ = ["ExTokenPolicyNet", "ExTokenActor"]
 
 ActionHead = Literal["bins", "continuous"]
 Trunk = Literal["transformer", "mlp"]
+TokenInput = Literal["slot", "queries"]
+TOKEN_INPUTS = ("slot", "queries")
 InstructionMode = Literal["hash", "task_id", "none"]
 
 TOKEN_KEY: NestedKey = "exploration_token"
@@ -89,6 +91,9 @@ class ExTokenPolicyNet(TensorDictModuleBase):
     tokens follow it; the encoder output at each query is read out as the distribution of
     that chunk step (bidirectional attention, so the queries see the token). With
     ``trunk="mlp"`` (cheaper), the same embeddings are concatenated into an MLP.
+    ``token_input="queries"`` adds a second, learned token embedding to *every* action
+    query as well (to every chunk step's feature with the MLP), so each chunk step reads
+    the token directly instead of through attention to one slot.
 
     **Outputs.** ``action_head="bins"`` (default) writes logits
     ``[*batch, H, action_dim, num_bins]`` (OpenVLA-style, 256 uniform bins over ``[-1, 1]``
@@ -113,6 +118,9 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         action_head (str): ``"bins"`` or ``"continuous"``. Defaults to ``"bins"``.
         num_bins (int): bins per action dimension. Defaults to ``256``.
         trunk (str): ``"transformer"`` or ``"mlp"``. Defaults to ``"transformer"``.
+        token_input (str): ``"slot"`` (the token is one input of the sequence or the
+            concatenation) or ``"queries"`` (also added to every action query). Defaults
+            to ``"slot"``.
         d_model (int): width of the embeddings and of the trunk. Defaults to ``64``.
         num_layers (int): transformer layers, or hidden layers of the MLP. Defaults to ``2``.
         num_heads (int): attention heads. Defaults to ``4``.
@@ -167,6 +175,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         action_head: ActionHead = "bins",
         num_bins: int = 256,
         trunk: Trunk = "transformer",
+        token_input: TokenInput = "slot",
         d_model: int = 64,
         num_layers: int = 2,
         num_heads: int = 4,
@@ -192,6 +201,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             raise ValueError(f"action_head must be 'bins' or 'continuous', got {action_head!r}.")
         if trunk not in ("transformer", "mlp"):
             raise ValueError(f"trunk must be 'transformer' or 'mlp', got {trunk!r}.")
+        if token_input not in TOKEN_INPUTS:
+            raise ValueError(f"token_input must be one of {TOKEN_INPUTS}, got {token_input!r}.")
         if instruction not in ("hash", "task_id", "none"):
             raise ValueError(
                 f"instruction must be 'hash', 'task_id' or 'none', got {instruction!r}."
@@ -226,6 +237,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         self.action_head = action_head
         self.num_bins = int(num_bins)
         self.trunk_type = trunk
+        self.token_input = token_input
         self.d_model = int(d_model)
         self.instruction = instruction
         self.num_tasks = None if num_tasks is None else int(num_tasks)
@@ -259,6 +271,10 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         if self.use_token:
             self.token_embedding = nn.Embedding(self.num_tokens, d)
             nn.init.normal_(self.token_embedding.weight, std=0.02)
+        self.token_query_embedding = None
+        if self.use_token and self.token_input == "queries":
+            self.token_query_embedding = nn.Embedding(self.num_tokens, d)
+            nn.init.normal_(self.token_query_embedding.weight, std=0.02)
         n_inputs = self.num_input_slots
         out_per_step = self.action_dim * (self.num_bins if self.action_head == "bins" else 2)
         if self.trunk_type == "transformer":
@@ -356,7 +372,9 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                 f"num_tokens={self.num_tokens}; rebuild the policy with num_tokens={k}."
             )
 
-    def _embeddings(self, td: TensorDictBase) -> tuple[list[torch.Tensor], torch.Size]:
+    def _embeddings(self, td: TensorDictBase
+                    ) -> tuple[list[torch.Tensor], torch.Size, torch.Tensor | None]:
+        """The input embeddings ``[B, d]`` each, the batch shape, and the query token embedding."""
         k = self._tensor_keys
         state = _get(td, k.state, "the state")
         if state.shape[-1:] != (self.state_dim,):
@@ -368,6 +386,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         check_finite(state, f"The state at key {k.state!r}")
         batch_shape = state.shape[:-1]
         n = batch_shape.numel()
+        query_token = None
         feats = [self.state_encoder(state.reshape(n, self.state_dim).float())]
         if self.image_encoder is not None:
             image = _get(td, k.image, "the camera image",
@@ -392,23 +411,34 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                 token, k.exploration_token, self.num_tokens, "The exploration token", batch_shape
             )
             feats.append(self.token_embedding(token.reshape(n)))
-        return feats, batch_shape
+            if self.token_query_embedding is not None:
+                query_token = self.token_query_embedding(token.reshape(n))
+        return feats, batch_shape, query_token
 
-    def _features(self, feats: list[torch.Tensor]) -> torch.Tensor:
-        """Runs the trunk; returns ``[B, H, out_per_step]``."""
+    def _features(self, feats: list[torch.Tensor], query_token: torch.Tensor | None = None
+                  ) -> torch.Tensor:
+        """Runs the trunk; returns ``[B, H, out_per_step]``.
+
+        ``query_token`` ``[B, d_model]`` (``token_input="queries"``) is added to every
+        action query (every chunk step's feature with the MLP).
+        """
         b = feats[0].shape[0]
         if self.trunk_type == "transformer":
             seq = torch.stack(feats, 1) + self.slot_embedding
             queries = self.action_queries.expand(b, -1, -1)
+            if query_token is not None:
+                queries = queries + query_token[:, None]
             out = self.trunk(torch.cat([seq, queries], 1))[:, -self.chunk_size :]
             return self.head(self.out_norm(out))
         out = self.trunk(torch.cat(feats, -1)).reshape(b, self.chunk_size, self.d_model)
+        if query_token is not None:
+            out = out + query_token[:, None]
         return self.head(self.out_norm(out))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes the chunk-distribution parameters into ``tensordict``."""
-        feats, batch_shape = self._embeddings(tensordict)
-        out = self._features(feats)
+        feats, batch_shape, query_token = self._embeddings(tensordict)
+        out = self._features(feats, query_token)
         if self.action_head == "bins":
             logits = out.reshape(*batch_shape, self.chunk_size, self.action_dim, self.num_bins)
             tensordict.set(self._tensor_keys.logits, logits)

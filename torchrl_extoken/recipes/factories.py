@@ -257,6 +257,8 @@ class WarmupRun:
         data (TensorDict): the chunk samples both policies were trained on (with tokens).
         per_cluster (int): demos per token.
         seconds (dict): wall time of each policy's SFT, keyed ``"sft_<name>"``.
+        results (dict): each policy's :class:`~torchrl_extoken.training.WarmupResult`
+            (steps done, validation history, best step).
 
     Example:
         >>> run = make_warmup(demos, book, steps=100)  # doctest: +SKIP
@@ -269,6 +271,7 @@ class WarmupRun:
     data: TensorDictBase
     per_cluster: int
     seconds: dict[str, float] = field(default_factory=dict)
+    results: dict = field(default_factory=dict)
 
 
 def make_warmup(
@@ -288,6 +291,10 @@ def make_warmup(
     decoding: str = "argmax",
     checkpoint_dir: str | os.PathLike | None = None,
     progress: bool = True,
+    early_stopping: int | None = None,
+    val_every: int = 100,
+    max_val_samples: int = 2048,
+    net_kwargs: dict | None = None,
 ) -> WarmupRun:
     """Token-conditioned warm-up SFT on a few demos per token, and the baseline on the same.
 
@@ -320,6 +327,17 @@ def make_warmup(
         checkpoint_dir (path, optional): checkpoints ``warmup_<name>.pt`` there (and
             resume from them).
         progress (bool): show tqdm bars. Defaults to ``True``.
+        early_stopping (int, optional): patience, in validations, of early stopping on
+            the held-out BC loss (:func:`~torchrl_extoken.training.warmup`; ``steps`` is
+            then the most it trains, and the best weights are kept). Held out: with
+            ``"subset"``, the book's other successful demos (not in the subset); with
+            ``"all"``, every tenth demo of each task (``demo index % 10 == 9``), which is
+            then left out of training. ``None`` (default) trains all ``steps``.
+        val_every (int): steps between validations. Defaults to ``100``.
+        max_val_samples (int): held-out samples drawn (seeded) for validation. Defaults
+            to ``2048``.
+        net_kwargs (dict, optional): extra :class:`~torchrl_extoken.modules.ExTokenPolicyNet`
+            arguments for both policies (e.g. ``{"token_input": "queries"}``).
 
     Returns:
         a :class:`WarmupRun`.
@@ -336,8 +354,22 @@ def make_warmup(
     subset = warmup_subset(book, per_cluster)
     # "all": every demo with its cluster's token, the way the peers' RL starts from an
     # SFT on the full demo set; "subset": the paper's few demos per token only
+    train_idx = subset["demo_index"] if demos_used == "subset" else book.demo_index
+    val = None
+    if early_stopping is not None:
+        if demos_used == "subset":
+            val_idx = book.demo_index[book.fitted & ~torch.isin(book.demo_index, train_idx)]
+        else:
+            held = book.demo_index % 10 == 9
+            val_idx, train_idx = book.demo_index[held & book.fitted], book.demo_index[~held]
+        if val_idx.numel() == 0:
+            raise ValueError("early_stopping needs held-out demos, but every demo is trained on.")
+        val = chunk_dataset(demos, chunk_size, tokens=book, demo_indices=val_idx)
+        gen = torch.Generator().manual_seed(int(seed))
+        val = val[torch.randperm(val.batch_size[0], generator=gen)[:int(max_val_samples)]]
     data = chunk_dataset(demos, chunk_size, tokens=book,
-                         demo_indices=subset["demo_index"] if demos_used == "subset" else None)
+                         demo_indices=train_idx if (demos_used == "subset" or val is not None)
+                         else None)
     suite = book.suite or demos.meta.get("suite")
     num_tasks = len(get_suite(suite).tasks) if instruction == "task_id" else None
     run = WarmupRun({}, {}, subset, data, int(per_cluster))
@@ -347,11 +379,14 @@ def make_warmup(
     for name, use_token in wanted:
         t0 = time.perf_counter()
         actor = make_actor(book, use_token=use_token, chunk_size=chunk_size, seed=seed,
-                           instruction=instruction, num_tasks=num_tasks, decoding=decoding)
+                           instruction=instruction, num_tasks=num_tasks, decoding=decoding,
+                           **(net_kwargs or {}))
         ckpt = None if checkpoint_dir is None else Path(checkpoint_dir) / f"warmup_{name}.pt"
         result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
-                        checkpoint=ckpt, progress=progress)
+                        checkpoint=ckpt, progress=progress, val_data=val,
+                        val_every=val_every, patience=early_stopping)
         run.policies[name], run.histories[name] = actor, result.history
+        run.results[name] = result
         run.seconds[f"sft_{name}"] = round(time.perf_counter() - t0, 1)
     return run
 

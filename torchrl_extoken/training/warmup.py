@@ -175,10 +175,18 @@ class WarmupResult:
     Attributes:
         steps (int): optimisation steps done in total (resumed ones included).
         history (list of dict): per logged step: ``step`` and the loss outputs.
+        val_history (list of dict): with ``val_data``: ``{"step", "val_loss_bc"}`` per
+            validation.
+        best_step (int, optional): with ``val_data``: the step whose weights were kept
+            (lowest held-out loss).
+        stopped_early (bool): whether early stopping ended the run before ``steps``.
     """
 
     steps: int
     history: list[dict] = field(default_factory=list)
+    val_history: list[dict] = field(default_factory=list)
+    best_step: int | None = None
+    stopped_early: bool = False
 
     def losses(self) -> list[float]:
         """``loss_bc`` at every logged step."""
@@ -211,6 +219,9 @@ def warmup(
     log_every: int = 10,
     progress: bool = True,
     loss_module: TokenBCLoss | None = None,
+    val_data: TensorDictBase | None = None,
+    val_every: int = 100,
+    patience: int | None = None,
 ) -> WarmupResult:
     """Behaviour-clones ``policy`` on chunk samples (the warm-up SFT).
 
@@ -245,6 +256,12 @@ def warmup(
         progress (bool): show a tqdm bar. Defaults to ``True``.
         loss_module (TokenBCLoss, optional): a configured loss (e.g. other keys); built
             from ``policy`` when omitted.
+        val_data (TensorDictBase, optional): held-out samples (e.g. from demos not in
+            ``data``). Their BC loss is measured every ``val_every`` steps and at the end;
+            the weights with the lowest one are restored at the end (``best_step``).
+        val_every (int): steps between validations. Defaults to ``100``.
+        patience (int, optional): with ``val_data``, stop after this many validations
+            without improvement (early stopping); ``None`` trains all ``steps``.
 
     Returns:
         a :class:`WarmupResult`.
@@ -271,6 +288,13 @@ def warmup(
             )
         check_index(data.get(key), policy.num_tokens, what=f"The samples' tokens at {key!r}",
                     hint=" (the policy's num_tokens)")
+    if patience is not None and val_data is None:
+        raise ValueError(f"patience={patience} needs val_data (held-out samples) to stop on.")
+    if val_data is not None:
+        val_every = check_int("val_every", val_every)
+        if checkpoint is not None:
+            raise ValueError("Early stopping (val_data) keeps its best weights in memory and does "
+                             "not resume from a checkpoint: pass checkpoint=None.")
     loss_fn = TokenBCLoss(policy) if loss_module is None else loss_module
     optim = torch.optim.AdamW(loss_fn.parameters(), lr=lr, weight_decay=weight_decay)
     n = data.batch_size[0]
@@ -295,6 +319,22 @@ def warmup(
         save_checkpoint(checkpoint, step=step, modules={"policy": policy},
                         optimizers={"optimizer": optim}, extra={**run, "history": history})
 
+    best = {"loss": math.inf, "step": None, "state": None, "bad": 0}
+    val_history: list[dict] = []
+
+    def _validate(step: int) -> bool:
+        """Measures the held-out loss; True when early stopping says stop."""
+        with torch.no_grad():
+            loss = float(loss_fn(val_data.clone())["loss_bc"])
+        val_history.append({"step": step, "val_loss_bc": loss})
+        if loss < best["loss"]:
+            best.update(loss=loss, step=step, bad=0,
+                        state={k: v.detach().clone() for k, v in policy.state_dict().items()})
+        else:
+            best["bad"] += 1
+        return patience is not None and best["bad"] >= patience
+
+    stopped = False
     policy.train()
     bar = tqdm(range(start, steps), desc="warm-up SFT", disable=not progress, initial=start,
                total=steps)
@@ -314,8 +354,17 @@ def warmup(
                 raise FloatingPointError(f"loss_bc became {record['loss_bc']} at step {step}.")
         if checkpoint is not None and (step + 1) % checkpoint_every == 0:
             _save(step + 1)
+        if val_data is not None and (step + 1) % val_every == 0 and _validate(step + 1):
+            stopped = True
+            break
     bar.close()
+    done = step + 1 if stopped else max(steps, start)
+    if val_data is not None:
+        if not val_history or val_history[-1]["step"] != done:
+            _validate(done)
+        policy.load_state_dict(best["state"])
     policy.eval()
     if checkpoint is not None and steps > start:
         _save(steps)
-    return WarmupResult(steps=max(steps, start), history=history)
+    return WarmupResult(steps=done, history=history, val_history=val_history,
+                        best_step=best["step"], stopped_early=stopped)

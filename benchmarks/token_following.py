@@ -1,0 +1,228 @@
+"""Token following after warm-up: do episodes execute the mode their token stands for?
+
+For every suite (``--suites``) and every warm-up variant (``--variants``):
+
+1. expert demos on the *train* init states (``--demos-per-task`` per task; ``modes``
+   as the variant says: one sampled mode per init state, or every feasible mode of each
+   init state);
+2. tokens: per-task K-means (``--K``), the default encoder;
+3. warm-up SFT of the token-conditioned policy as the variant says, and of the
+   baseline (``use_token=False``) on the very same samples (shared between variants
+   whose samples are the same);
+4. on the first ``--eval-init-states`` *eval* init states of every task (disjoint from
+   train), argmax actions:
+
+   * **following**: :func:`~torchrl_extoken.evaluation.token_following` over the
+     fixed-token sweep (every token on every init state; only init states with two or
+     more feasible modes count), over all episodes and over successful ones;
+   * **success**: the sweep's mean (the expected success of a uniform token), the
+     oracle best-of-K (an upper bound), and the baseline;
+   * **distinctness**: :func:`~torchrl_extoken.evaluation.token_distinctness`
+     (between / within-token end-effector path distance, ``--distinct-init-states``).
+
+Variants (``VARIANTS``): ``before`` is the warm-up of ``benchmarks/warmup_eval.py`` before
+this benchmark existed; the others change one lever (or a combination) of it.
+
+Writes ``--out/--name.json`` (every number, rewritten after each suite) and
+``--out/--name.md`` (the tables).
+
+Usage::
+
+    python benchmarks/token_following.py --suites spatial object --variants before queries
+    python benchmarks/token_following.py --name token_following   # all suites, before / after
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_extoken.envs.suites import SUITES
+from torchrl_extoken.evaluation import (
+    SUCCESS_METRIC,
+    evaluate,
+    evaluate_tokens,
+    token_distinctness,
+    token_following,
+)
+from torchrl_extoken.recipes import (
+    command_line,
+    make_book,
+    make_demos,
+    make_warmup,
+    source_fingerprint,
+    versions,
+    write_results,
+)
+
+#: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
+BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
+          "early_stopping": None, "net_kwargs": {}}
+VARIANTS = {
+    "before": {},
+    "early_stop": {"steps": 6000, "early_stopping": 4},
+    "multimode": {"demo_modes": "all"},
+    "queries": {"net_kwargs": {"token_input": "queries"}},
+    "all_demos": {"demos_used": "all"},
+    "subset6": {"per_cluster": 6},
+    "multimode_queries": {"demo_modes": "all", "net_kwargs": {"token_input": "queries"}},
+    "multimode_all": {"demo_modes": "all", "demos_used": "all"},
+    "multimode_all_queries": {"demo_modes": "all", "demos_used": "all",
+                              "net_kwargs": {"token_input": "queries"}},
+}
+
+
+def variant_config(name: str) -> dict:
+    """The full warm-up settings of a variant."""
+    if name not in VARIANTS:
+        raise ValueError(f"Unknown variant {name!r}; expected one of {sorted(VARIANTS)}.")
+    return {**BEFORE, **VARIANTS[name]}
+
+
+def run_suite(suite: str, args, bar: tqdm) -> dict:
+    """Every variant of one suite (demos, books and baselines shared where equal)."""
+    seed, K = args.seed, args.K
+    demos, books, baselines, out = {}, {}, {}, {}
+    ev = dict(n_init_states=args.eval_init_states, seed=seed, progress=False)
+    for name in args.variants:
+        cfg = variant_config(name)
+        t0 = time.perf_counter()
+        bar.set_postfix_str(f"{suite}/{name}: demos")
+        if cfg["demo_modes"] not in demos:
+            demos[cfg["demo_modes"]] = make_demos(suite, args.demos_per_task, seed=seed,
+                                                  modes=cfg["demo_modes"], progress=False)
+            books[cfg["demo_modes"]] = make_book(demos[cfg["demo_modes"]], K, seed=seed)
+        ds, book = demos[cfg["demo_modes"]], books[cfg["demo_modes"]]
+        data_key = (cfg["demo_modes"], cfg["demos_used"], cfg["per_cluster"], cfg["steps"],
+                    cfg["early_stopping"])
+        need_baseline = data_key not in baselines
+        bar.set_postfix_str(f"{suite}/{name}: SFT")
+        run = make_warmup(ds, book, chunk_size=8, per_cluster=cfg["per_cluster"],
+                          steps=cfg["steps"], batch_size=64, lr=1e-3, seed=seed,
+                          demos_used=cfg["demos_used"], early_stopping=cfg["early_stopping"],
+                          val_every=200, net_kwargs=cfg["net_kwargs"],
+                          baseline=need_baseline, progress=False)
+        tok = run.policies["extoken"]
+        bar.set_postfix_str(f"{suite}/{name}: eval")
+        sweep = evaluate_tokens(tok, suite, K, record_paths=True, **ev)
+        if need_baseline:
+            baselines[data_key] = evaluate(run.policies["baseline"], suite, tokens=None, **ev).mean
+        follow = token_following(sweep, book, ds)
+        follow_ok = token_following(sweep, book, ds, episodes="success")
+        bar.set_postfix_str(f"{suite}/{name}: distinctness")
+        dist = token_distinctness(tok, suite, K, split="eval",
+                                  n_init_states=args.distinct_init_states, seed=seed,
+                                  progress=False)
+        res = run.results["extoken"]
+        out[name] = {
+            "config": cfg,
+            "following": follow.following,
+            "following_successful": follow_ok.following,
+            "following_detail": follow.to_dict(),
+            "success_uniform": float(sweep.success.float().mean()),
+            "success_oracle": sweep.oracle().mean,
+            "success_baseline": baselines[data_key],
+            "success_per_token": sweep.to_dict()["success_per_token"],
+            "distinctness": dist.ratio,
+            "distinctness_detail": dist.to_dict(),
+            "sft": {"steps_done": res.steps, "best_step": res.best_step,
+                    "stopped_early": res.stopped_early, "val_history": res.val_history,
+                    "final_loss_bc": float(np.mean([h["loss_bc"] for h in res.history[-3:]])),
+                    "n_samples": int(run.data.batch_size[0])},
+            "demos": {"modes": cfg["demo_modes"], "n": len(ds),
+                      "expert_success": float(ds.td["success"].float().mean())},
+            "seconds": round(time.perf_counter() - t0, 1),
+        }
+        bar.update()
+        tqdm.write(f"{suite}/{name}: following {follow.following:.3f} (successful "
+                   f"{follow_ok.following:.3f}), success {out[name]['success_uniform']:.3f} vs "
+                   f"baseline {baselines[data_key]:.3f}, distinctness {dist.ratio:.2f}, "
+                   f"{out[name]['seconds']} s")
+    return out
+
+
+def format_table(payload: dict) -> str:
+    """Markdown: one row per (suite, variant)."""
+    c = payload["config"]
+    lines = [
+        f"Token following after warm-up: on {c['eval_init_states']} eval init states per task "
+        f"(disjoint from train), every token (K={c['K']}) with argmax actions; following counts "
+        "init states with >= 2 feasible modes (executed mode: nearest centroid's majority mode). "
+        f"Success metric: {payload['metric']}; `uniform` is the mean over tokens, `baseline` the "
+        f"use_token=False policy on the same samples. Distinctness: between / within-token EE-path "
+        f"distance on {c['distinct_init_states']} eval init states. Seed {c['seed']}.",
+        "",
+        "| suite | variant | following | following (successful eps) | success uniform | "
+        "success oracle | success baseline | distinctness | SFT steps (best) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for suite, by_var in payload["suites"].items():
+        for name, r in by_var.items():
+            best = r["sft"]["best_step"]
+            steps = f"{r['sft']['steps_done']}" + (f" ({best})" if best is not None else "")
+            lines.append(
+                f"| {suite} | {name} | {r['following']:.3f} | {r['following_successful']:.3f} | "
+                f"{r['success_uniform']:.3f} | {r['success_oracle']:.3f} | "
+                f"{r['success_baseline']:.3f} | {r['distinctness']:.2f} | {steps} |")
+    names = payload["config"]["variants"]
+    if len(payload["suites"]) > 1:
+        for name in names:
+            rows = [by_var[name] for by_var in payload["suites"].values() if name in by_var]
+            m = {k: np.nanmean([r[k] for r in rows]) for k in
+                 ("following", "following_successful", "success_uniform", "success_oracle",
+                  "success_baseline", "distinctness")}
+            lines.append(
+                f"| **mean** | **{name}** | **{m['following']:.3f}** | "
+                f"{m['following_successful']:.3f} | {m['success_uniform']:.3f} | "
+                f"{m['success_oracle']:.3f} | {m['success_baseline']:.3f} | "
+                f"{m['distinctness']:.2f} | |")
+    lines += ["", "Variants: " + "; ".join(f"`{n}` = {VARIANTS[n] or 'the warm-up before'}"
+                                           for n in names) + ".",
+              "", f"Command: `{payload['command']}`; wall time {payload['seconds']:.0f} s.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
+    p.add_argument("--variants", nargs="+", default=["before", "multimode_all_queries"],
+                   choices=list(VARIANTS))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demos-per-task", type=int, default=50)
+    p.add_argument("--K", type=int, default=6)
+    p.add_argument("--eval-init-states", type=int, default=10)
+    p.add_argument("--distinct-init-states", type=int, default=3)
+    p.add_argument("--out", default="results/token_following")
+    p.add_argument("--name", default="token_following")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    payload = {
+        "benchmark": "token_following",
+        "command": command_line(),
+        "metric": SUCCESS_METRIC,
+        "config": {k: v for k, v in vars(args).items() if k not in ("out", "name")},
+        "variants": {n: variant_config(n) for n in args.variants},
+        "versions": versions(),
+        "source_sha1": source_fingerprint(),
+        "suites": {},
+    }
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(args.suites) * len(args.variants), desc="token_following", unit="run")
+    for suite in args.suites:
+        payload["suites"][suite] = run_suite(suite, args, bar)
+        payload["seconds"] = time.perf_counter() - t0
+        write_results(args.out, args.name, payload, table=format_table(payload))
+    bar.close()
+    payload["seconds"] = time.perf_counter() - t0
+    table = format_table(payload)
+    write_results(args.out, args.name, payload, table=table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
