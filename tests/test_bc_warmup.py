@@ -183,6 +183,29 @@ def test_token_conditioning_is_learned_and_the_baseline_cannot():
     assert final(r_tok) < final(r_base) - 0.15
 
 
+def test_early_stopping_keeps_the_best_held_out_weights():
+    demos, tokens = _token_demos()
+    data = chunk_dataset(demos, 4, tokens=tokens)
+    val = data[::3].clone()
+    actor = ExTokenActor(chunk_size=4, instruction="none", num_tokens=3, seed=0)
+    r = warmup(actor, data, steps=400, batch_size=32, lr=2e-3, seed=0, progress=False,
+               val_data=val, val_every=20, patience=2)
+    losses = [v["val_loss_bc"] for v in r.val_history]
+    best = min(losses)
+    assert r.best_step == r.val_history[losses.index(best)]["step"]
+    # the weights kept are those of the best validation
+    with torch.no_grad():
+        assert float(TokenBCLoss(actor)(val.clone())["loss_bc"]) == pytest.approx(best, abs=1e-5)
+    if r.stopped_early:
+        assert r.steps < 400 and len(losses) - 1 - losses.index(best) >= 2
+    else:
+        assert r.steps == 400
+    with pytest.raises(ValueError, match="patience=2 needs val_data"):
+        warmup(actor, data, steps=1, patience=2, progress=False)
+    with pytest.raises(ValueError, match="does not resume from a checkpoint"):
+        warmup(actor, data, steps=1, val_data=val, checkpoint="x.pt", progress=False)
+
+
 @pytest.fixture(scope="module")
 def real_demos():
     return generate_demos("spatial", demos_per_task=6, seed=0, progress=False)

@@ -2,11 +2,13 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from tensordict.memmap import MemoryMappedTensor
 
 from torchrl_extoken.envs import generate_demos, get_suite, load_demos
+from torchrl_extoken.envs.suites import init_states
 from torchrl_extoken.envs.demos import FORMAT_VERSION, DemoDataset, format_success_table, main
 
 
@@ -88,3 +90,16 @@ def test_bad_input(tmp_path, demos):
     (copy.path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="format_version"):
         load_demos(copy.path)
+
+
+def test_all_modes_from_the_same_init_states():
+    """modes='all': every feasible mode of init state 0, then of init state 1, ..."""
+    ds = generate_demos("spatial", demos_per_task=9, tasks=[0], modes="all", progress=False)
+    lay, var = init_states("spatial", 0, "train")
+    task = get_suite("spatial").tasks[0]
+    expected = [(i, int(m)) for i in range(50)
+                for m in np.flatnonzero(task.feasible_modes(lay[i], var[i]))][:9]
+    assert list(zip(ds.td["init_id"].tolist(), ds.td["mode"].tolist())) == expected
+    assert ds.meta["modes"] == "all" and bool(ds.td["success"].float().mean() > 0.7)
+    with pytest.raises(ValueError, match="Unknown modes 'every'; expected one of"):
+        generate_demos("spatial", 2, tasks=[0], modes="every", progress=False)

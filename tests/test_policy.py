@@ -329,6 +329,29 @@ class TestBadInput:
             ExTokenPolicyNet(instruction="task_id")
         with pytest.raises(ValueError, match=r"d_model \(30\) must be divisible by num_heads \(4\)"):
             ExTokenPolicyNet(d_model=30)
+        with pytest.raises(ValueError, match="token_input must be one of \\('slot', 'queries'\\), got 'film'"):
+            ExTokenPolicyNet(num_tokens=K, token_input="film")
+
+    @pytest.mark.parametrize("trunk", ["transformer", "mlp"])
+    def test_token_input_queries(self, trunk):
+        """The token also enters every action query: one more embedding, the same interface."""
+        slot = ExTokenPolicyNet(num_tokens=K, chunk_size=H, trunk=trunk, seed=0)
+        queries = ExTokenPolicyNet(num_tokens=K, chunk_size=H, trunk=trunk, seed=0,
+                                   token_input="queries")
+        assert set(queries.state_dict()) - set(slot.state_dict()) == {"token_query_embedding.weight"}
+        # the baseline has no token, so nothing to add anywhere
+        base = ExTokenPolicyNet(num_tokens=K, use_token=False, chunk_size=H, token_input="queries")
+        assert base.token_query_embedding is None
+        actor = ExTokenActor(net=queries)
+        td = _obs(2)
+        td["exploration_token"] = torch.tensor([[0], [0]])
+        l0 = actor.get_dist(td.clone()).logits
+        td["exploration_token"] = torch.tensor([[1], [2]])
+        l1 = actor.get_dist(td.clone()).logits
+        assert (l0 - l1).abs().max() > 1e-4
+        out = actor(_obs(8))
+        recomputed = actor.get_dist(out.exclude(("vla_action", "logits"))).log_prob(out["action"])
+        torch.testing.assert_close(recomputed, out["action_log_prob"], atol=1e-5, rtol=0)
 
 
 # ----------------------------------------------------------------------------- chunked env
