@@ -298,14 +298,15 @@ def test_arc_length_config_round_trips_through_the_book(tmp_path, spatial):
     enc = StatePathEncoder(resample="arc_length")
     book = fit_tokens(td, enc, K=3, seed=0)
     assert book.encoder_config["resample"] == "arc_length"
-    # the default leaves the config as it was before the option existed
-    assert "resample" not in StatePathEncoder().config
+    # time resampling leaves the config as it was before the option existed
+    assert "resample" not in StatePathEncoder(resample="time").config
+    assert StatePathEncoder().config["resample"] == "arc_length"  # the default
     path = book.save(tmp_path / "arc.pt")
     fresh = StatePathEncoder.from_config(book.encoder_config)
     loaded = TokenBook.load(path, encoder=fresh)
     assert torch.equal(loaded.assign(fresh(td), td["task_id"]), book.labels)
     with pytest.raises(ValueError, match="resample: 'arc_length' \\(book\\) vs '<missing>'"):
-        TokenBook.load(path, encoder=StatePathEncoder())
+        TokenBook.load(path, encoder=StatePathEncoder(resample="time"))
     with pytest.raises(ValueError, match="is not a StatePathEncoder config"):
         StatePathEncoder.from_config(PrecomputedEncoder().config)
 

@@ -156,14 +156,17 @@ class StatePathEncoder(_NormalizedEncoder):
     world coordinates for both: the layout-confounded baseline, offered so NMI can be
     reported both ways.
 
-    **Resampling axis.** ``resample="time"`` (default) takes points evenly spaced in
-    time: the timing of grasps, releases and pauses is part of the descriptor, and two
-    demos of one route driven at different speeds differ. ``resample="arc_length"``
-    takes them evenly spaced along the end-effector path (its cumulative length, see
-    :func:`~.paths.arc_length_times`), and samples every block at those same times, so
+    **Resampling axis.** ``resample="arc_length"`` (default) takes the points evenly
+    spaced along the end-effector path (its cumulative length, see
+    :func:`~.paths.arc_length_times`) and samples every block at those same times, so
     the descriptor depends on the route, not on how fast it was driven; pauses vanish.
-    A path that does not move falls back to time resampling. ``benchmarks/encoder_nmi.py``
-    compares the two by NMI against the experts' modes.
+    A path that does not move falls back to time resampling. ``resample="time"`` takes
+    them evenly spaced in time (the encoder's behaviour before the option existed): the
+    timing of grasps, releases and pauses is part of the descriptor, and two demos of
+    one route driven at different speeds differ. The default was chosen by
+    ``benchmarks/encoder_nmi.py`` (``results/encoder_nmi/encoder_nmi.md``): NMI against
+    the experts' modes is higher with arc length on every suite at K=6 (equal at K=3),
+    and stays there when the demos are re-timed, where time resampling loses up to 0.3.
 
     Normalisation (see :class:`~.normalize.TaskNormalizer`) is per task: positions
     (end-effector and objects, all in metres) share one scale, the gripper signal has
@@ -192,8 +195,8 @@ class StatePathEncoder(_NormalizedEncoder):
         >>> enc = StatePathEncoder(num_points=16).fit(ds.td)
         >>> enc(ds.td).shape, enc.embedding_dim
         (torch.Size([2, 256]), 256)
-        >>> StatePathEncoder(resample="arc_length").config["resample"]
-        'arc_length'
+        >>> StatePathEncoder().config["resample"], "resample" in StatePathEncoder(resample="time").config
+        ('arc_length', False)
     """
 
     _CONFIG_VERSION = 1
@@ -206,7 +209,7 @@ class StatePathEncoder(_NormalizedEncoder):
         weights: Mapping[str, float] | None = None,
         per_task: bool = True,
         pca_dim: int | None = None,
-        resample: str = "time",
+        resample: str = "arc_length",
         *,
         mask_key: NestedKey = ("steps", "mask"),
         ee_key: NestedKey = ("steps", "ee_pos"),
@@ -254,8 +257,10 @@ class StatePathEncoder(_NormalizedEncoder):
     def config(self) -> dict:
         """Settings that define the embedding space (JSON-serialisable).
 
-        ``"resample"`` is listed only when it is not the default ``"time"``, so books
-        fitted before the option existed still load with a default encoder.
+        ``"resample"`` is left out for ``"time"``: configs written before the option
+        existed (time resampling) then equal ``StatePathEncoder(resample="time")``'s, so
+        those books load with it (and :meth:`from_config` reads a missing entry as
+        ``"time"``).
         """
         config = {
             "name": type(self).__name__,
