@@ -84,10 +84,13 @@ def variant_config(name: str) -> dict:
     return {**BEFORE, **VARIANTS[name]}
 
 
-def run_suite(suite: str, args, bar: tqdm) -> dict:
-    """Every variant of one suite (demos, books and baselines shared where equal)."""
+def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
+    """Every variant of one suite (demos, books and baselines shared where equal).
+
+    ``out`` is filled variant by variant, and ``save()`` is called after each.
+    """
     seed, K = args.seed, args.K
-    demos, books, baselines, out = {}, {}, {}, {}
+    demos, books, baselines = {}, {}, {}
     ev = dict(n_init_states=args.eval_init_states, seed=seed, progress=False)
     for name in args.variants:
         cfg = variant_config(name)
@@ -143,6 +146,7 @@ def run_suite(suite: str, args, bar: tqdm) -> dict:
                    f"{follow_ok.following:.3f}), success {out[name]['success_uniform']:.3f} vs "
                    f"baseline {baselines[data_key]:.3f}, distinctness {dist.ratio:.2f}, "
                    f"{out[name]['seconds']} s")
+        save()
     return out
 
 
@@ -196,7 +200,7 @@ def main(argv=None) -> None:
     p.add_argument("--demos-per-task", type=int, default=50)
     p.add_argument("--K", type=int, default=6)
     p.add_argument("--eval-init-states", type=int, default=10)
-    p.add_argument("--distinct-init-states", type=int, default=3)
+    p.add_argument("--distinct-init-states", type=int, default=2)
     p.add_argument("--out", default="results/token_following")
     p.add_argument("--name", default="token_following")
     args = p.parse_args(argv)
@@ -213,10 +217,13 @@ def main(argv=None) -> None:
     }
     t0 = time.perf_counter()
     bar = tqdm(total=len(args.suites) * len(args.variants), desc="token_following", unit="run")
-    for suite in args.suites:
-        payload["suites"][suite] = run_suite(suite, args, bar)
+    def save():
+        # after every variant: an interrupted run keeps what it measured
         payload["seconds"] = time.perf_counter() - t0
         write_results(args.out, args.name, payload, table=format_table(payload))
+
+    for suite in args.suites:
+        run_suite(suite, args, bar, payload["suites"].setdefault(suite, {}), save)
     bar.close()
     payload["seconds"] = time.perf_counter() - t0
     table = format_table(payload)
