@@ -23,13 +23,15 @@ For every suite (``--suites``) and every warm-up variant (``--variants``):
 Variants (``VARIANTS``): ``before`` is the warm-up of ``benchmarks/warmup_eval.py`` before
 this benchmark existed; the others change one lever (or a combination) of it.
 
-Writes ``--out/--name.json`` (every number, rewritten after each suite) and
-``--out/--name.md`` (the tables).
+Writes ``--out/--name.json`` (every number, rewritten after each variant) and
+``--out/--name.md`` (the tables). ``--merge`` joins the files of several runs (e.g. one
+per suite, run in parallel) into one, with a before / after table.
 
 Usage::
 
     python benchmarks/token_following.py --suites spatial object --variants before queries
     python benchmarks/token_following.py --name token_following   # all suites, before / after
+    python benchmarks/token_following.py --merge screen_spatial screen_object --name token_following
 """
 
 from __future__ import annotations
@@ -59,12 +61,15 @@ from torchrl_extoken.recipes import (
     versions,
     write_results,
 )
+from torchrl_extoken.tokens import StatePathEncoder
 
 #: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
-          "early_stopping": None, "net_kwargs": {}}
+          "early_stopping": None, "net_kwargs": {}, "resample": "arc_length"}
 VARIANTS = {
     "before": {},
+    # the whole pipeline as it was: also the encoder's earlier time resampling
+    "before_time": {"resample": "time"},
     "early_stop": {"steps": 6000, "early_stopping": 4},
     "multimode": {"demo_modes": "all"},
     "queries": {"net_kwargs": {"token_input": "queries"}},
@@ -99,10 +104,13 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
         if cfg["demo_modes"] not in demos:
             demos[cfg["demo_modes"]] = make_demos(suite, args.demos_per_task, seed=seed,
                                                   modes=cfg["demo_modes"], progress=False)
-            books[cfg["demo_modes"]] = make_book(demos[cfg["demo_modes"]], K, seed=seed)
-        ds, book = demos[cfg["demo_modes"]], books[cfg["demo_modes"]]
-        data_key = (cfg["demo_modes"], cfg["demos_used"], cfg["per_cluster"], cfg["steps"],
-                    cfg["early_stopping"])
+        book_key = (cfg["demo_modes"], cfg["resample"])
+        if book_key not in books:
+            books[book_key] = make_book(demos[cfg["demo_modes"]], K, seed=seed,
+                                        encoder=StatePathEncoder(resample=cfg["resample"]))
+        ds, book = demos[cfg["demo_modes"]], books[book_key]
+        data_key = (cfg["demo_modes"], cfg["resample"], cfg["demos_used"], cfg["per_cluster"],
+                    cfg["steps"], cfg["early_stopping"])
         need_baseline = data_key not in baselines
         bar.set_postfix_str(f"{suite}/{name}: SFT")
         run = make_warmup(ds, book, chunk_size=8, per_cluster=cfg["per_cluster"],
@@ -191,6 +199,53 @@ def format_table(payload: dict) -> str:
     return "\n".join(lines)
 
 
+def merge(out: Path, names: list[str], name: str, before: str, after: str) -> dict:
+    """Joins the per-suite result files ``out/<names>.json`` into ``out/<name>.json|md``.
+
+    Adds a before / after table: variant ``before`` against variant ``after`` per suite.
+    """
+    import json
+
+    parts = [json.loads((out / f"{n}.json").read_text()) for n in names]
+    payload = {**parts[0], "benchmark": "token_following", "command": command_line(),
+               "merged_from": [f"{n}.json" for n in names], "suites": {}, "variants": {},
+               "part_commands": [p["command"] for p in parts],
+               "seconds": sum(p.get("seconds", 0.0) for p in parts)}
+    variants = []
+    for p in parts:
+        for suite, by_var in p["suites"].items():
+            payload["suites"].setdefault(suite, {}).update(by_var)
+        payload["variants"].update(p["variants"])
+        variants += [v for v in p["config"]["variants"] if v not in variants]
+    payload["config"] = {**parts[0]["config"], "variants": variants,
+                         "suites": list(payload["suites"])}
+    payload["before_after"] = {"before": before, "after": after, "suites": {}}
+    for suite, by_var in payload["suites"].items():
+        if before in by_var and after in by_var:
+            b, a = by_var[before], by_var[after]
+            payload["before_after"]["suites"][suite] = {
+                k: {"before": b[k], "after": a[k]} for k in
+                ("following", "following_successful", "success_uniform", "success_oracle",
+                 "success_baseline", "distinctness")}
+    table = format_table(payload) + format_before_after(payload)
+    write_results(out, name, payload, table=table)
+    return payload
+
+
+def format_before_after(payload: dict) -> str:
+    """Markdown: the before / after rows per suite."""
+    ba = payload["before_after"]
+    lines = ["", f"### Before (`{ba['before']}`) / after (`{ba['after']}`)", "",
+             "| suite | following | following (successful) | success uniform | "
+             "success baseline (same samples) | distinctness |", "|---|---|---|---|---|---|"]
+    for suite, r in ba["suites"].items():
+        cells = " | ".join(f"{r[k]['before']:.3f} -> {r[k]['after']:.3f}" for k in
+                           ("following", "following_successful", "success_uniform",
+                            "success_baseline", "distinctness"))
+        lines.append(f"| {suite} | {cells} |")
+    return "\n".join(lines + [""])
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
@@ -203,7 +258,16 @@ def main(argv=None) -> None:
     p.add_argument("--distinct-init-states", type=int, default=2)
     p.add_argument("--out", default="results/token_following")
     p.add_argument("--name", default="token_following")
+    p.add_argument("--merge", nargs="+", default=None, metavar="NAME",
+                   help="join the result files out/NAME.json of earlier runs into out/--name "
+                        "instead of running (with a before / after table)")
+    p.add_argument("--before", default="before", help="the before variant of --merge")
+    p.add_argument("--after", default="multimode_all_queries", help="the after variant of --merge")
     args = p.parse_args(argv)
+    if args.merge:
+        print(format_before_after(merge(Path(args.out), args.merge, args.name, args.before,
+                                        args.after)))
+        return
     torch.set_num_threads(1)
     payload = {
         "benchmark": "token_following",

@@ -89,6 +89,23 @@ def test_make_warmup_trains_both_policies_on_the_same_samples():
     assert list(only.policies) == ["extoken"]
 
 
+def test_make_warmup_early_stopping_and_net_kwargs():
+    demos = make_demos("spatial", 10, tasks=[0], progress=False)
+    book = make_book(demos, K=2, seed=0)
+    for used in ("subset", "all"):
+        run = make_warmup(demos, book, chunk_size=4, per_cluster=1, steps=6, batch_size=16,
+                          demos_used=used, early_stopping=1, val_every=2, baseline=False,
+                          net_kwargs={"token_input": "queries"}, progress=False)
+        res = run.results["extoken"]
+        assert res.val_history and res.best_step is not None
+        assert run.policies["extoken"].net.token_input == "queries"
+        trained = set(run.data["demo_index"].tolist())
+        if used == "all":  # every tenth demo is held out
+            assert 9 not in trained and trained <= set(range(10))
+        else:
+            assert trained == set(run.subset["demo_index"].tolist())
+
+
 def test_reporting(tmp_path):
     assert {"python", "torch", "torchrl", "mujoco", "numpy"} <= set(versions())
     assert source_fingerprint() != source_fingerprint("envs")
