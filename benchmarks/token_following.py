@@ -65,7 +65,8 @@ from torchrl_extoken.tokens import StatePathEncoder
 
 #: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
-          "early_stopping": None, "net_kwargs": {}, "resample": "arc_length"}
+          "early_stopping": None, "net_kwargs": {"token_input": "slot"},
+          "resample": "arc_length"}
 VARIANTS = {
     "before": {},
     # the whole pipeline as it was: also the encoder's earlier time resampling
@@ -79,6 +80,9 @@ VARIANTS = {
     "multimode_all": {"demo_modes": "all", "demos_used": "all"},
     "multimode_all_queries": {"demo_modes": "all", "demos_used": "all",
                               "net_kwargs": {"token_input": "queries"}},
+    "multimode_all_queries_es": {"demo_modes": "all", "demos_used": "all",
+                                 "net_kwargs": {"token_input": "queries"}, "steps": 6000,
+                                 "early_stopping": 4},
 }
 
 
