@@ -14,6 +14,9 @@ end-effector paths in the task frame, resampled in time:
 Measured on this machine (seed 0; seed 1 in brackets): ratio 2.93 [3.41], shuffled control
 1.39 [1.14], rollouts assigned to their own token 0.63 [0.92] (chance 1/3). The margins
 below leave room for floating-point drift across machines. About 40 s on one core.
+The book uses the encoder's time resampling, with which these numbers were measured
+(with the arc-length default, seed 0 gives ratio 2.18 against a shuffled control of
+1.51: the subset, hence the warm-up, differs).
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ def _warm(ds, tokens, subset) -> ExTokenActor:
 def test_tokens_change_behaviour_after_warmup():
     # task 0 (red_cube_to_plate) has three expert modes: around the wall left, right, over
     ds = generate_demos("spatial", demos_per_task=24, seed=SEED, tasks=[0], progress=False)
-    encoder = StatePathEncoder()
+    encoder = StatePathEncoder(resample="time")
     book = fit_tokens(ds, encoder, K=K, seed=SEED)
     subset = warmup_subset(book, 4)
     assert subset["exploration_token"].tolist() == [0] * 4 + [1] * 4 + [2] * 4
