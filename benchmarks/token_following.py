@@ -171,7 +171,9 @@ def format_table(payload: dict) -> str:
         "init states with >= 2 feasible modes (executed mode: nearest centroid's majority mode). "
         f"Success metric: {payload['metric']}; `uniform` is the mean over tokens, `baseline` the "
         f"use_token=False policy on the same samples. Distinctness: between / within-token EE-path "
-        f"distance on {c['distinct_init_states']} eval init states. Seed {c['seed']}.",
+        f"distance on {c['distinct_init_states']} eval init states. Seed {c['seed']}, one "
+        "run per cell: read differences below ~0.05 as noise. `following (successful eps)` "
+        "counts few episodes where success is low (counts in the JSON).",
         "",
         "| suite | variant | following | following (successful eps) | success uniform | "
         "success oracle | success baseline | distinctness | SFT steps (best) |",
@@ -188,18 +190,23 @@ def format_table(payload: dict) -> str:
     names = payload["config"]["variants"]
     if len(payload["suites"]) > 1:
         for name in names:
-            rows = [by_var[name] for by_var in payload["suites"].values() if name in by_var]
+            suites = [s for s, by_var in payload["suites"].items() if name in by_var]
+            if len(suites) < 2:
+                continue
+            rows = [payload["suites"][s][name] for s in suites]
             m = {k: np.nanmean([r[k] for r in rows]) for k in
                  ("following", "following_successful", "success_uniform", "success_oracle",
                   "success_baseline", "distinctness")}
             lines.append(
-                f"| **mean** | **{name}** | **{m['following']:.3f}** | "
+                f"| **mean ({', '.join(suites)})** | **{name}** | **{m['following']:.3f}** | "
                 f"{m['following_successful']:.3f} | {m['success_uniform']:.3f} | "
                 f"{m['success_oracle']:.3f} | {m['success_baseline']:.3f} | "
                 f"{m['distinctness']:.2f} | |")
     lines += ["", "Variants: " + "; ".join(f"`{n}` = {VARIANTS[n] or 'the warm-up before'}"
                                            for n in names) + ".",
-              "", f"Command: `{payload['command']}`; wall time {payload['seconds']:.0f} s.", ""]
+              "", f"Command: `{payload['command']}`; "
+              + ("summed wall time of the merged runs " if "merged_from" in payload
+                 else "wall time ") + f"{payload['seconds']:.0f} s.", ""]
     return "\n".join(lines)
 
 
