@@ -1,0 +1,310 @@
+"""Token following after warm-up: do episodes execute the mode their token stands for?
+
+For every suite (``--suites``) and every warm-up variant (``--variants``):
+
+1. expert demos on the *train* init states (``--demos-per-task`` per task; ``modes``
+   as the variant says: one sampled mode per init state, or every feasible mode of each
+   init state);
+2. tokens: per-task K-means (``--K``), the default encoder;
+3. warm-up SFT of the token-conditioned policy as the variant says, and of the
+   baseline (``use_token=False``) on the very same samples (shared between variants
+   whose samples are the same);
+4. on the first ``--eval-init-states`` *eval* init states of every task (disjoint from
+   train), argmax actions:
+
+   * **following**: :func:`~torchrl_extoken.evaluation.token_following` over the
+     fixed-token sweep (every token on every init state; only init states with two or
+     more feasible modes count), over all episodes and over successful ones;
+   * **success**: the sweep's mean (the expected success of a uniform token), the
+     oracle best-of-K (an upper bound), and the baseline;
+   * **distinctness**: :func:`~torchrl_extoken.evaluation.token_distinctness`
+     (between / within-token end-effector path distance, ``--distinct-init-states``).
+
+Variants (``VARIANTS``): ``before`` is the warm-up of ``benchmarks/warmup_eval.py`` before
+this benchmark existed; the others change one lever (or a combination) of it.
+
+Writes ``--out/--name.json`` (every number, rewritten after each variant) and
+``--out/--name.md`` (the tables). ``--merge`` joins the files of several runs (e.g. one
+per suite, run in parallel) into one, with a before / after table.
+
+Usage::
+
+    python benchmarks/token_following.py --suites spatial object --variants before queries
+    python benchmarks/token_following.py --name token_following   # all suites, before / after
+    python benchmarks/token_following.py --merge screen_spatial screen_object --name token_following
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_extoken.envs.suites import SUITES
+from torchrl_extoken.evaluation import (
+    SUCCESS_METRIC,
+    evaluate,
+    evaluate_tokens,
+    token_distinctness,
+    token_following,
+)
+from torchrl_extoken.recipes import (
+    command_line,
+    make_book,
+    make_demos,
+    make_warmup,
+    source_fingerprint,
+    versions,
+    write_results,
+)
+from torchrl_extoken.tokens import StatePathEncoder
+
+#: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
+BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
+          "early_stopping": None, "net_kwargs": {"token_input": "slot"},
+          "resample": "arc_length"}
+VARIANTS = {
+    "before": {},
+    # the whole pipeline as it was: also the encoder's earlier time resampling
+    "before_time": {"resample": "time"},
+    "early_stop": {"steps": 6000, "early_stopping": 4},
+    "multimode": {"demo_modes": "all"},
+    "queries": {"net_kwargs": {"token_input": "queries"}},
+    "all_demos": {"demos_used": "all"},
+    "subset6": {"per_cluster": 6},
+    "multimode_queries": {"demo_modes": "all", "net_kwargs": {"token_input": "queries"}},
+    "multimode_all": {"demo_modes": "all", "demos_used": "all"},
+    "multimode_all_queries": {"demo_modes": "all", "demos_used": "all",
+                              "net_kwargs": {"token_input": "queries"}},
+    "multimode_all_queries_es": {"demo_modes": "all", "demos_used": "all",
+                                 "net_kwargs": {"token_input": "queries"}, "steps": 6000,
+                                 "early_stopping": 4},
+}
+
+
+def variant_config(name: str) -> dict:
+    """The full warm-up settings of a variant."""
+    if name not in VARIANTS:
+        raise ValueError(f"Unknown variant {name!r}; expected one of {sorted(VARIANTS)}.")
+    return {**BEFORE, **VARIANTS[name]}
+
+
+def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
+    """Every variant of one suite (demos, books and baselines shared where equal).
+
+    ``out`` is filled variant by variant, and ``save()`` is called after each.
+    """
+    seed, K = args.seed, args.K
+    demos, books, baselines = {}, {}, {}
+    ev = dict(n_init_states=args.eval_init_states, seed=seed, progress=False)
+    for name in args.variants:
+        cfg = variant_config(name)
+        t0 = time.perf_counter()
+        bar.set_postfix_str(f"{suite}/{name}: demos")
+        if cfg["demo_modes"] not in demos:
+            demos[cfg["demo_modes"]] = make_demos(suite, args.demos_per_task, seed=seed,
+                                                  modes=cfg["demo_modes"], progress=False)
+        book_key = (cfg["demo_modes"], cfg["resample"])
+        if book_key not in books:
+            books[book_key] = make_book(demos[cfg["demo_modes"]], K, seed=seed,
+                                        encoder=StatePathEncoder(resample=cfg["resample"]))
+        ds, book = demos[cfg["demo_modes"]], books[book_key]
+        data_key = (cfg["demo_modes"], cfg["resample"], cfg["demos_used"], cfg["per_cluster"],
+                    cfg["steps"], cfg["early_stopping"])
+        need_baseline = data_key not in baselines
+        bar.set_postfix_str(f"{suite}/{name}: SFT")
+        run = make_warmup(ds, book, chunk_size=8, per_cluster=cfg["per_cluster"],
+                          steps=cfg["steps"], batch_size=64, lr=1e-3, seed=seed,
+                          demos_used=cfg["demos_used"], early_stopping=cfg["early_stopping"],
+                          val_every=200, net_kwargs=cfg["net_kwargs"],
+                          baseline=need_baseline, progress=False)
+        tok = run.policies["extoken"]
+        bar.set_postfix_str(f"{suite}/{name}: eval")
+        sweep = evaluate_tokens(tok, suite, K, record_paths=True, **ev)
+        if need_baseline:
+            baselines[data_key] = evaluate(run.policies["baseline"], suite, tokens=None, **ev).mean
+        follow = token_following(sweep, book, ds)
+        follow_ok = token_following(sweep, book, ds, episodes="success")
+        bar.set_postfix_str(f"{suite}/{name}: distinctness")
+        dist = token_distinctness(tok, suite, K, split="eval",
+                                  n_init_states=args.distinct_init_states, seed=seed,
+                                  progress=False)
+        res = run.results["extoken"]
+        out[name] = {
+            "config": cfg,
+            "following": follow.following,
+            "following_successful": follow_ok.following,
+            "following_detail": follow.to_dict(),
+            "success_uniform": float(sweep.success.float().mean()),
+            "success_oracle": sweep.oracle().mean,
+            "success_baseline": baselines[data_key],
+            "success_per_token": sweep.to_dict()["success_per_token"],
+            "distinctness": dist.ratio,
+            "distinctness_detail": dist.to_dict(),
+            "sft": {"steps_done": res.steps, "best_step": res.best_step,
+                    "stopped_early": res.stopped_early, "val_history": res.val_history,
+                    "final_loss_bc": float(np.mean([h["loss_bc"] for h in res.history[-3:]])),
+                    "n_samples": int(run.data.batch_size[0])},
+            "demos": {"modes": cfg["demo_modes"], "n": len(ds),
+                      "expert_success": float(ds.td["success"].float().mean())},
+            "seconds": round(time.perf_counter() - t0, 1),
+        }
+        bar.update()
+        tqdm.write(f"{suite}/{name}: following {follow.following:.3f} (successful "
+                   f"{follow_ok.following:.3f}), success {out[name]['success_uniform']:.3f} vs "
+                   f"baseline {baselines[data_key]:.3f}, distinctness {dist.ratio:.2f}, "
+                   f"{out[name]['seconds']} s")
+        save()
+    return out
+
+
+def format_table(payload: dict) -> str:
+    """Markdown: one row per (suite, variant)."""
+    c = payload["config"]
+    lines = [
+        f"Token following after warm-up: on {c['eval_init_states']} eval init states per task "
+        f"(disjoint from train), every token (K={c['K']}) with argmax actions; following counts "
+        "init states with >= 2 feasible modes (executed mode: nearest centroid's majority mode). "
+        f"Success metric: {payload['metric']}; `uniform` is the mean over tokens, `baseline` the "
+        f"use_token=False policy on the same samples. Distinctness: between / within-token EE-path "
+        f"distance on {c['distinct_init_states']} eval init states. Seed {c['seed']}, one "
+        "run per cell: read differences below ~0.05 as noise. `following (successful eps)` "
+        "counts few episodes where success is low (counts in the JSON).",
+        "",
+        "| suite | variant | following | following (successful eps) | success uniform | "
+        "success oracle | success baseline | distinctness | SFT steps (best) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for suite, by_var in payload["suites"].items():
+        for name, r in by_var.items():
+            best = r["sft"]["best_step"]
+            steps = f"{r['sft']['steps_done']}" + (f" ({best})" if best is not None else "")
+            lines.append(
+                f"| {suite} | {name} | {r['following']:.3f} | {r['following_successful']:.3f} | "
+                f"{r['success_uniform']:.3f} | {r['success_oracle']:.3f} | "
+                f"{r['success_baseline']:.3f} | {r['distinctness']:.2f} | {steps} |")
+    names = payload["config"]["variants"]
+    if len(payload["suites"]) > 1:
+        for name in names:
+            suites = [s for s, by_var in payload["suites"].items() if name in by_var]
+            if len(suites) < 2:
+                continue
+            rows = [payload["suites"][s][name] for s in suites]
+            m = {k: np.nanmean([r[k] for r in rows]) for k in
+                 ("following", "following_successful", "success_uniform", "success_oracle",
+                  "success_baseline", "distinctness")}
+            lines.append(
+                f"| **mean ({', '.join(suites)})** | **{name}** | **{m['following']:.3f}** | "
+                f"{m['following_successful']:.3f} | {m['success_uniform']:.3f} | "
+                f"{m['success_oracle']:.3f} | {m['success_baseline']:.3f} | "
+                f"{m['distinctness']:.2f} | |")
+    lines += ["", "Variants: " + "; ".join(f"`{n}` = {VARIANTS[n] or 'the warm-up before'}"
+                                           for n in names) + ".",
+              "", f"Command: `{payload['command']}`; "
+              + ("summed wall time of the merged runs " if "merged_from" in payload
+                 else "wall time ") + f"{payload['seconds']:.0f} s.", ""]
+    return "\n".join(lines)
+
+
+def merge(out: Path, names: list[str], name: str, before: str, after: str) -> dict:
+    """Joins the per-suite result files ``out/<names>.json`` into ``out/<name>.json|md``.
+
+    Adds a before / after table: variant ``before`` against variant ``after`` per suite.
+    """
+    import json
+
+    parts = [json.loads((out / f"{n}.json").read_text()) for n in names]
+    payload = {**parts[0], "benchmark": "token_following", "command": command_line(),
+               "merged_from": [f"{n}.json" for n in names], "suites": {}, "variants": {},
+               "part_commands": [p["command"] for p in parts],
+               "seconds": sum(p.get("seconds", 0.0) for p in parts)}
+    variants = []
+    for p in parts:
+        for suite, by_var in p["suites"].items():
+            payload["suites"].setdefault(suite, {}).update(by_var)
+        payload["variants"].update(p["variants"])
+        variants += [v for v in p["config"]["variants"] if v not in variants]
+    payload["config"] = {**parts[0]["config"], "variants": variants,
+                         "suites": list(payload["suites"])}
+    payload["before_after"] = {"before": before, "after": after, "suites": {}}
+    for suite, by_var in payload["suites"].items():
+        if before in by_var and after in by_var:
+            b, a = by_var[before], by_var[after]
+            payload["before_after"]["suites"][suite] = {
+                k: {"before": b[k], "after": a[k]} for k in
+                ("following", "following_successful", "success_uniform", "success_oracle",
+                 "success_baseline", "distinctness")}
+    table = format_table(payload) + format_before_after(payload)
+    write_results(out, name, payload, table=table)
+    return payload
+
+
+def format_before_after(payload: dict) -> str:
+    """Markdown: the before / after rows per suite."""
+    ba = payload["before_after"]
+    lines = ["", f"### Before (`{ba['before']}`) / after (`{ba['after']}`)", "",
+             "| suite | following | following (successful) | success uniform | "
+             "success baseline (same samples) | distinctness |", "|---|---|---|---|---|---|"]
+    for suite, r in ba["suites"].items():
+        cells = " | ".join(f"{r[k]['before']:.3f} -> {r[k]['after']:.3f}" for k in
+                           ("following", "following_successful", "success_uniform",
+                            "success_baseline", "distinctness"))
+        lines.append(f"| {suite} | {cells} |")
+    return "\n".join(lines + [""])
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
+    p.add_argument("--variants", nargs="+", default=["before", "multimode_all_queries"],
+                   choices=list(VARIANTS))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demos-per-task", type=int, default=50)
+    p.add_argument("--K", type=int, default=6)
+    p.add_argument("--eval-init-states", type=int, default=10)
+    p.add_argument("--distinct-init-states", type=int, default=2)
+    p.add_argument("--out", default="results/token_following")
+    p.add_argument("--name", default="token_following")
+    p.add_argument("--merge", nargs="+", default=None, metavar="NAME",
+                   help="join the result files out/NAME.json of earlier runs into out/--name "
+                        "instead of running (with a before / after table)")
+    p.add_argument("--before", default="before", help="the before variant of --merge")
+    p.add_argument("--after", default="multimode_all_queries", help="the after variant of --merge")
+    args = p.parse_args(argv)
+    if args.merge:
+        print(format_before_after(merge(Path(args.out), args.merge, args.name, args.before,
+                                        args.after)))
+        return
+    torch.set_num_threads(1)
+    payload = {
+        "benchmark": "token_following",
+        "command": command_line(),
+        "metric": SUCCESS_METRIC,
+        "config": {k: v for k, v in vars(args).items() if k not in ("out", "name")},
+        "variants": {n: variant_config(n) for n in args.variants},
+        "versions": versions(),
+        "source_sha1": source_fingerprint(),
+        "suites": {},
+    }
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(args.suites) * len(args.variants), desc="token_following", unit="run")
+    def save():
+        # after every variant: an interrupted run keeps what it measured
+        payload["seconds"] = time.perf_counter() - t0
+        write_results(args.out, args.name, payload, table=format_table(payload))
+
+    for suite in args.suites:
+        run_suite(suite, args, bar, payload["suites"].setdefault(suite, {}), save)
+    bar.close()
+    payload["seconds"] = time.perf_counter() - t0
+    table = format_table(payload)
+    write_results(args.out, args.name, payload, table=table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
