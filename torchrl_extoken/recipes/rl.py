@@ -19,6 +19,7 @@ import dataclasses
 
 from ..envs.suites import get_suite
 from ..modules import TokenSelector
+from ..tokens import TokenBook
 from ..training import MODES, GRPOConfig, GRPOResult, train_grpo
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..validation import check_one_of
@@ -219,8 +220,13 @@ def prepare_rl(
     path = None if path is None else Path(path)
     demos = make_demos(suite, demos_per_task, seed=seed, tasks=tasks, progress=progress,
                        path=None if path is None else path / "demos")
-    book = make_book(demos, K, seed=seed,
-                     path=None if path is None else path / f"token_book_K{K}.pt")
+    book_path = None if path is None else path / f"token_book_K{K}.pt"
+    if book_path is not None and book_path.exists():
+        # the cached book, not a refit: the cached warm-up was trained on its labels, even
+        # if the default encoder has changed since (the book keeps its own config)
+        book = TokenBook.load(book_path)
+    else:
+        book = make_book(demos, K, seed=seed, path=book_path)
     warmup = make_warmup(demos, book, steps=warmup_steps, seed=seed, instruction="task_id",
                          demos_used="all", decoding="mean", progress=progress,
                          baseline=baseline,
