@@ -287,7 +287,7 @@ def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
     before = sampled_success()
     cfg = GRPOConfig(collector="single", rollouts_per_step=64, steps=10, tasks=[0], train_init_states=n_states,
                      lr=3e-4, epochs=4, minibatch_size=256, eval_every=0, eval_init_states=1,
-                     progress=False, seed=0)
+                     progress=False, seed=0, sampling="bins")
     result = train_grpo(cfg, actor)
     after = sampled_success()
     kept = [row["train/groups_kept"] for row in result.history]

@@ -48,15 +48,17 @@ class GRPOConfig:
     """RL steps"""
     temperature: float = 1.0
     """sampling temperature of the rollouts (also in the loss: the ratio starts at 1)"""
-    sampling: str = "bins"
-    """rollout distribution of the bin head: "bins" (the categoricals) or "gaussian"
-    (a Normal of std noise_std around the expected bin value, the "mean" decoding)"""
+    sampling: str = "gaussian"
+    """rollout distribution of the bin head: "gaussian" (a Normal of std noise_std around
+    the expected bin value, i.e. centred on the "mean" decoding that evaluation deploys)
+    or "bins" (the categoricals themselves, the peers' token sampling)"""
     noise_std: float = 0.1
     """std of the "gaussian" rollout distribution, in action units of the [-1, 1] box"""
     log_prob_level: str = "element"
     """"element": one PPO ratio per action token (SimpleVLA-RL); "chunk": one per decision"""
-    lr: float = 1e-4
-    """policy learning rate (Adam)"""
+    lr: float = 3e-5
+    """policy learning rate (Adam); 3e-5 keeps the per-element approximate KL of the
+    gaussian rollouts near 0.01 (1e-4 reached 0.07-0.5 and fell; "bins" suits 1e-4)"""
     anneal_lr: bool = False
     """decay the learning rate linearly to 0 at the last step (CleanRL's anneal_lr)"""
     epochs: int = 4
