@@ -236,6 +236,7 @@ def arm_config(method: str, settings: dict, seed: int, out) -> GRPOConfig:
         rollout_filter=m.get("filter"), tokens=MODES[m["mode"]],
         eval_every=s["measure_every"], checkpoint_every=s["measure_every"],
         eval_init_states=s["eval_init_states"], seed=seed, out=str(out), progress=False,
+        collector="single",  # the collector the recorded cells ran with
         **GRPO)
 
 

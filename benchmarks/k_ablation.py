@@ -69,7 +69,9 @@ def make_cell_fn(out: Path, progress: bool):
         config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["steps"],
                             rollouts_per_step=s["budget"], eval_every=s["eval_every"],
                             eval_init_states=s["eval_init_states"], seed=cell.seed,
-                            out=str(cell.scratch), progress=progress, **s["grpo"])
+                            out=str(cell.scratch), progress=progress,
+                            collector="single",  # one collector for every mode and cell
+                            **s["grpo"])
         result, actor, _ = run_mode("extoken", start.warmup, config, selector=start.selector)
         actor.set_distribution(decoding="mean")
         sweep = evaluate_tokens(actor, s["suite"], tasks=s["tasks"],

@@ -84,7 +84,9 @@ def make_cell_fn(out, progress: bool):
         config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["steps"],
                             rollouts_per_step=p["budget"], eval_every=s["eval_every"],
                             eval_init_states=s["eval_init_states"], seed=cell.seed,
-                            out=str(cell.scratch), progress=progress, **s["grpo"])
+                            out=str(cell.scratch), progress=progress,
+                            collector="single",  # one collector for every mode and cell
+                            **s["grpo"])
         result, _, _ = run_mode(p["method"], start.warmup, config, selector=start.selector)
         evals = result.evals
         return {

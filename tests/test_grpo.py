@@ -368,3 +368,34 @@ def test_extoken_mode_bad_input():
     with pytest.raises(ValueError, match="K"):
         train_grpo(GRPOConfig(tokens="selector", **cfg), actor,
                    selector=_biased_selector(K=4, token=0))
+
+
+def test_multisync_batches_are_reproducible_in_the_trainers_order():
+    # the trainer builds its iterator once, then reseeds before every step; the workers'
+    # trajectories then arrive in a varying order, which canonical_order fixes
+    from torchrl_extoken.training.grpo_collection import _seed_step, canonical_order
+
+    def collect():
+        cfg = GRPOConfig(rollouts_per_step=16, group_size=G, tasks=[0, 1],
+                         collector="multisync", num_workers=2)
+        collector, _ = make_grpo_collector(cfg, _actor())
+        try:
+            iterator, batches = iter(collector), []
+            for step in range(2):
+                _seed_step(collector, cfg, step)
+                with set_exploration_type(ExplorationType.RANDOM):
+                    batches.append(canonical_order(next(iterator).reshape(-1)))
+        finally:
+            collector.shutdown()
+        return batches
+
+    for a, b in zip(collect(), collect()):
+        assert torch.equal(a["action"], b["action"])
+        assert torch.equal(a["group_id"], b["group_id"])
+
+
+def test_auto_collector_is_multisync_except_with_the_selector():
+    assert GRPOConfig().resolved_collector == "multisync"
+    assert GRPOConfig(tokens="selector").resolved_collector == "single"
+    assert GRPOConfig(rollouts_per_step=24, group_size=8).resolved_collector == "single"
+    assert GRPOConfig(collector="parallel").resolved_collector == "parallel"

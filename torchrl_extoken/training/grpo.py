@@ -61,6 +61,7 @@ from .grpo_collection import (
     _interface,
     _max_decisions,
     _seed_step,
+    canonical_order,
     grpo_env_factories,
     make_grpo_collector,
     make_grpo_env,
@@ -292,6 +293,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 batch = next(iterator)
             row["time/collect"] = time.perf_counter() - t0
             batch = batch.reshape(-1)
+            if config.resolved_collector == "multisync":
+                batch = canonical_order(batch)  # workers' arrival order varies
             summary = trajectory_summary(batch)
             interactions += int(summary["env_steps"].sum())
             row["train/success"] = float(summary["success"].mean())

@@ -148,12 +148,13 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None):
     frames = B * _max_decisions(config, _interface(actor).chunk_size)
     common = dict(total_frames=-1, trajs_per_batch=B, traj_format="cat",
                   reset_at_each_iter=True)
-    if config.collector == "multisync":
+    kind = config.resolved_collector
+    if kind == "multisync":
         fns = grpo_env_factories(config, actor)
         collector = MultiSyncCollector(
             fns, actor, frames_per_batch=frames, cat_results="stack", **common)
         return collector, None
-    if config.collector == "parallel":
+    if kind == "parallel":
         # the token transform stays on the outer env, in this process (see the README)
         fns = grpo_env_factories(config, actor, tokens=False)
         # use_buffers=False: TorchRL's shared-buffer mode spin-polls, which costs a core
@@ -294,6 +295,37 @@ def trajectory_summary(batch, group_key="group_id") -> dict:
     if steps is not None:
         out["env_steps"] = steps.reshape(-1)[ends]
     return out
+
+
+def canonical_order(batch, group_key="group_id", traj_key=("collector", "traj_ids")):
+    """The decisions of a collected batch sorted by (group, trajectory), stably.
+
+    ``MultiSyncCollector`` concatenates the workers' trajectories in the order they
+    arrive, which varies from run to run; the trajectories themselves do not. The PPO
+    minibatches are drawn by position, so without a fixed order two runs with one seed
+    would train on different minibatches. Decisions keep their order within a trajectory.
+
+    Args:
+        batch (TensorDictBase): a flat ``traj_format="cat"`` batch.
+
+    Keyword Args:
+        group_key, traj_key (NestedKey): the group and trajectory id entries.
+
+    Returns:
+        the reordered batch.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> b = TensorDict({"group_id": torch.tensor([[1], [1], [0]]),
+        ...                 ("collector", "traj_ids"): torch.tensor([5, 5, 2]),
+        ...                 "x": torch.tensor([10, 11, 12])}, [3])
+        >>> canonical_order(b)["x"].tolist()
+        [12, 10, 11]
+    """
+    traj = batch.get(traj_key).reshape(-1).long()
+    group = batch.get(group_key).reshape(-1).long()
+    key = (group - group.min()) * (int(traj.max() - traj.min()) + 1) + (traj - traj.min())
+    return batch[torch.sort(key, stable=True).indices]
 
 
 def _step_seed(seed: int, step: int) -> int:

@@ -9,7 +9,7 @@ from ..envs import get_suite
 
 __all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS"]
 
-COLLECTORS = ("single", "parallel", "multisync")
+COLLECTORS = ("auto", "single", "parallel", "multisync")
 
 
 @dataclass
@@ -97,10 +97,11 @@ class GRPOConfig:
     """eval init states per task (from the eval split, disjoint from train)"""
     eval_decoding: str = "mean"
     """greedy decoding of the bin head at evaluation: mean (expected bin) or argmax"""
-    collector: str = "single"
-    """single: one batched env in this process (exactly reproducible, the default);
-    multisync: MultiSyncCollector(num_workers), the fastest on 2 cores but not yet
-    reproducible run to run; parallel: ParallelEnv(num_workers)"""
+    collector: str = "auto"
+    """auto (default): multisync where it applies (the fastest on 2 cores), else single;
+    multisync: MultiSyncCollector(num_workers); single: one batched env in this process;
+    parallel: ParallelEnv(num_workers). All are reproducible run to run and on resume.
+    tokens="selector" runs single or parallel (the selector lives in this process)"""
     num_workers: int = 2
     """worker processes for the parallel and multisync collectors"""
     seed: int = 0
@@ -120,6 +121,18 @@ class GRPOConfig:
     def paper(cls, **overrides) -> GRPOConfig:
         """The peers' scale: 64 initial states x 8 = 512 rollouts per step, 100 steps."""
         return cls(**{"rollouts_per_step": 512, "steps": 100, **overrides})
+
+    @property
+    def resolved_collector(self) -> str:
+        """The collector ``"auto"`` stands for: ``"multisync"`` unless the token selector
+        runs in this process (``tokens="selector"``) or the groups of a step do not split
+        evenly over ``num_workers``; then ``"single"``."""
+        if self.collector != "auto":
+            return self.collector
+        if self.tokens == "selector" or self.num_workers < 2 or \
+                (self.rollouts_per_step // max(self.group_size, 1)) % self.num_workers:
+            return "single"
+        return "multisync"
 
     @property
     def groups_per_step(self) -> int:
@@ -159,7 +172,7 @@ class GRPOConfig:
                 raise ValueError("tokens='selector' needs token_assignment='per_group' (a "
                                  "token's reward is its group's mean success), got "
                                  f"{self.token_assignment!r}.")
-            if self.collector == "multisync":
+            if self.resolved_collector == "multisync":
                 raise ValueError("tokens='selector' runs the selector on the outer env, in "
                                  "this process: use collector='single' or 'parallel', not "
                                  "'multisync' (its workers would hold stale selector weights).")
@@ -182,9 +195,9 @@ class GRPOConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {list(allowed)}, got "
                                  f"{getattr(self, name)!r}.")
-        if self.collector != "single" and self.groups_per_step % self.num_workers:
+        if self.resolved_collector != "single" and self.groups_per_step % self.num_workers:
             raise ValueError(
-                f"collector={self.collector!r} splits the {self.groups_per_step} groups of a "
+                f"collector={self.resolved_collector!r} splits the {self.groups_per_step} groups of a "
                 f"step over num_workers={self.num_workers} workers: make groups_per_step a "
                 "multiple of num_workers."
             )
