@@ -165,7 +165,18 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
     rows = [[str(m)] + [_ci([_result(c, "final_success") for c in groups[(m, b)]])
                         if (m, b) in groups else NA for b in budgets] for m in methods]
     lines += _table(["method"] + [f"budget={b}" for b in budgets], rows)
-    lines += ["", f"Interactions to reach success >= {_f(ctx.threshold, 2)} on the seed-mean "
+    threshold, what = ctx.threshold, "set by --threshold"
+    if threshold is None:
+        # the paper's question: how many interactions does each method need to reach the
+        # reference's final success at its largest budget
+        top = max((b for m, b in groups if m == ctx.reference), key=_order, default=None)
+        if top is None:
+            threshold, what = 0.5, f"no {ctx.reference} cells: the fallback 0.5"
+        else:
+            threshold = mean_ci([_result(c, "final_success")
+                                 for c in groups[(ctx.reference, top)]]).mean
+            what = f"{ctx.reference}@{top}'s seed-mean final success"
+    lines += ["", f"Interactions to reach success >= {_f(threshold, 3)} ({what}) on the seed-mean "
               f"curve (trailing mean over {ctx.window} evaluation(s)); ratio = reference "
               f"({ctx.reference}) interactions / method interactions at the same budget "
               "(> 1: fewer interactions than the reference):", ""]
@@ -173,11 +184,11 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
     for key, group in groups.items():
         xs, ys = zip(*(_curve(c, "success") for c in group))
         band = curve_bands(xs, ys)
-        reached[key] = interactions_to_threshold(band.x, band.mean, ctx.threshold,
+        reached[key] = interactions_to_threshold(band.x, band.mean, threshold,
                                                  window=ctx.window)
     rows = []
     for (m, b), group in groups.items():
-        per_seed = [interactions_to_threshold(*_curve(c, "success"), ctx.threshold,
+        per_seed = [interactions_to_threshold(*_curve(c, "success"), threshold,
                                               window=ctx.window) for c in group]
         ref = reached.get((ctx.reference, b))
         ratio = interactions_ratio(ref, reached[(m, b)]) if (ctx.reference, b) in groups else None
@@ -185,14 +196,25 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
                      else "not reached", f"{sum(p is not None for p in per_seed)}/{len(group)}",
                      _f(ratio, 2)])
     lines += _table(["method", "budget", "interactions", "seeds reaching", "ratio"], rows)
-    fig = Figure(figsize=(5 * len(budgets), 3.6))
+    by_steps = all("steps" in c["result"]["curve"] for c in cells)
+    rows_ = 2 if by_steps else 1
+    fig = Figure(figsize=(5 * len(budgets), 3.6 * rows_))
     for i, b in enumerate(budgets):
-        ax = fig.add_subplot(1, len(budgets), i + 1)
+        ax = fig.add_subplot(rows_, len(budgets), i + 1)
         _band_axes(ax, {k: v for k, v in groups.items() if k[1] == b}, "success",
                    lambda k: str(k[0]))
-        ax.axhline(ctx.threshold, color="grey", lw=0.8, ls="--")
+        ax.axhline(threshold, color="grey", lw=0.8, ls="--")
         ax.set_title(f"budget={b}")
         ax.set_ylabel("eval success")
+        if by_steps:  # the same curves against RL steps
+            ax = fig.add_subplot(rows_, len(budgets), len(budgets) + i + 1)
+            for key, group in ((k, v) for k, v in groups.items() if k[1] == b):
+                band = curve_bands([c["result"]["curve"]["steps"] for c in group],
+                                   [c["result"]["curve"]["success"] for c in group])
+                line, = ax.plot(band.x, band.mean, label=str(key[0]))
+                ax.fill_between(band.x, band.lo, band.hi, color=line.get_color(), alpha=0.2)
+            ax.set(xlabel="RL step", ylabel="eval success")
+            ax.legend(fontsize="small")
     fig.tight_layout()
     lines += ["", ctx.plot(fig, "sample_efficiency.png")]
     return lines
@@ -377,8 +399,9 @@ def main(argv=None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", default="results", help="folder searched for cells/*.json")
     parser.add_argument("--out", default=str(Path(__file__).parent / "RESULTS.md"))
-    parser.add_argument("--threshold", type=float, default=0.5,
-                        help="success level for interactions-to-threshold")
+    parser.add_argument("--threshold", type=float, default=None,
+                        help="success level for interactions-to-threshold (default: the "
+                             "reference method's final success at its largest budget)")
     parser.add_argument("--window", type=int, default=1,
                         help="trailing mean over this many evaluations before the threshold test")
     parser.add_argument("--reference", default="grpo",
