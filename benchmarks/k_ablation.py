@@ -43,7 +43,6 @@ SCALES = {
     "paper": dict(suite="spatial", tasks=None, budget=512, steps=100, seeds=[0, 1, 2],
                   eval_every=10, eval_init_states=50, demos_per_task=50, warmup_steps=6000),
 }
-GRPO = RECIPE_GRPO  # shared with every recipe benchmark
 
 
 def make_grid(scale: str, spec: dict | None = None) -> Grid:
@@ -51,7 +50,7 @@ def make_grid(scale: str, spec: dict | None = None) -> Grid:
     s = SCALES[scale] if spec is None else spec
     settings = {k: v for k, v in s.items() if k not in ("seeds", "Ks")}
     return Grid(BENCHMARK, {"K": s.get("Ks", KS), "seed": s["seeds"]},
-                {**settings, "grpo": GRPO})
+                {**settings, "grpo": RECIPE_GRPO})
 
 
 def make_cell_fn(out: Path, progress: bool):
@@ -83,9 +82,7 @@ def make_cell_fn(out: Path, progress: bool):
             "final_success": evals[-1]["success"],
             "initial_success": evals[0]["success"],
             "oracle_success": float(oracle),
-            "curve": {"interactions": [e["interactions"] for e in evals],
-                      "steps": [e["step"] for e in evals],
-                      "success": [e["success"] for e in evals]},
+            "curve": result.eval_curve(),
             "effective_K": [start.book.num_tokens(t) for t in start.book.tasks],
             "selector_warmup_accuracy": start.selector_warmup.train_accuracy,
             "wall_time": result.wall_time,

@@ -57,7 +57,6 @@ SCALES = {
                   seeds=[0, 1, 2], eval_every=10, eval_init_states=50, demos_per_task=50,
                   warmup_steps=6000),
 }
-GRPO = RECIPE_GRPO  # shared with every recipe benchmark
 
 
 def make_grid(scale: str, spec: dict | None = None) -> Grid:
@@ -65,7 +64,7 @@ def make_grid(scale: str, spec: dict | None = None) -> Grid:
     s = SCALES[scale] if spec is None else spec
     settings = {k: v for k, v in s.items() if k not in ("budgets", "seeds")}
     return Grid(BENCHMARK, {"method": METHODS, "budget": s["budgets"], "seed": s["seeds"]},
-                {**settings, "grpo": GRPO, "K": 6})
+                {**settings, "grpo": RECIPE_GRPO, "K": 6})
 
 
 def make_cell_fn(out, progress: bool):
@@ -92,9 +91,7 @@ def make_cell_fn(out, progress: bool):
         return {
             "final_success": evals[-1]["success"],
             "initial_success": evals[0]["success"],
-            "curve": {"interactions": [e["interactions"] for e in evals],
-                      "steps": [e["step"] for e in evals],
-                      "success": [e["success"] for e in evals]},
+            "curve": result.eval_curve(),
             "train_success": [h["train/success"] for h in result.history],
             "groups_kept": [h["train/groups_kept"] for h in result.history],
             "wall_time": result.wall_time,

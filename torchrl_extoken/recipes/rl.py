@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from pathlib import Path
 
 from ..envs.suites import get_suite
 from ..modules import TokenSelector
@@ -23,7 +24,7 @@ from ..tokens import TokenBook
 from ..training import MODES, GRPOConfig, GRPOResult, train_grpo
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..validation import check_one_of
-from .factories import WarmupRun
+from .factories import WarmupRun, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
            "RECIPE_GRPO"]
@@ -213,10 +214,6 @@ def prepare_rl(
         >>> sorted(start.warmup.policies), start.selector.num_tokens
         (['baseline', 'extoken'], 2)
     """
-    from pathlib import Path
-
-    from .factories import make_book, make_demos, make_warmup
-
     path = None if path is None else Path(path)
     demos = make_demos(suite, demos_per_task, seed=seed, tasks=tasks, progress=progress,
                        path=None if path is None else path / "demos")

@@ -272,7 +272,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
         _log(logger, {"eval/success": evals[-1]["success"]}, 0)
 
     collector, env = make_grpo_collector(_collection_config(config), actor, selector=selector)
-    chunk = _interface(actor).chunk_size
+    chunk, token_key = _interface(actor).chunk_size, _interface(actor).token_key
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
                           keep_return_bounds=config.keep_return_bounds)
@@ -323,8 +323,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
                 row["train/skipped"] = 0
             if selector_trainer is not None:
-                row.update(_selector_step(selector_trainer, batch, step,
-                                          _interface(actor).token_key))
+                row.update(_selector_step(selector_trainer, batch, step, token_key))
             row["time/update"] = time.perf_counter() - t0
             # ---- evaluate
             if (config.eval_every and (step + 1) % config.eval_every == 0) or \

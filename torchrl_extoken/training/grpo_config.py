@@ -233,3 +233,20 @@ class GRPOResult:
         """A JSON-ready dict."""
         return {"config": dataclasses.asdict(self.config), "history": self.history,
                 "evals": self.evals, "wall_time": self.wall_time}
+
+    def eval_curve(self) -> dict:
+        """The greedy eval success over training, as benchmark cells record it.
+
+        Returns:
+            ``{"interactions": [...], "steps": [...], "success": [...]}``, one entry per
+            evaluation (the first before any update).
+
+        Example:
+            >>> r = GRPOResult([], [{"step": 0, "interactions": 0, "success": 0.5}],
+            ...                GRPOConfig(), {})
+            >>> r.eval_curve()
+            {'interactions': [0], 'steps': [0], 'success': [0.5]}
+        """
+        return {"interactions": [e["interactions"] for e in self.evals],
+                "steps": [e["step"] for e in self.evals],
+                "success": [e["success"] for e in self.evals]}
