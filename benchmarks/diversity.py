@@ -374,7 +374,7 @@ def make_grids(settings: dict, methods=None, coverage_methods=None) -> tuple[Gri
 
 
 def run(settings: dict, out, *, scale: str = "small", methods=None, coverage_methods=None,
-        argv=None, progress: bool = True) -> dict:
+        argv=None, progress: bool = True, shard=None) -> dict:
     """Runs (or resumes) every diversity and coverage cell of ``settings`` under ``out``.
 
     Args:
@@ -385,6 +385,8 @@ def run(settings: dict, out, *, scale: str = "small", methods=None, coverage_met
     Keyword Args:
         scale (str): the scale recorded in the cells.
         methods, coverage_methods (list of str, optional): a subset of the methods.
+        shard (tuple of int, optional): ``(index, count)``: this process's share of each
+            grid (see :func:`~torchrl_extoken.recipes.run_cells`).
 
     Returns:
         ``{"diversity": records, "coverage": records}``.
@@ -409,9 +411,9 @@ def run(settings: dict, out, *, scale: str = "small", methods=None, coverage_met
     if pending:  # before the first cell, so that no cell's wall time includes the warm-up
         start_of(settings)
     cov = run_cells(coverage, make_coverage_fn(start_of, out / "plots", progress),
-                    out / "coverage", scale=scale, argv=argv, progress=progress)
+                    out / "coverage", scale=scale, argv=argv, progress=progress, shard=shard)
     div = run_cells(diversity, make_diversity_fn(start_of, progress), out, scale=scale,
-                    argv=argv, progress=progress)
+                    argv=argv, progress=progress, shard=shard)
     return {"diversity": div, "coverage": cov}
 
 
@@ -424,7 +426,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     out = default_out(BENCHMARK, args.scale) if args.out is None else Path(args.out)
     return run(SCALES[args.scale], out, scale=args.scale, methods=args.methods, argv=argv,
-               progress=args.progress)
+               progress=args.progress, shard=args.shard)
 
 
 if __name__ == "__main__":

@@ -98,7 +98,7 @@ def main(argv=None) -> list[dict]:
     torch.set_num_threads(1)
     out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)
     return run_cells(make_grid(args.scale), make_cell_fn(out, args.progress), out,
-                     scale=args.scale, argv=argv, progress=args.progress)
+                     scale=args.scale, argv=argv, progress=args.progress, shard=args.shard)
 
 
 if __name__ == "__main__":

@@ -14,13 +14,16 @@ CI bands, final success, and interactions-to-threshold ratios against GRPO.
 
 Scales (budgets keep the paper's 1:2:4 ratio)::
 
-    small   spatial, 4 tasks, budgets 32/64/128, 20 steps, 3 seeds   (~1 h on 2 cores)
+    small   spatial, 4 tasks, budgets 64/128/256, 20 steps, 3 seeds  (~1 h on 2 cores, 2 shards)
     medium  spatial, all tasks, 128/256/512, 40 steps, 3 seeds       (several runs)
     paper   spatial, all tasks, 128/256/512, 100 steps, 3 seeds
 
 Usage::
 
     python benchmarks/sample_efficiency.py --scale small
+    # or one process per core, filling the same folder:
+    python benchmarks/sample_efficiency.py --scale small --shard 0/2 &
+    python benchmarks/sample_efficiency.py --scale small --shard 1/2
     python benchmarks/make_results.py
 """
 
@@ -47,8 +50,10 @@ METHODS = ["grpo", "uniform", "extoken"]
 
 #: the RL settings every cell of a scale shares (recorded in each cell)
 SCALES = {
-    "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budgets=[32, 64, 128], steps=20,
-                  seeds=[0, 1, 2], eval_every=5, eval_init_states=20, demos_per_task=50,
+    # 32/64/128 (results/archive/sample_efficiency_small_b32) moved no method beyond the
+    # noise of 80 eval episodes; #9's learning needed ~50 rollouts per task per step
+    "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budgets=[64, 128, 256], steps=20,
+                  seeds=[0, 1, 2], eval_every=5, eval_init_states=40, demos_per_task=50,
                   warmup_steps=3000),
     "medium": dict(suite="spatial", tasks=None, budgets=[128, 256, 512], steps=40,
                    seeds=[0, 1, 2], eval_every=10, eval_init_states=20, demos_per_task=50,
@@ -109,7 +114,7 @@ def main(argv=None) -> list[dict]:
     out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)
     grid = make_grid(args.scale)
     return run_cells(grid, make_cell_fn(out, args.progress), out, scale=args.scale,
-                     argv=argv, progress=args.progress)
+                     argv=argv, progress=args.progress, shard=args.shard)
 
 
 if __name__ == "__main__":

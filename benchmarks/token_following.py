@@ -83,6 +83,11 @@ VARIANTS = {
     "multimode_all_queries_es": {"demo_modes": "all", "demos_used": "all",
                                  "net_kwargs": {"token_input": "queries"}, "steps": 6000,
                                  "early_stopping": 4},
+    # FiLM: the token scales and shifts the trunk's features after every layer
+    "film_es": {"net_kwargs": {"token_input": "film"}, "steps": 6000, "early_stopping": 4},
+    "multimode_all_film_es": {"demo_modes": "all", "demos_used": "all",
+                              "net_kwargs": {"token_input": "film"}, "steps": 6000,
+                              "early_stopping": 4},
 }
 
 

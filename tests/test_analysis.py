@@ -184,7 +184,7 @@ import importlib.util  # noqa: E402
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from torchrl_extoken.recipes.cells import CELL_SCHEMA, Grid, load_cells, run_cells  # noqa: E402
+from torchrl_extoken.recipes.cells import CELL_SCHEMA, Grid, load_cells, parse_shard, run_cells  # noqa: E402
 
 
 def _files(folder: Path) -> list[str]:
@@ -244,6 +244,30 @@ def test_a_crash_mid_cell_leaves_no_cell_file_and_a_rerun_resumes(tmp_path, erro
                         progress=False)
     assert calls == [1, 2] and [r["result"]["x"] for r in records] == [0, 1, 2]
     assert _files(tmp_path / "cells") == ["seed=0.json", "seed=1.json", "seed=2.json"]
+
+
+def test_shards_split_a_grid_and_leave_each_others_files_alone(tmp_path):
+    grid = Grid("demo", {"seed": [0, 1, 2, 3, 4]})
+    calls = []
+    # another shard's writer is mid-write: its temporary file must survive this shard's start
+    (tmp_path / "cells").mkdir()
+    (tmp_path / "cells" / ".seed=1.json.abc.tmp").write_text("{")
+    (tmp_path / "cells" / ".seed=2.json.abc.tmp").write_text("{")
+    first = run_cells(grid, lambda c: calls.append(c.seed) or {"x": c.seed}, tmp_path,
+                      progress=False, shard=(0, 2))
+    assert calls == [0, 2, 4] and [r["result"]["x"] for r in first] == [0, 2, 4]
+    assert (tmp_path / "cells" / ".seed=1.json.abc.tmp").exists()
+    assert not (tmp_path / "cells" / ".seed=2.json.abc.tmp").exists()
+    calls.clear()
+    second = run_cells(grid, lambda c: calls.append(c.seed) or {"x": c.seed}, tmp_path,
+                       progress=False, shard=(1, 2))
+    assert calls == [1, 3] and [r["result"]["x"] for r in second] == [0, 1, 2, 3, 4]
+    assert parse_shard("1/2") == (1, 2) and parse_shard(None) is None
+    for bad in ("2/2", "a/b", "1"):
+        with pytest.raises(ValueError, match="I/N|index < count"):
+            parse_shard(bad)
+    with pytest.raises(ValueError, match=r"shard must be \(index, count\)"):
+        run_cells(grid, lambda c: {}, tmp_path, progress=False, shard=(0, 0))
 
 
 def test_cell_runner_bad_input(tmp_path):

@@ -353,8 +353,9 @@ class TestBadInput:
             ExTokenPolicyNet(instruction="task_id")
         with pytest.raises(ValueError, match=r"d_model \(30\) must be divisible by num_heads \(4\)"):
             ExTokenPolicyNet(d_model=30)
-        with pytest.raises(ValueError, match="token_input must be one of \\('slot', 'queries'\\), got 'film'"):
-            ExTokenPolicyNet(num_tokens=K, token_input="film")
+        with pytest.raises(ValueError, match="token_input must be one of \\('slot', 'queries', "
+                                             "'film'\\), got 'films'"):
+            ExTokenPolicyNet(num_tokens=K, token_input="films")
 
     @pytest.mark.parametrize("trunk", ["transformer", "mlp"])
     def test_token_input_queries(self, trunk):
@@ -377,6 +378,35 @@ class TestBadInput:
         recomputed = actor.get_dist(out.exclude(("vla_action", "logits"))).log_prob(out["action"])
         torch.testing.assert_close(recomputed, out["action_log_prob"], atol=1e-5, rtol=0)
 
+    @pytest.mark.parametrize("trunk", ["transformer", "mlp"])
+    def test_token_input_film(self, trunk):
+        """FiLM starts as the slot network, then a token can scale and shift the features."""
+        slot = ExTokenPolicyNet(num_tokens=K, chunk_size=H, trunk=trunk, seed=0)
+        film = ExTokenPolicyNet(num_tokens=K, chunk_size=H, trunk=trunk, seed=0, token_input="film")
+        assert set(film.state_dict()) - set(slot.state_dict()) == {"token_film.weight"}
+        film.load_state_dict({**slot.state_dict(), "token_film.weight": film.token_film.weight},
+                             strict=True)
+        td = _obs(3)
+        td["exploration_token"] = torch.tensor([[0], [1], [2]])
+        # zero FiLM tables: exactly the slot network's output
+        torch.testing.assert_close(film(td.clone())["vla_action", "logits"],
+                                   slot(td.clone())["vla_action", "logits"], atol=0, rtol=0)
+        # a sign flip of the features, for one token only: only its rows change
+        with torch.no_grad():
+            layers, _, width = film._film_shape
+            table = film.token_film.weight.view(K, layers, 2, width)
+            table[1, -1, 0] = -2.0  # gamma = -2: h * (1 - 2) = -h on the last layer
+        out = film(td.clone())["vla_action", "logits"]
+        ref = slot(td.clone())["vla_action", "logits"]
+        assert (out[1] - ref[1]).abs().max() > 1e-3
+        torch.testing.assert_close(out[[0, 2]], ref[[0, 2]], atol=0, rtol=0)
+        # the gradient reaches the table, and the log-prob is recomputed exactly
+        actor = ExTokenActor(net=film)
+        sample = actor(_obs(8))
+        actor.get_dist(sample.exclude(("vla_action", "logits"))).log_prob(sample["action"]).sum().backward()
+        assert film.token_film.weight.grad.abs().sum() > 0
+        base = ExTokenPolicyNet(num_tokens=K, use_token=False, chunk_size=H, token_input="film")
+        assert base.token_film is None
 
 # ----------------------------------------------------------------------------- chunked env
 class TestChunkedEnv:

@@ -33,8 +33,8 @@ __all__ = ["ExTokenPolicyNet", "ExTokenActor"]
 
 ActionHead = Literal["bins", "continuous"]
 Trunk = Literal["transformer", "mlp"]
-TokenInput = Literal["slot", "queries"]
-TOKEN_INPUTS = ("slot", "queries")
+TokenInput = Literal["slot", "queries", "film"]
+TOKEN_INPUTS = ("slot", "queries", "film")
 InstructionMode = Literal["hash", "task_id", "none"]
 
 TOKEN_KEY: NestedKey = "exploration_token"
@@ -80,7 +80,12 @@ class ExTokenPolicyNet(TensorDictModuleBase):
     ``trunk="mlp"`` (cheaper), the same embeddings are concatenated into an MLP.
     ``token_input="queries"`` adds a second, learned token embedding to *every* action
     query as well (to every chunk step's feature with the MLP), so each chunk step reads
-    the token directly instead of through attention to one slot.
+    the token directly instead of through attention to one slot. ``token_input="film"``
+    keeps the slot and also modulates the trunk's features after every layer,
+    ``h * (1 + gamma_l(token)) + beta_l(token)`` (FiLM, as RT-1 conditions on language):
+    a token can then flip the sign of a layout-dependent feature, which "go round the
+    obstacle on the left / on the right" needs and an added embedding learns poorly. The
+    FiLM tables start at zero, so the untrained network is the slot network.
 
     **Outputs.** ``action_head="bins"`` (default) writes logits
     ``[*batch, H, action_dim, num_bins]`` (OpenVLA-style, 256 uniform bins over ``[-1, 1]``
@@ -106,8 +111,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         num_bins (int): bins per action dimension. Defaults to ``256``.
         trunk (str): ``"transformer"`` or ``"mlp"``. Defaults to ``"transformer"``.
         token_input (str): ``"slot"`` (the token is one input of the sequence or the
-            concatenation) or ``"queries"`` (also added to every action query). Defaults
-            to ``"slot"``.
+            concatenation), ``"queries"`` (also added to every action query) or ``"film"``
+            (also a per-layer feature-wise scale and shift). Defaults to ``"slot"``.
         d_model (int): width of the embeddings and of the trunk. Defaults to ``64``.
         num_layers (int): transformer layers, or hidden layers of the MLP. Defaults to ``2``.
         num_heads (int): attention heads. Defaults to ``4``.
@@ -262,6 +267,13 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         if self.use_token and self.token_input == "queries":
             self.token_query_embedding = nn.Embedding(self.num_tokens, d)
             nn.init.normal_(self.token_query_embedding.weight, std=0.02)
+        self.token_film = None
+        if self.use_token and self.token_input == "film":
+            # per token, a (gamma, beta) pair per trunk layer; zero: no modulation at first
+            width = d if self.trunk_type == "transformer" else 4 * d
+            self._film_shape = (num_layers, 2, width)
+            self.token_film = nn.Embedding(self.num_tokens, num_layers * 2 * width)
+            nn.init.zeros_(self.token_film.weight)
         n_inputs = self.num_input_slots
         out_per_step = self.action_dim * (self.num_bins if self.action_head == "bins" else 2)
         if self.trunk_type == "transformer":
@@ -400,6 +412,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             feats.append(self.token_embedding(token.reshape(n)))
             if self.token_query_embedding is not None:
                 query_token = self.token_query_embedding(token.reshape(n))
+            elif self.token_film is not None:
+                query_token = self.token_film(token.reshape(n))
         return feats, batch_shape, query_token
 
     def _features(self, feats: list[torch.Tensor], query_token: torch.Tensor | None = None
@@ -407,20 +421,42 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         """Runs the trunk; returns ``[B, H, out_per_step]``.
 
         ``query_token`` ``[B, d_model]`` (``token_input="queries"``) is added to every
-        action query (every chunk step's feature with the MLP).
+        action query (every chunk step's feature with the MLP); with ``token_input="film"``
+        it holds the ``[B, num_layers * 2 * width]`` FiLM parameters.
         """
         b = feats[0].shape[0]
+        film = None
+        if self.token_film is not None:
+            film, query_token = query_token.reshape(b, *self._film_shape), None
         if self.trunk_type == "transformer":
             seq = torch.stack(feats, 1) + self.slot_embedding
             queries = self.action_queries.expand(b, -1, -1)
             if query_token is not None:
                 queries = queries + query_token[:, None]
-            out = self.trunk(torch.cat([seq, queries], 1))[:, -self.chunk_size :]
-            return self.head(self.out_norm(out))
-        out = self.trunk(torch.cat(feats, -1)).reshape(b, self.chunk_size, self.d_model)
+            x = torch.cat([seq, queries], 1)
+            if film is None:
+                x = self.trunk(x)
+            else:
+                for i, layer in enumerate(self.trunk.layers):
+                    x = layer(x)
+                    x = x * (1 + film[:, i, 0, None]) + film[:, i, 1, None]
+            return self.head(self.out_norm(x[:, -self.chunk_size :]))
+        if film is None:
+            out = self.trunk(torch.cat(feats, -1))
+        else:
+            out = torch.cat(feats, -1)
+            for i, (linear, act) in enumerate(self._mlp_hidden()):
+                out = act(linear(out)) * (1 + film[:, i, 0]) + film[:, i, 1]
+            out = self.trunk[-1](out)
+        out = out.reshape(b, self.chunk_size, self.d_model)
         if query_token is not None:
             out = out + query_token[:, None]
         return self.head(self.out_norm(out))
+
+    def _mlp_hidden(self) -> list[tuple[nn.Module, nn.Module]]:
+        """The MLP trunk's (linear, activation) hidden layers, before its output layer."""
+        layers = list(self.trunk)[:-1]
+        return list(zip(layers[0::2], layers[1::2]))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes the chunk-distribution parameters into ``tensordict``."""

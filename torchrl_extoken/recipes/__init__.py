@@ -13,7 +13,16 @@ This is the top library layer: it may import every other one, and nothing in the
 package imports it (see docs/ARCHITECTURE.md).
 """
 
-from .cells import SCALES, Cell, Grid, add_cell_arguments, default_out, load_cells, run_cells
+from .cells import (
+    SCALES,
+    Cell,
+    Grid,
+    add_cell_arguments,
+    default_out,
+    load_cells,
+    parse_shard,
+    run_cells,
+)
 from .factories import (
     WORKER_GROUP_OFFSET,
     WarmupRun,
@@ -52,6 +61,7 @@ __all__ = [
     "run_cells",
     "load_cells",
     "add_cell_arguments",
+    "parse_shard",
     "default_out",
     "SCALES",
 ]

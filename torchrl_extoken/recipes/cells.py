@@ -63,8 +63,8 @@ from ..utils import atomic_write_json
 from ..validation import check_one_of
 from .reporting import command_line, source_fingerprint, to_jsonable, versions
 
-__all__ = ["SCALES", "CELL_SCHEMA", "CELL_VERSION", "Grid", "Cell", "run_cells", "load_cells",
-           "machine_info", "add_cell_arguments", "default_out"]
+__all__ = ["SCALES", "CELL_SCHEMA", "CELL_VERSION", "Grid", "Cell", "run_cells", "parse_shard",
+           "load_cells", "machine_info", "add_cell_arguments", "default_out"]
 
 #: the grid sizes every grid benchmark offers, smallest first
 SCALES = ("small", "medium", "paper")
@@ -231,6 +231,7 @@ def run_cells(
     scale: str = "small",
     argv: list[str] | None = None,
     progress: bool = True,
+    shard: tuple[int, int] | None = None,
 ) -> list[dict]:
     """Runs every unfinished cell of ``grid`` with ``fn`` and writes each record as it finishes.
 
@@ -238,7 +239,11 @@ def run_cells(
     parameters or settings raises). An exception in ``fn`` propagates at once: the cells
     finished before it keep their files, the failing cell gets none, and a rerun
     continues from it. Temporary files a killed process left in ``<out>/cells`` are
-    removed first (two runs must not share an ``out``).
+    removed first.
+
+    ``shard=(i, n)`` runs only the cells whose grid index is ``i`` modulo ``n``, so ``n``
+    processes (one per core) can fill one ``out`` at once: each writes and cleans only its
+    own cells' files. Without ``shard``, two runs must not share an ``out``.
 
     Args:
         grid (Grid): the cells.
@@ -250,9 +255,12 @@ def run_cells(
         scale (str): one of :data:`SCALES`, recorded. Defaults to ``"small"``.
         argv (list of str, optional): the command recorded; default ``sys.argv``.
         progress (bool): a tqdm bar over cells. Defaults to ``True``.
+        shard (tuple of int, optional): ``(index, count)`` with ``0 <= index < count``.
+            Defaults to ``None`` (every cell).
 
     Returns:
-        the records of every cell of the grid (run now or before), in grid order.
+        the records of every cell of the grid (run now or before), in grid order; with
+        ``shard``, the other shards' cells that are not finished yet are left out.
 
     Example:
         >>> import tempfile
@@ -267,13 +275,16 @@ def run_cells(
         raise TypeError(f"grid must be a Grid, got {type(grid).__name__}.")
     out = Path(out)
     cells = grid.cells(scale, out)
+    mine = cells if shard is None else [c for i, c in enumerate(cells)
+                                        if i % _check_shard(shard)[1] == shard[0]]
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    for stale in (out / "cells").glob(".*.json.*.tmp"):  # atomic_write's, from a killed run
-        stale.unlink()
+    for cell in mine:  # atomic_write's temporary files, from a killed run
+        for stale in (out / "cells").glob(f".{cell.name}.json.*.tmp"):
+            stale.unlink()
     records = {c.name: _finished(c, _cell_path(out, c.name)) for c in cells}
-    pending = [c for c in cells if records[c.name] is None]
+    pending = [c for c in mine if records[c.name] is None]
     provenance = None  # computed once, and only when a cell runs
-    bar = tqdm(total=len(cells), initial=len(cells) - len(pending), desc=grid.benchmark,
+    bar = tqdm(total=len(mine), initial=len(mine) - len(pending), desc=grid.benchmark,
                unit="cell", disable=not progress, dynamic_ncols=True)
     try:
         for cell in pending:
@@ -302,7 +313,39 @@ def run_cells(
             bar.update()
     finally:
         bar.close()
-    return [records[c.name] for c in cells]
+    return [records[c.name] for c in cells if records[c.name] is not None]
+
+
+def _check_shard(shard) -> tuple[int, int]:
+    ok = (isinstance(shard, (tuple, list)) and len(shard) == 2
+          and all(isinstance(v, int) and not isinstance(v, bool) for v in shard)
+          and shard[1] >= 1 and 0 <= shard[0] < shard[1])
+    if not ok:
+        raise ValueError(f"shard must be (index, count) with 0 <= index < count, got {shard!r}.")
+    return int(shard[0]), int(shard[1])
+
+
+def _shard_argument(text: str) -> tuple[int, int]:
+    try:
+        return parse_shard(text)
+    except ValueError as err:  # argparse prints an ArgumentTypeError's own message
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """Parses ``--shard I/N`` (``None`` stays ``None``).
+
+    Example:
+        >>> parse_shard("1/2")
+        (1, 2)
+    """
+    if text is None:
+        return None
+    try:
+        index, count = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must read I/N (e.g. 0/2), got {text!r}.") from None
+    return _check_shard((index, count))
 
 
 def load_cells(root: str | os.PathLike) -> list[dict]:
@@ -354,3 +397,6 @@ def add_cell_arguments(parser: argparse.ArgumentParser, *, default_scale: str = 
                         help="output folder (default: results/<benchmark>/<scale>)")
     parser.add_argument("--no-progress", dest="progress", action="store_false",
                         help="no progress bar")
+    parser.add_argument("--shard", type=_shard_argument, default=None, metavar="I/N",
+                        help="run only the cells with grid index I modulo N (run N processes "
+                             "with I = 0..N-1 to use N cores)")
