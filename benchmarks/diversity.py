@@ -4,7 +4,8 @@ Three questions, one warm-up (demos, token book, both SFT policies and the token
 selector, cached in ``<out>/shared/`` and shared by every cell):
 
 **(a) Mode collapse** (benchmark ``diversity``, methods ``grpo``, ``uniform``,
-``extoken``). Each method trains in chunks of ``measure_every`` RL steps
+``extoken``, and ``grpo_bins``: GRPO that samples the action bins at T = 1, the
+distribution under which sampling can switch modes). Each method trains in chunks of ``measure_every`` RL steps
 (``train_grpo`` resumes from its checkpoint when called again with more ``steps``). At
 step 0 and after every chunk the *current* policy is rolled out sampled (the RL
 rollout distribution; ``uniform``: a uniform token per episode; ``extoken``: the
@@ -99,6 +100,12 @@ METHODS = {
     "2B": dict(mode="grpo", rollouts=2, group=2, candidates=None),
     "diverse_B": dict(mode="grpo", rollouts=1, group=1, candidates=2, filter="diverse"),
     "random_B": dict(mode="grpo", rollouts=1, group=1, candidates=2, filter="random"),
+    # GRPO sampling the 256-bin categoricals at T = 1 (#9's first distribution, at its
+    # learning rate): per-element draws can switch modes, so it has modes to collapse,
+    # whereas Gaussian noise of std 0.1 around the expected bin value rarely leaves the
+    # mode the mean takes (the grpo arm starts at a mode entropy near 0)
+    "grpo_bins": dict(mode="grpo", rollouts=1, group=1, candidates=None,
+                      overrides={"sampling": "bins", "lr": 1e-4}),
 }
 COVERAGE_METHODS = ["uniform", "baseline"]
 
@@ -237,7 +244,7 @@ def arm_config(method: str, settings: dict, seed: int, out) -> GRPOConfig:
         eval_every=s["measure_every"], checkpoint_every=s["measure_every"],
         eval_init_states=s["eval_init_states"], seed=seed, out=str(out), progress=False,
         collector="single",  # the collector the recorded cells ran with
-        **GRPO)
+        **{**GRPO, **m.get("overrides", {})})
 
 
 def make_diversity_fn(start_of, progress: bool):

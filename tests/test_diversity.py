@@ -12,6 +12,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_extoken.analysis import mean_pairwise_similarity, random_subset
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.recipes import make_book, make_demos
+from torchrl_extoken.tokens import StatePathEncoder, book_encoder
 from torchrl_extoken.training.grpo import (
     GRPOConfig,
     make_grpo_collector,
@@ -86,6 +87,18 @@ def test_diverse_subset_is_more_diverse_than_random_subsets(batch, book):
                   (random_subset(len(groups), 3, groups=groups, seed=s) for s in range(8))]
     assert sim_diverse < sum(sim_random) / len(sim_random)
     assert sim_diverse < mean_pairwise_similarity(emb, groups)
+
+
+@pytest.mark.parametrize("resample", ["time", "arc_length"])
+def test_the_filter_rebuilds_the_encoder_a_book_was_fitted_with(resample):
+    """A book of the earlier time-resampling encoder (its config has no "resample") must not
+    be read with today's default arc-length encoder: that mismatch is refused outright."""
+    demos = make_demos("spatial", 6, tasks=[0], progress=False)
+    book = make_book(demos, K=2, encoder=StatePathEncoder(resample=resample))
+    encoder = DiverseRolloutFilter(book).encoder
+    assert encoder.resample == resample
+    assert bool((book.assign(encoder(demos.td), 0) == book.labels).all())
+    assert book_encoder(book).config == encoder.config
 
 
 def test_collected_trajectories_are_in_the_demo_layout(batch, book):

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ..envs.suites import get_suite, init_states
-from ..tokens import StatePathEncoder, TokenBook, cluster_modes
+from ..tokens import TokenBook, book_encoder, cluster_modes
 from ..validation import check_one_of, num_tokens_of, policy_interface
 from .results import NO_TOKEN, EvalResult, TokenSweep
 from .rollout import evaluate_tokens
@@ -220,19 +220,6 @@ class Following:
                 "per_task": self.per_task, "per_mode": self.per_mode, **self.config}
 
 
-def _book_encoder(book: TokenBook, encoder):
-    """The encoder of the book's embedding space, with the book's fitted statistics."""
-    if encoder is None:
-        if book.encoder_config.get("name") != StatePathEncoder.__name__:
-            raise ValueError(
-                f"The book was fitted with a {book.encoder_config.get('name')!r} encoder; pass "
-                "that encoder as encoder= (only StatePathEncoder is rebuilt from the config)."
-            )
-        encoder = StatePathEncoder.from_config(book.encoder_config)
-    book.check_encoder(encoder, restore=True)
-    return encoder
-
-
 def _multimodal(suite: str, task_ids, split: str, n_init: int) -> torch.Tensor:
     """bool ``[n_tasks, n_init]``: init states from which two or more modes are feasible."""
     s = get_suite(suite)
@@ -319,7 +306,7 @@ def token_following(
     if missing:
         raise ValueError(f"The results cover task ids {missing} that the book does not "
                          f"(book tasks: {book.tasks}).")
-    encoder = _book_encoder(book, encoder)
+    encoder = book_encoder(book, encoder)
     meaning = cluster_modes(book, demos, mode_key=mode_key)
     families = get_suite(first.suite).tasks
     multi = _multimodal(first.suite, first.task_ids, first.split, first.n_init_states)

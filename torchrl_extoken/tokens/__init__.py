@@ -14,7 +14,7 @@ Example:
     torch.Size([3])
 """
 
-from .book import FORMAT_VERSION, TokenBook, TokenWarning, fit_tokens
+from .book import FORMAT_VERSION, TokenBook, TokenWarning, book_encoder, fit_tokens
 from .encoders import (
     FRAMES,
     RESAMPLINGS,
@@ -56,6 +56,7 @@ __all__ = [
     "NotFittedError",
     "check_encoder_type",
     "fit_tokens",
+    "book_encoder",
     "warmup_subset",
     "default_warmup_per_cluster",
     "cluster_quality",

@@ -590,3 +590,39 @@ def fit_tokens(
     )
     book.labels = book.assign(emb, task_ids)
     return book
+
+
+def book_encoder(book: TokenBook, encoder: TrajectoryEncoder | None = None) -> TrajectoryEncoder:
+    """The fitted encoder of a book's embedding space, so ``book.assign(encoder(td), task)``
+    is meaningful.
+
+    Without ``encoder``, a :class:`StatePathEncoder` is rebuilt from the book's own
+    ``encoder_config`` (:meth:`StatePathEncoder.from_config`: a book fitted before the
+    ``resample`` option keeps its time resampling). Either way the encoder is checked
+    against the book and gets the book's fitted normalisation.
+
+    Args:
+        book (TokenBook): the fitted book.
+        encoder (TrajectoryEncoder, optional): the encoder the book was fitted with;
+            required for books of any other encoder class.
+
+    Raises:
+        ValueError: for a book of another encoder class without ``encoder``, or an
+            encoder whose configuration differs from the book's.
+
+    Example:
+        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> ds = generate_demos("spatial", demos_per_task=4, tasks=[0], progress=False)
+        >>> book = fit_tokens(ds, K=2)
+        >>> bool((book.assign(book_encoder(book)(ds.td), 0) == book.labels).all())
+        True
+    """
+    if encoder is None:
+        name = book.encoder_config.get("name")
+        if name != StatePathEncoder.__name__:
+            raise ValueError(f"This TokenBook was fitted with encoder {name!r}; only "
+                             "StatePathEncoder is rebuilt from a book's config: pass the fitted "
+                             "encoder as encoder=.")
+        encoder = StatePathEncoder.from_config(book.encoder_config)
+    book.check_encoder(encoder, restore=True)
+    return encoder

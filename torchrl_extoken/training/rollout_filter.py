@@ -37,8 +37,7 @@ from ..analysis.diversity import farthest_point_subset, random_subset
 from ..envs.demos import demo_steps
 from ..envs.layout import STATE_DIM
 from ..envs.suites import N_INIT_STATES, get_suite, init_states
-from ..tokens.book import TokenBook
-from ..tokens.encoders import StatePathEncoder
+from ..tokens.book import TokenBook, book_encoder
 from ..validation import check_int
 
 __all__ = ["DiverseRolloutFilter", "RandomRolloutFilter", "ROLLOUT_FILTERS",
@@ -175,39 +174,6 @@ def collected_trajectories(batch: TensorDictBase, suite: str, rows: dict | None 
          "frame_origin": origin, "frame_yaw": yaw, "steps": demo_steps(paths, length)},
         batch_size=[len(start)],
     )
-
-
-def book_encoder(book: TokenBook) -> StatePathEncoder:
-    """The fitted encoder of a book's embedding space, rebuilt from the book alone.
-
-    Args:
-        book (TokenBook): a book fitted with :class:`~torchrl_extoken.tokens.StatePathEncoder`
-            (the default of :func:`~torchrl_extoken.tokens.fit_tokens`).
-
-    Returns:
-        a :class:`~torchrl_extoken.tokens.StatePathEncoder` with the book's configuration
-        and fitted normalisation, so ``book.assign(encoder(td), task)`` is meaningful.
-
-    Raises:
-        ValueError: for a book fitted with another encoder (pass that encoder instead).
-
-    Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
-        >>> from torchrl_extoken.tokens import fit_tokens
-        >>> ds = generate_demos("spatial", demos_per_task=4, tasks=[0], progress=False)
-        >>> book = fit_tokens(ds, K=2)
-        >>> bool((book.assign(book_encoder(book)(ds.td), 0) == book.labels).all())
-        True
-    """
-    config = dict(book.encoder_config)
-    name = config.pop("name", None)
-    if name != StatePathEncoder.__name__:
-        raise ValueError(f"This TokenBook was fitted with encoder {name!r}; book_encoder() "
-                         "rebuilds StatePathEncoder only: pass the fitted encoder itself.")
-    config.pop("version", None)
-    encoder = StatePathEncoder(**config)
-    book.check_encoder(encoder, restore=True)
-    return encoder
 
 
 def _draw_seed() -> int:
