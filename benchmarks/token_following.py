@@ -133,6 +133,7 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
         if need_baseline:
             baselines[data_key] = evaluate(run.policies["baseline"], suite, tokens=None, **ev).mean
         follow = token_following(sweep, book, ds)
+        follow_all = token_following(sweep, book, ds, tokens="all")
         follow_ok = token_following(sweep, book, ds, episodes="success")
         bar.set_postfix_str(f"{suite}/{name}: distinctness")
         dist = token_distinctness(tok, suite, K, split="eval",
@@ -143,7 +144,11 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
             "config": cfg,
             "following": follow.following,
             "following_successful": follow_ok.following,
+            "following_all_tokens": follow_all.following,
+            # the best any policy can score counting every token: blocked modes can't be followed
+            "all_tokens_ceiling": follow.n_counted / max(follow_all.n_counted, 1),
             "following_detail": follow.to_dict(),
+            "following_all_detail": follow_all.to_dict(),
             "success_uniform": float(sweep.success.float().mean()),
             "success_oracle": sweep.oracle().mean,
             "success_baseline": baselines[data_key],
@@ -159,7 +164,8 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
             "seconds": round(time.perf_counter() - t0, 1),
         }
         bar.update()
-        tqdm.write(f"{suite}/{name}: following {follow.following:.3f} (successful "
+        tqdm.write(f"{suite}/{name}: following {follow.following:.3f} (all tokens "
+                   f"{follow_all.following:.3f}; successful "
                    f"{follow_ok.following:.3f}), success {out[name]['success_uniform']:.3f} vs "
                    f"baseline {baselines[data_key]:.3f}, distinctness {dist.ratio:.2f}, "
                    f"{out[name]['seconds']} s")
@@ -173,16 +179,20 @@ def format_table(payload: dict) -> str:
     lines = [
         f"Token following after warm-up: on {c['eval_init_states']} eval init states per task "
         f"(disjoint from train), every token (K={c['K']}) with argmax actions; following counts "
-        "init states with >= 2 feasible modes (executed mode: nearest centroid's majority mode). "
+        "init states with >= 2 feasible modes and tokens whose mode is feasible there "
+        "(executed mode: nearest centroid's majority mode); `all tokens` also counts tokens "
+        "to a blocked mode, which no policy can follow (`ceiling`: the best score possible "
+        "that way). "
         f"Success metric: {payload['metric']}; `uniform` is the mean over tokens, `baseline` the "
         f"use_token=False policy on the same samples. Distinctness: between / within-token EE-path "
         f"distance on {c['distinct_init_states']} eval init states. Seed {c['seed']}, one "
         "run per cell: read differences below ~0.05 as noise. `following (successful eps)` "
         "counts few episodes where success is low (counts in the JSON).",
         "",
-        "| suite | variant | following | following (successful eps) | success uniform | "
-        "success oracle | success baseline | distinctness | SFT steps (best) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| suite | variant | following | following (successful eps) | following (all tokens) "
+        "[ceiling] | success uniform | success oracle | success baseline | distinctness | "
+        "SFT steps (best) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for suite, by_var in payload["suites"].items():
         for name, r in by_var.items():
@@ -190,6 +200,7 @@ def format_table(payload: dict) -> str:
             steps = f"{r['sft']['steps_done']}" + (f" ({best})" if best is not None else "")
             lines.append(
                 f"| {suite} | {name} | {r['following']:.3f} | {r['following_successful']:.3f} | "
+                f"{r['following_all_tokens']:.3f} [{r['all_tokens_ceiling']:.2f}] | "
                 f"{r['success_uniform']:.3f} | {r['success_oracle']:.3f} | "
                 f"{r['success_baseline']:.3f} | {r['distinctness']:.2f} | {steps} |")
     names = payload["config"]["variants"]
@@ -200,11 +211,13 @@ def format_table(payload: dict) -> str:
                 continue
             rows = [payload["suites"][s][name] for s in suites]
             m = {k: np.nanmean([r[k] for r in rows]) for k in
-                 ("following", "following_successful", "success_uniform", "success_oracle",
+                 ("following", "following_successful", "following_all_tokens",
+                  "all_tokens_ceiling", "success_uniform", "success_oracle",
                   "success_baseline", "distinctness")}
             lines.append(
                 f"| **mean ({', '.join(suites)})** | **{name}** | **{m['following']:.3f}** | "
-                f"{m['following_successful']:.3f} | {m['success_uniform']:.3f} | "
+                f"{m['following_successful']:.3f} | {m['following_all_tokens']:.3f} "
+                f"[{m['all_tokens_ceiling']:.2f}] | {m['success_uniform']:.3f} | "
                 f"{m['success_oracle']:.3f} | {m['success_baseline']:.3f} | "
                 f"{m['distinctness']:.2f} | |")
     lines += ["", "Variants: " + "; ".join(f"`{n}` = {VARIANTS[n] or 'the warm-up before'}"
@@ -241,8 +254,8 @@ def merge(out: Path, names: list[str], name: str, before: str, after: str) -> di
             b, a = by_var[before], by_var[after]
             payload["before_after"]["suites"][suite] = {
                 k: {"before": b[k], "after": a[k]} for k in
-                ("following", "following_successful", "success_uniform", "success_oracle",
-                 "success_baseline", "distinctness")}
+                ("following", "following_successful", "following_all_tokens",
+                 "success_uniform", "success_oracle", "success_baseline", "distinctness")}
     table = format_table(payload) + format_before_after(payload)
     write_results(out, name, payload, table=table)
     return payload
@@ -252,12 +265,13 @@ def format_before_after(payload: dict) -> str:
     """Markdown: the before / after rows per suite."""
     ba = payload["before_after"]
     lines = ["", f"### Before (`{ba['before']}`) / after (`{ba['after']}`)", "",
-             "| suite | following | following (successful) | success uniform | "
-             "success baseline (same samples) | distinctness |", "|---|---|---|---|---|---|"]
+             "| suite | following | following (successful) | following (all tokens) | "
+             "success uniform | success baseline (same samples) | distinctness |",
+             "|---|---|---|---|---|---|---|"]
     for suite, r in ba["suites"].items():
         cells = " | ".join(f"{r[k]['before']:.3f} -> {r[k]['after']:.3f}" for k in
-                           ("following", "following_successful", "success_uniform",
-                            "success_baseline", "distinctness"))
+                           ("following", "following_successful", "following_all_tokens",
+                            "success_uniform", "success_baseline", "distinctness"))
         lines.append(f"| {suite} | {cells} |")
     return "\n".join(lines + [""])
 

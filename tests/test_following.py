@@ -64,12 +64,19 @@ def test_expert_follows_its_own_token_and_not_another(case):
     right = [token_of_mode[m] for m in modes]
     wrong = [token_of_mode[(m + 1) % 3] for m in modes]
     matched = token_following(_expert_result(suite, task, modes, right), book, ds)
-    mismatched = token_following(_expert_result(suite, task, modes, wrong), book, ds)
+    mismatched = token_following(_expert_result(suite, task, modes, wrong), book, ds, tokens="all")
     n_multi = sum(len(f) >= 2 for f in feasible)
     assert matched.n_counted == n_multi >= 5, matched.to_dict()
     assert matched.n_skipped_single_mode == N_INIT - n_multi
+    assert matched.n_skipped_infeasible == 0
     assert matched.following >= 0.9, matched.to_dict()
-    assert mismatched.following <= 0.1, mismatched.to_dict()
+    assert mismatched.n_counted == n_multi and mismatched.following <= 0.1, mismatched.to_dict()
+    # counting feasible token modes only: a wrong token to a blocked mode is left out
+    blocked = sum(len(f) >= 2 and (m + 1) % 3 not in f for m, f in zip(modes, feasible))
+    wrong_feasible = token_following(_expert_result(suite, task, modes, wrong), book, ds)
+    assert wrong_feasible.n_skipped_infeasible == blocked
+    assert wrong_feasible.n_counted == n_multi - blocked
+    assert wrong_feasible.n_counted == 0 or wrong_feasible.following <= 0.1
     assert set(matched.per_task) == {get_suite(suite).task_names[task]}
     # the confusion table puts every counted episode on its diagonal
     diag = sum(c.get(m, 0) for m, c in next(iter(matched.per_mode.values())).items())
@@ -77,13 +84,35 @@ def test_expert_follows_its_own_token_and_not_another(case):
     # a sweep counts every token's episodes; successful-only counting keeps the experts'
     sweep = TokenSweep([_expert_result(suite, task, modes, right),
                         _expert_result(suite, task, modes, wrong)])
-    both = token_following(sweep, book, ds, episodes="success")
+    both = token_following(sweep, book, ds, episodes="success", tokens="all")
     assert both.n_counted <= 2 * n_multi
     assert 0.4 <= both.following <= 0.6, both.to_dict()
     # an explicit encoder gives the same answer as the one rebuilt from the book
     again = token_following(_expert_result(suite, task, modes, right), book, ds,
                             encoder=StatePathEncoder())
     assert again.following == matched.following
+
+
+def test_a_token_to_a_blocked_mode_is_not_counted_against_the_policy(case):
+    """On a multi-mode state whose token asks for a blocked mode, even the expert can only
+    take a feasible one: "feasible" counting leaves the episode out, "all" scores it 0."""
+    suite, task, ds, book, token_of_mode, feasible = case
+    blocked = [i for i, f in enumerate(feasible) if 2 <= len(f) < 3]
+    if not blocked:
+        pytest.skip("every multi-mode eval state of this task has all three modes feasible")
+    modes = [int(f[0]) for f in feasible]
+    tokens = [token_of_mode[int(np.setdiff1d([0, 1, 2], f)[0])] if i in blocked
+              else token_of_mode[modes[i]] for i, f in enumerate(feasible)]
+    result = _expert_result(suite, task, modes, tokens)
+    fair = token_following(result, book, ds)
+    strict = token_following(result, book, ds, tokens="all")
+    assert fair.n_skipped_infeasible == len(blocked)
+    assert fair.following >= 0.9 or fair.n_counted == 0, fair.to_dict()
+    assert strict.n_counted == fair.n_counted + len(blocked)
+    assert strict.n_followed == fair.n_followed  # the blocked ones were never followed
+    assert fair.config["tokens"] == "feasible" and strict.config["tokens"] == "all"
+    with pytest.raises(ValueError, match="Unknown tokens .some.; expected one of"):
+        token_following(result, book, ds, tokens="some")
 
 
 def test_following_bad_inputs(case):

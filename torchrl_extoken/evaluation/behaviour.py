@@ -194,6 +194,9 @@ class Following:
         n_followed (int): counted episodes that followed their token.
         n_skipped_single_mode (int): episodes left out because their init state has a
             single feasible mode (there is nothing to follow there).
+        n_skipped_infeasible (int): with ``tokens="feasible"``, episodes left out on
+            multi-mode init states because their token's mode is not feasible there (no
+            policy can follow it); ``0`` with ``tokens="all"``.
         per_task (dict): ``{task name: {"following", "n_counted", "n_followed"}}``.
         per_mode (dict): ``{task name: {token mode name: {executed mode name: count}}}``,
             the confusion of token mode vs executed mode over counted episodes.
@@ -212,22 +215,24 @@ class Following:
     per_task: dict
     per_mode: dict
     config: dict
+    n_skipped_infeasible: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready."""
         return {"following": self.following, "n_counted": self.n_counted,
                 "n_followed": self.n_followed, "n_skipped_single_mode": self.n_skipped_single_mode,
+                "n_skipped_infeasible": self.n_skipped_infeasible,
                 "per_task": self.per_task, "per_mode": self.per_mode, **self.config}
 
 
-def _multimodal(suite: str, task_ids, split: str, n_init: int) -> torch.Tensor:
-    """bool ``[n_tasks, n_init]``: init states from which two or more modes are feasible."""
+def _feasible(suite: str, task_ids, split: str, n_init: int) -> list[torch.Tensor]:
+    """Per task row, bool ``[n_init, n_modes]``: the modes feasible from each init state."""
     s = get_suite(suite)
-    out = torch.zeros(len(task_ids), n_init, dtype=torch.bool)
-    for r, t in enumerate(task_ids):
+    out = []
+    for t in task_ids:
         layouts, variants = init_states(suite, t, split, n_init)
-        out[r] = torch.tensor([int(np.sum(s.tasks[t].feasible_modes(layouts[i], variants[i]))) >= 2
-                               for i in range(n_init)])
+        out.append(torch.as_tensor(np.stack([s.tasks[t].feasible_modes(layouts[i], variants[i])
+                                             for i in range(n_init)]), dtype=torch.bool))
     return out
 
 
@@ -238,6 +243,7 @@ def token_following(
     *,
     encoder=None,
     episodes: str = "all",
+    tokens: str = "feasible",
     mode_key="mode",
 ) -> Following:
     """The fraction of episodes whose executed mode is their token's mode.
@@ -251,8 +257,13 @@ def token_following(
 
     Only episodes on init states where two or more modes are feasible
     (:meth:`~torchrl_extoken.envs.tasks.TaskFamily.feasible_modes`) count: with one
-    feasible mode there is no choice to follow. Two tokens of the same mode (``K`` above
-    the number of modes) count as the same behaviour.
+    feasible mode there is no choice to follow. With ``tokens="feasible"`` (default), an
+    episode counts only if its token's mode is itself feasible from its init state: in
+    this suite a multi-mode state leaves some mode blocked (a route task's wall leaves
+    left-or-over or right-or-over, never both sides), and no policy, the expert included,
+    can follow a token to a blocked mode; counting those (``tokens="all"``, the definition
+    used until 2026-12-15) caps following near 2/3 on the route tasks. Two tokens of the
+    same mode (``K`` above the number of modes) count as the same behaviour.
 
     Args:
         results (EvalResult or TokenSweep): rollouts with tokens, recorded with
@@ -265,6 +276,8 @@ def token_following(
             default: rebuilt from ``book.encoder_config`` (StatePathEncoder books).
         episodes (str): ``"all"`` (default) or ``"success"``: count successful episodes
             only (their executed mode is unambiguous).
+        tokens (str): ``"feasible"`` (default): count episodes whose token's mode is
+            feasible from their init state; ``"all"``: every token on a multi-mode state.
         mode_key: the demos' ground-truth mode entry.
 
     Returns:
@@ -272,7 +285,7 @@ def token_following(
 
     Raises:
         ValueError: for results without recorded paths or without tokens, tasks the
-            book does not cover, or an unknown ``episodes``.
+            book does not cover, or an unknown ``episodes`` or ``tokens``.
 
     Example:
         >>> from torchrl_extoken.envs import generate_demos
@@ -289,6 +302,7 @@ def token_following(
         True
     """
     check_one_of("episodes", episodes, ("all", "success"))
+    check_one_of("tokens", tokens, ("feasible", "all"))
     parts = results.results if isinstance(results, TokenSweep) else [results]
     if not parts or not all(isinstance(r, EvalResult) for r in parts):
         raise TypeError(f"results must be an EvalResult or a TokenSweep, got "
@@ -309,20 +323,26 @@ def token_following(
     encoder = book_encoder(book, encoder)
     meaning = cluster_modes(book, demos, mode_key=mode_key)
     families = get_suite(first.suite).tasks
-    multi = _multimodal(first.suite, first.task_ids, first.split, first.n_init_states)
+    feasible = _feasible(first.suite, first.task_ids, first.split, first.n_init_states)
 
     counted = torch.zeros(first.n_tasks, dtype=torch.long)
     followed = torch.zeros(first.n_tasks, dtype=torch.long)
     confusion: dict = {}
-    n_single = 0
+    n_single = n_infeasible = 0
     for r in parts:
         traj = r.trajectories()
         executed_token = book.assign(encoder(traj), traj["task_id"]).reshape(r.n_tasks, -1)
         for row, t in enumerate(r.task_ids):
             token_mode = meaning[t][r.tokens[row]]
             executed = meaning[t][executed_token[row]]
-            keep = multi[row].clone()
+            keep = feasible[row].sum(-1) >= 2
             n_single += int((~keep).sum())
+            if tokens == "feasible":
+                # an empty token (mode -1) stands for no mode, so none is feasible
+                possible = feasible[row].gather(1, token_mode.clamp(min=0)[:, None])[:, 0]
+                possible &= token_mode >= 0
+                n_infeasible += int((keep & ~possible).sum())
+                keep &= possible
             if episodes == "success":
                 keep &= r.success[row]
             counted[row] += int(keep.sum())
@@ -342,8 +362,9 @@ def token_following(
     return Following(
         following=frac(followed.sum(), counted.sum()), n_counted=int(counted.sum()),
         n_followed=int(followed.sum()), n_skipped_single_mode=n_single, per_task=per_task,
-        per_mode=confusion,
+        per_mode=confusion, n_skipped_infeasible=n_infeasible,
         config={"suite": first.suite, "split": first.split, "episodes": episodes,
+                "tokens": tokens,
                 "n_init_states": first.n_init_states, "tasks": first.task_names,
                 "executed_mode": "majority mode of the nearest centroid (book encoder)",
                 "token_mode": "majority mode of the token's cluster",
