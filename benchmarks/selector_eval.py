@@ -10,6 +10,11 @@ greedily on the eval init states with:
 * ``oracle``: the best of the K fixed tokens per episode (an upper bound);
 * ``baseline``: the ``use_token=False`` policy on the same demos.
 
+Token feasibility: how often each pick is a token whose mode is feasible on the
+layout (:func:`~torchrl_extoken.evaluation.feasible_tokens`; a token to a blocked mode
+asks for a behaviour no demo showed from such a state), and the sweep's success on
+feasible against blocked tokens.
+
 Layout dependence: per task, how many distinct tokens the selector chooses across the
 eval layouts, and how often its choice is one of the tokens that succeed on that
 layout (``hit rate``, only counting layouts where some token succeeds) against the
@@ -27,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_extoken.evaluation import evaluate, evaluate_tokens
+from torchrl_extoken.evaluation import evaluate, evaluate_tokens, feasible_tokens
 from torchrl_extoken.recipes import argmax_mode_tokens, prepare_rl, write_results
 from torchrl_extoken.recipes.reporting import command_line, versions
 
@@ -78,6 +83,14 @@ def main(argv=None) -> dict:
         })
     summary = {name: res.mean for name, res in rows.items()}
     summary["oracle"] = float(oracle.mean())
+    ok = feasible_tokens(start.book, start.demos, args.suite, rows["selector"].task_ids,
+                         n_init_states=args.eval_init_states)[..., : wins.shape[-1]]
+    feasibility = {
+        "uniform_pick_feasible": float(ok.float().mean()),
+        "selector_pick_feasible": float(ok.gather(-1, chosen.unsqueeze(-1)).float().mean()),
+        "success_feasible_tokens": float(wins[ok].float().mean()) if ok.any() else None,
+        "success_blocked_tokens": float(wins[~ok].float().mean()) if (~ok).any() else None,
+    }
     m = solvable
     payload = {
         "suite": args.suite, "tasks": rows["selector"].task_names, "K": args.K,
@@ -85,6 +98,7 @@ def main(argv=None) -> dict:
         "selector_hit_rate": float(hit[m].float().mean()) if m.any() else None,
         "uniform_hit_rate": float(wins[m].float().mean()) if m.any() else None,
         "per_task": per_task,
+        "feasibility": feasibility,
         "selector_warmup": {"train_accuracy": start.selector_warmup.train_accuracy,
                             "held_out_accuracy": start.selector_warmup.held_out_accuracy,
                             "chance": start.selector_warmup.chance},
@@ -103,7 +117,12 @@ def main(argv=None) -> dict:
               f"{fmt(t['selector_hit_rate'])} | {fmt(t['uniform_hit_rate'])} |" for t in per_task]
     table += ["", f"{payload['episodes']} eval episodes per row (greedy, mean decoding); "
               f"hit rate over layouts where some token succeeds: selector "
-              f"{fmt(payload['selector_hit_rate'])}, uniform {fmt(payload['uniform_hit_rate'])}."]
+              f"{fmt(payload['selector_hit_rate'])}, uniform {fmt(payload['uniform_hit_rate'])}.",
+              "", "Token feasibility (the token's mode is feasible on the layout): "
+              f"{fmt(feasibility['uniform_pick_feasible'])} of uniform picks, "
+              f"{fmt(feasibility['selector_pick_feasible'])} of the selector's; sweep success "
+              f"{fmt(feasibility['success_feasible_tokens'])} on feasible tokens against "
+              f"{fmt(feasibility['success_blocked_tokens'])} on blocked ones."]
     write_results(Path(args.out), "selector_eval", payload, table="\n".join(table) + "\n")
     print("\n".join(table))
     return payload

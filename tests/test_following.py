@@ -18,7 +18,13 @@ import torch
 from torchrl_extoken.envs import generate_demos
 from torchrl_extoken.envs.experts import rollout_experts
 from torchrl_extoken.envs.suites import get_suite, init_states
-from torchrl_extoken.evaluation import EvalResult, TokenSweep, evaluate, token_following
+from torchrl_extoken.evaluation import (
+    EvalResult,
+    TokenSweep,
+    evaluate,
+    feasible_tokens,
+    token_following,
+)
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.tokens import StatePathEncoder, cluster_modes, fit_tokens
 
@@ -113,6 +119,19 @@ def test_a_token_to_a_blocked_mode_is_not_counted_against_the_policy(case):
     assert fair.config["tokens"] == "feasible" and strict.config["tokens"] == "all"
     with pytest.raises(ValueError, match="Unknown tokens .some.; expected one of"):
         token_following(result, book, ds, tokens="some")
+
+
+def test_feasible_tokens_match_the_tasks_own_feasibility(case):
+    suite, task, ds, book, token_of_mode, feasible = case
+    ok = feasible_tokens(book, ds, suite, [task], n_init_states=N_INIT)
+    assert ok.shape == (1, N_INIT, 3)
+    expected = torch.zeros(N_INIT, 3, dtype=torch.bool)
+    for i, f in enumerate(feasible):
+        for m in f:
+            expected[i, token_of_mode[int(m)]] = True
+    assert torch.equal(ok[0], expected)
+    with pytest.raises(ValueError, match=r"Task ids \[9\] are not in the book"):
+        feasible_tokens(book, ds, suite, [9], n_init_states=2)
 
 
 def test_following_bad_inputs(case):

@@ -9,7 +9,8 @@ Three concepts, one module each:
   (the argmax-mode token per task, the best-of-K oracle), and :data:`SUCCESS_METRIC`;
 * :mod:`~torchrl_extoken.evaluation.behaviour`: :func:`token_distinctness`, whether tokens
   change end-effector paths more than sampling noise does, and :func:`token_following`,
-  whether episodes execute the mode their token stands for.
+  whether episodes execute the mode their token stands for (and :func:`feasible_tokens`,
+  which tokens' modes an init state allows).
 
 Example:
     >>> from torchrl_extoken.modules import ExTokenActor
@@ -19,7 +20,14 @@ Example:
     torch.Size([1, 2])
 """
 
-from .behaviour import Distinctness, Following, path_distance, token_distinctness, token_following
+from .behaviour import (
+    Distinctness,
+    Following,
+    feasible_tokens,
+    path_distance,
+    token_distinctness,
+    token_following,
+)
 from .results import NO_TOKEN, SUCCESS_METRIC, EvalResult, TokenSweep, token_table
 from .rollout import evaluate, evaluate_tokens, uniform_tokens
 
@@ -32,6 +40,7 @@ __all__ = [
     "evaluate_tokens",
     "token_distinctness",
     "token_following",
+    "feasible_tokens",
     "path_distance",
     "uniform_tokens",
     "token_table",

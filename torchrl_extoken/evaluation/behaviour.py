@@ -23,7 +23,7 @@ from .results import NO_TOKEN, EvalResult, TokenSweep
 from .rollout import evaluate_tokens
 
 __all__ = ["Distinctness", "Following", "path_distance", "token_distinctness",
-           "token_following"]
+           "token_following", "feasible_tokens"]
 
 
 def path_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -233,6 +233,54 @@ def _feasible(suite: str, task_ids, split: str, n_init: int) -> list[torch.Tenso
         layouts, variants = init_states(suite, t, split, n_init)
         out.append(torch.as_tensor(np.stack([s.tasks[t].feasible_modes(layouts[i], variants[i])
                                              for i in range(n_init)]), dtype=torch.bool))
+    return out
+
+
+def feasible_tokens(book: TokenBook, demos, suite: str, task_ids, *, split: str = "eval",
+                    n_init_states: int = 50, mode_key="mode") -> torch.Tensor:
+    """Which tokens stand for a mode that is feasible from each init state.
+
+    A token's mode is the majority expert mode of its cluster
+    (:func:`~torchrl_extoken.tokens.cluster_modes`); feasibility is the task's own
+    (:meth:`~torchrl_extoken.envs.tasks.TaskFamily.feasible_modes`). A token to a blocked
+    mode asks the policy for something no demo showed from such a state: this is how
+    often a uniform token does that, and whether a selector avoids it.
+
+    Args:
+        book (TokenBook): the tokens.
+        demos: the demo dataset the book was fitted on, or its ``[D]`` mode labels.
+        suite (str): the suite.
+        task_ids (list of int): the tasks, in the order of an
+            :class:`~torchrl_extoken.evaluation.EvalResult`'s rows.
+
+    Keyword Args:
+        split (str): ``"eval"`` (default) or ``"train"``.
+        n_init_states (int): the first init states of each task. Defaults to ``50``.
+        mode_key: the demos' ground-truth mode entry.
+
+    Returns:
+        bool ``[len(task_ids), n_init_states, K]``, ``K`` the most tokens of any task
+        (a task's missing or empty tokens are ``False``).
+
+    Example:
+        >>> from torchrl_extoken.envs import generate_demos
+        >>> from torchrl_extoken.tokens import fit_tokens
+        >>> ds = generate_demos("spatial", demos_per_task=9, tasks=[0], progress=False)
+        >>> ok = feasible_tokens(fit_tokens(ds, K=3, seed=0), ds, "spatial", [0], n_init_states=4)
+        >>> ok.shape, bool(ok.any(-1).all())
+        (torch.Size([1, 4, 3]), True)
+    """
+    meaning = cluster_modes(book, demos, mode_key=mode_key)
+    missing = sorted(set(int(t) for t in task_ids) - set(meaning))
+    if missing:
+        raise ValueError(f"Task ids {missing} are not in the book (book tasks: {book.tasks}).")
+    feasible = _feasible(suite, task_ids, split, n_init_states)
+    K = max(len(meaning[int(t)]) for t in task_ids)
+    out = torch.zeros(len(task_ids), n_init_states, K, dtype=torch.bool)
+    for row, t in enumerate(task_ids):
+        modes = meaning[int(t)]
+        ok = feasible[row][:, modes.clamp(min=0)] & (modes >= 0)
+        out[row, :, : len(modes)] = ok
     return out
 
 
