@@ -42,7 +42,7 @@ cell resumes from its GRPO checkpoint and the measurements it already saved
 
 Scales::
 
-    small   spatial, tasks 0 and 5, B = 64 (8 init states x 8), 10 steps, 2 seeds (~25 min, 1 core)
+    small   spatial, tasks 0 and 5, B = 64 (8 init states x 8), 10 steps, 3 seeds (~40 min, 1 core)
     medium  spatial, 4 tasks, B = 128, 40 steps, 3 seeds
     paper   spatial, all tasks, B = 256, 100 steps, 3 seeds
 
@@ -114,7 +114,7 @@ SCALES = {
     "small": dict(suite="spatial", tasks=[0, 5], demos_per_task=50, K=6, warmup_steps=3000,
                   selector_warmup_steps=300, budget=64, group_size=8, steps=10,
                   measure_every=5, measure_init_states=4, measure_seeds=4,
-                  eval_init_states=10, seeds=[0, 1], coverage_init_states=4,
+                  eval_init_states=10, seeds=[0, 1, 2], coverage_init_states=4,
                   coverage_seeds=4),
     "medium": dict(suite="spatial", tasks=[0, 2, 5, 9], demos_per_task=50, K=6,
                    warmup_steps=6000, selector_warmup_steps=300, budget=128, group_size=8,

@@ -36,7 +36,7 @@ BENCHMARK = "k_ablation"
 KS = [3, 6, 10]
 
 SCALES = {
-    "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budget=64, steps=15, seeds=[0, 1],
+    "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budget=64, steps=15, seeds=[0, 1, 2],
                   eval_every=5, eval_init_states=20, demos_per_task=50, warmup_steps=3000),
     "medium": dict(suite="spatial", tasks=None, budget=256, steps=40, seeds=[0, 1, 2],
                    eval_every=10, eval_init_states=20, demos_per_task=50, warmup_steps=6000),
