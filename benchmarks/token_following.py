@@ -66,7 +66,7 @@ from torchrl_extoken.tokens import StatePathEncoder
 #: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
           "early_stopping": None, "net_kwargs": {"token_input": "slot"},
-          "resample": "arc_length"}
+          "resample": "arc_length", "blocked_tokens": "none"}
 VARIANTS = {
     "before": {},
     # the whole pipeline as it was: also the encoder's earlier time resampling
@@ -83,6 +83,11 @@ VARIANTS = {
     "multimode_all_queries_es": {"demo_modes": "all", "demos_used": "all",
                                  "net_kwargs": {"token_input": "queries"}, "steps": 6000,
                                  "early_stopping": 4},
+    # every token whose mode no demo shows from a state also trained on that state's demos
+    "multimode_all_queries_es_fallback": {"demo_modes": "all", "demos_used": "all",
+                                          "net_kwargs": {"token_input": "queries"},
+                                          "steps": 6000, "early_stopping": 4,
+                                          "blocked_tokens": "fallback"},
     # FiLM: the token scales and shifts the trunk's features after every layer
     "film_es": {"net_kwargs": {"token_input": "film"}, "steps": 6000, "early_stopping": 4},
     "multimode_all_film_es": {"demo_modes": "all", "demos_used": "all",
@@ -119,13 +124,14 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
                                         encoder=StatePathEncoder(resample=cfg["resample"]))
         ds, book = demos[cfg["demo_modes"]], books[book_key]
         data_key = (cfg["demo_modes"], cfg["resample"], cfg["demos_used"], cfg["per_cluster"],
-                    cfg["steps"], cfg["early_stopping"])
+                    cfg["steps"], cfg["early_stopping"], cfg["blocked_tokens"])
         need_baseline = data_key not in baselines
         bar.set_postfix_str(f"{suite}/{name}: SFT")
         run = make_warmup(ds, book, chunk_size=8, per_cluster=cfg["per_cluster"],
                           steps=cfg["steps"], batch_size=64, lr=1e-3, seed=seed,
                           demos_used=cfg["demos_used"], early_stopping=cfg["early_stopping"],
                           val_every=200, net_kwargs=cfg["net_kwargs"],
+                          blocked_tokens=cfg["blocked_tokens"],
                           baseline=need_baseline, progress=False)
         tok = run.policies["extoken"]
         bar.set_postfix_str(f"{suite}/{name}: eval")

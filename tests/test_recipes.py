@@ -19,6 +19,7 @@ from torchrl_extoken.recipes import (
     versions,
     write_results,
 )
+from torchrl_extoken.tokens import cluster_modes, fallback_relabels
 from torchrl_extoken.transforms import ExplorationTokenTransform
 from torchrl_extoken.validation import policy_interface
 
@@ -124,3 +125,36 @@ def test_reporting(tmp_path):
     assert paths["md"].read_text() == "| a |\n" and paths["png"].stat().st_size > 0
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["bench.json", "bench.md",
                                                                    "bench.png"]
+
+
+def test_fallback_relabels_label_blocked_tokens_with_the_states_own_demos():
+    """Every token whose mode no demo shows from an init state gets that state's demos."""
+    demos = make_demos("spatial", 24, tasks=[0], modes="all", progress=False)
+    book = make_book(demos, K=3, seed=0)
+    meaning = cluster_modes(book, demos)[0]
+    extra = fallback_relabels(book, demos)
+    td = demos.td
+    init, mode = td["init_id"].reshape(-1), td["mode"].reshape(-1)
+    expected = set()
+    for i in init.unique().tolist():
+        here = torch.nonzero(init == i).flatten().tolist()
+        shown = set(mode[here].tolist())
+        expected |= {(d, k) for d in here for k in range(3) if int(meaning[k]) not in shown}
+    got = set(zip(extra["demo_index"].tolist(), extra["exploration_token"].tolist()))
+    assert got == expected and len(got) > 0
+    # one sampled mode per state cannot tell a blocked mode from an undrawn one
+    with pytest.raises(ValueError, match="modes='all'; got demos with modes='sample'"):
+        fallback_relabels(book, make_demos("spatial", 4, tasks=[0], progress=False))
+
+    run = make_warmup(demos, book, chunk_size=4, demos_used="all", steps=2, batch_size=16,
+                      blocked_tokens="fallback", progress=False)
+    plain = make_warmup(demos, book, chunk_size=4, demos_used="all", steps=1,
+                        baseline=False, progress=False)
+    n_extra = int(sum(int(td["length"][d]) for d, _ in got))
+    assert run.data.batch_size[0] == plain.data.batch_size[0] + n_extra
+    # the copies carry the blocked token; the originals keep their cluster's token
+    copies = run.data[plain.data.batch_size[0]:]
+    pairs = set(zip(copies["demo_index"].tolist(), copies["exploration_token"].reshape(-1).tolist()))
+    assert pairs == got
+    with pytest.raises(ValueError, match="blocked_tokens"):
+        make_warmup(demos, book, steps=1, blocked_tokens="all", progress=False)

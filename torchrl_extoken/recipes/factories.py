@@ -28,7 +28,13 @@ from torchrl.envs.transforms import Transform
 from ..envs import DemoDataset, LiberoLikeEnv, generate_demos, get_suite
 from ..evaluation import TokenSweep, evaluate_tokens
 from ..modules import ExTokenActor
-from ..tokens import TokenBook, default_warmup_per_cluster, fit_tokens, warmup_subset
+from ..tokens import (
+    TokenBook,
+    default_warmup_per_cluster,
+    fallback_relabels,
+    fit_tokens,
+    warmup_subset,
+)
 from ..tokens.encoders import TrajectoryEncoder
 from ..training import chunk_dataset, warmup
 from ..transforms import ExplorationTokenTransform, make_chunked_env
@@ -295,6 +301,7 @@ def make_warmup(
     val_every: int = 100,
     max_val_samples: int = 2048,
     net_kwargs: dict | None = None,
+    blocked_tokens: str = "none",
 ) -> WarmupRun:
     """Token-conditioned warm-up SFT on a few demos per token, and the baseline on the same.
 
@@ -338,6 +345,12 @@ def make_warmup(
             to ``2048``.
         net_kwargs (dict, optional): extra :class:`~torchrl_extoken.modules.ExTokenPolicyNet`
             arguments for both policies (e.g. ``{"token_input": "queries"}``).
+        blocked_tokens (str): ``"none"`` (default) or ``"fallback"``: also train every
+            token whose mode no demo shows from an init state on that state's demos
+            (:func:`~torchrl_extoken.tokens.fallback_relabels`; needs demos generated
+            with ``modes="all"``), so a token to a blocked mode does what the demos from
+            there do instead of something never seen. The baseline trains on the same
+            samples (the copies reweight those states for it).
 
     Returns:
         a :class:`WarmupRun`.
@@ -350,6 +363,7 @@ def make_warmup(
         (['baseline', 'extoken'], torch.Size([2]), 2)
     """
     check_one_of("demos_used", demos_used, ("subset", "all"))
+    check_one_of("blocked_tokens", blocked_tokens, ("none", "fallback"))
     per_cluster = default_warmup_per_cluster(book.suite) if per_cluster is None else per_cluster
     subset = warmup_subset(book, per_cluster)
     # "all": every demo with its cluster's token, the way the peers' RL starts from an
@@ -367,9 +381,18 @@ def make_warmup(
         val = chunk_dataset(demos, chunk_size, tokens=book, demo_indices=val_idx)
         gen = torch.Generator().manual_seed(int(seed))
         val = val[torch.randperm(val.batch_size[0], generator=gen)[:int(max_val_samples)]]
-    data = chunk_dataset(demos, chunk_size, tokens=book,
-                         demo_indices=train_idx if (demos_used == "subset" or val is not None)
-                         else None)
+    used = train_idx if (demos_used == "subset" or val is not None) else None
+    data = chunk_dataset(demos, chunk_size, tokens=book, demo_indices=used)
+    if blocked_tokens == "fallback":
+        extra = fallback_relabels(book, demos)
+        if used is not None:
+            extra = extra[torch.isin(extra["demo_index"], torch.as_tensor(used))]
+        parts = [data]
+        for k in extra["exploration_token"].unique().tolist():
+            rows = extra["demo_index"][extra["exploration_token"] == k]
+            parts.append(chunk_dataset(demos, chunk_size, demo_indices=rows,
+                                       tokens=torch.full((len(demos),), k, dtype=torch.int64)))
+        data = torch.cat(parts)
     suite = book.suite or demos.meta.get("suite")
     num_tasks = len(get_suite(suite).tasks) if instruction == "task_id" else None
     run = WarmupRun({}, {}, subset, data, int(per_cluster))

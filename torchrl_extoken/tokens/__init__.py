@@ -42,7 +42,12 @@ from .quality import (
     plot_embeddings,
     purity_score,
 )
-from .subset import DEFAULT_WARMUP_PER_CLUSTER, default_warmup_per_cluster, warmup_subset
+from .subset import (
+    DEFAULT_WARMUP_PER_CLUSTER,
+    default_warmup_per_cluster,
+    fallback_relabels,
+    warmup_subset,
+)
 from .video import POOLINGS, VideoEncoder, module_fingerprint
 
 __all__ = [
@@ -58,6 +63,7 @@ __all__ = [
     "fit_tokens",
     "book_encoder",
     "warmup_subset",
+    "fallback_relabels",
     "default_warmup_per_cluster",
     "cluster_quality",
     "cluster_modes",

@@ -14,8 +14,10 @@ from tensordict.utils import NestedKey
 
 from ..validation import check_int
 from .book import TokenBook, TokenWarning
+from .quality import cluster_modes
 
-__all__ = ["warmup_subset", "default_warmup_per_cluster", "DEFAULT_WARMUP_PER_CLUSTER"]
+__all__ = ["warmup_subset", "default_warmup_per_cluster", "fallback_relabels",
+           "DEFAULT_WARMUP_PER_CLUSTER"]
 
 #: the paper's demos per token, for suites that do not say otherwise
 DEFAULT_WARMUP_PER_CLUSTER = 2
@@ -138,3 +140,83 @@ def warmup_subset(
         tok = out[token_key].view(-1, *([1] * (len(steps.batch_size) - 1)), 1)
         steps.set(token_key, tok.expand(*steps.batch_size, 1).clone())
     return demos
+
+
+def fallback_relabels(
+    book: TokenBook,
+    dataset,
+    *,
+    mode_key: NestedKey = "mode",
+    init_key: NestedKey = "init_id",
+    token_key: NestedKey = "exploration_token",
+) -> TensorDict:
+    """Extra (demo, token) pairs that teach each token a fallback where its mode was not shown.
+
+    A token stands for a mode (its cluster's majority expert mode,
+    :func:`~.quality.cluster_modes`). From an init state where that mode was never
+    demonstrated, token-conditioned SFT has no sample with that token, so a token drawn
+    there (uniform exploration draws one often: a route task's wall blocks one or two of
+    its three modes) asks for a behaviour the policy never saw. These pairs label every
+    successful demo from such an init state with each such token as well: "where your
+    mode is not shown, do what the demos from here do".
+
+    The demos must show every feasible mode of each init state they start from
+    (``generate_demos(modes="all")``): with one sampled mode per state, a feasible mode
+    that happened not to be drawn would be read as blocked.
+
+    Args:
+        book (TokenBook): the tokens.
+        dataset: the :class:`~torchrl_extoken.envs.demos.DemoDataset` the book was fitted
+            on, generated with ``modes="all"``.
+
+    Keyword Args:
+        mode_key, init_key: the demos' mode and init-state entries.
+        token_key: where the relabelled token goes.
+
+    Returns:
+        a TensorDict ``[R]``: ``"demo_index"`` (dataset row), ``"task_id"`` and
+        ``token_key``, ordered by task, init state, demo, token.
+
+    Raises:
+        ValueError: for a dataset not generated with ``modes="all"``.
+
+    Example:
+        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.tokens import fit_tokens
+        >>> ds = generate_demos("spatial", demos_per_task=12, tasks=[0], modes="all",
+        ...                     progress=False)
+        >>> extra = fallback_relabels(fit_tokens(ds, K=3, seed=0), ds)
+        >>> bool((extra["task_id"] == 0).all()), extra.batch_size[0] > 0
+        (True, True)
+    """
+    modes_used = getattr(dataset, "meta", {}).get("modes")
+    if modes_used != "all":
+        raise ValueError(
+            f"fallback_relabels() reads the modes demonstrated from each init state as its "
+            f"feasible modes, which needs demos generated with modes='all'; got demos with "
+            f"modes={modes_used!r}."
+        )
+    td = dataset.td
+    meaning = cluster_modes(book, dataset, mode_key=mode_key)
+    modes = td.get(mode_key).reshape(-1).long()
+    inits = td.get(init_key).reshape(-1).long()
+    tasks = td.get("task_id").reshape(-1).long()
+    ok = td.get("success").reshape(-1).bool()
+    rows, task_of, token_of = [], [], []
+    for t in book.tasks:
+        token_modes = meaning[int(t)]
+        for init in torch.unique(inits[(tasks == t) & ok]).tolist():
+            here = torch.nonzero((tasks == t) & (inits == init) & ok).flatten()
+            shown = set(modes[here].tolist())
+            missing = [k for k, m in enumerate(token_modes.tolist()) if m >= 0 and m not in shown]
+            for d in here.tolist():
+                for k in missing:
+                    rows.append(d)
+                    task_of.append(int(t))
+                    token_of.append(k)
+    return TensorDict(
+        {"demo_index": torch.tensor(rows, dtype=torch.int64),
+         "task_id": torch.tensor(task_of, dtype=torch.int64),
+         token_key: torch.tensor(token_of, dtype=torch.int64)},
+        batch_size=[len(rows)],
+    )
