@@ -15,6 +15,7 @@ from torchrl_extoken.recipes import (
     make_demos,
     make_env,
     make_warmup,
+    prepare_rl,
     source_fingerprint,
     versions,
     write_results,
@@ -158,3 +159,25 @@ def test_fallback_relabels_label_blocked_tokens_with_the_states_own_demos():
     assert pairs == got
     with pytest.raises(ValueError, match="blocked_tokens"):
         make_warmup(demos, book, steps=1, blocked_tokens="all", progress=False)
+
+
+def test_prepare_rl_cache_refuses_other_demo_settings(tmp_path):
+    tiny = dict(tasks=[0], demos_per_task=6, warmup_steps=2, selector_warmup_steps=2, K=2,
+                progress=False)
+    start = prepare_rl("spatial", path=tmp_path / "a", **tiny)
+    assert json.loads((tmp_path / "a" / "prepare_rl.json").read_text())["demo_modes"] == "sample"
+    with pytest.raises(ValueError, match=r"demo_modes: 'sample' \(cache\) vs 'all'"):
+        prepare_rl("spatial", path=tmp_path / "a", demo_modes="all", **tiny)
+    # a cache from before the record: its demos used the defaults
+    (tmp_path / "a" / "prepare_rl.json").unlink()
+    with pytest.raises(ValueError, match=r"blocked_tokens: 'none' \(cache\) vs 'fallback'"):
+        prepare_rl("spatial", path=tmp_path / "a", demo_modes="all", blocked_tokens="fallback",
+                   **tiny)
+    again = prepare_rl("spatial", path=tmp_path / "a", **tiny)
+    assert again.book.labels.tolist() == start.book.labels.tolist()
+    fallback = prepare_rl("spatial", path=tmp_path / "b", demo_modes="all",
+                          blocked_tokens="fallback", **tiny)
+    assert fallback.demos.meta["modes"] == "all"
+    plain = fallback.warmup.data.batch_size[0]
+    n_demo_steps = int(fallback.demos.td["length"][fallback.demos.td["success"]].sum())
+    assert plain > n_demo_steps  # the relabelled copies come on top of every demo step

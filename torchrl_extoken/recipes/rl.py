@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 from pathlib import Path
 
 from ..envs.suites import get_suite
@@ -23,6 +24,7 @@ from ..modules import TokenSelector
 from ..tokens import TokenBook
 from ..training import MODES, GRPOConfig, GRPOResult, train_grpo
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
+from ..utils import atomic_write_json
 from ..validation import check_one_of
 from .factories import WarmupRun, make_book, make_demos, make_warmup
 
@@ -169,6 +171,32 @@ class RLStart:
     selector_warmup: SelectorWarmupResult
 
 
+#: the settings of caches made before ``prepare_rl.json`` was written
+_CACHE_DEFAULTS = {"demo_modes": "sample", "blocked_tokens": "none"}
+
+
+def _check_cache(path: Path, settings: dict) -> None:
+    """Refuses a cache made with other demo settings; records them in a new one."""
+    record = path / "prepare_rl.json"
+    if record.exists():
+        cached = json.loads(record.read_text())
+    elif any(path.glob("token_book_K*.pt")):  # an older cache: its demos used the defaults
+        cached = {**settings, **_CACHE_DEFAULTS}
+    else:
+        path.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(record, settings)
+        return
+    diff = {k: (cached.get(k), v) for k, v in settings.items() if cached.get(k, v) != v}
+    if diff:
+        raise ValueError(
+            f"The cache folder {str(path)!r} was made with other settings "
+            f"({', '.join(f'{k}: {a!r} (cache) vs {b!r}' for k, (a, b) in diff.items())}); "
+            "use another path, or delete it to rebuild."
+        )
+    if not record.exists():
+        atomic_write_json(record, settings)
+
+
 def prepare_rl(
     suite: str,
     *,
@@ -181,6 +209,8 @@ def prepare_rl(
     baseline: bool = True,
     path=None,
     progress: bool = True,
+    demo_modes: str = "sample",
+    blocked_tokens: str = "none",
 ) -> RLStart:
     """Demos, tokens, warm-up (both policies) and the selector, cached under ``path``.
 
@@ -202,11 +232,20 @@ def prepare_rl(
         seed (int): seeds demos, tokens, warm-up and selector. Defaults to ``0``.
         baseline (bool): also warm up the ``use_token=False`` policy (mode ``grpo``).
             Defaults to ``True``.
-        path (path, optional): cache folder.
+        path (path, optional): cache folder. It records the settings its demos and book
+            came from (``prepare_rl.json``) and refuses other ones.
         progress (bool): tqdm bars. Defaults to ``True``.
+        demo_modes (str): ``"sample"`` (default; one mode per train init state) or
+            ``"all"`` (every feasible mode of each), see
+            :func:`~torchrl_extoken.envs.generate_demos`.
+        blocked_tokens (str): ``"none"`` (default) or ``"fallback"`` (needs
+            ``demo_modes="all"``), see :func:`~torchrl_extoken.recipes.make_warmup`.
 
     Returns:
         an :class:`RLStart`.
+
+    Raises:
+        ValueError: for a cache folder made with other demo settings.
 
     Example:
         >>> start = prepare_rl("spatial", tasks=[0], demos_per_task=4, warmup_steps=2,
@@ -215,8 +254,12 @@ def prepare_rl(
         (['baseline', 'extoken'], 2)
     """
     path = None if path is None else Path(path)
+    if path is not None:
+        _check_cache(path, {"suite": suite, "tasks": None if tasks is None else list(tasks),
+                            "demos_per_task": int(demos_per_task), "seed": int(seed),
+                            "demo_modes": demo_modes, "blocked_tokens": blocked_tokens})
     demos = make_demos(suite, demos_per_task, seed=seed, tasks=tasks, progress=progress,
-                       path=None if path is None else path / "demos")
+                       path=None if path is None else path / "demos", modes=demo_modes)
     book_path = None if path is None else path / f"token_book_K{K}.pt"
     if book_path is not None and book_path.exists():
         # the cached book, not a refit: the cached warm-up was trained on its labels, even
@@ -226,7 +269,7 @@ def prepare_rl(
         book = make_book(demos, K, seed=seed, path=book_path)
     warmup = make_warmup(demos, book, steps=warmup_steps, seed=seed, instruction="task_id",
                          demos_used="all", decoding="mean", progress=progress,
-                         baseline=baseline,
+                         baseline=baseline, blocked_tokens=blocked_tokens,
                          checkpoint_dir=None if path is None else path / f"warmup_K{K}")
     selector, selector_result = make_selector(demos, book, steps=selector_warmup_steps,
                                               seed=seed)
