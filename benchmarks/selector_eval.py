@@ -23,6 +23,9 @@ same rate for a uniform pick. Writes ``<out>/selector_eval.{json,md}``.
 Usage::
 
     python benchmarks/selector_eval.py --tasks 0 2 5 9 --shared results/sample_efficiency/small/shared
+    # the warm-up with every mode per init state and fallback tokens:
+    python benchmarks/selector_eval.py --tasks 0 2 5 9 --demo-modes all --blocked-tokens fallback \
+        --out results/selector_eval_fallback
 """
 
 from __future__ import annotations
@@ -46,13 +49,18 @@ def main(argv=None) -> dict:
     parser.add_argument("--demos-per-task", type=int, default=50)
     parser.add_argument("--eval-init-states", type=int, default=20)
     parser.add_argument("--shared", default=None, help="warm-up cache folder")
+    parser.add_argument("--demo-modes", choices=["sample", "all"], default="sample",
+                        help="demos: one mode per init state, or every feasible mode")
+    parser.add_argument("--blocked-tokens", choices=["none", "fallback"], default="none",
+                        help="warm-up: also train tokens to undemonstrated modes (fallback)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/selector_eval")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     start = prepare_rl(args.suite, tasks=args.tasks, demos_per_task=args.demos_per_task,
                        K=args.K, warmup_steps=args.warmup_steps, seed=0,
-                       path=args.shared or Path(args.out) / "shared")
+                       path=args.shared or Path(args.out) / "shared",
+                       demo_modes=args.demo_modes, blocked_tokens=args.blocked_tokens)
     actor, baseline = start.warmup.policies["extoken"], start.warmup.policies["baseline"]
     ev = dict(tasks=args.tasks, n_init_states=args.eval_init_states, seed=args.seed,
               progress=False)
