@@ -10,7 +10,8 @@ For every suite (``--suites``) and every warm-up variant (``--variants``):
    baseline (``use_token=False``) on the very same samples (shared between variants
    whose samples are the same);
 4. on the first ``--eval-init-states`` *eval* init states of every task (disjoint from
-   train), argmax actions:
+   train), greedy actions (per-bin argmax, or the bins' expected value where
+   the variant sets ``decoding="mean"``, the RL recipe's deployed action):
 
    * **following**: :func:`~torchrl_extoken.evaluation.token_following` over the
      fixed-token sweep (every token on every init state; only init states with two or
@@ -66,7 +67,7 @@ from torchrl_extoken.tokens import StatePathEncoder
 #: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
           "early_stopping": None, "net_kwargs": {"token_input": "slot"},
-          "resample": "arc_length", "blocked_tokens": "none"}
+          "resample": "arc_length", "blocked_tokens": "none", "decoding": "argmax"}
 VARIANTS = {
     "before": {},
     # the whole pipeline as it was: also the encoder's earlier time resampling
@@ -83,6 +84,11 @@ VARIANTS = {
     "multimode_all_queries_es": {"demo_modes": "all", "demos_used": "all",
                                  "net_kwargs": {"token_input": "queries"}, "steps": 6000,
                                  "early_stopping": 4},
+    # the deployed greedy action of the RL recipe: the bins' expected value, not their argmax
+    "before_mean": {"decoding": "mean"},
+    "multimode_all_queries_es_mean": {"demo_modes": "all", "demos_used": "all",
+                                      "net_kwargs": {"token_input": "queries"}, "steps": 6000,
+                                      "early_stopping": 4, "decoding": "mean"},
     # every token whose mode no demo shows from a state also trained on that state's demos
     "multimode_all_queries_es_fallback": {"demo_modes": "all", "demos_used": "all",
                                           "net_kwargs": {"token_input": "queries"},
@@ -124,14 +130,14 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
                                         encoder=StatePathEncoder(resample=cfg["resample"]))
         ds, book = demos[cfg["demo_modes"]], books[book_key]
         data_key = (cfg["demo_modes"], cfg["resample"], cfg["demos_used"], cfg["per_cluster"],
-                    cfg["steps"], cfg["early_stopping"], cfg["blocked_tokens"])
+                    cfg["steps"], cfg["early_stopping"], cfg["blocked_tokens"], cfg["decoding"])
         need_baseline = data_key not in baselines
         bar.set_postfix_str(f"{suite}/{name}: SFT")
         run = make_warmup(ds, book, chunk_size=8, per_cluster=cfg["per_cluster"],
                           steps=cfg["steps"], batch_size=64, lr=1e-3, seed=seed,
                           demos_used=cfg["demos_used"], early_stopping=cfg["early_stopping"],
                           val_every=200, net_kwargs=cfg["net_kwargs"],
-                          blocked_tokens=cfg["blocked_tokens"],
+                          blocked_tokens=cfg["blocked_tokens"], decoding=cfg["decoding"],
                           baseline=need_baseline, progress=False)
         tok = run.policies["extoken"]
         bar.set_postfix_str(f"{suite}/{name}: eval")
@@ -184,7 +190,8 @@ def format_table(payload: dict) -> str:
     c = payload["config"]
     lines = [
         f"Token following after warm-up: on {c['eval_init_states']} eval init states per task "
-        f"(disjoint from train), every token (K={c['K']}) with argmax actions; following counts "
+        f"(disjoint from train), every token (K={c['K']}) with greedy actions (argmax, or the mean where a "
+        "variant sets decoding=mean); following counts "
         "init states with >= 2 feasible modes and tokens whose mode is feasible there "
         "(executed mode: nearest centroid's majority mode); `all tokens` also counts tokens "
         "to a blocked mode, which no policy can follow (`ceiling`: the best score possible "
