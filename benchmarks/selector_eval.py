@@ -10,6 +10,9 @@ greedily on the eval init states with:
 * ``oracle``: the best of the K fixed tokens per episode (an upper bound);
 * ``baseline``: the ``use_token=False`` policy on the same demos.
 
+Token following of this warm-up
+(:func:`~torchrl_extoken.evaluation.token_following` over the fixed-token sweep).
+
 Token feasibility: how often each pick is a token whose mode is feasible on the
 layout (:func:`~torchrl_extoken.evaluation.feasible_tokens`; a token to a blocked mode
 asks for a behaviour no demo showed from such a state), and the sweep's success on
@@ -35,7 +38,12 @@ from pathlib import Path
 
 import torch
 
-from torchrl_extoken.evaluation import evaluate, evaluate_tokens, feasible_tokens
+from torchrl_extoken.evaluation import (
+    evaluate,
+    evaluate_tokens,
+    feasible_tokens,
+    token_following,
+)
 from torchrl_extoken.recipes import argmax_mode_tokens, prepare_rl, write_results
 from torchrl_extoken.recipes.reporting import command_line, versions
 
@@ -71,7 +79,12 @@ def main(argv=None) -> dict:
                                           tasks=args.tasks, seed=args.seed, progress=False)
     rows["argmax-mode"] = evaluate(actor, args.suite, tokens=best_per_task, **ev)
     rows["baseline"] = evaluate(baseline, args.suite, tokens=None, **ev)
-    sweep = evaluate_tokens(actor, args.suite, **ev)
+    sweep = evaluate_tokens(actor, args.suite, record_paths=True, **ev)
+    following = {"feasible_tokens": token_following(sweep, start.book, start.demos).following,
+                 "all_tokens": token_following(sweep, start.book, start.demos,
+                                               tokens="all").following,
+                 "successful_episodes": token_following(sweep, start.book, start.demos,
+                                                        episodes="success").following}
     wins = torch.stack([r.success for r in sweep.results], -1)  # [tasks, init, K]
     oracle = wins.any(-1).float()
 
@@ -107,6 +120,7 @@ def main(argv=None) -> dict:
         "uniform_hit_rate": float(wins[m].float().mean()) if m.any() else None,
         "per_task": per_task,
         "feasibility": feasibility,
+        "following": following,
         "selector_warmup": {"train_accuracy": start.selector_warmup.train_accuracy,
                             "held_out_accuracy": start.selector_warmup.held_out_accuracy,
                             "chance": start.selector_warmup.chance},
@@ -130,7 +144,11 @@ def main(argv=None) -> dict:
               f"{fmt(feasibility['uniform_pick_feasible'])} of uniform picks, "
               f"{fmt(feasibility['selector_pick_feasible'])} of the selector's; sweep success "
               f"{fmt(feasibility['success_feasible_tokens'])} on feasible tokens against "
-              f"{fmt(feasibility['success_blocked_tokens'])} on blocked ones."]
+              f"{fmt(feasibility['success_blocked_tokens'])} on blocked ones.",
+              "", "Token following of this warm-up (evaluation.token_following, the sweep): "
+              f"{fmt(following['feasible_tokens'])} (tokens whose mode is feasible), "
+              f"{fmt(following['all_tokens'])} (every token), "
+              f"{fmt(following['successful_episodes'])} (successful episodes)."]
     write_results(Path(args.out), "selector_eval", payload, table="\n".join(table) + "\n")
     print("\n".join(table))
     return payload
