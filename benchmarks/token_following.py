@@ -67,7 +67,8 @@ from torchrl_extoken.tokens import StatePathEncoder
 #: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
           "early_stopping": None, "net_kwargs": {"token_input": "slot"},
-          "resample": "arc_length", "blocked_tokens": "none", "decoding": "argmax"}
+          "resample": "arc_length", "blocked_tokens": "none", "decoding": "argmax",
+          "instruction": "hash", "lr": 1e-3, "batch_size": 64}
 VARIANTS = {
     "before": {},
     # the whole pipeline as it was: also the encoder's earlier time resampling
@@ -89,6 +90,10 @@ VARIANTS = {
     "multimode_all_queries_es_mean": {"demo_modes": "all", "demos_used": "all",
                                       "net_kwargs": {"token_input": "queries"}, "steps": 6000,
                                       "early_stopping": 4, "decoding": "mean"},
+    # the RL recipe's warm-up (recipes.prepare_rl): every demo, 3000 steps at lr 3e-4 in
+    # batches of 128, task-id instructions, the expected-value action
+    "recipe": {"demos_used": "all", "steps": 3000, "decoding": "mean", "instruction": "task_id",
+               "lr": 3e-4, "batch_size": 128},
     # every token whose mode no demo shows from a state also trained on that state's demos
     "multimode_all_queries_es_fallback": {"demo_modes": "all", "demos_used": "all",
                                           "net_kwargs": {"token_input": "queries"},
@@ -130,11 +135,13 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
                                         encoder=StatePathEncoder(resample=cfg["resample"]))
         ds, book = demos[cfg["demo_modes"]], books[book_key]
         data_key = (cfg["demo_modes"], cfg["resample"], cfg["demos_used"], cfg["per_cluster"],
-                    cfg["steps"], cfg["early_stopping"], cfg["blocked_tokens"], cfg["decoding"])
+                    cfg["steps"], cfg["early_stopping"], cfg["blocked_tokens"], cfg["decoding"],
+                    cfg["instruction"], cfg["lr"], cfg["batch_size"])
         need_baseline = data_key not in baselines
         bar.set_postfix_str(f"{suite}/{name}: SFT")
         run = make_warmup(ds, book, chunk_size=8, per_cluster=cfg["per_cluster"],
-                          steps=cfg["steps"], batch_size=64, lr=1e-3, seed=seed,
+                          steps=cfg["steps"], batch_size=cfg["batch_size"], lr=cfg["lr"],
+                          seed=seed, instruction=cfg["instruction"],
                           demos_used=cfg["demos_used"], early_stopping=cfg["early_stopping"],
                           val_every=200, net_kwargs=cfg["net_kwargs"],
                           blocked_tokens=cfg["blocked_tokens"], decoding=cfg["decoding"],
