@@ -173,9 +173,13 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
         if top is None:
             threshold, what = 0.5, f"no {ctx.reference} cells: the fallback 0.5"
         else:
-            threshold = mean_ci([_result(c, "final_success")
-                                 for c in groups[(ctx.reference, top)]]).mean
-            what = f"{ctx.reference}@{top}'s seed-mean final success"
+            # the end of the reference's seed-mean curve: its seeds' curves end at different
+            # interaction counts, and the band (no extrapolation) stops at the earliest end,
+            # so the mean of their final values can lie above every point of the band
+            xs, ys = zip(*(_curve(c, "success") for c in groups[(ctx.reference, top)]))
+            threshold = float(curve_bands(xs, ys).mean[-1])
+            what = (f"{ctx.reference}@{top}'s final success on its seed-mean curve, at the "
+                    "last interaction count every seed reached")
     lines += ["", f"Interactions to reach success >= {_f(threshold, 3)} ({what}) on the seed-mean "
               f"curve (trailing mean over {ctx.window} evaluation(s)); ratio = reference "
               f"({ctx.reference}) interactions / method interactions at the same budget "

@@ -376,3 +376,23 @@ def test_make_results_skips_absent_sections(tmp_path):
     # nothing at all: every section says so
     make_results.main(["--results", str(tmp_path / "none"), "--out", str(out)])
     assert out.read_text().count("No results yet") == 4
+
+
+def test_default_threshold_is_reached_by_the_reference_itself(tmp_path):
+    """Seeds whose curves end at different interaction counts: the band stops at the earliest
+    end, and the default threshold is the band's last value, so the reference reaches it."""
+    make_results = _make_results()
+    results = tmp_path / "results"
+
+    def cell(c):
+        end = 400 + 100 * c.seed  # seed 1 runs longer episodes
+        x = [0, end / 2, end]
+        y = [0.2, 0.3 + 0.05 * c.seed, 0.4 + 0.1 * c.seed]
+        return {"final_success": y[-1], "curve": {"interactions": x, "success": y}}
+
+    run_cells(Grid("sample_efficiency", {"method": ["grpo"], "budget": [8], "seed": [0, 1]}),
+              cell, results / "se" / "small", progress=False)
+    out = tmp_path / "RESULTS.md"
+    make_results.main(["--results", str(results), "--out", str(out)])
+    page = out.read_text()
+    assert "| grpo | 8 | 400 | 1/2 | 1.00 |" in page, page
