@@ -14,7 +14,7 @@ CI bands, final success, and interactions-to-threshold ratios against GRPO.
 
 Scales (budgets keep the paper's 1:2:4 ratio)::
 
-    small   spatial, 4 tasks, budgets 64/128/256, 20 steps, 3 seeds  (~1 h on 2 cores, 2 shards)
+    small   spatial, 4 tasks, budgets 64/128/256, 20 steps, 3 seeds  (~90 min, 2 shards on 2 cores)
     medium  spatial, all tasks, 128/256/512, 40 steps, 3 seeds       (several runs)
     paper   spatial, all tasks, 128/256/512, 100 steps, 3 seeds
 
