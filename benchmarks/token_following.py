@@ -94,6 +94,10 @@ VARIANTS = {
     # batches of 128, task-id instructions, the expected-value action
     "recipe": {"demos_used": "all", "steps": 3000, "decoding": "mean", "instruction": "task_id",
                "lr": 3e-4, "batch_size": 128},
+    # the same, twice as long: does more warm-up success raise following where failures
+    # hold it down (object, goal)?
+    "recipe_6k": {"demos_used": "all", "steps": 6000, "decoding": "mean",
+                  "instruction": "task_id", "lr": 3e-4, "batch_size": 128},
     # every token whose mode no demo shows from a state also trained on that state's demos
     "multimode_all_queries_es_fallback": {"demo_modes": "all", "demos_used": "all",
                                           "net_kwargs": {"token_input": "queries"},
