@@ -303,7 +303,7 @@ def format_before_after(payload: dict) -> str:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
-    p.add_argument("--variants", nargs="+", default=["before", "multimode_all_queries"],
+    p.add_argument("--variants", nargs="+", default=["before", "recipe_6k"],
                    choices=list(VARIANTS))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--demos-per-task", type=int, default=50)
@@ -316,7 +316,7 @@ def main(argv=None) -> None:
                    help="join the result files out/NAME.json of earlier runs into out/--name "
                         "instead of running (with a before / after table)")
     p.add_argument("--before", default="before", help="the before variant of --merge")
-    p.add_argument("--after", default="multimode_all_queries", help="the after variant of --merge")
+    p.add_argument("--after", default="recipe_6k", help="the after variant of --merge")
     args = p.parse_args(argv)
     if args.merge:
         print(format_before_after(merge(Path(args.out), args.merge, args.name, args.before,
