@@ -83,7 +83,7 @@ from torchrl_extoken.recipes import (
     mode_policy,
     run_cells,
 )
-from torchrl_extoken.tokens import TokenBook
+from torchrl_extoken.tokens import TokenBook, cluster_modes
 from torchrl_extoken.training import MODES, GRPOConfig, train_grpo
 from torchrl_extoken.training.rollout_filter import DiverseRolloutFilter, book_encoder
 from torchrl_extoken.utils import atomic_write_json
@@ -145,25 +145,9 @@ class Start:
     book: TokenBook
     warmup: object
     selector: object
-    token_modes: dict  # {task: int64 [K]}: the majority expert mode of each token
-
-
-def token_modes(book: TokenBook, demos) -> dict[int, torch.Tensor]:
-    """The majority expert mode of each token's demos, per task (``-1``: an empty token).
-
-    A rollout's *executed mode* is then ``token_modes[task][book.assign(embedding, task)]``:
-    the expert mode its nearest cluster stands for.
-    """
-    modes = torch.as_tensor(demos.td["mode"]).reshape(-1)[book.demo_index]
-    out = {}
-    for t in book.tasks:
-        table = torch.full((book.num_tokens(t),), -1, dtype=torch.int64)
-        for k in range(book.num_tokens(t)):
-            rows = (book.task_ids == t) & (book.labels == k) & book.fitted
-            if rows.any():
-                table[k] = torch.mode(modes[rows]).values
-        out[int(t)] = table
-    return out
+    # {task: int64 [K]}: the majority expert mode of each token (tokens.cluster_modes); a
+    # rollout's executed mode is token_modes[task][book.assign(embedding, task)]
+    token_modes: dict
 
 
 def prepare(settings: dict, shared: Path, progress: bool) -> Start:
@@ -183,7 +167,7 @@ def prepare(settings: dict, shared: Path, progress: bool) -> Start:
                          demos_used="all", decoding="mean", progress=progress,
                          checkpoint_dir=shared / f"warmup_K{s['K']}")
     selector, _ = make_selector(demos, book, steps=s["selector_warmup_steps"], seed=0)
-    return Start(demos, book, warmup, selector, token_modes(book, demos))
+    return Start(demos, book, warmup, selector, cluster_modes(book, demos))
 
 
 def _set_rollout_distribution(actor, config: GRPOConfig) -> None:
