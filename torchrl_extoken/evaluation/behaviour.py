@@ -236,6 +236,16 @@ def _feasible(suite: str, task_ids, split: str, n_init: int) -> list[torch.Tenso
     return out
 
 
+def _tokens_feasible(feasible: torch.Tensor, token_modes: torch.Tensor) -> torch.Tensor:
+    """bool ``[n_init, K]``: token ``k``'s mode is feasible from init state ``i``.
+
+    ``feasible`` is one task's ``[n_init, n_modes]`` (:func:`_feasible`), ``token_modes``
+    its tokens' modes (:func:`~torchrl_extoken.tokens.cluster_modes`); an empty token
+    (mode ``-1``) stands for no mode, so none is feasible.
+    """
+    return feasible[:, token_modes.clamp(min=0)] & (token_modes >= 0)
+
+
 def feasible_tokens(book: TokenBook, demos, suite: str, task_ids, *, split: str = "eval",
                     n_init_states: int = 50, mode_key="mode") -> torch.Tensor:
     """Which tokens stand for a mode that is feasible from each init state.
@@ -279,8 +289,7 @@ def feasible_tokens(book: TokenBook, demos, suite: str, task_ids, *, split: str 
     out = torch.zeros(len(task_ids), n_init_states, K, dtype=torch.bool)
     for row, t in enumerate(task_ids):
         modes = meaning[int(t)]
-        ok = feasible[row][:, modes.clamp(min=0)] & (modes >= 0)
-        out[row, :, : len(modes)] = ok
+        out[row, :, : len(modes)] = _tokens_feasible(feasible[row], modes)
     return out
 
 
@@ -386,9 +395,8 @@ def token_following(
             keep = feasible[row].sum(-1) >= 2
             n_single += int((~keep).sum())
             if tokens == "feasible":
-                # an empty token (mode -1) stands for no mode, so none is feasible
-                possible = feasible[row].gather(1, token_mode.clamp(min=0)[:, None])[:, 0]
-                possible &= token_mode >= 0
+                possible = _tokens_feasible(feasible[row], meaning[t]).gather(
+                    1, r.tokens[row][:, None])[:, 0]
                 n_infeasible += int((keep & ~possible).sum())
                 keep &= possible
             if episodes == "success":

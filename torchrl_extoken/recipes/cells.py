@@ -275,8 +275,11 @@ def run_cells(
         raise TypeError(f"grid must be a Grid, got {type(grid).__name__}.")
     out = Path(out)
     cells = grid.cells(scale, out)
-    mine = cells if shard is None else [c for i, c in enumerate(cells)
-                                        if i % _check_shard(shard)[1] == shard[0]]
+    if shard is not None:
+        index, count = _check_shard(shard)
+        mine = [c for i, c in enumerate(cells) if i % count == index]
+    else:
+        mine = cells
     (out / "cells").mkdir(parents=True, exist_ok=True)
     for cell in mine:  # atomic_write's temporary files, from a killed run
         for stale in (out / "cells").glob(f".{cell.name}.json.*.tmp"):
