@@ -16,8 +16,13 @@ For every suite (``--suites``) and every warm-up variant (``--variants``):
    * **following**: :func:`~torchrl_extoken.evaluation.token_following` over the
      fixed-token sweep (every token on every init state; only init states with two or
      more feasible modes count), over all episodes and over successful ones;
-   * **success**: the sweep's mean (the expected success of a uniform token), the
-     oracle best-of-K (an upper bound), and the baseline;
+   * **success**: the sweep's mean (the expected success of a uniform token), its mean
+     over the tokens whose mode is feasible on the layout
+     (:func:`~torchrl_extoken.evaluation.feasible_tokens`) and over the blocked ones, the
+     oracle best-of-K (an upper bound), the baseline, and the deployed ExToken policy: the
+     token of a selector warmed up on the same demos (argmax,
+     :func:`~torchrl_extoken.recipes.make_selector`), with a paired 95% interval of its
+     per-episode difference to the baseline;
    * **distinctness**: :func:`~torchrl_extoken.evaluation.token_distinctness`
      (between / within-token end-effector path distance, ``--distinct-init-states``).
 
@@ -45,11 +50,13 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from torchrl_extoken.analysis import mean_ci
 from torchrl_extoken.envs.suites import SUITES
 from torchrl_extoken.evaluation import (
     SUCCESS_METRIC,
     evaluate,
     evaluate_tokens,
+    feasible_tokens,
     token_distinctness,
     token_following,
 )
@@ -57,6 +64,7 @@ from torchrl_extoken.recipes import (
     command_line,
     make_book,
     make_demos,
+    make_selector,
     make_warmup,
     source_fingerprint,
     versions,
@@ -124,15 +132,18 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
     ``out`` is filled variant by variant, and ``save()`` is called after each.
     """
     seed, K = args.seed, args.K
-    demos, books, baselines = {}, {}, {}
-    ev = dict(n_init_states=args.eval_init_states, seed=seed, progress=False)
+    demos, books, baselines, selectors = {}, {}, {}, {}
+    ev = dict(tasks=args.tasks, n_init_states=args.eval_init_states, seed=seed, progress=False)
     for name in args.variants:
         cfg = variant_config(name)
+        if args.sft_steps is not None:
+            cfg["steps"] = args.sft_steps
         t0 = time.perf_counter()
         bar.set_postfix_str(f"{suite}/{name}: demos")
         if cfg["demo_modes"] not in demos:
             demos[cfg["demo_modes"]] = make_demos(suite, args.demos_per_task, seed=seed,
-                                                  modes=cfg["demo_modes"], progress=False)
+                                                  modes=cfg["demo_modes"], tasks=args.tasks,
+                                                  progress=False)
         book_key = (cfg["demo_modes"], cfg["resample"])
         if book_key not in books:
             books[book_key] = make_book(demos[cfg["demo_modes"]], K, seed=seed,
@@ -154,12 +165,22 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
         bar.set_postfix_str(f"{suite}/{name}: eval")
         sweep = evaluate_tokens(tok, suite, K, record_paths=True, **ev)
         if need_baseline:
-            baselines[data_key] = evaluate(run.policies["baseline"], suite, tokens=None, **ev).mean
+            baselines[data_key] = evaluate(run.policies["baseline"], suite, tokens=None, **ev)
+        base = baselines[data_key]
+        if book_key not in selectors:
+            # the selector reads the initial observation, never the policy: one per book
+            selectors[book_key] = make_selector(ds, book, steps=args.selector_steps, seed=seed)
+        selector, selector_warmup = selectors[book_key]
+        picked = evaluate(tok, suite, tokens=selector, **ev)
+        ok = feasible_tokens(book, ds, suite, sweep.task_ids,
+                             n_init_states=args.eval_init_states)[..., :K]
+        wins = sweep.success.permute(1, 2, 0)  # [tasks, init, K]
+        gap = mean_ci((picked.success.float() - base.success.float()).flatten())
         follow = token_following(sweep, book, ds)
         follow_all = token_following(sweep, book, ds, tokens="all")
         follow_ok = token_following(sweep, book, ds, episodes="success")
         bar.set_postfix_str(f"{suite}/{name}: distinctness")
-        dist = token_distinctness(tok, suite, K, split="eval",
+        dist = token_distinctness(tok, suite, K, tasks=args.tasks, split="eval",
                                   n_init_states=args.distinct_init_states, seed=seed,
                                   progress=False)
         res = run.results["extoken"]
@@ -174,7 +195,19 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
             "following_all_detail": follow_all.to_dict(),
             "success_uniform": float(sweep.success.float().mean()),
             "success_oracle": sweep.oracle().mean,
-            "success_baseline": baselines[data_key],
+            "success_feasible": float(wins[ok].float().mean()) if ok.any() else None,
+            "success_blocked": float(wins[~ok].float().mean()) if (~ok).any() else None,
+            "uniform_pick_feasible": float(ok.float().mean()),
+            "success_selector": picked.mean,
+            "selector_pick_feasible": float(ok.gather(-1, picked.tokens.unsqueeze(-1)).float().mean()),
+            # greedy actions on fixed init states: the pick's episode replays its sweep cell
+            "selector_matches_sweep": float((wins.gather(-1, picked.tokens.unsqueeze(-1))
+                                             .squeeze(-1) == picked.success).float().mean()),
+            "selector_minus_baseline": {"mean": gap.mean, "lo": gap.lo, "hi": gap.hi,
+                                        "n_episodes": gap.n},
+            "selector_warmup": {"held_out_accuracy": selector_warmup.held_out_accuracy,
+                                "chance": selector_warmup.chance},
+            "success_baseline": base.mean,
             "success_per_token": sweep.to_dict()["success_per_token"],
             "distinctness": dist.ratio,
             "distinctness_detail": dist.to_dict(),
@@ -189,11 +222,28 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
         bar.update()
         tqdm.write(f"{suite}/{name}: following {follow.following:.3f} (all tokens "
                    f"{follow_all.following:.3f}; successful "
-                   f"{follow_ok.following:.3f}), success {out[name]['success_uniform']:.3f} vs "
-                   f"baseline {baselines[data_key]:.3f}, distinctness {dist.ratio:.2f}, "
+                   f"{follow_ok.following:.3f}), success uniform {out[name]['success_uniform']:.3f}, "
+                   f"selector {picked.mean:.3f} vs baseline {base.mean:.3f}, "
+                   f"distinctness {dist.ratio:.2f}, "
                    f"{out[name]['seconds']} s")
         save()
     return out
+
+
+def _fmt(v, digits: int = 3) -> str:
+    """A number, or ``n/a`` (runs recorded before a column existed, or nothing to count)."""
+    return "n/a" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _gap(r: dict) -> str:
+    g = r.get("selector_minus_baseline")
+    return "n/a" if g is None else f"{g['mean']:+.3f} [{g['lo']:+.3f}, {g['hi']:+.3f}]"
+
+
+#: the numeric columns the mean rows average (``None`` where a run predates a column)
+MEAN_KEYS = ("following", "following_successful", "following_all_tokens", "all_tokens_ceiling",
+             "success_uniform", "success_feasible", "success_blocked", "success_selector",
+             "success_oracle", "success_baseline", "distinctness")
 
 
 def format_table(payload: dict) -> str:
@@ -207,16 +257,22 @@ def format_table(payload: dict) -> str:
         "(executed mode: nearest centroid's majority mode); `all tokens` also counts tokens "
         "to a blocked mode, which no policy can follow (`ceiling`: the best score possible "
         "that way). "
-        f"Success metric: {payload['metric']}; `uniform` is the mean over tokens, `baseline` the "
-        f"use_token=False policy on the same samples. Distinctness: between / within-token EE-path "
+        f"Success metric: {payload['metric']}; `uniform` is the mean over tokens, `feasible "
+        "[blocked]` its mean over the tokens whose mode the layout allows [blocks], "
+        "`selector` the token of a selector warmed up on the same demos (argmax: the "
+        "deployed ExToken policy), `baseline` the use_token=False policy on the same samples; "
+        "`selector - baseline` is the paired per-episode difference with its 95% t interval. "
+        f"Distinctness: between / within-token EE-path "
         f"distance on {c['distinct_init_states']} eval init states. Seed {c['seed']}, one "
         "run per cell: read differences below ~0.05 as noise. `following (successful eps)` "
-        "counts few episodes where success is low (counts in the JSON).",
+        "counts few episodes where success is low (counts in the JSON). `n/a`: a run "
+        "recorded before the column existed.",
         "",
         "| suite | variant | following | following (successful eps) | following (all tokens) "
-        "[ceiling] | success uniform | success oracle | success baseline | distinctness | "
+        "[ceiling] | success uniform | success feasible [blocked] | success selector | "
+        "success baseline | selector - baseline [95% CI] | success oracle | distinctness | "
         "SFT steps (best) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for suite, by_var in payload["suites"].items():
         for name, r in by_var.items():
@@ -225,8 +281,10 @@ def format_table(payload: dict) -> str:
             lines.append(
                 f"| {suite} | {name} | {r['following']:.3f} | {r['following_successful']:.3f} | "
                 f"{r['following_all_tokens']:.3f} [{r['all_tokens_ceiling']:.2f}] | "
-                f"{r['success_uniform']:.3f} | {r['success_oracle']:.3f} | "
-                f"{r['success_baseline']:.3f} | {r['distinctness']:.2f} | {steps} |")
+                f"{r['success_uniform']:.3f} | {_fmt(r.get('success_feasible'))} "
+                f"[{_fmt(r.get('success_blocked'))}] | {_fmt(r.get('success_selector'))} | "
+                f"{r['success_baseline']:.3f} | {_gap(r)} | {r['success_oracle']:.3f} | "
+                f"{r['distinctness']:.2f} | {steps} |")
     names = payload["config"]["variants"]
     if len(payload["suites"]) > 1:
         for name in names:
@@ -234,16 +292,15 @@ def format_table(payload: dict) -> str:
             if len(suites) < 2:
                 continue
             rows = [payload["suites"][s][name] for s in suites]
-            m = {k: np.nanmean([r[k] for r in rows]) for k in
-                 ("following", "following_successful", "following_all_tokens",
-                  "all_tokens_ceiling", "success_uniform", "success_oracle",
-                  "success_baseline", "distinctness")}
+            m = {k: np.nanmean([np.nan if r.get(k) is None else r[k] for r in rows])
+                 for k in MEAN_KEYS}
             lines.append(
                 f"| **mean ({', '.join(suites)})** | **{name}** | **{m['following']:.3f}** | "
-                f"{m['following_successful']:.3f} | {m['following_all_tokens']:.3f} "
+                f"{_fmt(m['following_successful'])} | {m['following_all_tokens']:.3f} "
                 f"[{m['all_tokens_ceiling']:.2f}] | {m['success_uniform']:.3f} | "
-                f"{m['success_oracle']:.3f} | {m['success_baseline']:.3f} | "
-                f"{m['distinctness']:.2f} | |")
+                f"{_fmt(m['success_feasible'])} [{_fmt(m['success_blocked'])}] | "
+                f"{_fmt(m['success_selector'])} | {m['success_baseline']:.3f} | | "
+                f"{m['success_oracle']:.3f} | {m['distinctness']:.2f} | |")
     lines += ["", "Variants: " + "; ".join(f"`{n}` = {VARIANTS[n] or 'the warm-up before'}"
                                            for n in names) + ".",
               "", f"Command: `{payload['command']}`; "
@@ -277,12 +334,16 @@ def merge(out: Path, names: list[str], name: str, before: str, after: str) -> di
         if before in by_var and after in by_var:
             b, a = by_var[before], by_var[after]
             payload["before_after"]["suites"][suite] = {
-                k: {"before": b[k], "after": a[k]} for k in
-                ("following", "following_successful", "following_all_tokens",
-                 "success_uniform", "success_oracle", "success_baseline", "distinctness")}
+                k: {"before": b.get(k), "after": a.get(k)} for k in BEFORE_AFTER_KEYS}
     table = format_table(payload) + format_before_after(payload)
     write_results(out, name, payload, table=table)
     return payload
+
+
+#: the columns of the before / after table
+BEFORE_AFTER_KEYS = ("following", "following_successful", "following_all_tokens",
+                     "success_uniform", "success_feasible", "success_selector",
+                     "success_baseline", "success_oracle", "distinctness")
 
 
 def format_before_after(payload: dict) -> str:
@@ -290,26 +351,32 @@ def format_before_after(payload: dict) -> str:
     ba = payload["before_after"]
     lines = ["", f"### Before (`{ba['before']}`) / after (`{ba['after']}`)", "",
              "| suite | following | following (successful) | following (all tokens) | "
-             "success uniform | success baseline (same samples) | distinctness |",
-             "|---|---|---|---|---|---|---|"]
+             "success uniform | success feasible tokens | success selector | "
+             "success baseline (same samples) | success oracle | distinctness |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for suite, r in ba["suites"].items():
-        cells = " | ".join(f"{r[k]['before']:.3f} -> {r[k]['after']:.3f}" for k in
-                           ("following", "following_successful", "following_all_tokens",
-                            "success_uniform", "success_baseline", "distinctness"))
+        cells = " | ".join(f"{_fmt(r[k]['before'])} -> {_fmt(r[k]['after'])}"
+                           for k in BEFORE_AFTER_KEYS)
         lines.append(f"| {suite} | {cells} |")
     return "\n".join(lines + [""])
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
     p.add_argument("--variants", nargs="+", default=["before", "recipe_6k"],
                    choices=list(VARIANTS))
+    p.add_argument("--tasks", type=int, nargs="+", default=None,
+                   help="suite-local task ids (default: every task of the suite)")
+    p.add_argument("--sft-steps", type=int, default=None,
+                   help="override every variant's SFT steps (quick screens and tests)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--demos-per-task", type=int, default=50)
     p.add_argument("--K", type=int, default=6)
     p.add_argument("--eval-init-states", type=int, default=10)
     p.add_argument("--distinct-init-states", type=int, default=2)
+    p.add_argument("--selector-steps", type=int, default=300,
+                   help="cross-entropy warm-up steps of the selector (the recipe's)")
     p.add_argument("--out", default="results/token_following")
     p.add_argument("--name", default="token_following")
     p.add_argument("--merge", nargs="+", default=None, metavar="NAME",
@@ -319,9 +386,9 @@ def main(argv=None) -> None:
     p.add_argument("--after", default="recipe_6k", help="the after variant of --merge")
     args = p.parse_args(argv)
     if args.merge:
-        print(format_before_after(merge(Path(args.out), args.merge, args.name, args.before,
-                                        args.after)))
-        return
+        merged = merge(Path(args.out), args.merge, args.name, args.before, args.after)
+        print(format_before_after(merged))
+        return merged
     torch.set_num_threads(1)
     payload = {
         "benchmark": "token_following",
@@ -347,6 +414,7 @@ def main(argv=None) -> None:
     table = format_table(payload)
     write_results(args.out, args.name, payload, table=table)
     print(table)
+    return payload
 
 
 if __name__ == "__main__":
