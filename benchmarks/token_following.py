@@ -51,11 +51,12 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_extoken.analysis import mean_ci
-from torchrl_extoken.envs.suites import SUITES
+from torchrl_extoken.envs.suites import SUITES, get_suite
 from torchrl_extoken.evaluation import (
     SUCCESS_METRIC,
     evaluate,
     evaluate_tokens,
+    feasible_modes,
     feasible_tokens,
     token_distinctness,
     token_following,
@@ -70,7 +71,7 @@ from torchrl_extoken.recipes import (
     versions,
     write_results,
 )
-from torchrl_extoken.tokens import StatePathEncoder
+from torchrl_extoken.tokens import StatePathEncoder, book_encoder, cluster_modes
 
 #: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
@@ -126,6 +127,64 @@ def variant_config(name: str) -> dict:
     return {**BEFORE, **VARIANTS[name]}
 
 
+def mode_breakdown(sweep, baseline, book, demos, token_feasible) -> dict:
+    """Where the token policy and the baseline win: success per mode, by layout kind.
+
+    On layouts with one feasible mode there is nothing to choose, so a gap there is skill;
+    on multi-mode layouts the token policy's success per token mode (feasible tokens
+    only) sits next to the baseline's per *executed* mode (nearest centroid's majority
+    mode, as :func:`~torchrl_extoken.evaluation.token_following` classifies), with how
+    often the baseline chose each mode.
+
+    ``token_feasible`` is :func:`~torchrl_extoken.evaluation.feasible_tokens` on the
+    sweep's init states.
+
+    Returns:
+        ``{"single_mode": {"token", "baseline", "n_states"}, "multi_mode": {"token",
+        "baseline", "n_states", "per_mode": {mode: {"token_success", "token_episodes",
+        "baseline_share", "baseline_success"}}}}``.
+    """
+    meaning = cluster_modes(book, demos)
+    families = get_suite(sweep.results[0].suite).tasks
+    feasible = feasible_modes(baseline.suite, baseline.task_ids, baseline.split,
+                              baseline.n_init_states)
+    traj = baseline.trajectories()
+    executed = book.assign(book_encoder(book)(traj), traj["task_id"]).reshape(
+        baseline.n_tasks, -1)
+    wins = sweep.success.permute(1, 2, 0)  # [tasks, init, K]
+    acc = {kind: {"token": [], "baseline": [], "n_states": 0} for kind in ("single", "multi")}
+    per_mode: dict = {}
+    for row, t in enumerate(baseline.task_ids):
+        modes = meaning[t]
+        for i in range(baseline.n_init_states):
+            ok = token_feasible[row, i]
+            kind = "multi" if int(feasible[row][i].sum()) >= 2 else "single"
+            acc[kind]["n_states"] += 1
+            acc[kind]["token"] += wins[row, i][ok].float().tolist()
+            acc[kind]["baseline"].append(float(baseline.success[row, i]))
+            if kind == "single":
+                continue
+            for k in torch.nonzero(ok).flatten().tolist():
+                cell = per_mode.setdefault(families[t].modes[modes[k]], {"tok": [], "base": []})
+                cell["tok"].append(float(wins[row, i, k]))
+            mode = int(modes[executed[row, i]])
+            name = families[t].modes[mode] if mode >= 0 else "none"
+            per_mode.setdefault(name, {"tok": [], "base": []})["base"].append(
+                float(baseline.success[row, i]))
+
+    def mean(v):
+        return float(np.mean(v)) if v else None
+
+    n_multi = max(acc["multi"]["n_states"], 1)
+    return {
+        f"{kind}_mode": {"token": mean(a["token"]), "baseline": mean(a["baseline"]),
+                         "n_states": a["n_states"]} for kind, a in acc.items()
+    } | {"per_mode": {m: {"token_success": mean(c["tok"]), "token_episodes": len(c["tok"]),
+                          "baseline_share": len(c["base"]) / n_multi,
+                          "baseline_success": mean(c["base"])}
+                      for m, c in sorted(per_mode.items())}}
+
+
 def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
     """Every variant of one suite (demos, books and baselines shared where equal).
 
@@ -165,7 +224,8 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
         bar.set_postfix_str(f"{suite}/{name}: eval")
         sweep = evaluate_tokens(tok, suite, K, record_paths=True, **ev)
         if need_baseline:
-            baselines[data_key] = evaluate(run.policies["baseline"], suite, tokens=None, **ev)
+            baselines[data_key] = evaluate(run.policies["baseline"], suite, tokens=None,
+                                           record_paths=True, **ev)
         base = baselines[data_key]
         if book_key not in selectors:
             # the selector reads the initial observation, never the policy: one per book
@@ -208,6 +268,7 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
             "selector_warmup": {"held_out_accuracy": selector_warmup.held_out_accuracy,
                                 "chance": selector_warmup.chance},
             "success_baseline": base.mean,
+            "mode_breakdown": mode_breakdown(sweep, base, book, ds, ok),
             "success_per_token": sweep.to_dict()["success_per_token"],
             "distinctness": dist.ratio,
             "distinctness_detail": dist.to_dict(),

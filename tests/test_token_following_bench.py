@@ -30,6 +30,16 @@ def test_token_following_tiny_and_merge(tmp_path, load_benchmark):
         mix = sum(w * v for w, v in ((p, r["success_feasible"]), (1 - p, r["success_blocked"]))
                   if v is not None)
         assert math.isclose(mix, r["success_uniform"], abs_tol=1e-6)
+        # the breakdown partitions the baseline's episodes by layout kind and mode
+        mb = r["mode_breakdown"]
+        n_single, n_multi = mb["single_mode"]["n_states"], mb["multi_mode"]["n_states"]
+        assert n_single + n_multi == 3
+        base = sum(mb[f"{k}_mode"]["baseline"] * mb[f"{k}_mode"]["n_states"]
+                   for k in ("single", "multi") if mb[f"{k}_mode"]["n_states"])
+        assert math.isclose(base / 3, r["success_baseline"], abs_tol=1e-6)
+        if n_multi:
+            shares = sum(m["baseline_share"] for m in mb["per_mode"].values())
+            assert math.isclose(shares, 1.0, abs_tol=1e-6)
     table = (tmp_path / "part.md").read_text()
     assert "success selector" in table and "| spatial | recipe |" in table
 

@@ -23,6 +23,7 @@ Example:
 from .behaviour import (
     Distinctness,
     Following,
+    feasible_modes,
     feasible_tokens,
     path_distance,
     token_distinctness,
@@ -40,6 +41,7 @@ __all__ = [
     "evaluate_tokens",
     "token_distinctness",
     "token_following",
+    "feasible_modes",
     "feasible_tokens",
     "path_distance",
     "uniform_tokens",

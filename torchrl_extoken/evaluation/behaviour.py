@@ -23,7 +23,7 @@ from .results import NO_TOKEN, EvalResult, TokenSweep
 from .rollout import evaluate_tokens
 
 __all__ = ["Distinctness", "Following", "path_distance", "token_distinctness",
-           "token_following", "feasible_tokens"]
+           "token_following", "feasible_tokens", "feasible_modes"]
 
 
 def path_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -225,21 +225,38 @@ class Following:
                 "per_task": self.per_task, "per_mode": self.per_mode, **self.config}
 
 
-def _feasible(suite: str, task_ids, split: str, n_init: int) -> list[torch.Tensor]:
-    """Per task row, bool ``[n_init, n_modes]``: the modes feasible from each init state."""
+def feasible_modes(suite: str, task_ids, split: str = "eval",
+                   n_init_states: int = 50) -> list[torch.Tensor]:
+    """The modes each init state allows, per task (the task's own geometry, no policy).
+
+    Args:
+        suite (str): the suite.
+        task_ids (list of int): suite-local task ids.
+        split (str): ``"eval"`` (default) or ``"train"``.
+        n_init_states (int): the first init states of each task. Defaults to ``50``.
+
+    Returns:
+        one bool ``[n_init_states, n_modes]`` tensor per task, in ``task_ids`` order; column
+        ``m`` is the task's mode ``m`` (:attr:`~torchrl_extoken.envs.tasks.TaskFamily.modes`).
+
+    Example:
+        >>> ok = feasible_modes("spatial", [0], n_init_states=3)
+        >>> ok[0].shape, bool(ok[0].any(-1).all())
+        (torch.Size([3, 3]), True)
+    """
     s = get_suite(suite)
     out = []
     for t in task_ids:
-        layouts, variants = init_states(suite, t, split, n_init)
+        layouts, variants = init_states(suite, t, split, n_init_states)
         out.append(torch.as_tensor(np.stack([s.tasks[t].feasible_modes(layouts[i], variants[i])
-                                             for i in range(n_init)]), dtype=torch.bool))
+                                             for i in range(n_init_states)]), dtype=torch.bool))
     return out
 
 
 def _tokens_feasible(feasible: torch.Tensor, token_modes: torch.Tensor) -> torch.Tensor:
     """bool ``[n_init, K]``: token ``k``'s mode is feasible from init state ``i``.
 
-    ``feasible`` is one task's ``[n_init, n_modes]`` (:func:`_feasible`), ``token_modes``
+    ``feasible`` is one task's ``[n_init, n_modes]`` (:func:`feasible_modes`), ``token_modes``
     its tokens' modes (:func:`~torchrl_extoken.tokens.cluster_modes`); an empty token
     (mode ``-1``) stands for no mode, so none is feasible.
     """
@@ -284,7 +301,7 @@ def feasible_tokens(book: TokenBook, demos, suite: str, task_ids, *, split: str 
     missing = sorted(set(int(t) for t in task_ids) - set(meaning))
     if missing:
         raise ValueError(f"Task ids {missing} are not in the book (book tasks: {book.tasks}).")
-    feasible = _feasible(suite, task_ids, split, n_init_states)
+    feasible = feasible_modes(suite, task_ids, split, n_init_states)
     K = max(len(meaning[int(t)]) for t in task_ids)
     out = torch.zeros(len(task_ids), n_init_states, K, dtype=torch.bool)
     for row, t in enumerate(task_ids):
@@ -380,7 +397,7 @@ def token_following(
     encoder = book_encoder(book, encoder)
     meaning = cluster_modes(book, demos, mode_key=mode_key)
     families = get_suite(first.suite).tasks
-    feasible = _feasible(first.suite, first.task_ids, first.split, first.n_init_states)
+    feasible = feasible_modes(first.suite, first.task_ids, first.split, first.n_init_states)
 
     counted = torch.zeros(first.n_tasks, dtype=torch.long)
     followed = torch.zeros(first.n_tasks, dtype=torch.long)
