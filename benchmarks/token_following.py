@@ -362,12 +362,37 @@ def format_table(payload: dict) -> str:
                 f"{_fmt(m['success_feasible'])} [{_fmt(m['success_blocked'])}] | "
                 f"{_fmt(m['success_selector'])} | {m['success_baseline']:.3f} | | "
                 f"{m['success_oracle']:.3f} | {m['distinctness']:.2f} | |")
+    lines += format_breakdown(payload)
     lines += ["", "Variants: " + "; ".join(f"`{n}` = {VARIANTS[n] or 'the warm-up before'}"
                                            for n in names) + ".",
               "", f"Command: `{payload['command']}`; "
               + ("summed wall time of the merged runs " if "merged_from" in payload
                  else "wall time ") + f"{payload['seconds']:.0f} s.", ""]
     return "\n".join(lines)
+
+
+def format_breakdown(payload: dict) -> list[str]:
+    """Markdown lines: :func:`mode_breakdown` of the rows that have one."""
+    rows = [(suite, name, r["mode_breakdown"]) for suite, by_var in payload["suites"].items()
+            for name, r in by_var.items() if "mode_breakdown" in r]
+    if not rows:
+        return []
+    lines = ["", "Where success is won or lost (`mode_breakdown`): on layouts with one feasible "
+             "mode the token policy (feasible tokens) against the baseline is skill alone; on "
+             "multi-mode layouts, per mode, the token policy's success with that mode's tokens "
+             "against how often the baseline executed that mode, and its success when it did.",
+             "", "| suite | variant | one-mode layouts: token / baseline (states) | multi-mode "
+             "layouts: token / baseline (states) | per mode: token success (episodes); "
+             "baseline share, success |", "|---|---|---|---|---|"]
+    for suite, name, mb in rows:
+        one, multi = mb["single_mode"], mb["multi_mode"]
+        modes = "; ".join(f"{m}: {_fmt(c['token_success'], 2)} ({c['token_episodes']}); "
+                          f"{c['baseline_share']:.2f}, {_fmt(c['baseline_success'], 2)}"
+                          for m, c in mb["per_mode"].items())
+        lines.append(f"| {suite} | {name} | {_fmt(one['token'])} / {_fmt(one['baseline'])} "
+                     f"({one['n_states']}) | {_fmt(multi['token'])} / "
+                     f"{_fmt(multi['baseline'])} ({multi['n_states']}) | {modes} |")
+    return lines
 
 
 def merge(out: Path, names: list[str], name: str, before: str, after: str) -> dict:
@@ -390,6 +415,10 @@ def merge(out: Path, names: list[str], name: str, before: str, after: str) -> di
         variants += [v for v in p["config"]["variants"] if v not in variants]
     payload["config"] = {**parts[0]["config"], "variants": variants,
                          "suites": list(payload["suites"])}
+    if before == after:
+        # one variant merged across runs: nothing to compare
+        write_results(out, name, payload, table=format_table(payload))
+        return payload
     payload["before_after"] = {"before": before, "after": after, "suites": {}}
     for suite, by_var in payload["suites"].items():
         if before in by_var and after in by_var:
@@ -444,11 +473,13 @@ def main(argv=None) -> dict:
                    help="join the result files out/NAME.json of earlier runs into out/--name "
                         "instead of running (with a before / after table)")
     p.add_argument("--before", default="before", help="the before variant of --merge")
-    p.add_argument("--after", default="recipe_6k", help="the after variant of --merge")
+    p.add_argument("--after", default="recipe_6k",
+                   help="the after variant of --merge (equal to --before: no before / after table)")
     args = p.parse_args(argv)
     if args.merge:
         merged = merge(Path(args.out), args.merge, args.name, args.before, args.after)
-        print(format_before_after(merged))
+        print(format_before_after(merged) if "before_after" in merged else
+              format_table(merged))
         return merged
     torch.set_num_threads(1)
     payload = {

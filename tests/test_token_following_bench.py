@@ -50,3 +50,8 @@ def test_token_following_tiny_and_merge(tmp_path, load_benchmark):
     on_disk = json.loads((tmp_path / "merged.json").read_text())
     assert on_disk["merged_from"] == ["part.json"]
     assert "### Before (`before`) / after (`recipe`)" in (tmp_path / "merged.md").read_text()
+    assert "Where success is won or lost" in (tmp_path / "merged.md").read_text()
+    # one variant across runs: no before / after table
+    same = bench.main(["--merge", "part", "--name", "one", "--before", "recipe",
+                       "--after", "recipe", "--out", str(tmp_path)])
+    assert "before_after" not in same and "### Before" not in (tmp_path / "one.md").read_text()
