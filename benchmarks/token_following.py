@@ -380,7 +380,10 @@ def format_breakdown(payload: dict) -> list[str]:
     lines = ["", "Where success is won or lost (`mode_breakdown`): on layouts with one feasible "
              "mode the token policy (feasible tokens) against the baseline is skill alone; on "
              "multi-mode layouts, per mode, the token policy's success with that mode's tokens "
-             "against how often the baseline executed that mode, and its success when it did.",
+             "against how often the baseline executed that mode, and its success when it did. "
+             "A failed episode's executed mode is only its nearest cluster's, so the "
+             "baseline's per-mode success leans on which modes its failures resemble: compare "
+             "the layout-kind columns, and read the per-mode ones for the baseline's choices.",
              "", "| suite | variant | one-mode layouts: token / baseline (states) | multi-mode "
              "layouts: token / baseline (states) | per mode: token success (episodes); "
              "baseline share, success |", "|---|---|---|---|---|"]
