@@ -56,6 +56,7 @@ from torchrl_extoken.evaluation import (
     SUCCESS_METRIC,
     evaluate,
     evaluate_tokens,
+    executed_modes,
     feasible_modes,
     feasible_tokens,
     token_distinctness,
@@ -71,7 +72,7 @@ from torchrl_extoken.recipes import (
     versions,
     write_results,
 )
-from torchrl_extoken.tokens import StatePathEncoder, book_encoder, cluster_modes
+from torchrl_extoken.tokens import StatePathEncoder, cluster_modes
 
 #: the warm-up of benchmarks/warmup_eval.py (2000 steps, batch 64, lr 1e-3, the subset)
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
@@ -127,16 +128,16 @@ def variant_config(name: str) -> dict:
     return {**BEFORE, **VARIANTS[name]}
 
 
-def mode_breakdown(sweep, baseline, book, demos, token_feasible) -> dict:
+def mode_breakdown(wins, baseline, book, demos, token_feasible) -> dict:
     """Where the token policy and the baseline win: success per mode, by layout kind.
 
     On layouts with one feasible mode there is nothing to choose, so a gap there is skill;
     on multi-mode layouts the token policy's success per token mode (feasible tokens
     only) sits next to the baseline's per *executed* mode (nearest centroid's majority
-    mode, as :func:`~torchrl_extoken.evaluation.token_following` classifies), with how
-    often the baseline chose each mode.
+    mode, :func:`~torchrl_extoken.evaluation.executed_modes`), with how often the
+    baseline chose each mode.
 
-    ``token_feasible`` is :func:`~torchrl_extoken.evaluation.feasible_tokens` on the
+    ``wins`` is the fixed-token sweep's success, bool ``[tasks, init, K]``; ``token_feasible`` is :func:`~torchrl_extoken.evaluation.feasible_tokens` on the
     sweep's init states.
 
     Returns:
@@ -145,13 +146,10 @@ def mode_breakdown(sweep, baseline, book, demos, token_feasible) -> dict:
         "baseline_share", "baseline_success"}}}}``.
     """
     meaning = cluster_modes(book, demos)
-    families = get_suite(sweep.results[0].suite).tasks
+    families = get_suite(baseline.suite).tasks
     feasible = feasible_modes(baseline.suite, baseline.task_ids, baseline.split,
                               baseline.n_init_states)
-    traj = baseline.trajectories()
-    executed = book.assign(book_encoder(book)(traj), traj["task_id"]).reshape(
-        baseline.n_tasks, -1)
-    wins = sweep.success.permute(1, 2, 0)  # [tasks, init, K]
+    executed = executed_modes(baseline, book, demos)
     acc = {kind: {"token": [], "baseline": [], "n_states": 0} for kind in ("single", "multi")}
     per_mode: dict = {}
     for row, t in enumerate(baseline.task_ids):
@@ -167,7 +165,7 @@ def mode_breakdown(sweep, baseline, book, demos, token_feasible) -> dict:
             for k in torch.nonzero(ok).flatten().tolist():
                 cell = per_mode.setdefault(families[t].modes[modes[k]], {"tok": [], "base": []})
                 cell["tok"].append(float(wins[row, i, k]))
-            mode = int(modes[executed[row, i]])
+            mode = int(executed[row, i])
             name = families[t].modes[mode] if mode >= 0 else "none"
             per_mode.setdefault(name, {"tok": [], "base": []})["base"].append(
                 float(baseline.success[row, i]))
@@ -268,7 +266,7 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
             "selector_warmup": {"held_out_accuracy": selector_warmup.held_out_accuracy,
                                 "chance": selector_warmup.chance},
             "success_baseline": base.mean,
-            "mode_breakdown": mode_breakdown(sweep, base, book, ds, ok),
+            "mode_breakdown": mode_breakdown(wins, base, book, ds, ok),
             "success_per_token": sweep.to_dict()["success_per_token"],
             "distinctness": dist.ratio,
             "distinctness_detail": dist.to_dict(),

@@ -23,6 +23,7 @@ Example:
 from .behaviour import (
     Distinctness,
     Following,
+    executed_modes,
     feasible_modes,
     feasible_tokens,
     path_distance,
@@ -41,6 +42,7 @@ __all__ = [
     "evaluate_tokens",
     "token_distinctness",
     "token_following",
+    "executed_modes",
     "feasible_modes",
     "feasible_tokens",
     "path_distance",

@@ -23,7 +23,7 @@ from .results import NO_TOKEN, EvalResult, TokenSweep
 from .rollout import evaluate_tokens
 
 __all__ = ["Distinctness", "Following", "path_distance", "token_distinctness",
-           "token_following", "feasible_tokens", "feasible_modes"]
+           "token_following", "feasible_tokens", "feasible_modes", "executed_modes"]
 
 
 def path_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -263,6 +263,59 @@ def _tokens_feasible(feasible: torch.Tensor, token_modes: torch.Tensor) -> torch
     return feasible[:, token_modes.clamp(min=0)] & (token_modes >= 0)
 
 
+def _executed_modes(result: EvalResult, book: TokenBook, encoder, meaning: dict) -> torch.Tensor:
+    """int64 ``[n_tasks, n_init]``: each episode's nearest centroid's majority mode."""
+    traj = result.trajectories()
+    executed_token = book.assign(encoder(traj), traj["task_id"]).reshape(result.n_tasks, -1)
+    return torch.stack([meaning[t][executed_token[row]] for row, t in enumerate(result.task_ids)])
+
+
+def executed_modes(result: EvalResult, book: TokenBook, demos, *, encoder=None,
+                   mode_key="mode") -> torch.Tensor:
+    """The mode each episode executed, as :func:`token_following` classifies it.
+
+    The episode's trajectory is embedded with the book's encoder, assigned to the nearest
+    centroid of its task, and that cluster's majority expert mode is read
+    (:func:`~torchrl_extoken.tokens.cluster_modes`). Works for episodes without a token
+    (a baseline's) too. A failed episode gets the mode its partial path is nearest to.
+
+    Args:
+        result (EvalResult): rollouts recorded with ``record_paths=True``.
+        book (TokenBook): the tokens whose clusters classify the paths.
+        demos: the demo dataset the book was fitted on, or its ``[D]`` mode labels.
+
+    Keyword Args:
+        encoder (TrajectoryEncoder, optional): the book's encoder; default: rebuilt from
+            ``book.encoder_config``.
+        mode_key: the demos' ground-truth mode entry.
+
+    Returns:
+        int64 ``[n_tasks, n_init]``, indices into each task's
+        :attr:`~torchrl_extoken.envs.tasks.TaskFamily.modes` (``-1``: an empty cluster).
+
+    Example:
+        >>> from torchrl_extoken.envs import generate_demos
+        >>> from torchrl_extoken.evaluation import evaluate
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> from torchrl_extoken.tokens import fit_tokens
+        >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
+        >>> actor = ExTokenActor(num_tokens=2, instruction="none", chunk_size=8, seed=0)
+        >>> r = evaluate(actor, "spatial", tokens=0, tasks=[0], n_init_states=2,
+        ...              max_steps=16, record_paths=True, progress=False)
+        >>> executed_modes(r, fit_tokens(ds, K=2, seed=0), ds).shape
+        torch.Size([1, 2])
+    """
+    if result.state_paths is None:
+        raise ValueError("executed_modes() reads the executed trajectories: evaluate with "
+                         "record_paths=True.")
+    missing = sorted(set(result.task_ids) - set(book.tasks))
+    if missing:
+        raise ValueError(f"The results cover task ids {missing} that the book does not "
+                         f"(book tasks: {book.tasks}).")
+    return _executed_modes(result, book, book_encoder(book, encoder),
+                           cluster_modes(book, demos, mode_key=mode_key))
+
+
 def feasible_tokens(book: TokenBook, demos, suite: str, task_ids, *, split: str = "eval",
                     n_init_states: int = 50, mode_key="mode") -> torch.Tensor:
     """Which tokens stand for a mode that is feasible from each init state.
@@ -404,11 +457,10 @@ def token_following(
     confusion: dict = {}
     n_single = n_infeasible = 0
     for r in parts:
-        traj = r.trajectories()
-        executed_token = book.assign(encoder(traj), traj["task_id"]).reshape(r.n_tasks, -1)
+        executed_all = _executed_modes(r, book, encoder, meaning)
         for row, t in enumerate(r.task_ids):
             token_mode = meaning[t][r.tokens[row]]
-            executed = meaning[t][executed_token[row]]
+            executed = executed_all[row]
             keep = feasible[row].sum(-1) >= 2
             n_single += int((~keep).sum())
             if tokens == "feasible":
