@@ -78,7 +78,7 @@ from torchrl_extoken.tokens import StatePathEncoder, cluster_modes
 BEFORE = {"demo_modes": "sample", "demos_used": "subset", "per_cluster": None, "steps": 2000,
           "early_stopping": None, "net_kwargs": {"token_input": "slot"},
           "resample": "arc_length", "blocked_tokens": "none", "decoding": "argmax",
-          "instruction": "hash", "lr": 1e-3, "batch_size": 64}
+          "instruction": "hash", "lr": 1e-3, "batch_size": 64, "lr_schedule": "constant"}
 VARIANTS = {
     "before": {},
     # the whole pipeline as it was: also the encoder's earlier time resampling
@@ -108,6 +108,16 @@ VARIANTS = {
     # hold it down (object, goal)?
     "recipe_6k": {"demos_used": "all", "steps": 6000, "decoding": "mean",
                   "instruction": "task_id", "lr": 3e-4, "batch_size": 128},
+    # longer still, and the same steps with the rate decayed to zero (cosine): is the
+    # following that failures hold down (object at K=3) a matter of BC converging?
+    "recipe_12k": {"demos_used": "all", "steps": 12000, "decoding": "mean",
+                   "instruction": "task_id", "lr": 3e-4, "batch_size": 128},
+    "recipe_6k_cosine": {"demos_used": "all", "steps": 6000, "decoding": "mean",
+                         "instruction": "task_id", "lr": 3e-4, "batch_size": 128,
+                         "lr_schedule": "cosine"},
+    "recipe_12k_cosine": {"demos_used": "all", "steps": 12000, "decoding": "mean",
+                          "instruction": "task_id", "lr": 3e-4, "batch_size": 128,
+                          "lr_schedule": "cosine"},
     # every token whose mode no demo shows from a state also trained on that state's demos
     "multimode_all_queries_es_fallback": {"demo_modes": "all", "demos_used": "all",
                                           "net_kwargs": {"token_input": "queries"},
@@ -208,11 +218,12 @@ def run_suite(suite: str, args, bar: tqdm, out: dict, save) -> dict:
         ds, book = demos[cfg["demo_modes"]], books[book_key]
         data_key = (cfg["demo_modes"], cfg["resample"], cfg["demos_used"], cfg["per_cluster"],
                     cfg["steps"], cfg["early_stopping"], cfg["blocked_tokens"], cfg["decoding"],
-                    cfg["instruction"], cfg["lr"], cfg["batch_size"])
+                    cfg["instruction"], cfg["lr"], cfg["batch_size"], cfg["lr_schedule"])
         need_baseline = data_key not in baselines
         bar.set_postfix_str(f"{suite}/{name}: SFT")
         run = make_warmup(ds, book, chunk_size=8, per_cluster=cfg["per_cluster"],
                           steps=cfg["steps"], batch_size=cfg["batch_size"], lr=cfg["lr"],
+                          lr_schedule=cfg["lr_schedule"],
                           seed=seed, instruction=cfg["instruction"],
                           demos_used=cfg["demos_used"], early_stopping=cfg["early_stopping"],
                           val_every=200, net_kwargs=cfg["net_kwargs"],

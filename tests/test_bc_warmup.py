@@ -12,7 +12,7 @@ from torchrl_extoken.checkpoint import load_checkpoint
 from torchrl_extoken.envs import generate_demos
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.objectives import TokenBCLoss
-from torchrl_extoken.training import chunk_dataset, warmup
+from torchrl_extoken.training import chunk_dataset, lr_at, warmup
 
 S, A = 31, 4
 
@@ -264,6 +264,57 @@ def test_same_seed_same_weights_and_resume_is_exact(tmp_path):
     assert os.listdir(ckpt.parent) == ["warmup.pt"], "no temp file is left behind"
     with pytest.raises(ValueError, match="made with seed=3.*this call has seed=5"):
         warmup(ExTokenActor(seed=0, **kw), data, steps=14, seed=5, checkpoint=ckpt, **common)
+
+
+def test_cosine_schedule_decays_and_resumes_exactly(tmp_path):
+    rates = [lr_at(t, 10, 1e-3, "cosine") for t in range(11)]
+    assert rates[0] == 1e-3 and rates[-1] == pytest.approx(0.0, abs=1e-18)
+    assert all(a > b for a, b in zip(rates, rates[1:])), rates
+    assert lr_at(7, 10, 1e-3) == 1e-3
+    with pytest.raises(ValueError, match="'linear'.*'constant', 'cosine'"):
+        lr_at(0, 10, 1e-3, "linear")
+
+    demos, tokens = _token_demos(n_per_token=2)
+    data = chunk_dataset(demos, 4, tokens=tokens)
+    kw = dict(chunk_size=4, instruction="none", num_tokens=3, d_model=32, num_layers=1)
+    common = dict(batch_size=16, lr=1e-3, seed=3, progress=False)
+    a = ExTokenActor(seed=0, **kw)
+    warmup(a, data, steps=12, lr_schedule="cosine", **common)
+    flat = ExTokenActor(seed=0, **kw)
+    warmup(flat, data, steps=12, **common)
+    assert any(not torch.equal(p, q) for p, q in zip(a.parameters(), flat.parameters()))
+
+    # a cosine run checkpointed at step 6 of 12 and resumed: the uninterrupted weights
+    ckpt = tmp_path / "warmup.pt"
+    class Interrupt(Exception):
+        pass
+
+    def stop_after_6(grad):  # a parameter's gradient hook fires once per step
+        stop_after_6.calls += 1
+        if stop_after_6.calls > 6:
+            raise Interrupt
+        return grad
+
+    stop_after_6.calls = 0
+    b = ExTokenActor(seed=0, **kw)
+    next(p for p in b.parameters() if p.requires_grad).register_hook(stop_after_6)
+    with pytest.raises(Interrupt):
+        warmup(b, data, steps=12, lr_schedule="cosine", checkpoint=ckpt, checkpoint_every=3,
+               **common)
+    assert load_checkpoint(ckpt, modules={"policy": ExTokenActor(seed=1, **kw)}).step == 6
+    c = ExTokenActor(seed=1, **kw)
+    warmup(c, data, steps=12, lr_schedule="cosine", checkpoint=ckpt, **common)
+    for (name, p), q in zip(a.state_dict().items(), c.state_dict().values()):
+        assert torch.equal(p, q), name
+    # the schedule depends on the run's length: resuming to other steps, or at a
+    # constant rate, would not be the run the checkpoint started
+    with pytest.raises(ValueError, match="schedule_steps=12.*schedule_steps=20.*change schedule_steps"):
+        warmup(ExTokenActor(seed=0, **kw), data, steps=20, lr_schedule="cosine",
+               checkpoint=ckpt, **common)
+    with pytest.raises(ValueError, match="change lr_schedule, schedule_steps"):
+        warmup(ExTokenActor(seed=0, **kw), data, steps=12, checkpoint=ckpt, **common)
+    with pytest.raises(ValueError, match="lr_schedule must be one of|'step'"):
+        warmup(ExTokenActor(seed=0, **kw), data, steps=1, lr_schedule="step", progress=False)
 
 
 def test_warmup_bad_input():

@@ -289,6 +289,7 @@ def make_warmup(
     steps: int = 2000,
     batch_size: int = 128,
     lr: float = 3e-4,
+    lr_schedule: str = "constant",
     seed: int = 0,
     instruction: str = "hash",
     baseline: bool = True,
@@ -320,6 +321,8 @@ def make_warmup(
         steps (int): SFT steps per policy. Defaults to ``2000``.
         batch_size (int): minibatch size. Defaults to ``128``.
         lr (float): learning rate. Defaults to ``3e-4``.
+        lr_schedule (str): ``"constant"`` (default) or ``"cosine"`` (decay to zero over
+            ``steps``; :func:`~torchrl_extoken.training.warmup.lr_at`).
         seed (int): seeds the policies' initial weights and the minibatch order.
         instruction (str): the policies' instruction input (``"hash"``, ``"task_id"``,
             ``"none"``). Defaults to ``"hash"``.
@@ -405,7 +408,8 @@ def make_warmup(
                            instruction=instruction, num_tasks=num_tasks, decoding=decoding,
                            **(net_kwargs or {}))
         ckpt = None if checkpoint_dir is None else Path(checkpoint_dir) / f"warmup_{name}.pt"
-        result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
+        result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr,
+                        lr_schedule=lr_schedule, seed=seed,
                         checkpoint=ckpt, progress=progress, val_data=val,
                         val_every=val_every, patience=early_stopping)
         run.policies[name], run.histories[name] = actor, result.history

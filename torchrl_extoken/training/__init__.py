@@ -21,7 +21,7 @@ from ..evaluation import (
 from .grpo import MODES, GRPOConfig, GRPOResult, train_grpo
 from .selector import SelectorTrainer, token_records
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
-from .warmup import WarmupResult, chunk_dataset, warmup
+from .warmup import LR_SCHEDULES, WarmupResult, chunk_dataset, lr_at, warmup
 
 __all__ = [
     "GRPOConfig",
@@ -31,6 +31,8 @@ __all__ = [
     "WarmupResult",
     "chunk_dataset",
     "warmup",
+    "lr_at",
+    "LR_SCHEDULES",
     "SelectorTrainer",
     "token_records",
     "SelectorWarmupResult",

@@ -23,9 +23,9 @@ from tqdm.auto import tqdm
 
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..objectives.bc import TokenBCLoss
-from ..validation import MissingKeyError, TokenPolicy, check_index, check_int
+from ..validation import MissingKeyError, TokenPolicy, check_index, check_int, check_one_of
 
-__all__ = ["WarmupResult", "chunk_dataset", "warmup"]
+__all__ = ["LR_SCHEDULES", "WarmupResult", "chunk_dataset", "lr_at", "warmup"]
 
 
 def chunk_dataset(
@@ -193,6 +193,33 @@ class WarmupResult:
         return [h["loss_bc"] for h in self.history]
 
 
+#: the learning-rate schedules :func:`warmup` accepts
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_at(step: int, steps: int, lr: float, schedule: str = "constant") -> float:
+    """The warm-up's learning rate at ``step`` (0-based) of ``steps``.
+
+    ``"cosine"`` decays from ``lr`` at step 0 towards zero at ``steps`` along a half
+    cosine: behaviour cloning keeps lowering its loss while the rate falls, where a
+    constant rate leaves the weights jittering around a minimum.
+
+    Args:
+        step (int): the optimisation step.
+        steps (int): the run's total steps.
+        lr (float): the peak (initial) rate.
+        schedule (str): one of :data:`LR_SCHEDULES`.
+
+    Example:
+        >>> lr_at(0, 100, 1e-3, "cosine"), lr_at(50, 100, 1e-3, "cosine"), lr_at(50, 100, 1e-3)
+        (0.001, 0.0005, 0.001)
+    """
+    check_one_of("schedule", schedule, LR_SCHEDULES)
+    if schedule == "constant" or steps <= 0:
+        return float(lr)
+    return float(lr) * 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / steps))
+
+
 def _batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
     # the order is a pure function of (seed, step): a resumed run sees the very batches
     # an uninterrupted one would, with no sampler state to checkpoint
@@ -210,6 +237,7 @@ def warmup(
     steps: int = 2000,
     batch_size: int = 128,
     lr: float = 3e-4,
+    lr_schedule: str = "constant",
     weight_decay: float = 0.0,
     max_grad_norm: float | None = 1.0,
     seed: int = 0,
@@ -240,6 +268,9 @@ def warmup(
         steps (int): total optimisation steps. Defaults to ``2000``.
         batch_size (int): minibatch size. Defaults to ``128``.
         lr (float): learning rate. Defaults to ``3e-4``.
+        lr_schedule (str): ``"constant"`` (default) or ``"cosine"``: the rate decays from
+            ``lr`` to zero over ``steps`` along a half cosine (:func:`lr_at`). The rate is
+            a function of the step alone, so a resumed run follows the same schedule.
         weight_decay (float): AdamW weight decay. Defaults to ``0.0``.
         max_grad_norm (float, optional): gradient-norm clip; ``None`` disables it.
             Defaults to ``1.0``.
@@ -276,6 +307,7 @@ def warmup(
     """
     steps = check_int("steps", steps, low=0)
     batch_size = check_int("batch_size", batch_size)
+    check_one_of("lr_schedule", lr_schedule, LR_SCHEDULES)
     if data.batch_dims != 1 or data.batch_size[0] == 0:
         raise ValueError(f"data must be a non-empty TensorDict with batch [M], got {data.batch_size}.")
     if isinstance(policy, TokenPolicy) and policy.use_token:
@@ -301,16 +333,25 @@ def warmup(
     batch_size = min(batch_size, n)
 
     start, history = 0, []
-    run = {"seed": seed, "batch_size": batch_size, "num_samples": n}
+    # a decaying rate depends on the run's length, so a cosine run resumes only to the
+    # same total steps; a constant one may be resumed to more steps
+    run = {"seed": seed, "batch_size": batch_size, "num_samples": n, "lr_schedule": lr_schedule,
+           "schedule_steps": None if lr_schedule == "constant" else steps}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         ckpt = load_checkpoint(checkpoint, restore_rng=False)
-        saved = {k: ckpt.extra.get(k) for k in run}
+        # checkpoints written before the schedule option trained at a constant rate
+        older = {"lr_schedule": "constant", "schedule_steps": None}
+        saved = {k: ckpt.extra.get(k, older.get(k)) for k in run}
         if saved != run:
+            diff = [k for k in run if saved[k] != run[k]]
             raise ValueError(
                 f"The checkpoint at {str(checkpoint)!r} was made with seed={saved['seed']}, "
-                f"batch_size={saved['batch_size']}, {saved['num_samples']} samples; this call has "
-                f"seed={seed}, batch_size={batch_size}, {n} samples. Resuming would change the "
-                "minibatch order: pass the same arguments, or resume=False to start over."
+                f"batch_size={saved['batch_size']}, {saved['num_samples']} samples, "
+                f"lr_schedule={saved['lr_schedule']!r} (schedule_steps={saved['schedule_steps']}); "
+                f"this call has seed={seed}, batch_size={batch_size}, {n} samples, "
+                f"lr_schedule={lr_schedule!r} (schedule_steps={run['schedule_steps']}). "
+                f"Resuming would change {', '.join(diff)}: pass the same arguments, or "
+                "resume=False to start over."
             )
         ckpt.restore(modules={"policy": policy}, optimizers={"optimizer": optim})
         start, history = ckpt.step, list(ckpt.extra["history"])
@@ -340,6 +381,8 @@ def warmup(
                total=steps)
     for step in bar:
         batch = data[_batch_indices(step, n, batch_size, seed)]
+        for group in optim.param_groups:
+            group["lr"] = lr_at(step, steps, lr, lr_schedule)
         out = loss_fn(batch)
         optim.zero_grad(set_to_none=True)
         out["loss_bc"].backward()
