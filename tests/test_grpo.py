@@ -268,14 +268,16 @@ def test_config_is_a_plain_dataclass_with_a_paper_preset():
 @pytest.mark.slow
 def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
     # one task, its first 4 train init states: small enough for CI, and a weak warm-up
-    # (800 SFT steps on 20 demos) whose sampled success leaves GRPO room and signal
+    # (400 SFT steps on 20 demos) whose sampled success leaves GRPO room and signal. The
+    # warm-up's float path differs between CPUs (their vector kernels): 800 steps gave
+    # 0.12 on one machine and 0.31 on another, where GRPO then had little left to gain
     from torchrl_extoken.envs import generate_demos
     from torchrl_extoken.training import chunk_dataset, evaluate, warmup
 
     n_states = 4
     demos = generate_demos("spatial", 20, seed=0, tasks=[0], progress=False)
     actor = _actor()
-    warmup(actor, chunk_dataset(demos, 8), steps=800, batch_size=64, lr=1e-3, seed=0,
+    warmup(actor, chunk_dataset(demos, 8), steps=400, batch_size=64, lr=1e-3, seed=0,
            progress=False)
 
     def sampled_success(episodes=100):
@@ -285,7 +287,7 @@ def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
         return sum(runs) / len(runs)
 
     before = sampled_success()
-    cfg = GRPOConfig(collector="single", rollouts_per_step=64, steps=10, tasks=[0], train_init_states=n_states,
+    cfg = GRPOConfig(collector="single", rollouts_per_step=64, steps=20, tasks=[0], train_init_states=n_states,
                      lr=3e-4, epochs=4, minibatch_size=256, eval_every=0, eval_init_states=1,
                      progress=False, seed=0, sampling="bins")
     result = train_grpo(cfg, actor)
@@ -294,7 +296,8 @@ def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
     print(f"sampled train success {before:.2f} -> {after:.2f}; groups kept {kept}")
     assert 0.02 < before < 0.5, "the warm-up must be weak but not hopeless"
     assert sum(kept) >= 20, "GRPO needs kept groups to learn from"
-    # measured 0.12 -> 0.31 (100 episodes each); the margin is about 2 standard errors
+    # measured 0.15 -> 0.25 (100 episodes each, AMD EPYC, AVX2); the margin is about 1.5
+    # standard errors of the difference
     assert after > before + 0.08, (before, after)
 
 
