@@ -313,7 +313,7 @@ def test_cosine_schedule_decays_and_resumes_exactly(tmp_path):
                checkpoint=ckpt, **common)
     with pytest.raises(ValueError, match="change lr_schedule, schedule_steps"):
         warmup(ExTokenActor(seed=0, **kw), data, steps=12, checkpoint=ckpt, **common)
-    with pytest.raises(ValueError, match="lr_schedule must be one of|'step'"):
+    with pytest.raises(ValueError, match="Unknown lr_schedule 'step'; expected one of"):
         warmup(ExTokenActor(seed=0, **kw), data, steps=1, lr_schedule="step", progress=False)
 
 

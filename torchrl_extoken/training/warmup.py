@@ -201,8 +201,9 @@ def lr_at(step: int, steps: int, lr: float, schedule: str = "constant") -> float
     """The warm-up's learning rate at ``step`` (0-based) of ``steps``.
 
     ``"cosine"`` decays from ``lr`` at step 0 towards zero at ``steps`` along a half
-    cosine: behaviour cloning keeps lowering its loss while the rate falls, where a
-    constant rate leaves the weights jittering around a minimum.
+    cosine. On this suite's warm-up it did worse than a constant rate (6,000 steps on
+    object: ``results/token_following/k3_object_recipe_6k_cosine.md``): the warm-up is
+    still far from converged there, so it is not the default.
 
     Args:
         step (int): the optimisation step.
