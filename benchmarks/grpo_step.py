@@ -11,7 +11,11 @@ For each collection setup, at the same batch size B (sub-envs = rollouts per ste
   processes' peak is added for the multi-process setups).
 
 The "single", "parallel" and "multisync" setups read the task id; "strings" is "single"
-with the per-sub-env instruction strings a hashed-instruction policy needs.
+with the per-sub-env instruction strings a hashed-instruction policy needs. The
+"extoken_*" setups run mode ``extoken`` (K=3, one selector token per rollout, planned in
+this process by :class:`~torchrl_extoken.training.StepPlanner` and sent to the envs as a
+:class:`~torchrl_extoken.transforms.ResetPlan`): their collection time includes the
+plan's draw, and their update the selector's REINFORCE step.
 
 Targets (issue): collection >= 60% of the bare env's env-steps/s, one RL step at
 B = 512 <= 30 s on 2 cores, peak RSS < 4 GiB. Writes ``results/grpo_step.json`` and
@@ -37,8 +41,9 @@ import time
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_extoken.modules import ExTokenActor
+from torchrl_extoken.modules import ExTokenActor, TokenSelector
 from torchrl_extoken.objectives.grpo import make_grpo_buffer, make_grpo_loss
+from torchrl_extoken.training import SelectorTrainer, StepPlanner, token_records
 from torchrl_extoken.training.grpo import (
     GRPOConfig,
     grpo_update,
@@ -46,6 +51,7 @@ from torchrl_extoken.training.grpo import (
     make_grpo_env,
     trajectory_summary,
 )
+from torchrl_extoken.transforms import ResetPlan
 from torchrl_extoken.utils import atomic_write, atomic_write_json
 
 
@@ -65,19 +71,32 @@ def bare_env_steps_per_s(config: GRPOConfig, actor, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def rl_step(config: GRPOConfig, actor) -> dict:
+def rl_step(config: GRPOConfig, actor, selector=None) -> dict:
     """One collection + one update at ``config``'s budget; returns timings."""
-    collector, _ = make_grpo_collector(config, actor)
+    planner = plan = None
+    if config.tokens is not None:
+        planner = StepPlanner(config, num_tokens=actor.num_tokens, selector=selector)
+        plan = ResetPlan(config.rollouts_per_step, share=True)
+    collector, _ = make_grpo_collector(config, actor, plan=plan)
+
+    def collect_one(step):
+        if planner is not None:
+            draw = planner.draw(step)
+            plan.write(task=draw.task, init=draw.init, token=draw.token, log_prob=draw.log_prob)
+        return next(it)
+
     try:
         it = iter(collector)
         torch.manual_seed(0)
         with set_exploration_type(ExplorationType.RANDOM):
-            next(it)  # warm-up yield: worker start-up and first allocations
+            collect_one(0)  # warm-up yield: worker start-up and first allocations
             t0 = time.perf_counter()
-            batch = next(it).reshape(-1)
+            batch = collect_one(1).reshape(-1)
             collect = time.perf_counter() - t0
     finally:
         collector.shutdown()
+        if plan is not None:
+            plan.close()
     summary = trajectory_summary(batch)
     # all groups kept (no bounds): the largest update a step can have
     rb = make_grpo_buffer(config.group_size, batch.numel(), minibatch_size=config.minibatch_size,
@@ -89,6 +108,11 @@ def rl_step(config: GRPOConfig, actor) -> dict:
     t0 = time.perf_counter()
     rb.extend(batch)
     grpo_update(rb, loss, optim, params, config)  # the trainer's own update
+    if selector is not None:
+        trainer = SelectorTrainer(selector, update_every=1, num_tasks=10, baseline="state")
+        trainer.add_records(token_records(batch, in_keys=[("observation", "state"),
+                                                           "task_id"]))
+        trainer.step(0)
     update = time.perf_counter() - t0
     env_steps = int(summary["env_steps"].sum())
     return {"collect_s": collect, "update_s": update, "step_s": collect + update,
@@ -99,12 +123,19 @@ def rl_step(config: GRPOConfig, actor) -> dict:
 def measure(name: str, B: int, seconds: float) -> dict:
     """Bare env and one RL step of setup ``name`` (run in its own process)."""
     setup = SETUPS[name]
+    tokens = setup.get("tokens")
     actor = ExTokenActor(instruction=setup["instruction"], num_tasks=10, seed=0,
-                         log_prob_level="element")
+                         log_prob_level="element",
+                         **({} if tokens is None else {"num_tokens": 3, "use_token": True}))
+    selector = None if tokens is None else TokenSelector(num_tokens=3, instruction="task_id",
+                                                         num_tasks=10, seed=0)
     config = GRPOConfig(rollouts_per_step=B, collector=setup["collector"], num_workers=2,
-                        keep_return_bounds=None)
-    bare = bare_env_steps_per_s(dataclasses.replace(config, collector="single"), actor, seconds)
-    step = rl_step(config, actor)
+                        keep_return_bounds=None, tokens=tokens,
+                        token_assignment="per_rollout" if tokens else "per_group")
+    bare = bare_env_steps_per_s(dataclasses.replace(config, collector="single", tokens=None),
+                                ExTokenActor(instruction=setup["instruction"], num_tasks=10,
+                                             seed=0), seconds)
+    step = rl_step(config, actor, selector)
     return {"setup": name, **setup, "B": B, "bare_env_steps_per_s": bare, **step,
             "vs_bare": step["collect_env_steps_per_s"] / bare, "peak_rss_gib": peak_rss_gib()}
 
@@ -120,13 +151,16 @@ SETUPS = {
     "strings": dict(collector="single", instruction="hash"),
     "parallel": dict(collector="parallel", instruction="task_id"),
     "multisync": dict(collector="multisync", instruction="task_id"),
+    "extoken_single": dict(collector="single", instruction="task_id", tokens="selector"),
+    "extoken_multisync": dict(collector="multisync", instruction="task_id", tokens="selector"),
 }
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--B", type=int, default=512, help="rollouts per step")
-    parser.add_argument("--setups", default="single,strings,parallel,multisync")
+    parser.add_argument("--setups", default="single,strings,parallel,multisync,"
+                                            "extoken_single,extoken_multisync")
     parser.add_argument("--seconds", type=float, default=5.0, help="bare-env timing window")
     parser.add_argument("--out", default="results/grpo_step.json")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)

@@ -17,7 +17,10 @@ One section per benchmark, each "no results yet" while its records are absent:
   step): final success and interactions of B vs 2B vs diverse-B-of-2B, success curves;
 * ``coverage`` (method x seed): convex-hull volumes of the visited end-effector points
   (pooled, and the mean per init state where recorded);
-* ``k_ablation`` (K x seed): final success per number of tokens.
+* ``k_ablation`` (K x seed): final success per number of tokens;
+* ``selector_learning`` (variant x seed, mode ``selector_only``): the selector's eval
+  success and its sampled value against the reachable value of token choice (from the
+  benchmark's ``reference.json``), and the fraction of that gap each variant closed.
 
 Where a benchmark has records at several scales, the largest one is reported.
 
@@ -53,6 +56,7 @@ SECTIONS = {
     "diversity": "Diversity of rollout groups",
     "coverage": "Coverage",
     "k_ablation": "Number of tokens K",
+    "selector_learning": "Selector learning (selector_only)",
 }
 
 NA = "n/a"
@@ -127,8 +131,10 @@ def _save(fig: Figure, path: Path) -> None:
 class Context:
     """What every section reads: the options and where plots go."""
 
-    def __init__(self, plots: Path, plots_rel: str, threshold: float, window: int, reference: str):
+    def __init__(self, plots: Path, plots_rel: str, threshold: float, window: int, reference: str,
+                 results: Path | None = None):
         self.plots, self.plots_rel = plots, plots_rel
+        self.results = results
         self.threshold, self.window, self.reference = threshold, window, reference
         self.written: list[Path] = []
 
@@ -337,8 +343,101 @@ def k_ablation(cells: list[dict], ctx: Context) -> list[str]:
     return lines
 
 
+def _lookup(tokens, table) -> np.ndarray:
+    """``table[token(s), s]`` per layout: ``tokens`` ``[T, I]``, ``table`` ``[K, T, I]``."""
+    t = np.asarray(tokens, dtype=np.int64)[None]
+    return np.take_along_axis(np.asarray(table, dtype=np.float64), t, 0)[0]
+
+
+def selector_learning(cells: list[dict], ctx: Context) -> list[str]:
+    import json
+
+    scale = cells[0]["scale"]
+    ref_path = None if ctx.results is None else \
+        ctx.results / "selector_learning" / scale / "reference.json"
+    if ref_path is None or not ref_path.exists():
+        return [f"No reference yet (`{ref_path}`): run `python benchmarks/selector_learning.py "
+                "--reference`."]
+    ref = json.loads(ref_path.read_text())
+    greedy = np.asarray(ref["greedy"], dtype=np.float64)           # [K, T, I]
+    p = np.asarray(ref["sampled"], dtype=np.float64).mean(0)        # [K, T, I]
+    summ = ref["summary"]
+    reach = summ["reachable_held_out"]
+    lines = [
+        f"Mode `selector_only`: the recipe's start (K={ref['K']}, 12,000-step warm-up), the "
+        "policy frozen (GRPO's update off; every cell checks the weights stay bit-identical), "
+        "REINFORCE on the selector only. Greedy eval on every eval layout (10 tasks x 50), "
+        "paired: the same layouts at every step and in every cell. `p` is a token's sampled "
+        f"success probability on a layout, from {ref['sampled_rollouts']} rollouts with the RL's "
+        "rollout distribution (`reference.json`); the selector's value is `p` of its argmax "
+        "token, averaged over layouts.", "",
+        "What token choice can give (the frozen policy, all 500 eval layouts):", ""]
+    base = float(np.mean(ref["baseline_greedy"]))
+    lines += _table(["measure", "value"], [
+        ["reachable: E[max_k p_k], naive (biased up)", _f(summ["reachable_naive"])],
+        ["reachable: held out (choose on half the rollouts, score on the other)", _f(reach)],
+        ["best token per task (one token for all layouts of a task)",
+         _f(summ["best_token_per_task"])],
+        ["a uniform token", _f(summ["uniform_token"])],
+        ["greedy: best token per layout (oracle, counts luck)", _f(summ["greedy_oracle"])],
+        ["greedy: a uniform token", _f(summ["greedy_uniform"])],
+        ["greedy: the no-token baseline policy", _f(base)]])
+    lines += ["", "**Primary metric** (fixed before the run): the fraction of the sampled gap "
+              "closed, (p_sel(end) - p_sel(start)) / (reachable held-out - p_sel(start)); "
+              "target >= 0.5, with greedy eval success never below its start. Mean [95% t "
+              "interval] over seeds; `paired d` is greedy end - start over the 500 layouts, "
+              "per seed, then over seeds.", ""]
+    rows, curves = [], {}
+    for (variant,), group in _group(cells, "variant").items():
+        start_g, end_g, start_p, end_p, closed, paired, ent, match, frozen = \
+            [], [], [], [], [], [], [], [], []
+        for c in group:
+            evals = _result(c, "evals")
+            first, last = evals[0], evals[-1]
+            g0, g1 = _lookup(first["tokens"], greedy), _lookup(last["tokens"], greedy)
+            match.append(abs(g1.mean() - last["success"]) < 1e-6
+                         and abs(g0.mean() - first["success"]) < 1e-6)
+            start_g.append(first["success"])
+            end_g.append(last["success"])
+            paired.append(float((g1 - g0).mean()))
+            p0, p1 = _lookup(first["tokens"], p).mean(), _lookup(last["tokens"], p).mean()
+            start_p.append(float(p0))
+            end_p.append(float(p1))
+            closed.append(float((p1 - p0) / (reach - p0)) if reach > p0 else None)
+            hist = _result(c, "history")
+            ent.append(hist[-1].get("train/token_entropy"))
+            frozen.append(bool(_result(c, "policy_bit_identical")))
+            curves.setdefault(variant, []).append(
+                ([e["step"] for e in evals], [e["success"] for e in evals],
+                 [float(_lookup(e["tokens"], p).mean()) for e in evals]))
+        rows.append([variant, _ci(start_g), _ci(end_g), _ci(paired), _ci(start_p), _ci(end_p),
+                     _ci(closed), _ci(ent, 2),
+                     f"{sum(match)}/{len(match)}", f"{sum(frozen)}/{len(frozen)}"])
+    lines += _table(["variant", "greedy start", "greedy end", "paired d", "p_sel start",
+                     "p_sel end", "gap closed", "sampling entropy (end)", "lookup = eval",
+                     "policy frozen"], rows)
+    fig = Figure(figsize=(9, 3.4))
+    ax_g, ax_p = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    for variant, runs in curves.items():
+        steps = runs[0][0]
+        for ax, idx in ((ax_g, 1), (ax_p, 2)):
+            ys = np.asarray([r[idx] for r in runs])
+            line, = ax.plot(steps, ys.mean(0), label=variant)
+            ax.fill_between(steps, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
+    ax_p.axhline(reach, color="k", ls="--", lw=1, label="reachable (held out)")
+    ax_g.set_title("greedy eval success (500 layouts)", fontsize="small")
+    ax_p.set_title("selector's sampled value p_sel", fontsize="small")
+    for ax in (ax_g, ax_p):
+        ax.set_xlabel("RL step")
+    ax_p.legend(fontsize="x-small")
+    fig.tight_layout()
+    lines += ["", "Bands: min to max over seeds.", "", ctx.plot(fig, "selector_learning.png")]
+    return lines
+
+
 RENDERERS = {"sample_efficiency": sample_efficiency, "diversity": diversity,
-             "coverage": coverage, "k_ablation": k_ablation}
+             "coverage": coverage, "k_ablation": k_ablation,
+             "selector_learning": selector_learning}
 
 
 # ---------------------------------------------------------------- page
@@ -412,7 +511,8 @@ def main(argv=None) -> Path:
                         help="the sample-efficiency method the ratios compare against")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    ctx = Context(out.parent / "plots", "plots", args.threshold, args.window, args.reference)
+    ctx = Context(out.parent / "plots", "plots", args.threshold, args.window, args.reference,
+                  results=Path(args.results))
     records = load_cells(args.results)
     page = render(records, ctx, Path(args.results).as_posix())
     # a section that lost its records must not keep showing an old figure

@@ -14,9 +14,11 @@ CI bands, final success, and interactions-to-threshold ratios against GRPO.
 
 Scales (budgets keep the paper's 1:2:4 ratio)::
 
-    small   spatial, 4 tasks, budgets 64/128/256, 20 steps, 3 seeds  (~90 min, 2 shards on 2 cores)
-    medium  spatial, all tasks, 128/256/512, 40 steps, 3 seeds       (several runs)
-    paper   spatial, all tasks, 128/256/512, 100 steps, 3 seeds
+    small   spatial, 4 tasks, budgets 64/128/256, 20 steps, 3 seeds, K=6 and a 3,000-step
+            warm-up (the first, weak setting; ~90 min, 2 shards on 2 cores)
+    medium  spatial, all tasks, 128/256/512, 40 steps, 3 seeds, the recipe's start (K=3,
+            12,000 SFT steps)                                        (several runs)
+    paper   spatial, all tasks, 128/256/512, 100 steps, 3 seeds, the recipe's start
 
 Usage::
 
@@ -36,6 +38,8 @@ import torch
 
 from torchrl_extoken.recipes import (
     RECIPE_GRPO,
+    RECIPE_K,
+    RECIPE_WARMUP_STEPS,
     Grid,
     add_cell_arguments,
     default_out,
@@ -52,15 +56,17 @@ METHODS = ["grpo", "uniform", "extoken"]
 SCALES = {
     # 32/64/128 (results/archive/sample_efficiency_small_b32) moved no method beyond the
     # noise of 80 eval episodes; #9's learning needed ~50 rollouts per task per step
+    # small is the record of the first, weak setting (K=6, 3,000 SFT steps), kept as run;
+    # medium and paper start from the recipe's RL start (K=3, converged warm-up)
     "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budgets=[64, 128, 256], steps=20,
                   seeds=[0, 1, 2], eval_every=5, eval_init_states=40, demos_per_task=50,
-                  warmup_steps=3000),
+                  warmup_steps=3000, K=6),
     "medium": dict(suite="spatial", tasks=None, budgets=[128, 256, 512], steps=40,
                    seeds=[0, 1, 2], eval_every=10, eval_init_states=20, demos_per_task=50,
-                   warmup_steps=6000),
+                   warmup_steps=RECIPE_WARMUP_STEPS, K=RECIPE_K),
     "paper": dict(suite="spatial", tasks=None, budgets=[128, 256, 512], steps=100,
                   seeds=[0, 1, 2], eval_every=10, eval_init_states=50, demos_per_task=50,
-                  warmup_steps=6000),
+                  warmup_steps=RECIPE_WARMUP_STEPS, K=RECIPE_K),
 }
 
 
@@ -69,7 +75,7 @@ def make_grid(scale: str, spec: dict | None = None) -> Grid:
     s = SCALES[scale] if spec is None else spec
     settings = {k: v for k, v in s.items() if k not in ("budgets", "seeds")}
     return Grid(BENCHMARK, {"method": METHODS, "budget": s["budgets"], "seed": s["seeds"]},
-                {**settings, "grpo": RECIPE_GRPO, "K": 6})
+                {**settings, "grpo": RECIPE_GRPO})
 
 
 def make_cell_fn(out, progress: bool):

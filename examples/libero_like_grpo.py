@@ -36,6 +36,7 @@ from torchrl_extoken.envs import get_suite  # noqa: E402
 from torchrl_extoken.envs.demos import format_success_table  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import (  # noqa: E402
+    RECIPE_WARMUP_STEPS,
     make_book,
     make_demos,
     make_selector,
@@ -55,12 +56,14 @@ class Args:
     seed: int = 0
     demos_per_task: int = 50
     """expert demos per task (LIBERO ships 50)"""
-    num_tokens: int = 6
-    """K, exploration tokens per task (the paper's K=6)"""
+    num_tokens: int = 3
+    """K, exploration tokens per task (the recipe's K=3: one per behaviour mode of this
+    suite; the paper's K=6 splits each mode in two here, which costs skill)"""
     chunk_size: int = 8
     """H, env steps per policy decision"""
     warmup_steps: int = 3000
-    """SFT steps per policy (batch 128, lr 3e-4)"""
+    """SFT steps per policy (batch 128, lr 3e-4). The flagship's time budget keeps 3,000;
+    the recipe's RL start (benchmarks, prepare_rl) trains to convergence, 12,000"""
     modes: str = "grpo,uniform,extoken"
     """comma-separated RL modes: grpo (no token), uniform (uniform token per group),
     extoken (the selector's token per group, trained by REINFORCE)"""
@@ -124,6 +127,10 @@ def main() -> None:
                       seed=args.seed, instruction="task_id", demos_used="all",
                       decoding="mean", checkpoint_dir=out)
     print(f"\n## warm-up on {len(run.data)} chunk samples of every demo")
+    if args.warmup_steps < RECIPE_WARMUP_STEPS:
+        print(f"note: {args.warmup_steps:,} SFT steps, for the flagship's time budget; the "
+              f"recipe's RL start trains {RECIPE_WARMUP_STEPS:,} (converged), which follows "
+              "tokens better and starts RL stronger (--warmup-steps to change)")
     report["warmup_history"] = run.histories
     # the selector learns which token the demos used from each initial observation
     selector, selector_warmup = make_selector(demos, book, steps=args.selector_warmup_steps,
@@ -141,7 +148,8 @@ def main() -> None:
     for mode in modes:
         config = GRPOConfig(suite=args.suite, steps=args.rl_steps, rollouts_per_step=args.budget,
                             lr=args.lr, sampling="gaussian", noise_std=args.noise_std,
-                            token_assignment="per_group", eval_every=max(args.rl_steps // 2, 1),
+                            token_assignment=args.token_assignment,
+                            eval_every=max(args.rl_steps // 2, 1),
                             eval_init_states=5, eval_decoding="mean", seed=args.seed,
                             out=str(out / f"grpo_{mode}"))
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]

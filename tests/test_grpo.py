@@ -248,7 +248,8 @@ def test_multisync_collector_with_two_workers_gives_whole_groups():
 
 def test_token_transform_slots_in_per_group():
     actor = _actor(num_tokens=3)
-    batch = _collect(actor, B=16, tokens="uniform", token_assignment="per_group")
+    batch = _collect(actor, B=16, tokens="uniform", token_assignment="per_group",
+                     token_draw="at_reset")
     s = trajectory_summary(batch)
     ends = batch["next", "done"].reshape(-1).nonzero().squeeze(-1)
     starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
@@ -343,7 +344,7 @@ def test_extoken_mode_draws_group_tokens_from_the_selector_and_resumes_exactly(t
 
 
 def test_extoken_collection_uses_the_selectors_token_per_group():
-    collector_cfg = dict(tokens="selector", token_assignment="per_group")
+    collector_cfg = dict(tokens="selector", token_assignment="per_group", token_draw="at_reset")
     config = GRPOConfig(rollouts_per_step=16, group_size=G, tasks=[0, 1], collector="single",
                         **collector_cfg)
     collector, _ = make_grpo_collector(config, _actor(num_tokens=3),
@@ -364,10 +365,16 @@ def test_extoken_mode_bad_input():
         train_grpo(GRPOConfig(tokens="selector", **cfg), actor)
     with pytest.raises(ValueError, match="set tokens='selector'"):
         train_grpo(GRPOConfig(tokens="uniform", **cfg), actor, selector=_biased_selector())
-    with pytest.raises(ValueError, match="per_group"):
-        GRPOConfig(tokens="selector", token_assignment="per_rollout").validate()
-    with pytest.raises(ValueError, match="multisync"):
-        GRPOConfig(tokens="selector", collector="multisync").validate()
+    with pytest.raises(ValueError, match="token_draw='planned'"):
+        GRPOConfig(tokens="selector", token_assignment="per_rollout",
+                   token_draw="at_reset").validate()
+    # a selector drawing at reset lives with the envs: multisync workers cannot honour it
+    with pytest.raises(ValueError, match="cannot honour"):
+        GRPOConfig(tokens="selector", collector="multisync", token_draw="at_reset").validate()
+    with pytest.raises(ValueError, match="token_assignment='per_rollout'"):
+        GRPOConfig(tokens="selector", selector_baseline="state").validate()
+    with pytest.raises(ValueError, match="selector_epsilon"):
+        GRPOConfig(tokens="selector", selector_epsilon=1.0).validate()
     with pytest.raises(ValueError, match="K"):
         train_grpo(GRPOConfig(tokens="selector", **cfg), actor,
                    selector=_biased_selector(K=4, token=0))
@@ -397,8 +404,9 @@ def test_multisync_batches_are_reproducible_in_the_trainers_order():
         assert torch.equal(a["group_id"], b["group_id"])
 
 
-def test_auto_collector_is_multisync_except_with_the_selector():
+def test_auto_collector_is_multisync_except_with_a_selector_at_reset():
     assert GRPOConfig().resolved_collector == "multisync"
-    assert GRPOConfig(tokens="selector").resolved_collector == "single"
+    assert GRPOConfig(tokens="selector").resolved_collector == "multisync"  # planned
+    assert GRPOConfig(tokens="selector", token_draw="at_reset").resolved_collector == "single"
     assert GRPOConfig(rollouts_per_step=24, group_size=8).resolved_collector == "single"
     assert GRPOConfig(collector="parallel").resolved_collector == "parallel"

@@ -286,6 +286,11 @@ class TemperedCategorical(D.Categorical):
     Keyword Args:
         temperature (float): divides the logits; ``> 1`` flattens the distribution.
             Defaults to ``1.0``.
+        epsilon (float): in ``[0, 1)``, an epsilon-uniform mixture: the probabilities are
+            ``(1 - epsilon) * softmax(logits / temperature) + epsilon / K``, in sampling
+            and in :meth:`log_prob` alike (so REINFORCE stays on-policy). It keeps every
+            token tried however sure the logits are; the argmax does not move. Defaults
+            to ``0.0``.
 
     Examples:
         >>> logits = torch.tensor([[2.0, 0.0, 0.0]])
@@ -297,15 +302,24 @@ class TemperedCategorical(D.Categorical):
         >>> bool(torch.allclose(dist.log_prob(torch.tensor([[0]])),
         ...                     (logits / 2).log_softmax(-1)[:, :1]))
         True
+        >>> TemperedCategorical(torch.tensor([[50.0, 0.0]]), epsilon=0.2).probs
+        tensor([[0.9000, 0.1000]])
     """
 
-    def __init__(self, logits: torch.Tensor, *, temperature: float = 1.0, validate_args=None):
-        temperature = float(temperature)
+    def __init__(self, logits: torch.Tensor, *, temperature: float = 1.0, epsilon: float = 0.0,
+                 validate_args=None):
+        temperature, epsilon = float(temperature), float(epsilon)
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}.")
-        self.temperature = temperature
+        if not 0.0 <= epsilon < 1.0:
+            raise ValueError(f"epsilon must lie in [0, 1), got {epsilon}.")
+        self.temperature, self.epsilon = temperature, epsilon
         self.raw_logits = logits
-        super().__init__(logits=logits / temperature, validate_args=validate_args)
+        if epsilon == 0.0:
+            super().__init__(logits=logits / temperature, validate_args=validate_args)
+        else:
+            probs = (1 - epsilon) * (logits / temperature).softmax(-1) + epsilon / logits.shape[-1]
+            super().__init__(probs=probs, validate_args=validate_args)
 
     def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
         """Draws ids ``[*sample_shape, *batch, 1]`` (int64)."""

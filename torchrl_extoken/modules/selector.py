@@ -254,6 +254,13 @@ class TokenSelectorNet(TensorDictModuleBase):
         return tensordict
 
 
+def _check_epsilon(epsilon) -> float:
+    epsilon = float(epsilon)
+    if not 0.0 <= epsilon < 1.0:
+        raise ValueError(f"epsilon must lie in [0, 1), got {epsilon}.")
+    return epsilon
+
+
 class TokenSelector(ProbabilisticActor):
     """A TorchRL actor that picks one of ``K`` exploration tokens from the initial scene.
 
@@ -278,6 +285,9 @@ class TokenSelector(ProbabilisticActor):
 
     Keyword Args:
         temperature (float): sampling temperature. Defaults to ``2.0``.
+        epsilon (float): epsilon-uniform mixture of the sampling distribution (and of
+            its log-prob), see :class:`~torchrl_extoken.modules.TemperedCategorical`.
+            Defaults to ``0.0``.
         token_key (NestedKey): where the token is written. Defaults to
             ``"exploration_token"``.
         log_prob_key (NestedKey): where its log-prob is written. Defaults to
@@ -310,6 +320,7 @@ class TokenSelector(ProbabilisticActor):
         num_tokens=None,
         *,
         temperature: float = DEFAULT_SELECTOR_TEMPERATURE,
+        epsilon: float = 0.0,
         token_key: NestedKey = "exploration_token",
         log_prob_key: NestedKey = "exploration_token_log_prob",
         default_interaction_type: InteractionType = InteractionType.RANDOM,
@@ -334,7 +345,7 @@ class TokenSelector(ProbabilisticActor):
             in_keys={"logits": net.tensor_keys.logits},
             out_keys=[token_key],
             distribution_class=TemperedCategorical,
-            distribution_kwargs={"temperature": temperature},
+            distribution_kwargs={"temperature": temperature, "epsilon": _check_epsilon(epsilon)},
             return_log_prob=True,
             log_prob_key=log_prob_key,
             default_interaction_type=default_interaction_type,
@@ -372,6 +383,21 @@ class TokenSelector(ProbabilisticActor):
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}.")
         self.module[-1].distribution_kwargs["temperature"] = temperature
+        return self
+
+    @property
+    def epsilon(self) -> float:
+        """The epsilon-uniform mixture of the sampling distribution (and log-prob)."""
+        return float(self.module[-1].distribution_kwargs.get("epsilon", 0.0))
+
+    def set_epsilon(self, epsilon: float) -> TokenSelector:
+        """Changes the epsilon-uniform mixture in place. Returns ``self``.
+
+        Example:
+            >>> TokenSelector(num_tokens=3, seed=0).set_epsilon(0.1).epsilon
+            0.1
+        """
+        self.module[-1].distribution_kwargs["epsilon"] = _check_epsilon(epsilon)
         return self
 
     def check_num_tokens(self, source) -> None:

@@ -18,7 +18,10 @@ from torchrl.objectives.common import LossModule
 
 from ..validation import check_finite, check_index, num_tokens_of, require_entry
 
-__all__ = ["TokenReinforceLoss"]
+__all__ = ["TokenReinforceLoss", "BASELINES"]
+
+#: the selector's REINFORCE baselines: the running per-task mean, or the same-state mean
+BASELINES = ("task", "state")
 
 
 class TokenReinforceLoss(LossModule):
@@ -48,6 +51,21 @@ class TokenReinforceLoss(LossModule):
     Set ``update_baseline=False`` (or call with the attribute off) to evaluate the loss
     without moving the baseline, e.g. for a second gradient step on the same records.
 
+    **State baseline** (``baseline="state"``). With one token per *rollout*
+    (``token_assignment="per_rollout"``) a GRPO group holds records of several tokens
+    from the same initial state, and the fairest baseline is that state's own mean: a
+    record's advantage is ``G / (G - 1) * (reward - mean of its group)``, the group
+    mean weighted by rollouts (``"group_size"``), ``G`` the group's rollouts. Summed
+    over the rollouts, that is REINFORCE with a leave-one-out baseline, which is
+    unbiased. A per-task baseline instead scores a hard layout's every token as bad.
+    The records need ``group_key`` and ``"group_size"``; a group of one record (one
+    token per group) has advantage 0, so ``"state"`` learns nothing with
+    ``token_assignment="per_group"``.
+
+    **Weights.** The mean over records is weighted by ``"group_size"`` when present
+    (the rollouts a record averages), so per-rollout records count as many rollouts as
+    they hold: with one token per group every weight is ``G`` and this is the plain mean.
+
     **Temperature.** ``log pi`` comes from ``selector.get_dist``, the tempered
     distribution the tokens were sampled from.
 
@@ -76,6 +94,8 @@ class TokenReinforceLoss(LossModule):
         num_tokens (int or TokenBook, optional): the ``K`` the records come from; checked
             against the selector's.
         update_baseline (bool): update the baseline in ``forward``. Defaults to ``True``.
+        baseline (str): ``"task"`` (default: the running per-task mean above) or
+            ``"state"`` (the same-state group mean, see above).
 
     Examples:
         >>> from torchrl_extoken.modules import TokenSelector
@@ -101,11 +121,17 @@ class TokenReinforceLoss(LossModule):
             token (NestedKey): the token of each record. Defaults to ``"exploration_token"``.
             reward (NestedKey): each record's reward. Defaults to ``"reward"``.
             task_id (NestedKey): the baseline's task id. Defaults to ``"task_id"``.
+            group (NestedKey): the GRPO group of each record (``baseline="state"``).
+                Defaults to ``"group_id"``.
+            group_size (NestedKey): rollouts per record, the weights. Defaults to
+                ``"group_size"``.
         """
 
         token: NestedKey = "exploration_token"
         reward: NestedKey = "reward"
         task_id: NestedKey = "task_id"
+        group: NestedKey = "group_id"
+        group_size: NestedKey = "group_size"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -125,8 +151,12 @@ class TokenReinforceLoss(LossModule):
         entropy_coef: float = 0.0,
         num_tokens=None,
         update_baseline: bool = True,
+        baseline: str = "task",
     ) -> None:
         super().__init__()
+        if baseline not in BASELINES:
+            raise ValueError(f"baseline must be one of {list(BASELINES)}, got {baseline!r}.")
+        self.baseline_kind = baseline
         if not hasattr(selector, "get_dist"):
             raise TypeError(f"TokenReinforceLoss needs a probabilistic selector with get_dist(), "
                             f"got {type(selector).__name__}.")
@@ -166,6 +196,8 @@ class TokenReinforceLoss(LossModule):
             keys = [self.tensor_keys.token, self.tensor_keys.reward, *self.actor_network.in_keys]
             if self.num_tasks is not None:
                 keys.append(self.tensor_keys.task_id)
+            if self.baseline_kind == "state":
+                keys += [self.tensor_keys.group, self.tensor_keys.group_size]
             self._in_keys = list(dict.fromkeys(keys))
         return self._in_keys
 
@@ -238,13 +270,20 @@ class TokenReinforceLoss(LossModule):
         batch_mean = total / count.clamp_min(1.0)
         # tasks seen before are compared to the stored mean; new ones to this batch's mean
         table = torch.where(self.baseline_initialised, self.baseline, batch_mean)
-        baseline = table[rows]
-        advantage = reward - baseline
+        size = tensordict.get(self.tensor_keys.group_size, None)
+        weight = (torch.ones_like(reward) if size is None
+                  else size.reshape(-1).to(reward.device, reward.dtype))
+        if self.baseline_kind == "state":
+            baseline, scale = self._state_baseline(tensordict, reward, weight)
+            advantage = (reward - baseline) * scale
+        else:
+            baseline = table[rows]
+            advantage = reward - baseline
 
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             dist = self.actor_network.get_dist(tensordict.copy())
         log_prob = dist.log_prob(token.to(reward.device).reshape(-1, 1)).reshape(-1)
-        loss = -(advantage.detach() * log_prob).mean()
+        loss = -(weight * advantage.detach() * log_prob).sum() / weight.sum()
         entropy = dist.entropy().reshape(-1).mean()
         loss_entropy = -self.entropy_coef * entropy
 
@@ -264,6 +303,21 @@ class TokenReinforceLoss(LossModule):
                 "baseline": baseline.mean().detach(),
             }
         )
+
+    def _state_baseline(self, records, reward, weight):
+        """Each record's group mean (weighted by rollouts) and the leave-one-out factor."""
+        group = self._entry(records, self.tensor_keys.group, "the GRPO group of each record")
+        if records.get(self.tensor_keys.group_size, None) is None:
+            raise ValueError(f"baseline='state' weights records by their rollouts: the records "
+                             f"need {self.tensor_keys.group_size!r} (token_records writes it).")
+        _, inverse = group.reshape(-1).unique(return_inverse=True)
+        inverse = inverse.to(reward.device)
+        m = int(inverse.max()) + 1
+        total = torch.zeros(m, device=reward.device).index_add_(0, inverse, weight * reward)
+        count = torch.zeros(m, device=reward.device).index_add_(0, inverse, weight)
+        g = count[inverse]
+        scale = torch.where(g > 1, g / (g - 1).clamp_min(1.0), torch.zeros_like(g))
+        return (total / count)[inverse], scale
 
     def reset_baseline(self) -> None:
         """Forgets the running baseline (every task starts over at its next batch)."""

@@ -34,7 +34,16 @@ from .factories import (
     make_warmup,
 )
 from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
-from .rl import RECIPE_GRPO, RLStart, make_selector, mode_policy, prepare_rl, run_mode
+from .rl import (
+    RECIPE_GRPO,
+    RECIPE_K,
+    RECIPE_WARMUP_STEPS,
+    RLStart,
+    make_selector,
+    mode_policy,
+    prepare_rl,
+    run_mode,
+)
 
 __all__ = [
     "make_demos",
@@ -50,6 +59,8 @@ __all__ = [
     "prepare_rl",
     "RLStart",
     "RECIPE_GRPO",
+    "RECIPE_K",
+    "RECIPE_WARMUP_STEPS",
     "WORKER_GROUP_OFFSET",
     "versions",
     "source_fingerprint",

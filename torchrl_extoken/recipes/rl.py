@@ -23,13 +23,21 @@ from ..envs.suites import get_suite
 from ..modules import TokenSelector
 from ..tokens import TokenBook
 from ..training import MODES, GRPOConfig, GRPOResult, train_grpo
+from ..training.grpo import MODE_SETTINGS
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..utils import atomic_write_json
 from ..validation import check_one_of
 from .factories import WarmupRun, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
-           "RECIPE_GRPO"]
+           "RECIPE_GRPO", "RECIPE_K", "RECIPE_WARMUP_STEPS"]
+
+#: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
+#: modes, and K=6 splits each in two, which costs skill (token_following k3_check)
+RECIPE_K = 3
+#: SFT steps of the recipe's warm-up, token policy and baseline alike: at 12,000 steps
+#: tokens are followed >= 0.79 on every suite (results/token_following/k3_12k_check.md)
+RECIPE_WARMUP_STEPS = 12000
 
 #: The GRPO settings the recipe's benchmarks share (every mode alike): G = 8, Gaussian
 #: rollouts of std 0.1 around the expected bin value at lr 3e-5, 4 epochs of 256-decision
@@ -49,6 +57,7 @@ def make_selector(
     lr: float = 3e-3,
     held_out: float = 0.25,
     seed: int = 0,
+    label_smoothing: float = 0.0,
     **net_kwargs,
 ) -> tuple[TokenSelector, SelectorWarmupResult]:
     """Builds a :class:`~torchrl_extoken.modules.TokenSelector` and warms it up on the demos.
@@ -69,6 +78,8 @@ def make_selector(
         held_out (float): fraction of each task's demos held out to measure accuracy.
             Defaults to ``0.25``.
         seed (int): seeds the selector's weights and the warm-up. Defaults to ``0``.
+        label_smoothing (float): see :func:`~torchrl_extoken.training.warmup_selector`.
+            Defaults to ``0.0``.
         **net_kwargs: forwarded to :class:`~torchrl_extoken.modules.TokenSelectorNet`.
 
     Returns:
@@ -86,7 +97,7 @@ def make_selector(
     selector = TokenSelector(num_tokens=book.K, instruction=instruction, num_tasks=num_tasks,
                              seed=seed, **net_kwargs)
     result = warmup_selector(selector, demos, book, steps=steps, lr=lr, seed=seed,
-                             held_out=held_out)
+                             held_out=held_out, label_smoothing=label_smoothing)
     return selector, result
 
 
@@ -94,7 +105,7 @@ def mode_policy(mode: str, warmup: WarmupRun):
     """A fresh copy of the warm-up policy that ``mode`` starts RL from.
 
     Args:
-        mode (str): ``"grpo"``, ``"uniform"`` or ``"extoken"``.
+        mode (str): ``"grpo"``, ``"uniform"``, ``"extoken"`` or ``"selector_only"``.
         warmup (WarmupRun): what :func:`~torchrl_extoken.recipes.make_warmup` built.
 
     Returns:
@@ -121,13 +132,14 @@ def run_mode(
     """One GRPO run in ``mode``, from copies of the warm-up policy (and selector).
 
     Args:
-        mode (str): ``"grpo"``, ``"uniform"`` or ``"extoken"`` (sets ``config.tokens``).
+        mode (str): ``"grpo"``, ``"uniform"``, ``"extoken"`` or ``"selector_only"``
+            (sets ``config.tokens`` and ``config.update_policy``, :data:`MODE_SETTINGS`).
         warmup (WarmupRun): the warm-up policies.
-        config (GRPOConfig): the run; its ``tokens`` field is overridden by the mode.
+        config (GRPOConfig): the run; the mode's fields override it.
 
     Keyword Args:
         selector (TokenSelector, optional): the warmed-up selector, required by
-            ``"extoken"`` (copied: the given one is left untouched).
+            ``"extoken"`` and ``"selector_only"`` (copied: the given one is left untouched).
 
     Returns:
         ``(result, trained_policy, trained_selector_or_None)``.
@@ -137,11 +149,11 @@ def run_mode(
         ...                                     selector=sel)  # doctest: +SKIP
     """
     actor = mode_policy(mode, warmup)
-    config = dataclasses.replace(config, tokens=MODES[mode])
+    config = dataclasses.replace(config, **MODE_SETTINGS[mode])
     trained_selector = None
-    if mode == "extoken":
+    if MODES[mode] == "selector":
         if selector is None:
-            raise ValueError("mode 'extoken' needs the warmed-up selector (selector=), see "
+            raise ValueError(f"mode {mode!r} needs the warmed-up selector (selector=), see "
                              "make_selector().")
         trained_selector = copy.deepcopy(selector)
     result = train_grpo(config, actor, selector=trained_selector)
@@ -202,15 +214,17 @@ def prepare_rl(
     *,
     tasks=None,
     demos_per_task: int = 50,
-    K: int = 6,
-    warmup_steps: int = 3000,
+    K: int = RECIPE_K,
+    warmup_steps: int = RECIPE_WARMUP_STEPS,
     selector_warmup_steps: int = 300,
     seed: int = 0,
     baseline: bool = True,
+    token_policy: bool = True,
     path=None,
     progress: bool = True,
     demo_modes: str = "sample",
     blocked_tokens: str = "none",
+    selector_label_smoothing: float = 0.0,
 ) -> RLStart:
     """Demos, tokens, warm-up (both policies) and the selector, cached under ``path``.
 
@@ -226,12 +240,19 @@ def prepare_rl(
     Keyword Args:
         tasks (list of int, optional): task ids (default: every task of the suite).
         demos_per_task (int): expert demos per task. Defaults to ``50``.
-        K (int): tokens per task. Defaults to ``6``.
-        warmup_steps (int): SFT steps per policy. Defaults to ``3000``.
+        K (int): tokens per task. Defaults to :data:`RECIPE_K` (``3``: one token per
+            behaviour mode of this suite, results/token_following/k3_12k_check.md).
+        warmup_steps (int): SFT steps per policy. Defaults to
+            :data:`RECIPE_WARMUP_STEPS` (``12000``: converged; 3,000 and 6,000 left
+            tokens less followed and the baseline weaker).
         selector_warmup_steps (int): the selector's cross-entropy steps. Defaults to ``300``.
         seed (int): seeds demos, tokens, warm-up and selector. Defaults to ``0``.
         baseline (bool): also warm up the ``use_token=False`` policy (mode ``grpo``).
             Defaults to ``True``.
+        token_policy (bool): warm up the token-conditioned policy (modes ``uniform``,
+            ``extoken``, ``selector_only``). Defaults to ``True``. Two processes, one
+            with ``baseline=False`` and one with ``token_policy=False``, can fill one
+            cache on two cores (after one of them has made the demos and the book).
         path (path, optional): cache folder. It records the settings its demos and book
             came from (``prepare_rl.json``) and refuses other ones.
         progress (bool): tqdm bars. Defaults to ``True``.
@@ -269,8 +290,13 @@ def prepare_rl(
         book = make_book(demos, K, seed=seed, path=book_path)
     warmup = make_warmup(demos, book, steps=warmup_steps, seed=seed, instruction="task_id",
                          demos_used="all", decoding="mean", progress=progress,
-                         baseline=baseline, blocked_tokens=blocked_tokens,
-                         checkpoint_dir=None if path is None else path / f"warmup_K{K}")
+                         baseline=baseline, token_policy=token_policy,
+                         blocked_tokens=blocked_tokens,
+                         # the step count is in the name: a constant-rate checkpoint
+                         # resumes to more steps, and one of more steps would be reused
+                         checkpoint_dir=None if path is None
+                         else path / f"warmup_K{K}_{int(warmup_steps)}")
     selector, selector_result = make_selector(demos, book, steps=selector_warmup_steps,
-                                              seed=seed)
+                                              seed=seed,
+                                              label_smoothing=selector_label_smoothing)
     return RLStart(demos, book, warmup, selector, selector_result)

@@ -18,9 +18,10 @@ from ..evaluation import (
     token_distinctness,
     uniform_tokens,
 )
-from .grpo import MODES, GRPOConfig, GRPOResult, train_grpo
+from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, train_grpo
 from .selector import SelectorTrainer, token_records
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
+from .step_plan import StepDraw, StepPlanner
 from .warmup import LR_SCHEDULES, WarmupResult, chunk_dataset, lr_at, warmup
 
 __all__ = [
@@ -28,6 +29,9 @@ __all__ = [
     "GRPOResult",
     "train_grpo",
     "MODES",
+    "MODE_SETTINGS",
+    "StepPlanner",
+    "StepDraw",
     "WarmupResult",
     "chunk_dataset",
     "warmup",

@@ -33,7 +33,19 @@ mode       ``config.tokens``   token of each GRPO group; at evaluation
 grpo       ``None``            none (the ``use_token=False`` baseline policy)
 uniform    ``"uniform"``       uniform in ``0..K-1``; uniform
 extoken    ``"selector"``      the selector's draw at temperature 2; its argmax
+selector_  ``"selector"`` and  as extoken, but GRPO's policy update is off
+only       ``update_policy=``  (:data:`MODE_SETTINGS`): only the selector learns, and the
+           ``False``           policy's parameters stay bit-identical
 =========  ==================  ==========================================================
+
+**Where tokens are drawn.** With ``token_draw="planned"`` (the default) the step's
+(task, init state, token) of every rollout is drawn in this process before the
+collection (:class:`~torchrl_extoken.training.step_plan.StepPlanner`, from ``(seed,
+step)`` and the selector's weights only) and reaches the envs as reset targets
+(:class:`~torchrl_extoken.transforms.ResetPlan`), so ``uniform`` and ``extoken`` run on
+``MultiSyncCollector`` like ``grpo``, with the same plan on every collector. With
+``token_assignment="per_rollout"`` the G rollouts of a group share their start but each
+draws its own token.
 """
 
 
@@ -53,6 +65,7 @@ from ..checkpoint import load_checkpoint, save_checkpoint
 from ..envs.suites import get_suite
 from ..evaluation.rollout import evaluate
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
+from ..transforms import ResetPlan
 from ..utils import atomic_write_json
 from .grpo_collection import (
     ENV_STEPS_KEY,
@@ -60,6 +73,7 @@ from .grpo_collection import (
     GRPOTrainingEnv,
     _interface,
     _max_decisions,
+    _planned,
     _seed_step,
     canonical_order,
     grpo_env_factories,
@@ -70,13 +84,20 @@ from .grpo_collection import (
 from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult
 from .rollout_filter import RandomRolloutFilter
 from .selector import SelectorTrainer, token_records
+from .step_plan import StepPlanner
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
-           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY", "MODES"]
+           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY", "MODES", "MODE_SETTINGS"]
 
 #: the trainer's modes and the ``GRPOConfig.tokens`` each one sets
-MODES = {"grpo": None, "uniform": "uniform", "extoken": "selector"}
+MODES = {"grpo": None, "uniform": "uniform", "extoken": "selector", "selector_only": "selector"}
+#: every ``GRPOConfig`` field each mode sets (``selector_only``: ExToken's tokens with
+#: GRPO's policy update switched off, so only the selector learns)
+MODE_SETTINGS = {"grpo": {"tokens": None, "update_policy": True},
+                 "uniform": {"tokens": "uniform", "update_policy": True},
+                 "extoken": {"tokens": "selector", "update_policy": True},
+                 "selector_only": {"tokens": "selector", "update_policy": False}}
 
 
 def _make_logger(config: GRPOConfig):
@@ -152,11 +173,35 @@ def _make_selector_trainer(config: GRPOConfig, actor, selector):
         raise ValueError("tokens='selector' (mode extoken) needs selector= (a TokenSelector).")
     selector.check_num_tokens(_interface(actor).num_tokens)
     selector.set_temperature(config.selector_temperature)
+    selector.set_epsilon(config.selector_epsilon)
     return SelectorTrainer(selector, update_every=config.selector_every, lr=config.selector_lr,
                            num_tasks=len(get_suite(config.suite).tasks),
                            baseline_decay=config.selector_baseline_decay,
                            entropy_coef=config.selector_entropy_coef,
+                           baseline=config.selector_baseline,
                            num_tokens=_interface(actor).num_tokens)
+
+
+def _make_planner(config: GRPOConfig, actor, selector):
+    """The step planner and its shared reset plan (``token_draw="planned"`` with tokens)."""
+    if not _planned(config):
+        return None, None
+    iface = _interface(actor)
+    instruction_key = None
+    if selector is not None:
+        key = selector.net.tensor_keys.instruction
+        instruction_key = key if key in selector.in_keys else None
+    planner = StepPlanner(config, num_tokens=iface.num_tokens, selector=selector,
+                          instruction_key=instruction_key)
+    # shared memory: the multi-process collectors' workers read their rows of it
+    return planner, ResetPlan(config.rollouts_per_step, share=True)
+
+
+def _check_selector_only(config: GRPOConfig, actor) -> None:
+    if not config.update_policy and not _interface(actor).use_token:
+        raise ValueError("selector_only (update_policy=False) trains the token selector on a "
+                         "token-conditioned policy's rollouts, but this policy takes no token "
+                         "(use_token=False): pass the token policy of the warm-up.")
 
 
 def _selector_step(trainer, batch, step: int, token_key) -> dict:
@@ -249,6 +294,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     config.validate()
     rollout_filter = _rollout_filter(config, rollout_filter)
     _configure_actor(actor, config)
+    _check_selector_only(config, actor)
     selector_trainer = _make_selector_trainer(config, actor, selector)
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=config.lr)
@@ -271,7 +317,9 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
         wall["eval"] += time.perf_counter() - t0
         _log(logger, {"eval/success": evals[-1]["success"]}, 0)
 
-    collector, env = make_grpo_collector(_collection_config(config), actor, selector=selector)
+    planner, plan = _make_planner(_collection_config(config), actor, selector)
+    collector, env = make_grpo_collector(_collection_config(config), actor, selector=selector,
+                                         plan=plan)
     chunk, token_key = _interface(actor).chunk_size, _interface(actor).token_key
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
@@ -286,7 +334,12 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 for group in optim.param_groups:
                     group["lr"] = config.lr * (1.0 - step / config.steps)
             row["charts/lr"] = optim.param_groups[0]["lr"]
-            # ---- collect
+            # ---- plan (tokens, init states) in this process, then collect
+            if planner is not None:
+                draw = planner.draw(step)
+                plan.write(task=draw.task, init=draw.init, token=draw.token,
+                           log_prob=draw.log_prob)
+                row["train/token_entropy"] = draw.entropy
             _seed_step(collector, config, step)
             t0 = time.perf_counter()
             with set_exploration_type(ExplorationType.RANDOM):
@@ -317,7 +370,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
             kept = _kept_groups(rb)
             row["train/groups_kept"] = kept
             row["train/groups_dropped"] = n_groups - kept
-            if len(rb) == 0:
+            if len(rb) == 0 or not config.update_policy:
+                # selector_only: the policy update is off, not merely small
                 row["train/skipped"] = 1
             else:
                 row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
@@ -346,6 +400,9 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                             selector_trainer)
     finally:
         collector.shutdown()
+        if planner is not None:
+            planner.close()
+            plan.close()
     result = GRPOResult(history, evals, config, wall)
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())

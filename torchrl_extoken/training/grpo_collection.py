@@ -12,7 +12,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
 
 from ..envs import LiberoLikeEnv, get_suite
-from ..transforms import ExplorationTokenTransform, make_chunked_env
+from ..transforms import ExplorationTokenTransform, PlannedResets, ResetPlan, make_chunked_env
 from ..validation import PolicyInterface, policy_interface
 from .grpo_config import GRPOConfig
 
@@ -55,8 +55,14 @@ def _interface(policy) -> PolicyInterface:
     return policy if isinstance(policy, PolicyInterface) else policy_interface(policy)
 
 
+def _planned(config: GRPOConfig) -> bool:
+    # plain GRPO keeps the env's own init-state draws (its results predate the plan)
+    return config.tokens is not None and config.token_draw == "planned"
+
+
 def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
-                  group_id_offset: int = 0, selector=None) -> TransformedEnv:
+                  group_id_offset: int = 0, selector=None, plan: ResetPlan | None = None
+                  ) -> TransformedEnv:
     """The training env of a GRPO step: train split, groups of G, chunked, with tokens.
 
     Per-sub-env instruction strings cost about a third of collection time, so the env
@@ -71,7 +77,10 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
         num_envs (int, optional): sub-envs; default ``config.rollouts_per_step``.
         group_id_offset (int): added to the env's group ids (workers must not collide).
         selector (TokenSelector, optional): draws each group's token at reset with
-            ``config.tokens="selector"``.
+            ``config.tokens="selector"`` and ``config.token_draw="at_reset"``.
+        plan (ResetPlan, optional): with ``config.token_draw="planned"`` and tokens, this
+            env's rows of the step's plan (:class:`~torchrl_extoken.transforms.PlannedResets`
+            applies them at each collection's reset); default: a fresh plan of its own.
 
     Returns:
         a :class:`~torchrl.envs.TransformedEnv`.
@@ -95,6 +104,19 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
     # counts env steps, not decisions: an episode stops inside its last chunk
     env = make_chunked_env(GRPOTrainingEnv(base, StepCounter(step_count_key=ENV_STEPS_KEY)),
                            iface.chunk_size)
+    _check_token_input(config, iface)
+    if _planned(config):
+        plan = ResetPlan(n) if plan is None else plan
+        if plan.num_envs != n:
+            raise ValueError(f"The reset plan holds {plan.num_envs} rows for an env of {n} "
+                             "sub-envs.")
+        env.append_transform(PlannedResets(plan, token_key=iface.token_key,
+                                           num_tokens=iface.num_tokens))
+        return env
+    return _with_tokens(env, config, iface, selector)
+
+
+def _check_token_input(config: GRPOConfig, iface) -> None:
     if config.tokens is not None:
         if not iface.use_token:
             raise ValueError(
@@ -106,14 +128,14 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
             "The actor reads an exploration token, but tokens=None: set tokens='uniform' "
             "(structured exploration) or train the use_token=False baseline."
         )
-    return _with_tokens(env, config, iface, selector)
 
 
 def _max_decisions(config: GRPOConfig, chunk_size: int) -> int:
     return math.ceil(get_suite(config.suite).max_steps / chunk_size)
 
 
-def make_grpo_collector(config: GRPOConfig, actor, *, selector=None):
+def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
+                        plan: ResetPlan | None = None):
     """The collector of whole, fresh episodes: ``B`` trajectories per yield.
 
     ``frames_per_batch`` covers one full episode of every sub-env, and
@@ -128,7 +150,11 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None):
 
     Keyword Args:
         selector (TokenSelector, optional): the token selector of
-            ``config.tokens="selector"``, run on the outer env in this process.
+            ``config.tokens="selector"`` with ``token_draw="at_reset"``, run on the outer
+            env in this process.
+        plan (ResetPlan, optional): with ``token_draw="planned"`` and tokens, the step's
+            plan, ``rollouts_per_step`` rows (shared memory for worker processes; the
+            trainer writes it before each collection). Required then.
 
     Returns:
         ``(collector, env)``: ``env`` is the env of this process (``None`` for
@@ -145,24 +171,35 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None):
     """
     config.validate()
     B = config.rollouts_per_step
+    _check_token_input(config, _interface(actor))
+    if _planned(config):
+        if plan is None:
+            raise ValueError(f"token_draw='planned' with tokens={config.tokens!r} needs the "
+                             "step's ResetPlan (plan=...), which the trainer writes.")
+        if plan.num_envs != B:
+            raise ValueError(f"The reset plan holds {plan.num_envs} rows; the collector runs "
+                             f"rollouts_per_step={B} sub-envs.")
     frames = B * _max_decisions(config, _interface(actor).chunk_size)
     common = dict(total_frames=-1, trajs_per_batch=B, traj_format="cat",
                   reset_at_each_iter=True)
     kind = config.resolved_collector
     if kind == "multisync":
-        fns = grpo_env_factories(config, actor)
+        fns = grpo_env_factories(config, actor, plan=plan)
         collector = MultiSyncCollector(
             fns, actor, frames_per_batch=frames, cat_results="stack", **common)
         return collector, None
     if kind == "parallel":
-        # the token transform stays on the outer env, in this process (see the README)
-        fns = grpo_env_factories(config, actor, tokens=False)
+        planned = _planned(config)
+        # a planned step is applied in the workers; a draw at reset stays on the outer env,
+        # in this process, where the selector lives (see the README)
+        fns = grpo_env_factories(config, actor, tokens=planned, plan=plan)
         # use_buffers=False: TorchRL's shared-buffer mode spin-polls, which costs a core
         env = ParallelEnv(len(fns), fns, use_buffers=False)
         env = GRPOTrainingEnv(env)
-        env = _with_tokens(env, config, actor, selector)
+        if not planned:
+            env = _with_tokens(env, config, actor, selector)
     else:
-        env = make_grpo_env(config, actor, selector=selector)
+        env = make_grpo_env(config, actor, selector=selector, plan=plan)
     collector = Collector(env, actor, frames_per_batch=frames,
                           auto_register_policy_transforms=False, **common)
     return collector, env
@@ -182,7 +219,8 @@ def _with_tokens(env, config, actor, selector=None):
 
 
 def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = None,
-                       tokens: bool = True) -> list[GRPOEnvFactory]:
+                       tokens: bool = True, plan: ResetPlan | None = None
+                       ) -> list[GRPOEnvFactory]:
     """One picklable env constructor per worker, each holding whole GRPO groups.
 
     The step's ``groups_per_step`` groups are split evenly over the workers, and every
@@ -199,6 +237,8 @@ def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = N
         num_workers (int, optional): default ``config.num_workers``.
         tokens (bool): put the exploration-token transform in the workers' envs
             (``False`` when it goes on the outer env). Defaults to ``True``.
+        plan (ResetPlan, optional): the step's plan (``token_draw="planned"``), in
+            shared memory: worker ``w`` gets its rows, ``plan.view(w * n, n)``.
 
     Returns:
         a list of :class:`GRPOEnvFactory`.
@@ -215,7 +255,15 @@ def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = N
         raise ValueError(f"{config.groups_per_step} groups per step do not split evenly over "
                          f"{W} workers.")
     n = config.rollouts_per_step // W
-    return [GRPOEnvFactory(config, actor, n, (w + 1) << 36, tokens=tokens) for w in range(W)]
+    if n % config.group_size:
+        raise ValueError(f"Each of the {W} workers would hold {n} sub-envs, not a multiple of "
+                         f"group_size={config.group_size}: a group must not straddle workers.")
+    if tokens and _planned(config) and plan is None:
+        raise ValueError("token_draw='planned' workers need the step's ResetPlan (plan=...), "
+                         "in shared memory.")
+    return [GRPOEnvFactory(config, actor, n, (w + 1) << 36, tokens=tokens,
+                           plan=None if plan is None or not tokens else plan.view(w * n, n))
+            for w in range(W)]
 
 
 class GRPOEnvFactory:
@@ -229,6 +277,7 @@ class GRPOEnvFactory:
 
     Keyword Args:
         tokens (bool): include the exploration-token transform. Defaults to ``True``.
+        plan (ResetPlan, optional): this worker's rows of the step's plan.
 
     Example:
         >>> from torchrl_extoken.modules import ExTokenActor
@@ -237,16 +286,17 @@ class GRPOEnvFactory:
         torch.Size([8])
     """
 
-    def __init__(self, config, actor, num_envs, offset, tokens=True):
+    def __init__(self, config, actor, num_envs, offset, tokens=True, plan=None):
         self.config = dataclasses.replace(config, tokens=config.tokens if tokens else None)
         iface = _interface(actor)
         # the workers need the policy's shape only, never its weights
         self.interface = dataclasses.replace(iface, use_token=iface.use_token and tokens)
         self.num_envs, self.offset = int(num_envs), int(offset)
+        self.plan = plan
 
     def __call__(self):
         return make_grpo_env(self.config, self.interface, num_envs=self.num_envs,
-                             group_id_offset=self.offset)
+                             group_id_offset=self.offset, plan=self.plan)
 
 
 def trajectory_summary(batch, group_key="group_id") -> dict:

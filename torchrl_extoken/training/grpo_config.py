@@ -7,9 +7,11 @@ from dataclasses import dataclass
 
 from ..envs import get_suite
 
-__all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS"]
+__all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS"]
 
 COLLECTORS = ("auto", "single", "parallel", "multisync")
+#: where the tokens (and, with them, the init states) of a step are drawn
+TOKEN_DRAWS = ("planned", "at_reset")
 
 
 @dataclass
@@ -80,7 +82,18 @@ class GRPOConfig:
     (mode uniform); "selector": the token selector's draw per group, trained by
     REINFORCE next to the policy, argmax at evaluation (mode extoken)"""
     token_assignment: str = "per_group"
-    """per_group: one token per GRPO group; per_rollout: one per rollout"""
+    """per_group: one token per GRPO group; per_rollout: one per rollout (the G rollouts
+    of a group then start from one state with several tokens; see StepPlanner)"""
+    token_draw: str = "planned"
+    """planned (default): the step's (task, init state, token) of every rollout are drawn
+    in this process before the collection (StepPlanner) and sent to the envs as reset
+    targets (ResetPlan), so every collector, multisync included, runs every mode with
+    the same plan; at_reset: the ExplorationTokenTransform draws at each reset, and the
+    env its own init states (the selector then needs collector single or parallel)"""
+    update_policy: bool = True
+    """False switches GRPO's policy update off (mode selector_only): rollouts are still
+    collected with the policy's sampling, and only the selector learns, by REINFORCE;
+    the policy's parameters stay bit-identical. Needs tokens="selector"."""
     selector_every: int = 5
     """tokens="selector": RL steps between selector updates (on the records since the last)"""
     selector_lr: float = 3e-3
@@ -91,6 +104,12 @@ class GRPOConfig:
     """tokens="selector": entropy bonus of the selector's REINFORCE loss"""
     selector_baseline_decay: float = 0.9
     """tokens="selector": decay of the per-task running-mean reward baseline"""
+    selector_baseline: str = "task"
+    """tokens="selector": "task" (a running per-task mean) or "state" (the mean of the
+    same initial state's rollouts, leave-one-out; needs token_assignment="per_rollout")"""
+    selector_epsilon: float = 0.0
+    """tokens="selector": epsilon-uniform mixture of the selector's sampling (and of its
+    log-prob in REINFORCE): every token keeps at least epsilon / K"""
     eval_every: int = 10
     """RL steps between greedy evaluations on the eval init states (0: only at the end)"""
     eval_init_states: int = 10
@@ -101,7 +120,7 @@ class GRPOConfig:
     """auto (default): multisync where it applies (the fastest on 2 cores), else single;
     multisync: MultiSyncCollector(num_workers); single: one batched env in this process;
     parallel: ParallelEnv(num_workers). All are reproducible run to run and on resume.
-    tokens="selector" runs single or parallel (the selector lives in this process)"""
+    With token_draw="planned" every mode runs on every collector."""
     num_workers: int = 2
     """worker processes for the parallel and multisync collectors"""
     seed: int = 0
@@ -124,12 +143,13 @@ class GRPOConfig:
 
     @property
     def resolved_collector(self) -> str:
-        """The collector ``"auto"`` stands for: ``"multisync"`` unless the token selector
-        runs in this process (``tokens="selector"``) or the groups of a step do not split
-        evenly over ``num_workers``; then ``"single"``."""
+        """The collector ``"auto"`` stands for: ``"multisync"`` unless the groups of a step
+        do not split evenly over ``num_workers``, or the selector draws at reset
+        (``token_draw="at_reset"``, so it must live with the envs); then ``"single"``."""
         if self.collector != "auto":
             return self.collector
-        if self.tokens == "selector" or self.num_workers < 2 or \
+        at_reset_selector = self.tokens == "selector" and self.token_draw == "at_reset"
+        if at_reset_selector or self.num_workers < 2 or \
                 (self.rollouts_per_step // max(self.group_size, 1)) % self.num_workers:
             return "single"
         return "multisync"
@@ -167,15 +187,35 @@ class GRPOConfig:
                              f"per task) or None, got {self.train_init_states}.")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}.")
+        if self.token_draw not in TOKEN_DRAWS:
+            raise ValueError(f"token_draw must be one of {list(TOKEN_DRAWS)}, got "
+                             f"{self.token_draw!r}.")
+        if not self.update_policy and self.tokens != "selector":
+            raise ValueError("update_policy=False (mode selector_only) trains the token "
+                             "selector alone: it needs tokens='selector' and a token-"
+                             f"conditioned policy, got tokens={self.tokens!r}.")
         if self.tokens == "selector":
-            if self.token_assignment != "per_group":
-                raise ValueError("tokens='selector' needs token_assignment='per_group' (a "
-                                 "token's reward is its group's mean success), got "
-                                 f"{self.token_assignment!r}.")
-            if self.resolved_collector == "multisync":
-                raise ValueError("tokens='selector' runs the selector on the outer env, in "
-                                 "this process: use collector='single' or 'parallel', not "
-                                 "'multisync' (its workers would hold stale selector weights).")
+            if self.token_draw == "at_reset":
+                if self.resolved_collector == "multisync":
+                    raise ValueError(
+                        "tokens='selector' with token_draw='at_reset' draws on the outer env, "
+                        "in this process: collector='multisync' cannot honour it (its workers "
+                        "would hold stale selector weights). Use token_draw='planned', or "
+                        "collector='single' or 'parallel'.")
+                if self.token_assignment != "per_group":
+                    raise ValueError(
+                        "token_draw='at_reset' keeps the selector's one draw per group: "
+                        f"token_assignment={self.token_assignment!r} needs token_draw='planned'.")
+            if self.selector_baseline not in ("task", "state"):
+                raise ValueError(f"selector_baseline must be one of ['task', 'state'], got "
+                                 f"{self.selector_baseline!r}.")
+            if self.selector_baseline == "state" and self.token_assignment != "per_rollout":
+                raise ValueError("selector_baseline='state' compares tokens at the same state: "
+                                 "it needs token_assignment='per_rollout' (with one token per "
+                                 "group every advantage would be 0).")
+            if not 0.0 <= self.selector_epsilon < 1.0:
+                raise ValueError(f"selector_epsilon must lie in [0, 1), got "
+                                 f"{self.selector_epsilon}.")
             if not self.selector_lr > 0 or not self.selector_temperature > 0:
                 raise ValueError(f"selector_lr and selector_temperature must be > 0, got "
                                  f"{self.selector_lr} and {self.selector_temperature}.")
@@ -198,8 +238,9 @@ class GRPOConfig:
         if self.resolved_collector != "single" and self.groups_per_step % self.num_workers:
             raise ValueError(
                 f"collector={self.resolved_collector!r} splits the {self.groups_per_step} groups of a "
-                f"step over num_workers={self.num_workers} workers: make groups_per_step a "
-                "multiple of num_workers."
+                f"step (B={self.rollouts_per_step} / G={self.group_size}) over "
+                f"num_workers={self.num_workers} workers, which does not divide: a group must "
+                "not straddle two workers. Make groups_per_step a multiple of num_workers."
             )
         suite = get_suite(self.suite)  # raises on an unknown suite
         if self.tasks is not None:

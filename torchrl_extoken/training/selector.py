@@ -135,6 +135,8 @@ class SelectorTrainer:
             :class:`TokenReinforceLoss`); ``None`` shares one baseline.
         baseline_decay (float): see :class:`TokenReinforceLoss`. Defaults to ``0.9``.
         entropy_coef (float): see :class:`TokenReinforceLoss`. Defaults to ``0.0``.
+        baseline (str): ``"task"`` or ``"state"``, see :class:`TokenReinforceLoss`.
+            Defaults to ``"task"``.
         max_grad_norm (float, optional): gradient clipping. Defaults to ``1.0``.
         best_tokens (torch.Tensor, optional): int64 ``[num_tasks]``, the best token per
             task when known (e.g. from :func:`~torchrl_extoken.recipes.argmax_mode_tokens`):
@@ -170,6 +172,7 @@ class SelectorTrainer:
         num_tasks: int | None = None,
         baseline_decay: float = 0.9,
         entropy_coef: float = 0.0,
+        baseline: str = "task",
         max_grad_norm: float | None = 1.0,
         best_tokens: torch.Tensor | None = None,
         num_tokens=None,
@@ -183,7 +186,8 @@ class SelectorTrainer:
         self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
         self.loss = TokenReinforceLoss(selector, num_tasks=num_tasks,
                                        baseline_decay=baseline_decay,
-                                       entropy_coef=entropy_coef, num_tokens=num_tokens)
+                                       entropy_coef=entropy_coef, num_tokens=num_tokens,
+                                       baseline=baseline)
         self.best_tokens = None
         if best_tokens is not None:
             self.best_tokens = check_index(torch.as_tensor(best_tokens).reshape(-1),
@@ -202,7 +206,9 @@ class SelectorTrainer:
         """Queues a record set (validated now: see :meth:`TokenReinforceLoss.check_records`)."""
         records = records.reshape(-1)
         self.loss.check_records(records)
-        keys = list(dict.fromkeys(k for k in self.loss.in_keys if k in records.keys(True)))
+        # the rollouts per record weigh it in the loss, whichever baseline is used
+        wanted = [*self.loss.in_keys, self.loss.tensor_keys.group_size]
+        keys = list(dict.fromkeys(k for k in wanted if k in records.keys(True)))
         self._pending.append(records.select(*keys).detach().cpu().clone())
 
     def due(self, rl_step: int) -> bool:

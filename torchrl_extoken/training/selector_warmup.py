@@ -162,6 +162,7 @@ def warmup_selector(
     seed: int = 0,
     held_out: float = 0.25,
     weight_decay: float = 0.0,
+    label_smoothing: float = 0.0,
     token_key: NestedKey = "exploration_token",
 ) -> SelectorWarmupResult:
     """Fits the token selector to the demos' tokens by cross-entropy.
@@ -187,6 +188,11 @@ def warmup_selector(
         held_out (float): fraction of each task's demos held out, in ``[0, 1)``.
             Defaults to ``0.25``.
         weight_decay (float): AdamW weight decay. Defaults to ``0.0``.
+        label_smoothing (float): in ``[0, 1)``: the target puts ``1 - eps`` on the demo's
+            token and spreads ``eps`` evenly over all ``K``. A cross-entropy warm-up to
+            one-hot labels leaves a selector too sure of itself for REINFORCE to try other
+            tokens (sampling entropy 0.1-0.4 nats of ln 3); smoothing keeps it exploring.
+            Defaults to ``0.0``.
         token_key (NestedKey): the selector's token key. Defaults to
             ``"exploration_token"``.
 
@@ -212,6 +218,9 @@ def warmup_selector(
     if k_book != k_sel:
         raise ValueError(f"The book has K={k_book} tokens per task but the selector picks among "
                          f"K={k_sel}; build the selector with num_tokens=book.")
+    if not 0.0 <= float(label_smoothing) < 1.0:
+        raise ValueError(f"label_smoothing must lie in [0, 1), got {label_smoothing}.")
+    eps = float(label_smoothing)
     data = selector_samples(demos, book, token_key=token_key)
     gen = torch.Generator().manual_seed(int(seed))
     task = data["task_id"].reshape(-1)
@@ -228,6 +237,10 @@ def warmup_selector(
         dist = selector.get_dist(batch.copy())
         target = batch[token_key].reshape(-1, 1)
         loss = -dist.log_prob(target).mean()
+        if eps > 0:
+            # smoothed cross-entropy: (1 - eps) * NLL(label) + eps * mean_k NLL(k)
+            # (dist.logits are the tempered, normalised log-probabilities)
+            loss = (1 - eps) * loss - eps * dist.logits.mean()
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()

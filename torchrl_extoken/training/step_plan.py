@@ -1,0 +1,160 @@
+"""One RL step's starts and tokens, drawn in the main process before the collection.
+
+:class:`StepPlanner` decides, from ``(seed, step)`` alone, which (task, train init
+state) each GRPO group starts from and which exploration token each rollout is
+conditioned on; :class:`~torchrl_extoken.transforms.ResetPlan` carries the result to
+the envs, in this process or in collector workers. The token selector is therefore
+called here, on initial observations rebuilt from the fixed init states, and never in a
+worker: ``extoken`` runs on :class:`~torchrl.collectors.MultiSyncCollector` like
+``grpo``, and the plan is the same whichever collector runs it.
+
+Token assignment (``GRPOConfig.token_assignment``):
+
+* ``"per_group"``: one token per group, shared by its ``G`` rollouts (the group's mean
+  success is that token's reward);
+* ``"per_rollout"``: each of the ``G`` rollouts draws its own token from the same
+  initial state (the paper's "each rollout conditioned on a uniformly sampled token"),
+  so a group spreads over tokens, GRPO's advantage sees token-to-token differences, and
+  the selector compares tokens *at the same state*.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from ..envs import LiberoLikeEnv
+from .grpo_config import GRPOConfig
+
+__all__ = ["StepPlanner", "StepDraw", "PLAN_STREAM"]
+
+#: mixed into the step's seed, so the plan's draws are independent of the envs' own
+PLAN_STREAM = 0x504C414E
+
+
+@dataclass
+class StepDraw:
+    """What :meth:`StepPlanner.draw` decided for one RL step.
+
+    Attributes:
+        task (torch.Tensor): int64 ``[B]``, suite-local task id per rollout.
+        init (torch.Tensor): int64 ``[B]``, train init-state id per rollout.
+        token (torch.Tensor, optional): int64 ``[B]``, token per rollout (``None``:
+            plain GRPO).
+        log_prob (torch.Tensor, optional): ``[B]``, the token's log-probability under
+            the distribution it was drawn from.
+        entropy (float, optional): mean entropy (nats) of that distribution over groups.
+        observation (TensorDict, optional): ``[groups]``, each group's initial
+            observation (what the selector read).
+    """
+
+    task: torch.Tensor
+    init: torch.Tensor
+    token: torch.Tensor | None = None
+    log_prob: torch.Tensor | None = None
+    entropy: float | None = None
+    observation: TensorDict | None = None
+
+
+class StepPlanner:
+    """Draws the (task, init state, token) of every rollout of an RL step.
+
+    Groups are consecutive blocks of ``G`` rollouts (the sub-env order of
+    :class:`~torchrl_extoken.envs.LiberoLikeEnv` with ``group_repeats=G``, worker after
+    worker). Each group's task and init state are uniform over the run's tasks and its
+    first ``train_init_states`` train states, from a generator seeded by ``(seed, step)``
+    only; so is every token draw. A selector's tokens are sampled (with that generator,
+    not torch's global one) from its tempered, epsilon-mixed distribution at the group's
+    initial observation, which the planner rebuilds on its own
+    :class:`~torchrl_extoken.envs.LiberoLikeEnv` (one sub-env per group).
+
+    Args:
+        config (GRPOConfig): ``suite``, ``tasks``, ``train_init_states``, ``group_size``,
+            ``rollouts_per_step``, ``tokens``, ``token_assignment``, ``seed``.
+
+    Keyword Args:
+        num_tokens (int, optional): ``K`` (needed with ``config.tokens``).
+        selector (TokenSelector, optional): with ``config.tokens="selector"``.
+        instruction_key (NestedKey, optional): the instruction entry the selector
+            reads, if any (default: none; the recipe's selector reads the task id).
+
+    Examples:
+        >>> cfg = GRPOConfig(rollouts_per_step=8, group_size=4, tokens="uniform",
+        ...                  token_assignment="per_rollout", tasks=[0, 1])
+        >>> draw = StepPlanner(cfg, num_tokens=3).draw(step=0)
+        >>> draw.task.shape, bool((draw.task[:4] == draw.task[0]).all())
+        (torch.Size([8]), True)
+        >>> draw = StepPlanner(cfg, num_tokens=3).draw(step=0)
+        >>> bool(torch.equal(draw.token, StepPlanner(cfg, num_tokens=3).draw(0).token))
+        True
+    """
+
+    def __init__(self, config: GRPOConfig, *, num_tokens: int | None = None, selector=None,
+                 instruction_key=None) -> None:
+        self.config = config
+        if config.tokens is not None and num_tokens is None:
+            raise ValueError(f"tokens={config.tokens!r} needs num_tokens (K) to plan tokens.")
+        if config.tokens == "selector" and selector is None:
+            raise ValueError("tokens='selector' needs the token selector to plan tokens "
+                             "(selector=...).")
+        self.num_tokens = None if num_tokens is None else int(num_tokens)
+        self.selector = selector
+        self.groups = config.groups_per_step
+        self.G = int(config.group_size)
+        kwargs = {} if config.train_init_states is None else \
+            {"n_init_states": config.train_init_states}
+        # one sub-env per group: the initial observations the selector reads
+        self.env = LiberoLikeEnv(config.suite, num_envs=self.groups, tasks=config.tasks,
+                                 split="train", instruction_key=instruction_key, **kwargs)
+        self.task_ids = torch.as_tensor(np.asarray(self.env.task_ids), dtype=torch.int64)
+        self.n_init_states = int(self.env.n_init_states)
+
+    def _generators(self, step: int):
+        seq = np.random.SeedSequence([int(self.config.seed), int(step), PLAN_STREAM])
+        rng = np.random.default_rng(seq)
+        gen = torch.Generator().manual_seed(int(seq.generate_state(1)[0]))
+        return rng, gen
+
+    def draw(self, step: int) -> StepDraw:
+        """The plan of RL step ``step`` (a pure function of the seed, the step and the
+        selector's weights)."""
+        rng, gen = self._generators(step)
+        task_g = self.task_ids[torch.as_tensor(rng.integers(len(self.task_ids), size=self.groups))]
+        init_g = torch.as_tensor(rng.integers(self.n_init_states, size=self.groups))
+        out = StepDraw(task=task_g.repeat_interleave(self.G),
+                       init=init_g.repeat_interleave(self.G))
+        if self.config.tokens is None:
+            return out
+        per_rollout = self.config.token_assignment == "per_rollout"
+        draws = self.G if per_rollout else 1
+        K = self.num_tokens
+        if self.config.tokens == "uniform":
+            token = torch.randint(K, (self.groups, draws), generator=gen)
+            log_prob = torch.full((self.groups, draws), -math.log(K))
+            out.entropy = math.log(K)
+        else:
+            self.env.set_reset_targets(task_g, init_g)
+            obs = self.env.reset()
+            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                dist = self.selector.get_dist(obs.clone())
+            probs = dist.probs.reshape(self.groups, -1)
+            if probs.shape[-1] != K:
+                raise ValueError(f"The selector picks among {probs.shape[-1]} tokens; the plan "
+                                 f"needs K={K}.")
+            token = torch.multinomial(probs, draws, replacement=True, generator=gen)
+            log_prob = dist.logits.reshape(self.groups, -1).gather(-1, token)
+            out.entropy = float(dist.entropy().mean())
+            out.observation = obs
+        expand = 1 if per_rollout else self.G
+        out.token = token.reshape(self.groups, draws).repeat_interleave(expand, -1).reshape(-1)
+        out.log_prob = log_prob.reshape(self.groups, draws).repeat_interleave(expand, -1).reshape(-1)
+        return out
+
+    def close(self) -> None:
+        """Closes the planner's env."""
+        self.env.close(raise_if_closed=False)
