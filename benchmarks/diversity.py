@@ -73,6 +73,8 @@ from torchrl_extoken.analysis import (
 from torchrl_extoken.envs import load_demos
 from torchrl_extoken.evaluation import evaluate
 from torchrl_extoken.recipes import (
+    RECIPE_K,
+    RECIPE_WARMUP_STEPS,
     Grid,
     add_cell_arguments,
     default_out,
@@ -116,12 +118,15 @@ SCALES = {
                   measure_every=5, measure_init_states=4, measure_seeds=4,
                   eval_init_states=10, seeds=[0, 1, 2], coverage_init_states=4,
                   coverage_seeds=4),
-    "medium": dict(suite="spatial", tasks=[0, 2, 5, 9], demos_per_task=50, K=6,
-                   warmup_steps=6000, selector_warmup_steps=300, budget=128, group_size=8,
+    # small: the record of the first, weak setting (K=6, 3,000 SFT steps), kept as run;
+    # medium and paper start from the recipe's RL start (K=3, converged warm-up)
+    "medium": dict(suite="spatial", tasks=[0, 2, 5, 9], demos_per_task=50, K=RECIPE_K,
+                   warmup_steps=RECIPE_WARMUP_STEPS, selector_warmup_steps=300, budget=128, group_size=8,
                    steps=40, measure_every=10, measure_init_states=8, measure_seeds=8,
                    eval_init_states=20, seeds=[0, 1, 2], coverage_init_states=10,
                    coverage_seeds=8),
-    "paper": dict(suite="spatial", tasks=None, demos_per_task=50, K=6, warmup_steps=6000,
+    "paper": dict(suite="spatial", tasks=None, demos_per_task=50, K=RECIPE_K,
+                  warmup_steps=RECIPE_WARMUP_STEPS,
                   selector_warmup_steps=300, budget=256, group_size=8, steps=100,
                   measure_every=10, measure_init_states=10, measure_seeds=8,
                   eval_init_states=50, seeds=[0, 1, 2], coverage_init_states=20,

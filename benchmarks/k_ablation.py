@@ -23,6 +23,7 @@ import torch
 from torchrl_extoken.evaluation import evaluate_tokens
 from torchrl_extoken.recipes import (
     RECIPE_GRPO,
+    RECIPE_WARMUP_STEPS,
     Grid,
     add_cell_arguments,
     default_out,
@@ -38,10 +39,14 @@ KS = [3, 6, 10]
 SCALES = {
     "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budget=64, steps=15, seeds=[0, 1, 2],
                   eval_every=5, eval_init_states=20, demos_per_task=50, warmup_steps=3000),
+    # small: the record of the first, short warm-up (kept as run); medium and paper use
+    # the recipe's converged warm-up
     "medium": dict(suite="spatial", tasks=None, budget=256, steps=40, seeds=[0, 1, 2],
-                   eval_every=10, eval_init_states=20, demos_per_task=50, warmup_steps=6000),
+                   eval_every=10, eval_init_states=20, demos_per_task=50,
+                   warmup_steps=RECIPE_WARMUP_STEPS),
     "paper": dict(suite="spatial", tasks=None, budget=512, steps=100, seeds=[0, 1, 2],
-                  eval_every=10, eval_init_states=50, demos_per_task=50, warmup_steps=6000),
+                  eval_every=10, eval_init_states=50, demos_per_task=50,
+                  warmup_steps=RECIPE_WARMUP_STEPS),
 }
 
 
