@@ -95,17 +95,32 @@ VARIANTS = {
                              selector_temperature=2.0, selector_every=1, selector_lr=1e-2),
 }
 
+#: variants added after the first cells were recorded: they are not in the grid's recorded
+#: settings (which must stay those of the finished cells); each cell records its own
+#: definition under ``result["variant_settings"]``
+EXTRA_VARIANTS = {
+    # per-rollout tokens and the same-state baseline on the paper's schedule (update
+    # every 5 steps): the per-rollout lever alone, against "paper"
+    "rollout_state_every5": dict(token_assignment="per_rollout", selector_baseline="state",
+                                 selector_temperature=2.0, selector_every=5),
+}
+
 SCALES = {
     "small": dict(suite="spatial", tasks=None, budget=256, steps=20, seeds=[0, 1, 2],
                   eval_every=5, eval_init_states=50, sampled_rollouts=8),
 }
 
 
-def make_grid(scale: str = "small") -> Grid:
-    """The variant x seed grid."""
+def make_grid(scale: str = "small", variants=None) -> Grid:
+    """The variant x seed grid (``variants``: a subset, in this order; default: VARIANTS)."""
     s = SCALES[scale]
     settings = {k: v for k, v in s.items() if k != "seeds"}
-    return Grid(BENCHMARK, {"variant": list(VARIANTS), "seed": s["seeds"]},
+    names = list(VARIANTS) if variants is None else list(variants)
+    unknown = [v for v in names if v not in VARIANTS and v not in EXTRA_VARIANTS]
+    if unknown:
+        raise ValueError(f"Unknown variant(s) {unknown}; expected some of "
+                         f"{[*VARIANTS, *EXTRA_VARIANTS]}.")
+    return Grid(BENCHMARK, {"variant": names, "seed": s["seeds"]},
                 {**settings, "grpo": RECIPE_GRPO, "variants": VARIANTS})
 
 
@@ -123,7 +138,8 @@ def make_cell_fn(progress: bool):
             starts["start"] = load_start(progress)
         start = starts["start"]
         s, p = cell.settings, cell.params
-        variant = dict(VARIANTS[p["variant"]])
+        definition = {**VARIANTS, **EXTRA_VARIANTS}[p["variant"]]
+        variant = dict(definition)
         smoothing = variant.pop("label_smoothing", 0.0)
         selector = copy.deepcopy(start.selector)
         warmup = None
@@ -150,6 +166,7 @@ def make_cell_fn(progress: bool):
                       for e in result.evals],
             "history": [{k: h.get(k) for k in ("step", *keys)} for h in result.history],
             "policy_bit_identical": frozen,
+            "variant_settings": definition,
             "selector_warmup": warmup or {
                 "held_out_accuracy": start.selector_warmup.held_out_accuracy,
                 "train_accuracy": start.selector_warmup.train_accuracy},
@@ -287,6 +304,8 @@ def main(argv=None):
     add_cell_arguments(parser)
     parser.add_argument("--reference", action="store_true",
                         help="measure the frozen policy's per-token success table only")
+    parser.add_argument("--variants", default=None,
+                        help="comma-separated variants to run (default: every one of VARIANTS)")
     parser.add_argument("--following", action="store_true",
                         help="token following before and after extoken RL, per assignment")
     args = parser.parse_args(argv)
@@ -297,7 +316,8 @@ def main(argv=None):
         return run_reference(out, scale, args.progress)
     if args.following:
         return run_following(out, scale, args.progress)
-    return run_cells(make_grid(scale), make_cell_fn(args.progress), out, scale=scale,
+    variants = None if args.variants is None else args.variants.split(",")
+    return run_cells(make_grid(scale, variants), make_cell_fn(args.progress), out, scale=scale,
                      argv=argv, progress=args.progress, shard=args.shard)
 
 
