@@ -86,7 +86,8 @@ def make_cell_fn(out, progress: bool):
         s = cell.settings
         if "start" not in starts:  # one warm-up for every cell (the warm-up seed is 0)
             starts["start"] = prepare_rl(
-                s["suite"], tasks=s["tasks"], demos_per_task=s["demos_per_task"], K=s["K"],
+                s["suite"], tasks=s["tasks"], demos_per_task=s["demos_per_task"],
+                K=s.get("K", RECIPE_K),
                 warmup_steps=s["warmup_steps"], seed=0, path=out / "shared",
                 progress=progress)
         start = starts["start"]

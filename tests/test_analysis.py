@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
 import numpy as np
@@ -181,7 +182,6 @@ def test_plot_token_scatter_writes_a_png_atomically(tmp_path):
 # ---------------------------------------------------------------- cell runner
 
 import importlib.util  # noqa: E402
-import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from torchrl_extoken.recipes.cells import CELL_SCHEMA, Grid, load_cells, parse_shard, run_cells  # noqa: E402
@@ -324,11 +324,34 @@ def _record_all_benchmarks(results: Path) -> None:
         return {"final_success": 0.1 * c.params["K"] + 0.01 * c.seed,
                 "oracle_success": 0.15 * c.params["K"]}
 
+    def selector_learning(c):
+        # 2 tasks x 2 layouts; the selector moves from token 0 to token 1 everywhere
+        tokens0, tokens1 = [[0, 0], [0, 0]], [[1, 1], [1, 1]]
+        return {"evals": [{"step": 0, "success": 0.25, "tokens": tokens0},
+                          {"step": 5, "success": 0.75, "tokens": tokens1}],
+                "history": [{"step": 5, "train/token_entropy": 0.5}],
+                "policy_bit_identical": True}
+
+    # greedy: token 0 succeeds on 1 of 4 layouts, token 1 on 3; sampled p: 0.25 and 0.75
+    # everywhere, so the reachable value is 0.75 and the selector closes the whole gap
+    reference = {"K": 2, "sampled_rollouts": 2,
+                 "greedy": [[[1, 0], [0, 0]], [[1, 1], [1, 0]]],
+                 "sampled": [[[[1, 0], [0, 0]], [[1, 1], [1, 0]]],
+                             [[[0, 0], [0, 1]], [[1, 0], [1, 1]]]],
+                 "baseline_greedy": [[0, 1], [0, 0]],
+                 "summary": {"reachable_naive": 0.75, "reachable_held_out": 0.75,
+                             "best_token_per_task": 0.75, "uniform_token": 0.5,
+                             "greedy_oracle": 0.75, "greedy_uniform": 0.5}}
+    (results / "selector_learning" / "small").mkdir(parents=True)
+    (results / "selector_learning" / "small" / "reference.json").write_text(
+        json.dumps(reference))
     grids = [(Grid("sample_efficiency", {"method": ["grpo", "extoken"], "budget": [8, 16],
                                          "seed": [0, 1]}), sample_efficiency),
              (Grid("diversity", {"method": ["B", "diverse_B", "2B"], "seed": [0, 1]}), diversity),
              (Grid("coverage", {"method": ["extoken"], "seed": [0, 1]}), coverage),
-             (Grid("k_ablation", {"K": [2, 4], "seed": [0]}), k_ablation)]
+             (Grid("k_ablation", {"K": [2, 4], "seed": [0]}), k_ablation),
+             (Grid("selector_learning", {"variant": ["paper"], "seed": [0, 1]}),
+              selector_learning)]
     for grid, fn in grids:
         run_cells(grid, fn, results / grid.benchmark / "small", argv=["x.py"], progress=False)
 
@@ -343,7 +366,7 @@ def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     first = out.read_bytes()
     pngs = {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()}
     assert sorted(pngs) == ["coverage_extoken.png", "diversity.png", "k_ablation.png",
-                            "sample_efficiency.png"]
+                            "sample_efficiency.png", "selector_learning.png"]
     make_results.main(argv)
     assert out.read_bytes() == first
     assert {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()} == pngs
@@ -356,6 +379,11 @@ def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     assert "| grpo | 8 | 400 | 2/2 | 1.00 |" in page
     # the k-ablation means and intervals: K=2 -> 0.200, one seed -> degenerate
     assert "| 2 | 0.200 [0.200, 0.200] (n=1) |" in page
+    # selector learning: greedy 0.25 -> 0.75 by lookup (= the recorded evals), p_sel
+    # 0.25 -> 0.75, the whole gap to the reachable 0.75 closed
+    row = next(line for line in page.splitlines() if line.startswith("| paper |"))
+    assert "| 1.000 [1.000, 1.000] (n=2) |" in row and "| 2/2 | 2/2 |" in row
+    assert "| 0.500 [0.500, 0.500] (n=2) |" in row  # paired greedy end - start
 
 
 def test_make_results_skips_absent_sections(tmp_path):
@@ -375,7 +403,7 @@ def test_make_results_skips_absent_sections(tmp_path):
     assert _files(tmp_path / "plots") == ["k_ablation.png"]
     # nothing at all: every section says so
     make_results.main(["--results", str(tmp_path / "none"), "--out", str(out)])
-    assert out.read_text().count("No results yet") == 4
+    assert out.read_text().count("No results yet") == 5
 
 
 def test_default_threshold_is_reached_by_the_reference_itself(tmp_path):
