@@ -30,6 +30,7 @@ __all__ = [
     "check_index",
     "check_integer",
     "check_int",
+    "check_fraction",
     "check_one_of",
     "check_finite",
     "num_tokens_of",
@@ -176,6 +177,24 @@ def check_int(name: str, value, low: int = 1) -> int:
     if not ok or int(value) != value or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}.")
     return int(value)
+
+
+def check_fraction(name: str, value) -> float:
+    """Returns ``value`` as a ``float`` if it lies in ``[0, 1)``, else raises.
+
+    Args:
+        name (str): the argument's name, for the message.
+        value: the value given.
+
+    Example:
+        >>> check_fraction("epsilon", 1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: epsilon must lie in [0, 1), got 1.0.
+    """
+    if not 0.0 <= float(value) < 1.0:
+        raise ValueError(f"{name} must lie in [0, 1), got {value}.")
+    return float(value)
 
 
 def check_one_of(what: str, value, choices) -> None:

@@ -17,6 +17,8 @@ from torch import distributions as D
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.modules import TanhNormal
 
+from ..validation import check_fraction
+
 __all__ = ["BinnedChunkDistribution", "ChunkTanhNormal", "TemperedCategorical",
            "LOG_PROB_LEVELS", "DECODINGS", "SAMPLINGS"]
 
@@ -308,11 +310,9 @@ class TemperedCategorical(D.Categorical):
 
     def __init__(self, logits: torch.Tensor, *, temperature: float = 1.0, epsilon: float = 0.0,
                  validate_args=None):
-        temperature, epsilon = float(temperature), float(epsilon)
+        temperature, epsilon = float(temperature), check_fraction("epsilon", epsilon)
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}.")
-        if not 0.0 <= epsilon < 1.0:
-            raise ValueError(f"epsilon must lie in [0, 1), got {epsilon}.")
         self.temperature, self.epsilon = temperature, epsilon
         self.raw_logits = logits
         if epsilon == 0.0:

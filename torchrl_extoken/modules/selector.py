@@ -25,7 +25,7 @@ from torch import nn
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 from torchrl.modules import ProbabilisticActor
 
-from ..validation import check_finite, check_int, num_tokens_of, require_entry
+from ..validation import check_finite, check_fraction, check_int, num_tokens_of, require_entry
 from .distributions import TemperedCategorical
 from .policy import _index_entry
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
@@ -254,13 +254,6 @@ class TokenSelectorNet(TensorDictModuleBase):
         return tensordict
 
 
-def _check_epsilon(epsilon) -> float:
-    epsilon = float(epsilon)
-    if not 0.0 <= epsilon < 1.0:
-        raise ValueError(f"epsilon must lie in [0, 1), got {epsilon}.")
-    return epsilon
-
-
 class TokenSelector(ProbabilisticActor):
     """A TorchRL actor that picks one of ``K`` exploration tokens from the initial scene.
 
@@ -345,7 +338,7 @@ class TokenSelector(ProbabilisticActor):
             in_keys={"logits": net.tensor_keys.logits},
             out_keys=[token_key],
             distribution_class=TemperedCategorical,
-            distribution_kwargs={"temperature": temperature, "epsilon": _check_epsilon(epsilon)},
+            distribution_kwargs={"temperature": temperature, "epsilon": check_fraction("epsilon", epsilon)},
             return_log_prob=True,
             log_prob_key=log_prob_key,
             default_interaction_type=default_interaction_type,
@@ -397,7 +390,7 @@ class TokenSelector(ProbabilisticActor):
             >>> TokenSelector(num_tokens=3, seed=0).set_epsilon(0.1).epsilon
             0.1
         """
-        self.module[-1].distribution_kwargs["epsilon"] = _check_epsilon(epsilon)
+        self.module[-1].distribution_kwargs["epsilon"] = check_fraction("epsilon", epsilon)
         return self
 
     def check_num_tokens(self, source) -> None:

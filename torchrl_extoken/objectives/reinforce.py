@@ -16,7 +16,7 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, d
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from ..validation import check_finite, check_index, num_tokens_of, require_entry
+from ..validation import check_finite, check_fraction, check_index, num_tokens_of, require_entry
 
 __all__ = ["TokenReinforceLoss", "BASELINES"]
 
@@ -166,8 +166,7 @@ class TokenReinforceLoss(LossModule):
                 f"The records come from K={num_tokens_of(num_tokens)} exploration tokens but "
                 f"the selector picks among K={k}."
             )
-        if not 0.0 <= float(baseline_decay) < 1.0:
-            raise ValueError(f"baseline_decay must lie in [0, 1), got {baseline_decay}.")
+        check_fraction("baseline_decay", baseline_decay)
         if float(entropy_coef) < 0:
             raise ValueError(f"entropy_coef must be >= 0, got {entropy_coef}.")
         if num_tasks is not None and (int(num_tasks) != num_tasks or num_tasks < 1):

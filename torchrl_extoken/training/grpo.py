@@ -317,9 +317,9 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
         wall["eval"] += time.perf_counter() - t0
         _log(logger, {"eval/success": evals[-1]["success"]}, 0)
 
-    planner, plan = _make_planner(_collection_config(config), actor, selector)
-    collector, env = make_grpo_collector(_collection_config(config), actor, selector=selector,
-                                         plan=plan)
+    collection = _collection_config(config)
+    planner, plan = _make_planner(collection, actor, selector)
+    collector, env = make_grpo_collector(collection, actor, selector=selector, plan=plan)
     chunk, token_key = _interface(actor).chunk_size, _interface(actor).token_key
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,

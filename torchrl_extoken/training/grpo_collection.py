@@ -255,9 +255,6 @@ def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = N
         raise ValueError(f"{config.groups_per_step} groups per step do not split evenly over "
                          f"{W} workers.")
     n = config.rollouts_per_step // W
-    if n % config.group_size:
-        raise ValueError(f"Each of the {W} workers would hold {n} sub-envs, not a multiple of "
-                         f"group_size={config.group_size}: a group must not straddle workers.")
     if tokens and _planned(config) and plan is None:
         raise ValueError("token_draw='planned' workers need the step's ResetPlan (plan=...), "
                          "in shared memory.")

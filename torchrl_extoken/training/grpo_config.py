@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from ..envs import get_suite
+from ..validation import check_fraction
 
 __all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS"]
 
@@ -213,9 +214,7 @@ class GRPOConfig:
                 raise ValueError("selector_baseline='state' compares tokens at the same state: "
                                  "it needs token_assignment='per_rollout' (with one token per "
                                  "group every advantage would be 0).")
-            if not 0.0 <= self.selector_epsilon < 1.0:
-                raise ValueError(f"selector_epsilon must lie in [0, 1), got "
-                                 f"{self.selector_epsilon}.")
+            check_fraction("selector_epsilon", self.selector_epsilon)
             if not self.selector_lr > 0 or not self.selector_temperature > 0:
                 raise ValueError(f"selector_lr and selector_temperature must be > 0, got "
                                  f"{self.selector_lr} and {self.selector_temperature}.")

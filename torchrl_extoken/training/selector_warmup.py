@@ -19,7 +19,7 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data.vla.schema import INSTRUCTION_KEY, STATE_KEY
 
-from ..validation import MissingKeyError, check_int, num_tokens_of
+from ..validation import MissingKeyError, check_fraction, check_int, num_tokens_of
 
 __all__ = ["SelectorWarmupResult", "selector_samples", "warmup_selector"]
 
@@ -212,15 +212,12 @@ def warmup_selector(
     """
     steps = check_int("steps", steps, low=0)
     batch_size = check_int("batch_size", batch_size)
-    if not 0.0 <= float(held_out) < 1.0:
-        raise ValueError(f"held_out must lie in [0, 1), got {held_out}.")
+    check_fraction("held_out", held_out)
     k_book, k_sel = num_tokens_of(book), num_tokens_of(selector)
     if k_book != k_sel:
         raise ValueError(f"The book has K={k_book} tokens per task but the selector picks among "
                          f"K={k_sel}; build the selector with num_tokens=book.")
-    if not 0.0 <= float(label_smoothing) < 1.0:
-        raise ValueError(f"label_smoothing must lie in [0, 1), got {label_smoothing}.")
-    eps = float(label_smoothing)
+    eps = check_fraction("label_smoothing", label_smoothing)
     data = selector_samples(demos, book, token_key=token_key)
     gen = torch.Generator().manual_seed(int(seed))
     task = data["task_id"].reshape(-1)

@@ -24,6 +24,32 @@ TOKEN_SOURCES = ("uniform", "fixed", "selector")
 TOKEN_ASSIGNMENTS = ("per_rollout", "per_group")
 
 
+def token_observation_spec(observation_spec: Composite, num_tokens: int, token_key: NestedKey,
+                           log_prob_key: NestedKey) -> Composite:
+    """Adds the episode's token (``int64 [..., 1]`` in ``[0, K)``) and its log-prob
+    (``float32 [..., 1]``) to an observation spec, in place; returns it."""
+    shape = (*observation_spec.shape, 1)
+    device = observation_spec.device
+    observation_spec[token_key] = Categorical(num_tokens, shape=shape, dtype=torch.int64,
+                                              device=device)
+    observation_spec[log_prob_key] = Unbounded(shape=shape, dtype=torch.float32, device=device)
+    return observation_spec
+
+
+def carry_token(tensordict: TensorDictBase, next_tensordict: TensorDictBase, keys) -> None:
+    """Copies the episode's token entries from a step's input to its output (they are
+    constant within an episode); a missing one means the env was not reset through the
+    token's transform."""
+    for key in keys:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"{key!r} is missing from the step input: reset the env through this "
+                "transform before stepping it."
+            )
+        next_tensordict.set(key, value)
+
+
 class ExplorationTokenTransform(Transform):
     """Writes an exploration token at reset and holds it for the whole episode.
 
@@ -225,26 +251,12 @@ class ExplorationTokenTransform(Transform):
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
-        for key in (self.token_key, self.log_prob_key):
-            value = tensordict.get(key, None)
-            if value is None:
-                raise KeyError(
-                    f"{key!r} is missing from the step input: reset the env through this "
-                    "transform before stepping it."
-                )
-            next_tensordict.set(key, value)
+        carry_token(tensordict, next_tensordict, (self.token_key, self.log_prob_key))
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        shape = (*observation_spec.shape, 1)
-        device = observation_spec.device
-        observation_spec[self.token_key] = Categorical(
-            self.num_tokens, shape=shape, dtype=torch.int64, device=device
-        )
-        observation_spec[self.log_prob_key] = Unbounded(
-            shape=shape, dtype=torch.float32, device=device
-        )
-        return observation_spec
+        return token_observation_spec(observation_spec, self.num_tokens, self.token_key,
+                                      self.log_prob_key)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Assigns tokens to a batch of initial observations, outside an env.

@@ -26,10 +26,11 @@ import tempfile
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Composite
 from torchrl.envs.transforms import Transform
 
 from ..validation import check_int
+from .exploration_token import carry_token, token_observation_spec
 
 __all__ = ["ResetPlan", "PlannedResets"]
 
@@ -288,20 +289,14 @@ class PlannedResets(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase):
         if self.token_key is not None:
-            for key in (self.token_key, self.log_prob_key):
-                next_tensordict.set(key, tensordict.get(key))
+            carry_token(tensordict, next_tensordict, (self.token_key, self.log_prob_key))
         return next_tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         if self.token_key is None:
             return observation_spec
-        shape = (*observation_spec.shape, 1)
-        device = observation_spec.device
-        observation_spec[self.token_key] = Categorical(self.num_tokens, shape=shape,
-                                                       dtype=torch.int64, device=device)
-        observation_spec[self.log_prob_key] = Unbounded(shape=shape, dtype=torch.float32,
-                                                        device=device)
-        return observation_spec
+        return token_observation_spec(observation_spec, self.num_tokens, self.token_key,
+                                      self.log_prob_key)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(plan={self.plan!r}, token_key={self.token_key!r})"
