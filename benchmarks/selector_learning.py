@@ -63,12 +63,13 @@ from torchrl_extoken.recipes import (
     make_selector,
     prepare_rl,
     run_cells,
+    start_path,
 )
 from torchrl_extoken.training import GRPOConfig, train_grpo
 from torchrl_extoken.utils import atomic_write_json
 
 BENCHMARK = "selector_learning"
-START_PATH = Path("results") / "rl_start" / "spatial"
+START_PATH = start_path("spatial")
 
 #: each variant: GRPOConfig overrides, plus the selector warm-up's label smoothing
 VARIANTS = {

@@ -43,6 +43,7 @@ from .rl import (
     mode_policy,
     prepare_rl,
     run_mode,
+    start_path,
 )
 
 __all__ = [
@@ -61,6 +62,7 @@ __all__ = [
     "RECIPE_GRPO",
     "RECIPE_K",
     "RECIPE_WARMUP_STEPS",
+    "start_path",
     "WORKER_GROUP_OFFSET",
     "versions",
     "source_fingerprint",

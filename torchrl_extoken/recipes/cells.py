@@ -130,16 +130,29 @@ class Grid:
         axes (dict): ``{axis: values}``; cells run in product order, the last axis
             fastest. Values are JSON scalars (str, int, float, bool).
         settings (dict): JSON-ready settings every cell shares (steps, init states...).
+        where (callable, optional): ``where(params) -> bool`` keeps only some cells of
+            the product (e.g. one method at one budget only).
+        priority (callable, optional): ``priority(params) -> sortable``: cells run in
+            ascending priority, product order among equals, so that the cells a
+            comparison needs first finish first (shards take every n-th cell of this
+            order, which keeps them balanced).
 
     Example:
         >>> g = Grid("demo", {"method": ["a", "b"], "seed": [0, 1]}, {"steps": 3})
         >>> [c.name for c in g.cells("small", Path("out"))][:2]
         ['method=a__seed=0', 'method=a__seed=1']
+        >>> g = Grid("demo", {"method": ["a", "b"], "seed": [0, 1]},
+        ...          where=lambda p: p["method"] == "a" or p["seed"] == 0,
+        ...          priority=lambda p: p["seed"])
+        >>> [c.name for c in g.cells("small", Path("out"))]
+        ['method=a__seed=0', 'method=b__seed=0', 'method=a__seed=1']
     """
 
     benchmark: str
     axes: dict
     settings: dict = field(default_factory=dict)
+    where: Callable[[dict], bool] | None = field(default=None, compare=False)
+    priority: Callable[[dict], object] | None = field(default=None, compare=False)
 
     def __post_init__(self):
         if not isinstance(self.benchmark, str) or not re.fullmatch(r"[A-Za-z0-9_-]+", self.benchmark):
@@ -164,8 +177,14 @@ class Grid:
         cells = []
         for values in itertools.product(*self.axes.values()):
             params = dict(zip(self.axes, values))
+            if self.where is not None and not self.where(params):
+                continue
             scratch = out / "scratch" / _cell_name(params)
             cells.append(Cell(self.benchmark, params, settings, scale, scratch))
+        if not cells:
+            raise ValueError(f"Grid {self.benchmark!r}: where= keeps none of its cells.")
+        if self.priority is not None:
+            cells.sort(key=lambda c: self.priority(c.params))  # stable: product order among ties
         names = [c.name for c in cells]
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
@@ -314,6 +333,10 @@ def run_cells(
             atomic_write_json(_cell_path(out, cell.name), record)
             records[cell.name] = record
             bar.update()
+            if not progress:  # a log file gets one plain line per cell
+                done = sum(records[c.name] is not None for c in mine)
+                print(f"{grid.benchmark}: cell {cell.name} finished in {wall:.0f} s "
+                      f"({done}/{len(mine)})", flush=True)
     finally:
         bar.close()
     return [records[c.name] for c in cells if records[c.name] is not None]

@@ -30,7 +30,7 @@ from ..validation import check_one_of
 from .factories import WarmupRun, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
-           "RECIPE_GRPO", "RECIPE_K", "RECIPE_WARMUP_STEPS"]
+           "RECIPE_GRPO", "RECIPE_K", "RECIPE_WARMUP_STEPS", "start_path"]
 
 #: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
 #: modes, and K=6 splits each in two, which costs skill (token_following k3_check)
@@ -46,6 +46,26 @@ RECIPE_WARMUP_STEPS = 12000
 RECIPE_GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
                    minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
                    selector_every=5)
+
+
+def start_path(suite: str, seed: int = 0, root="results") -> Path:
+    """Where the benchmarks cache the recipe's RL start of ``suite`` for warm-up ``seed``.
+
+    Every benchmark that starts from the recipe's default :func:`prepare_rl` (all tasks,
+    50 demos per task, :data:`RECIPE_K`, :data:`RECIPE_WARMUP_STEPS`) shares this cache,
+    so a warm-up (~15 min per policy on one core) is trained once per seed.
+
+    Args:
+        suite (str): the embedded suite.
+        seed (int): the warm-up seed (demos, tokens, SFT, selector). Defaults to ``0``.
+        root (path): the results folder. Defaults to ``"results"``.
+
+    Example:
+        >>> start_path("spatial").as_posix(), start_path("spatial", 2).as_posix()
+        ('results/rl_start/spatial', 'results/rl_start/spatial_seed2')
+    """
+    name = suite if int(seed) == 0 else f"{suite}_seed{int(seed)}"
+    return Path(root) / "rl_start" / name
 
 
 def make_selector(

@@ -18,7 +18,7 @@ from ..evaluation import (
     token_distinctness,
     uniform_tokens,
 )
-from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, train_grpo
+from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, evaluate_run, train_grpo
 from .selector import SelectorTrainer, token_records
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .step_plan import StepDraw, StepPlanner
@@ -28,6 +28,7 @@ __all__ = [
     "GRPOConfig",
     "GRPOResult",
     "train_grpo",
+    "evaluate_run",
     "MODES",
     "MODE_SETTINGS",
     "StepPlanner",

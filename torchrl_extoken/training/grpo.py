@@ -63,7 +63,7 @@ from tqdm.auto import tqdm
 
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..envs.suites import get_suite
-from ..evaluation.rollout import evaluate
+from ..evaluation.rollout import evaluate, evaluate_tokens
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
 from ..transforms import ResetPlan
 from ..utils import atomic_write_json
@@ -88,7 +88,8 @@ from .step_plan import StepPlanner
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
-           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY", "MODES", "MODE_SETTINGS"]
+           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY", "MODES", "MODE_SETTINGS",
+           "evaluate_run"]
 
 #: the trainer's modes and the ``GRPOConfig.tokens`` each one sets
 MODES = {"grpo": None, "uniform": "uniform", "extoken": "selector", "selector_only": "selector"}
@@ -109,24 +110,81 @@ def _make_logger(config: GRPOConfig):
     return cls(exp_name="grpo", log_dir=str(Path(config.out) / "logs"))
 
 
-def _evaluate(actor, config: GRPOConfig, step: int, selector=None):
+def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
+                 n_init_states: int | None = None, episodes: bool = False,
+                 oracle: bool | None = None) -> dict:
+    """The evaluation :func:`train_grpo` runs: greedy, on the eval init states, per mode.
+
+    The policy decodes with ``config.eval_decoding``; the token comes from the mode
+    (``config.tokens``): none, a uniform draw per episode, or the selector's argmax.
+    With ``oracle`` (default ``config.eval_oracle``) every fixed token is evaluated too,
+    on the same init states, and the row gains ``"token_success"`` (per token),
+    ``"oracle"`` (best-of-K per init state: an upper bound, chosen after the outcome)
+    and, with the selector, ``"selector_regret"`` (``oracle - success``).
+
+    Args:
+        actor: the policy (an :class:`~torchrl_extoken.modules.ExTokenActor` or HF policy).
+        config (GRPOConfig): the run's settings (suite, tasks, tokens, seed, decoding).
+
+    Keyword Args:
+        selector (TokenSelector, optional): required with ``config.tokens="selector"``.
+        step (int): the RL step the row is labelled with. Defaults to ``0``.
+        n_init_states (int, optional): eval init states per task (default
+            ``config.eval_init_states``; the first ones of the eval split, so a periodic
+            eval's states are a subset of a larger final one's).
+        episodes (bool): also return each episode's success and token
+            (``"episodes"``, ``[n_tasks, n_init]`` lists) for paired comparisons.
+        oracle (bool, optional): sweep every token as above.
+
+    Returns:
+        a dict: ``step``, ``success``, ``per_task``, ``tokens`` (with the selector),
+        and what the options add.
+
+    Example:
+        >>> row = evaluate_run(actor, config, n_init_states=50, episodes=True)  # doctest: +SKIP
+        >>> len(row["episodes"]["success"][0])  # doctest: +SKIP
+        50
+    """
+    n = config.eval_init_states if n_init_states is None else int(n_init_states)
+    oracle = config.eval_oracle if oracle is None else bool(oracle)
+    if oracle and config.tokens is None:
+        raise ValueError("oracle=True sweeps the exploration tokens: it needs a token-"
+                         "conditioned run (config.tokens 'uniform' or 'selector'), got None.")
     previous = actor.decoding
     actor.set_distribution(decoding=config.eval_decoding)
     try:
-        res = _run_eval(actor, config, selector)
+        res = _run_eval(actor, config, n, selector)
+        sweep = None
+        if oracle:
+            sweep = evaluate_tokens(actor, config.suite, split="eval", n_init_states=n,
+                                    tasks=config.tasks, seed=config.seed, deterministic=True,
+                                    progress=False)
     finally:
         actor.set_distribution(decoding=previous)
     row = {"step": step, "success": res.mean, "per_task": res.per_task()}
-    if selector is not None:
+    if config.tokens == "selector":
         # the selector's argmax token per eval episode: what it learned to choose
         row["tokens"] = res.tokens.tolist()
+    if episodes:
+        row["episodes"] = {"success": res.success.int().tolist(), "tokens": res.tokens.tolist()}
+        if sweep is not None:
+            row["episodes"]["token_success"] = sweep.success.int().tolist()  # [K, tasks, init]
+    if sweep is not None:
+        row["token_success"] = sweep.success.float().mean((1, 2)).tolist()
+        row["oracle"] = sweep.oracle().mean
+        if config.tokens == "selector":
+            row["selector_regret"] = row["oracle"] - row["success"]
     return row
 
 
-def _run_eval(actor, config: GRPOConfig, selector=None):
+def _evaluate(actor, config: GRPOConfig, step: int, selector=None):
+    return evaluate_run(actor, config, selector=selector, step=step)
+
+
+def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
     tokens = selector if config.tokens == "selector" else config.tokens
     return evaluate(actor, config.suite, tokens=tokens, split="eval",
-                   n_init_states=config.eval_init_states, tasks=config.tasks,
+                   n_init_states=n_init_states, tasks=config.tasks,
                    seed=config.seed, deterministic=True, progress=False)
 
 
@@ -387,6 +445,9 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                               "interactions": int(interactions)})
                 row["time/eval"] = time.perf_counter() - t0
                 row["eval/success"] = evals[-1]["success"]
+                for key in ("oracle", "selector_regret"):
+                    if key in evals[-1]:
+                        row[f"eval/{key}"] = evals[-1][key]
             for k in ("collect", "update", "eval"):
                 wall[k] += row.get(f"time/{k}", 0.0)
             history.append(row)

@@ -115,6 +115,10 @@ class GRPOConfig:
     """RL steps between greedy evaluations on the eval init states (0: only at the end)"""
     eval_init_states: int = 10
     """eval init states per task (from the eval split, disjoint from train)"""
+    eval_oracle: bool = False
+    """token-conditioned runs: also evaluate every fixed token at each evaluation (K more
+    greedy evaluations) and record per-token success, the best-of-K success per eval
+    state (``"oracle"``, an upper bound) and, with the selector, its regret to it"""
     eval_decoding: str = "mean"
     """greedy decoding of the bin head at evaluation: mean (expected bin) or argmax"""
     collector: str = "auto"
@@ -195,6 +199,10 @@ class GRPOConfig:
             raise ValueError("update_policy=False (mode selector_only) trains the token "
                              "selector alone: it needs tokens='selector' and a token-"
                              f"conditioned policy, got tokens={self.tokens!r}.")
+        if self.eval_oracle and self.tokens is None:
+            raise ValueError("eval_oracle=True sweeps the exploration tokens at evaluation: it "
+                             "needs tokens='uniform' or 'selector' (a token-conditioned "
+                             "policy), got tokens=None.")
         if self.tokens == "selector":
             if self.token_draw == "at_reset":
                 if self.resolved_collector == "multisync":
