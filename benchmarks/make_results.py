@@ -41,10 +41,12 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from torchrl_extoken.analysis import (
+    bootstrap_seeds,
     curve_bands,
     interactions_ratio,
     interactions_to_threshold,
     mean_ci,
+    paired_bootstrap,
     plot_token_scatter,
 )
 from torchrl_extoken.recipes.cells import SCALES, load_cells
@@ -163,11 +165,148 @@ def _band_axes(ax, groups: dict, y_key: str, label_of) -> None:
     ax.legend(fontsize="small")
 
 
+#: the medium grid's verdict, fixed before its cells ran (also in
+#: benchmarks/sample_efficiency.py's docstring); rendered whatever the records say
+PRE_REGISTERED = [
+    "**The verdict's rule, fixed before the medium grid ran.** Primary: final success of "
+    "ExToken@256 against GRPO@256 and against GRPO@512, on all 500 eval init states of "
+    "spatial (50 per task, the same states for every method), as paired differences over "
+    "init states with a bootstrap over seeds (seeds resampled, then init states within "
+    "each seed; 95% percentile interval). An interval above 0 is a win, below 0 a loss, "
+    "else not resolved. Secondary: interactions to reach GRPO@512's final success (its "
+    "seed-mean curve), GRPO@512's over ExToken@256's, as a ratio with a bootstrap interval "
+    "over seeds. Seeds 0, 1, 2; seed s is the RL seed and the warm-up seed.",
+]
+PRIMARY = ("extoken", 256)
+REFERENCES = (("grpo", 256), ("grpo", 512))
+PRIMARY_SEEDS = 3
+
+
+def _final_episodes(cell: dict) -> np.ndarray:
+    return np.asarray(cell["result"]["final"]["episodes"]["success"], dtype=float).ravel()
+
+
+def _paired(groups: dict, a_key, b_key) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-episode final success of two cells per common seed, ``[seeds, states]`` each."""
+    def by_seed(key):
+        return {c["seed"]: c for c in groups.get(key, []) if "final" in c["result"]}
+
+    a, b = by_seed(a_key), by_seed(b_key)
+    common = sorted(set(a) & set(b))
+    if not common:
+        return None
+    return (np.stack([_final_episodes(a[s]) for s in common]),
+            np.stack([_final_episodes(b[s]) for s in common]))
+
+
+def _word(m) -> str:
+    return "beats" if m.lo > 0 else "trails" if m.hi < 0 else "is not resolved from"
+
+
+def _mean_curve(cells: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    xs, ys = zip(*(_curve(c, "success") for c in cells))
+    band = curve_bands(xs, ys)
+    return band.x, band.mean
+
+
+def _interactions_ratio_of(ext: list[dict], ref: list[dict], window: int):
+    rx, ry = _mean_curve(ref)
+    threshold = float(ry[-1])
+    ex, ey = _mean_curve(ext)
+    return interactions_ratio(interactions_to_threshold(rx, ry, threshold, window=window),
+                              interactions_to_threshold(ex, ey, threshold, window=window))
+
+
+def _verdict(groups: dict, ctx: Context) -> list[str]:
+    lines = ["### The verdict", "", *PRE_REGISTERED, ""]
+    primary_cells = {k: [c for c in groups.get(k, []) if "final" in c["result"]]
+                     for k in (PRIMARY, *REFERENCES)}
+    have = {k: len(v) for k, v in primary_cells.items()}
+    rows, parts = [], []
+    for ref in REFERENCES:
+        pair = _paired(groups, PRIMARY, ref)
+        if pair is None:
+            continue
+        m = paired_bootstrap(*pair)
+        parts.append((ref, m))
+        rows.append([f"{PRIMARY[0]}@{PRIMARY[1]} - {ref[0]}@{ref[1]}",
+                     f"{_f(pair[0].mean())} - {_f(pair[1].mean())}",
+                     f"{m.mean:+.3f} [{m.lo:+.3f}, {m.hi:+.3f}]", str(m.n), str(pair[0].shape[1])])
+    if rows:
+        lines += _table(["paired difference", "success", "mean [95% bootstrap]", "seeds",
+                         "states per seed"], rows) + [""]
+    complete = all(n >= PRIMARY_SEEDS for n in have.values())
+    if complete and len(parts) == len(REFERENCES):
+        said = " and ".join(f"{_word(m)} {r[0].upper()}@{r[1]} ({m.mean:+.3f} "
+                            f"[{m.lo:+.3f}, {m.hi:+.3f}])" for r, m in parts)
+        lines += [f"**Verdict: ExToken@256 {said}** in final success on the 500 paired eval "
+                  f"states, {PRIMARY_SEEDS} seeds.", ""]
+    else:
+        lines += ["**Verdict pending**: cells with a final paired eval so far: "
+                  + ", ".join(f"{k[0]}@{k[1]} {n}/{PRIMARY_SEEDS}" for k, n in have.items())
+                  + ".", ""]
+    ext, ref = primary_cells[PRIMARY], primary_cells[REFERENCES[-1]]
+    if ext and ref:
+        point, lo, hi, ok = bootstrap_seeds(
+            lambda e, r: _interactions_ratio_of(e, r, ctx.window), [ext, ref])
+        lines += [f"Secondary: interactions to reach {REFERENCES[-1][0]}@{REFERENCES[-1][1]}'s "
+                  f"final success (its seed-mean curve), its interactions over "
+                  f"{PRIMARY[0]}@{PRIMARY[1]}'s: {_f(point, 2) if point is not None else 'not reached'}"
+                  + (f" [{_f(lo, 2)}, {_f(hi, 2)}]" if lo is not None else " (interval undefined)")
+                  + f"; defined in {ok:.0%} of the bootstrap draws over seeds (> 1: ExToken "
+                  "needs fewer).", ""]
+    lines += _oracle_lines(groups, ctx)
+    return lines
+
+
+def _oracle_lines(groups: dict, ctx: Context) -> list[str]:
+    """The selector's eval success against the best-of-K token (greedy) over RL steps."""
+    cells = {k: [c for c in v if "oracle_curve" in c["result"]] for k, v in groups.items()}
+    cells = {k: v for k, v in cells.items() if v}
+    if not cells:
+        return []
+    lines = ["The selector against the best token per eval state (greedy best-of-K, an upper "
+             "bound chosen after the outcome), over RL steps (periodic evals; mean [95% t] over "
+             "seeds); the final row is the paired eval on all eval states:", ""]
+    fig = Figure(figsize=(5, 3.6))
+    ax = fig.add_subplot(1, 1, 1)
+    for (m, b), group in cells.items():
+        steps = group[0]["result"]["oracle_curve"]["steps"]
+        rows = []
+        for i, step in enumerate(steps):
+            succ = [c["result"]["oracle_curve"]["success"][i] for c in group]
+            orac = [c["result"]["oracle_curve"]["oracle"][i] for c in group]
+            rows.append([str(step), _ci(succ), _ci(orac), _ci([o - s for o, s in zip(orac, succ)])])
+        finals = [c["result"]["final"] for c in group if "oracle" in c["result"].get("final", {})]
+        if finals:
+            rows.append(["final", _ci([f["success"] for f in finals]), _ci([f["oracle"] for f in finals]),
+                         _ci([f["oracle"] - f["success"] for f in finals])])
+        lines += [f"`{m}` @ {b}:", ""] + _table(["RL step", "selector", "oracle", "regret"], rows) + [""]
+        band = curve_bands([c["result"]["oracle_curve"]["steps"] for c in group],
+                           [np.subtract(c["result"]["oracle_curve"]["oracle"],
+                                        c["result"]["oracle_curve"]["success"]) for c in group])
+        line, = ax.plot(band.x, band.mean, label=f"{m}@{b}")
+        ax.fill_between(band.x, band.lo, band.hi, color=line.get_color(), alpha=0.2)
+    ax.set(xlabel="RL step", ylabel="oracle - selector (eval success)",
+           title="selector regret (periodic eval states)")
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    lines += [ctx.plot(fig, "sample_efficiency_regret.png"), ""]
+    return lines
+
+
 def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
     groups = _group(cells, "method", "budget")
     methods = sorted({k[0] for k in groups}, key=_order)
     budgets = sorted({k[1] for k in groups}, key=_order)
-    lines = ["Final eval success (mean [95% t interval] over seeds):", ""]
+    if any("final" in c["result"] for c in cells):
+        lines = _verdict(groups, ctx)
+    else:
+        lines = [*PRE_REGISTERED, "", "(These records have no final paired eval: they predate "
+                 "the verdict's grid, which is `--scale medium`.)", ""]
+    final_of = ("on all eval states (the final paired eval)"
+                if all("final" in c["result"] for c in cells) else "at the last eval")
+    lines += [f"Final eval success {final_of} (mean [95% t interval] over seeds):", ""]
     rows = [[str(m)] + [_ci([_result(c, "final_success") for c in groups[(m, b)]])
                         if (m, b) in groups else NA for b in budgets] for m in methods]
     lines += _table(["method"] + [f"budget={b}" for b in budgets], rows)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from torchrl_extoken.analysis import (
+    bootstrap_seeds,
     convex_hull_volume,
     curve_bands,
     farthest_point_subset,
@@ -20,6 +21,7 @@ from torchrl_extoken.analysis import (
     mean_ci,
     mean_pairwise_similarity,
     mode_entropy,
+    paired_bootstrap,
     plot_token_scatter,
     random_subset,
 )
@@ -424,3 +426,71 @@ def test_default_threshold_is_reached_by_the_reference_itself(tmp_path):
     make_results.main(["--results", str(results), "--out", str(out)])
     page = out.read_text()
     assert "| grpo | 8 | 400 | 1/2 | 1.00 |" in page, page
+
+
+def test_paired_bootstrap_covers_a_known_difference_and_checks_its_input():
+    rng = np.random.default_rng(0)
+    # 3 seeds x 400 states; a succeeds with p = 0.7, b with 0.5
+    a = (rng.random((3, 400)) < 0.7).astype(int)
+    b = (rng.random((3, 400)) < 0.5).astype(int)
+    m = paired_bootstrap(a, b, n_boot=2000)
+    d = (a - b).ravel()
+    assert m.n == 3 and m.mean == pytest.approx(d.mean()) and m.lo < m.mean < m.hi
+    # the states' standard error, widened a little by the seed level: not a t interval
+    # on 3 seeds (which would be ~4x wider), not a degenerate one
+    half, se = (m.hi - m.lo) / 2, d.std(ddof=1) / math.sqrt(d.size)
+    assert 1.96 * se * 0.7 < half < 1.96 * se * 2.0 and m.lo > 0
+    assert paired_bootstrap(a, b, n_boot=2000) == m  # seeded
+    same = paired_bootstrap(a, a, n_boot=500)
+    assert same.mean == same.lo == same.hi == 0.0
+    with pytest.raises(ValueError, match=r"one shape \[seeds, init_states\]"):
+        paired_bootstrap(a, b[:, :10])
+    point, lo, hi, ok = bootstrap_seeds(lambda x: None, [[1, 2]], n_boot=50)
+    assert point is None and lo is None and ok == 0.0
+
+
+def _verdict_grid(results: Path, ext_gain: float, seeds=(0, 1, 2)) -> None:
+    """sample_efficiency cells with final paired evals: extoken@256 succeeds on a fraction
+    ``0.5 + ext_gain`` of 100 states, grpo@256 on 0.5, grpo@512 on 0.6."""
+    p_of = {("extoken", 256): 0.5 + ext_gain, ("grpo", 256): 0.5, ("grpo", 512): 0.6}
+
+    def cell(c):
+        p = p_of[(c.params["method"], c.params["budget"])]
+        rng = np.random.default_rng(c.seed)
+        states = (rng.random((2, 50)) < p).astype(int)
+        x = [0, 100 * c.params["budget"], 200 * c.params["budget"]]
+        y = [0.4, (0.4 + p) / 2, p]
+        return {"final_success": float(states.mean()), "curve": {"interactions": x, "success": y},
+                "final": {"success": float(states.mean()),
+                          "episodes": {"success": states.tolist()}}}
+
+    grid = Grid("sample_efficiency", {"method": ["grpo", "extoken"], "budget": [256, 512],
+                                      "seed": list(seeds)},
+                where=lambda p: p["method"] == "grpo" or p["budget"] == 256)
+    run_cells(grid, cell, results / "se" / "medium", scale="medium", progress=False)
+
+
+@pytest.mark.parametrize("gain, word", [(0.3, "beats"), (-0.3, "trails")])
+def test_make_results_states_the_verdict_from_paired_final_evals(tmp_path, gain, word):
+    make_results = _make_results()
+    results = tmp_path / "results"
+    _verdict_grid(results, gain)
+    out = tmp_path / "RESULTS.md"
+    make_results.main(["--results", str(results), "--out", str(out)])
+    page = out.read_text()
+    assert "fixed before the medium grid ran" in page
+    verdict = next(line for line in page.splitlines() if line.startswith("**Verdict:"))
+    assert f"ExToken@256 {word} GRPO@256" in verdict, verdict
+    assert "| extoken@256 - grpo@256 |" in page and "| 3 | 100 |" in page
+    assert "Secondary: interactions to reach grpo@512" in page
+
+
+def test_make_results_keeps_the_verdict_pending_until_every_seed_is_in(tmp_path):
+    make_results = _make_results()
+    results = tmp_path / "results"
+    _verdict_grid(results, 0.3, seeds=(0, 1))
+    out = tmp_path / "RESULTS.md"
+    make_results.main(["--results", str(results), "--out", str(out)])
+    page = out.read_text()
+    assert "**Verdict pending**" in page and "extoken@256 2/3" in page
+    assert "**Verdict:" not in page

@@ -23,10 +23,12 @@ from .diversity import farthest_point_subset, mean_pairwise_similarity, mode_ent
 from .stats import (
     CurveBand,
     MeanCI,
+    bootstrap_seeds,
     curve_bands,
     interactions_ratio,
     interactions_to_threshold,
     mean_ci,
+    paired_bootstrap,
 )
 
 __all__ = [
@@ -38,6 +40,8 @@ __all__ = [
     "hull_volume_per_group",
     "plot_token_scatter",
     "mean_ci",
+    "paired_bootstrap",
+    "bootstrap_seeds",
     "MeanCI",
     "curve_bands",
     "CurveBand",

@@ -4,7 +4,9 @@ Every benchmark reports a number per seed; these helpers turn those into what a 
 table prints: a mean with a Student-t interval (:func:`mean_ci`), a band over seeds'
 learning curves on a common x grid (:func:`curve_bands`), the interactions a run needs to
 reach a success threshold (:func:`interactions_to_threshold`) and how many times fewer
-one method needs than another (:func:`interactions_ratio`).
+one method needs than another (:func:`interactions_ratio`); paired differences over
+(seed, init state) with a two-level bootstrap (:func:`paired_bootstrap`), and any
+statistic of seed groups with a bootstrap over seeds (:func:`bootstrap_seeds`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from ..validation import check_int
 from ._inputs import as_vector
 
 __all__ = ["MeanCI", "CurveBand", "mean_ci", "curve_bands", "interactions_to_threshold",
-           "interactions_ratio"]
+           "interactions_ratio", "paired_bootstrap", "bootstrap_seeds"]
 
 
 class MeanCI(NamedTuple):
@@ -227,3 +229,102 @@ def interactions_ratio(reference: float | None, candidate: float | None) -> floa
         # reached at the very first evaluation (x = 0): no finite speed-up is measured
         return math.inf if reference > 0 else 1.0
     return float(reference) / float(candidate)
+
+
+def paired_bootstrap(a, b, *, confidence: float = 0.95, n_boot: int = 10000,
+                     seed: int = 0) -> MeanCI:
+    """The mean paired difference ``a - b`` with a two-level bootstrap interval.
+
+    ``a`` and ``b`` hold one outcome per (seed, init state), paired: row ``s`` of both
+    comes from seed ``s``, column ``i`` from the same eval init state. Each bootstrap
+    draw resamples the seeds with replacement, then the init states within each drawn
+    seed, and takes the mean difference; the interval is the percentile interval of
+    ``n_boot`` draws. Seeds carry the run-to-run (and warm-up) variance, init states the
+    eval noise, so both enter the interval. With one seed only the states are resampled.
+
+    Args:
+        a, b: ``[seeds, init_states]`` outcomes (e.g. 0/1 success), the same shape.
+
+    Keyword Args:
+        confidence (float): the coverage in ``(0, 1)``. Defaults to ``0.95``.
+        n_boot (int): bootstrap draws. Defaults to ``10000``.
+        seed (int): seeds the resampling (the same inputs give the same interval).
+
+    Returns:
+        a :class:`MeanCI` ``(mean, lo, hi, n)`` with ``n`` the number of seeds.
+
+    Example:
+        >>> a = [[1, 1, 0, 1], [1, 0, 1, 1]]
+        >>> b = [[0, 1, 0, 0], [1, 0, 0, 1]]
+        >>> m = paired_bootstrap(a, b, n_boot=2000)
+        >>> m.mean, m.n, m.lo <= m.mean <= m.hi
+        (0.375, 2, True)
+    """
+    confidence = _check_confidence(confidence)
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape or a.ndim != 2 or min(a.shape) < 1:
+        raise ValueError(f"paired_bootstrap() needs a and b of one shape [seeds, init_states], "
+                         f"got {a.shape} and {b.shape}.")
+    d = a - b
+    if not np.isfinite(d).all():
+        raise ValueError("paired_bootstrap() values must be finite.")
+    n_boot = check_int("n_boot", n_boot)
+    rng = np.random.default_rng(seed)
+    seeds, states = d.shape
+    rows = rng.integers(0, seeds, size=(n_boot, seeds)) if seeds > 1 else \
+        np.zeros((n_boot, 1), dtype=int)
+    cols = rng.integers(0, states, size=(n_boot, seeds, states))
+    draws = d[rows[..., None], cols].mean(axis=(1, 2))
+    tail = (1 - confidence) / 2
+    lo, hi = np.quantile(draws, [tail, 1 - tail])
+    return MeanCI(float(d.mean()), float(lo), float(hi), seeds)
+
+
+def bootstrap_seeds(stat, groups: Sequence[Sequence], *, confidence: float = 0.95,
+                    n_boot: int = 2000, seed: int = 0) -> tuple[float | None, float | None,
+                                                               float | None, float]:
+    """A statistic of several groups of seeds, with a percentile interval over seeds.
+
+    Each draw resamples every group's items (one per seed) with replacement and calls
+    ``stat(*resampled_groups)``; a draw where ``stat`` returns ``None`` (e.g. a threshold
+    never reached) counts as undefined.
+
+    Args:
+        stat (callable): ``stat(group_0, group_1, ...) -> float | None``.
+        groups: one sequence of per-seed items per argument of ``stat``.
+
+    Keyword Args:
+        confidence (float): the coverage. Defaults to ``0.95``.
+        n_boot (int): draws. Defaults to ``2000``.
+        seed (int): seeds the resampling.
+
+    Returns:
+        ``(point, lo, hi, defined)``: ``stat`` on the groups as given, the percentile
+        interval over the defined draws (``None`` when fewer than half are defined), and
+        the fraction of draws that were defined.
+
+    Example:
+        >>> point, lo, hi, ok = bootstrap_seeds(lambda a, b: sum(a) / sum(b), [[1, 2], [2, 2]],
+        ...                                     n_boot=200)
+        >>> point, ok, lo <= hi
+        (0.75, 1.0, True)
+    """
+    confidence = _check_confidence(confidence)
+    n_boot = check_int("n_boot", n_boot)
+    groups = [list(g) for g in groups]
+    if not groups or any(not g for g in groups):
+        raise ValueError("bootstrap_seeds() needs at least one non-empty group.")
+    rng = np.random.default_rng(seed)
+    point = stat(*groups)
+    values = []
+    for _ in range(n_boot):
+        drawn = [[g[i] for i in rng.integers(0, len(g), size=len(g))] for g in groups]
+        v = stat(*drawn)
+        if v is not None:
+            values.append(float(v))
+    defined = len(values) / n_boot
+    if defined < 0.5:
+        return (None if point is None else float(point)), None, None, defined
+    tail = (1 - confidence) / 2
+    lo, hi = np.quantile(values, [tail, 1 - tail])
+    return (None if point is None else float(point)), float(lo), float(hi), defined
