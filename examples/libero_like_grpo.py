@@ -122,7 +122,7 @@ def main() -> None:
 
     # 3. warm-up SFT on every demo with its token, and the baseline on the same demos.
     # The greedy action is the bins' expected value: per-bin argmax of a 256-bin head
-    # decodes far worse (see the README's GRPO notes).
+    # decodes far worse (see docs/FINDINGS.md, GRPO settings).
     run = make_warmup(demos, book, chunk_size=args.chunk_size, steps=args.warmup_steps,
                       seed=args.seed, instruction="task_id", demos_used="all",
                       decoding="mean", checkpoint_dir=out)

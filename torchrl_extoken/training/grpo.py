@@ -85,6 +85,7 @@ from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult
 from .rollout_filter import RandomRolloutFilter
 from .selector import SelectorTrainer, token_records
 from .step_plan import StepPlanner
+from .watchdog import WorkerWatchdog
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
@@ -384,83 +385,89 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                           keep_return_bounds=config.keep_return_bounds)
     bar = tqdm(range(start, config.steps), initial=start, total=config.steps,
                disable=not config.progress, desc=f"GRPO {config.suite}")
+    watchdog = WorkerWatchdog(
+        _worker_processes(collector, env), what=f"{config.resolved_collector} worker",
+        hint=("Rerun with the same config: it resumes from the last checkpoint in "
+              f"{str(out)!r} (every {config.checkpoint_every} steps)." if out is not None
+              else "Set out= to checkpoint, so that a rerun can resume."))
     try:
-        iterator = iter(collector)
-        for step in bar:
-            row = {"step": step + 1}
-            if config.anneal_lr:
-                for group in optim.param_groups:
-                    group["lr"] = config.lr * (1.0 - step / config.steps)
-            row["charts/lr"] = optim.param_groups[0]["lr"]
-            # ---- plan (tokens, init states) in this process, then collect
-            if planner is not None:
-                draw = planner.draw(step)
-                plan.write(task=draw.task, init=draw.init, token=draw.token,
-                           log_prob=draw.log_prob)
-                row["train/token_entropy"] = draw.entropy
-            _seed_step(collector, config, step)
-            t0 = time.perf_counter()
-            with set_exploration_type(ExplorationType.RANDOM):
-                batch = next(iterator)
-            row["time/collect"] = time.perf_counter() - t0
-            batch = batch.reshape(-1)
-            if config.resolved_collector == "multisync":
-                batch = canonical_order(batch)  # workers' arrival order varies
-            summary = trajectory_summary(batch)
-            interactions += int(summary["env_steps"].sum())
-            row["train/success"] = float(summary["success"].mean())
-            row["charts/env_decisions"] = int(batch.numel())
-            row["charts/interactions"] = int(interactions)
-            if rollout_filter is not None:
-                # candidates cost interactions; only the kept ones enter the advantages
-                batch = rollout_filter(batch, config.group_size)
-                kept_summary = trajectory_summary(batch)
-                _, per_group = kept_summary["group"].unique(return_counts=True)
-                if (per_group != config.group_size).any():
-                    raise ValueError(f"The rollout filter must keep group_size={config.group_size} "
-                                     f"whole trajectories per group, kept {per_group.tolist()}.")
-                row["train/success_kept"] = float(kept_summary["success"].mean())
-            # ---- advantage (MCAdvantage, dynamic sampling) and update
-            t0 = time.perf_counter()
-            rb.empty()
-            rb.extend(batch)
-            n_groups = int(summary["group"].unique().numel())
-            kept = _kept_groups(rb)
-            row["train/groups_kept"] = kept
-            row["train/groups_dropped"] = n_groups - kept
-            if len(rb) == 0 or not config.update_policy:
-                # selector_only: the policy update is off, not merely small
-                row["train/skipped"] = 1
-            else:
-                row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
-                row["train/skipped"] = 0
-            if selector_trainer is not None:
-                row.update(_selector_step(selector_trainer, batch, step, token_key))
-            row["time/update"] = time.perf_counter() - t0
-            # ---- evaluate
-            if (config.eval_every and (step + 1) % config.eval_every == 0) or \
-                    step + 1 == config.steps:
+        with watchdog:
+            iterator = iter(collector)
+            for step in bar:
+                row = {"step": step + 1}
+                if config.anneal_lr:
+                    for group in optim.param_groups:
+                        group["lr"] = config.lr * (1.0 - step / config.steps)
+                row["charts/lr"] = optim.param_groups[0]["lr"]
+                # ---- plan (tokens, init states) in this process, then collect
+                if planner is not None:
+                    draw = planner.draw(step)
+                    plan.write(task=draw.task, init=draw.init, token=draw.token,
+                               log_prob=draw.log_prob)
+                    row["train/token_entropy"] = draw.entropy
+                _seed_step(collector, config, step)
                 t0 = time.perf_counter()
-                evals.append({**_evaluate(actor, config, step + 1, selector),
-                              "interactions": int(interactions)})
-                row["time/eval"] = time.perf_counter() - t0
-                row["eval/success"] = evals[-1]["success"]
-                for key in ("oracle", "selector_regret"):
-                    if key in evals[-1]:
-                        row[f"eval/{key}"] = evals[-1][key]
-            for k in ("collect", "update", "eval"):
-                wall[k] += row.get(f"time/{k}", 0.0)
-            history.append(row)
-            _log(logger, row, step + 1)
-            bar.set_postfix(success=f"{row['train/success']:.2f}",
-                            kept=f"{kept}/{n_groups}",
-                            eval=f"{evals[-1]['success']:.2f}")
-            if ckpt is not None and ((step + 1) % config.checkpoint_every == 0
-                                     or step + 1 == config.steps):
-                _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config,
-                            selector_trainer)
+                with set_exploration_type(ExplorationType.RANDOM):
+                    batch = next(iterator)
+                row["time/collect"] = time.perf_counter() - t0
+                batch = batch.reshape(-1)
+                if config.resolved_collector == "multisync":
+                    batch = canonical_order(batch)  # workers' arrival order varies
+                summary = trajectory_summary(batch)
+                interactions += int(summary["env_steps"].sum())
+                row["train/success"] = float(summary["success"].mean())
+                row["charts/env_decisions"] = int(batch.numel())
+                row["charts/interactions"] = int(interactions)
+                if rollout_filter is not None:
+                    # candidates cost interactions; only the kept ones enter the advantages
+                    batch = rollout_filter(batch, config.group_size)
+                    kept_summary = trajectory_summary(batch)
+                    _, per_group = kept_summary["group"].unique(return_counts=True)
+                    if (per_group != config.group_size).any():
+                        raise ValueError(f"The rollout filter must keep group_size={config.group_size} "
+                                         f"whole trajectories per group, kept {per_group.tolist()}.")
+                    row["train/success_kept"] = float(kept_summary["success"].mean())
+                # ---- advantage (MCAdvantage, dynamic sampling) and update
+                t0 = time.perf_counter()
+                rb.empty()
+                rb.extend(batch)
+                n_groups = int(summary["group"].unique().numel())
+                kept = _kept_groups(rb)
+                row["train/groups_kept"] = kept
+                row["train/groups_dropped"] = n_groups - kept
+                if len(rb) == 0 or not config.update_policy:
+                    # selector_only: the policy update is off, not merely small
+                    row["train/skipped"] = 1
+                else:
+                    row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
+                    row["train/skipped"] = 0
+                if selector_trainer is not None:
+                    row.update(_selector_step(selector_trainer, batch, step, token_key))
+                row["time/update"] = time.perf_counter() - t0
+                # ---- evaluate
+                if (config.eval_every and (step + 1) % config.eval_every == 0) or \
+                        step + 1 == config.steps:
+                    t0 = time.perf_counter()
+                    evals.append({**_evaluate(actor, config, step + 1, selector),
+                                  "interactions": int(interactions)})
+                    row["time/eval"] = time.perf_counter() - t0
+                    row["eval/success"] = evals[-1]["success"]
+                    for key in ("oracle", "selector_regret"):
+                        if key in evals[-1]:
+                            row[f"eval/{key}"] = evals[-1][key]
+                for k in ("collect", "update", "eval"):
+                    wall[k] += row.get(f"time/{k}", 0.0)
+                history.append(row)
+                _log(logger, row, step + 1)
+                bar.set_postfix(success=f"{row['train/success']:.2f}",
+                                kept=f"{kept}/{n_groups}",
+                                eval=f"{evals[-1]['success']:.2f}")
+                if ckpt is not None and ((step + 1) % config.checkpoint_every == 0
+                                         or step + 1 == config.steps):
+                    _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config,
+                                selector_trainer)
     finally:
-        collector.shutdown()
+        _shutdown(collector, watchdog)
         if planner is not None:
             planner.close()
             plan.close()
@@ -468,6 +475,38 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())
     return result
+
+
+def _worker_processes(collector, env):
+    """The worker processes of the collection, read lazily (none for one process)."""
+    def processes():
+        procs = getattr(collector, "procs", None)
+        if procs is None and env is not None:
+            procs = getattr(env, "_workers", None)
+        return list(procs or ())
+    return processes
+
+
+def _shutdown(collector, watchdog: WorkerWatchdog) -> None:
+    if watchdog.error is None:
+        collector.shutdown()
+        return
+    # a worker died: the others were killed; a graceful shutdown would wait on their
+    # pipes, so only give it a bounded try
+    try:
+        collector.shutdown(timeout=5.0)
+    except Exception:  # noqa: BLE001 - the WorkerDiedError being raised says what happened
+        pass
+    # TorchRL's weight-sync schemes otherwise shut down in __del__ at interpreter exit,
+    # where putting "stop" on their queues starts a feeder thread and hangs the exit
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        try:
+            scheme.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+        for name in ("_weight_init_queues", "_instruction_queues", "_ack_queues"):
+            for queue in (getattr(scheme, name, None) or {}).values():
+                queue.cancel_join_thread()
 
 
 def _configure_actor(actor, config: GRPOConfig) -> None:
