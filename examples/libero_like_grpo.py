@@ -81,6 +81,9 @@ class Args:
     """per_group or per_rollout"""
     eval_init_states: int = 20
     """eval init states per task (the eval split holds 50, disjoint from train)"""
+    periodic_eval_init_states: int = 5
+    """eval init states per task of the evaluations during GRPO (the curves; the first
+    ones of the eval split, a subset of the table's)"""
     out: str = "runs/libero_like_grpo"
 
 
@@ -88,12 +91,17 @@ def parse_args() -> Args:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for field in dataclasses.fields(Args):
         parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default),
-                            default=field.default, help=field.__doc__)
-    return Args(**vars(parser.parse_args()))
+                            default=field.default)
+    parser.add_argument("--no-progress", dest="progress", action="store_const", const="lines",
+                        default=True, help="plain progress lines instead of bars (what a log "
+                        "file gets anyway)")
+    ns = vars(parser.parse_args())
+    progress = ns.pop("progress")
+    return Args(**ns), progress
 
 
 def main() -> None:
-    args = parse_args()
+    args, progress = parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -108,7 +116,8 @@ def main() -> None:
         clock = time.perf_counter()
 
     # 1. expert demos ------------------------------------------------------------------
-    demos = make_demos(args.suite, args.demos_per_task, seed=args.seed, path=out / "demos")
+    demos = make_demos(args.suite, args.demos_per_task, seed=args.seed, path=out / "demos",
+                       progress=progress)
     print("\n## expert demos (train init states)\n" + format_success_table(demos))
     report["expert_success"] = float(demos.td["success"].float().mean())
     lap("demos")
@@ -125,7 +134,7 @@ def main() -> None:
     # decodes far worse (see docs/FINDINGS.md, GRPO settings).
     run = make_warmup(demos, book, chunk_size=args.chunk_size, steps=args.warmup_steps,
                       seed=args.seed, instruction="task_id", demos_used="all",
-                      decoding="mean", checkpoint_dir=out)
+                      decoding="mean", checkpoint_dir=out, progress=progress)
     print(f"\n## warm-up on {len(run.data)} chunk samples of every demo")
     if args.warmup_steps < RECIPE_WARMUP_STEPS:
         print(f"note: {args.warmup_steps:,} SFT steps, for the flagship's time budget; the "
@@ -150,10 +159,11 @@ def main() -> None:
                             lr=args.lr, sampling="gaussian", noise_std=args.noise_std,
                             token_assignment=args.token_assignment,
                             eval_every=max(args.rl_steps // 2, 1),
-                            eval_init_states=5, eval_decoding="mean", seed=args.seed,
+                            eval_init_states=args.periodic_eval_init_states,
+                            eval_decoding="mean", seed=args.seed, progress=progress,
                             out=str(out / f"grpo_{mode}"))
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
-        ev = dict(n_init_states=args.eval_init_states, seed=args.seed)
+        ev = dict(n_init_states=args.eval_init_states, seed=args.seed, progress=progress)
         evals[f"{mode}: warm-up"] = evaluate(mode_policy(mode, run), args.suite, tokens=tokens,
                                              **ev)
         results[mode], actor, trained_selector = run_mode(mode, run, config, selector=selector)
@@ -182,8 +192,12 @@ def main() -> None:
         steps = [h["step"] for h in r.history]
         ax_curve.plot(steps, [h["train/success"] for h in r.history], label=f"{mode} (sampled)")
         ax_curve.plot([e["step"] for e in r.evals], [e["success"] for e in r.evals], "o--",
-                      label=f"{mode} (greedy eval)")
-    ax_curve.set(xlabel="RL step", ylabel="success rate", ylim=(0, 1), title="GRPO")
+                      label=f"{mode} (greedy, {args.periodic_eval_init_states} eval states/task)")
+    # the periodic evals use the first few eval states, the table and the middle panel
+    # all of --eval-init-states: their step-0 values differ by that sampling alone
+    ax_curve.set(xlabel="RL step", ylabel="success rate", ylim=(0, 1),
+                 title=f"GRPO (sampled: train states; greedy: {args.periodic_eval_init_states} "
+                       "eval states/task)")
     ax_curve.legend(fontsize=8)
     width = 0.8 / max(len(evals), 1)
     for i, (name, res) in enumerate(evals.items()):
@@ -192,16 +206,19 @@ def main() -> None:
                     [rates[t] for t in suite.task_names], width, label=name)
     ax_task.set_xticks(range(len(suite.task_names)), suite.task_names, rotation=60,
                        fontsize=7)
-    ax_task.set(ylabel="success rate", ylim=(0, 1), title="success per task (eval states)")
+    ax_task.set(ylabel="success rate", ylim=(0, 1),
+                title=f"greedy success per task ({args.eval_init_states} eval states/task)")
     ax_task.legend(fontsize=7)
     if chosen:
         # which token the selector picks for each task (row) and layout (column)
-        image = axes[2].imshow(chosen["after RL"], cmap="tab10", vmin=0, vmax=9,
+        K = args.num_tokens
+        cmap = matplotlib.colors.ListedColormap(plt.get_cmap("tab10").colors[:K])
+        image = axes[2].imshow(chosen["after RL"], cmap=cmap, vmin=-0.5, vmax=K - 0.5,
                                aspect="auto", interpolation="nearest")
         axes[2].set_yticks(range(len(suite.task_names)), suite.task_names, fontsize=7)
         axes[2].set(xlabel="eval init state (layout)",
                     title="selector's argmax token after RL")
-        fig.colorbar(image, ax=axes[2], label="token")
+        fig.colorbar(image, ax=axes[2], label="token", ticks=range(K))  # exactly the K tokens
         report["selector_tokens"] = {k: v.tolist() for k, v in chosen.items()}
     fig.tight_layout()
     lap("eval")

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
+from ..progress import progress_bar
 from .experts import rollout_experts
 from .layout import STATE_DIM, state_object
 from .scene import OBJECTS
@@ -190,7 +190,7 @@ def generate_demos(
         render: also store 64x64 ``("observation", "image")`` frames (needs
             an offscreen GL backend, EGL or OSMesa, see :mod:`.rendering`; about 12 kB
             per step).
-        progress: show a tqdm bar.
+        progress: a bar at a terminal, log lines elsewhere (``"lines"``: always, ``False``: none).
         modes: ``"sample"`` (one random feasible mode per init state) or ``"all"``
             (every feasible mode of each init state, see above).
 
@@ -214,7 +214,7 @@ def generate_demos(
                 else [s.resolve_task(t) for t in tasks])
     rng = np.random.default_rng(seed)
     parts = []
-    for task_id in tqdm(task_ids, desc=f"demos[{suite}]", disable=not progress):
+    for task_id in progress_bar(task_ids, desc=f"demos[{suite}]", progress=progress):
         task = s.tasks[task_id]
         layouts, variants = init_states(suite, task_id, "train")
         if modes == "sample":

@@ -24,11 +24,11 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm.auto import tqdm
 
 from ..envs.batched_env import LiberoLikeEnv
 from ..envs.layout import STATE_DIM
 from ..envs.suites import N_INIT_STATES, SPLITS, Suite, get_suite, init_states
+from ..progress import progress_bar
 from ..transforms import ExplorationTokenTransform, make_chunked_env
 from ..validation import PolicyInterface, check_int, check_one_of, num_tokens_of, policy_interface
 from .results import NO_TOKEN, EvalResult, TokenSweep, token_table
@@ -383,7 +383,8 @@ def evaluate(
         record_paths (bool): keep every state of every episode (for behaviour analysis,
             :meth:`~torchrl_extoken.evaluation.EvalResult.task_frame_paths`, :meth:`~torchrl_extoken.evaluation.EvalResult.trajectories`).
             Defaults to ``False``.
-        progress (bool): show a tqdm bar of finished episodes. Defaults to ``True``.
+        progress (bool or str): finished episodes, as a bar or log lines
+            (:func:`~torchrl_extoken.progress.progress_bar`). Defaults to ``True``.
         num_envs (int, optional): episodes stepped together; default: all pairs in one
             batch. Smaller values run several balanced batches.
         max_steps (int, optional): override the suite's episode length (tests, smoke runs).
@@ -431,7 +432,7 @@ def evaluate(
     episodes = _Episodes.empty(len(task_ids), n_init, horizon, record_paths)
     max_decisions = math.ceil(horizon / policy.chunk_size) + 1
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    bar = tqdm(total=n_pairs, desc=f"eval[{suite}/{split}/{plan.source}]", disable=not progress,
+    bar = progress_bar(total=n_pairs, desc=f"eval[{suite}/{split}/{plan.source}]", progress=progress,
                leave=False)
     try:
         with (_eval_mode(actor), torch.random.fork_rng(devices=[]), torch.no_grad(),

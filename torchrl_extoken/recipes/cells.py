@@ -57,8 +57,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
+from ..progress import progress_bar
 from ..utils import atomic_write_json
 from ..validation import check_one_of
 from .reporting import command_line, source_fingerprint, to_jsonable, versions
@@ -273,7 +273,8 @@ def run_cells(
     Keyword Args:
         scale (str): one of :data:`SCALES`, recorded. Defaults to ``"small"``.
         argv (list of str, optional): the command recorded; default ``sys.argv``.
-        progress (bool): a tqdm bar over cells. Defaults to ``True``.
+        progress (bool or str): the cells as a bar at a terminal, log lines elsewhere
+            (``"lines"``: always, ``False``: none). Defaults to ``True``.
         shard (tuple of int, optional): ``(index, count)`` with ``0 <= index < count``.
             Defaults to ``None`` (every cell).
 
@@ -306,8 +307,8 @@ def run_cells(
     records = {c.name: _finished(c, _cell_path(out, c.name)) for c in cells}
     pending = [c for c in mine if records[c.name] is None]
     provenance = None  # computed once, and only when a cell runs
-    bar = tqdm(total=len(mine), initial=len(mine) - len(pending), desc=grid.benchmark,
-               unit="cell", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(total=len(mine), initial=len(mine) - len(pending), desc=grid.benchmark,
+                       unit="cell", progress=progress)
     try:
         for cell in pending:
             bar.set_postfix_str(cell.name)
@@ -333,10 +334,6 @@ def run_cells(
             atomic_write_json(_cell_path(out, cell.name), record)
             records[cell.name] = record
             bar.update()
-            if not progress:  # a log file gets one plain line per cell
-                done = sum(records[c.name] is not None for c in mine)
-                print(f"{grid.benchmark}: cell {cell.name} finished in {wall:.0f} s "
-                      f"({done}/{len(mine)})", flush=True)
     finally:
         bar.close()
     return [records[c.name] for c in cells if records[c.name] is not None]
@@ -421,8 +418,9 @@ def add_cell_arguments(parser: argparse.ArgumentParser, *, default_scale: str = 
                         help="grid size: small (minutes on a CPU), medium, paper")
     parser.add_argument("--out", default=None,
                         help="output folder (default: results/<benchmark>/<scale>)")
-    parser.add_argument("--no-progress", dest="progress", action="store_false",
-                        help="no progress bar")
+    parser.add_argument("--no-progress", dest="progress", action="store_const", const="lines",
+                        default=True, help="plain progress lines (one per stage, at most one "
+                        "per ~10%% or 30 s) instead of bars, even at a terminal")
     parser.add_argument("--shard", type=_shard_argument, default=None, metavar="I/N",
                         help="run only the cells with grid index I modulo N (run N processes "
                              "with I = 0..N-1 to use N cores)")

@@ -75,7 +75,8 @@ def make_demos(
         seed (int): seeds the mode draws and the expert noise. Defaults to ``0``.
         path (path, optional): where the memory-mapped dataset is written; in memory
             when ``None``.
-        progress (bool): show a tqdm bar. Defaults to ``True``.
+        progress (bool or str): a bar at a terminal, log lines elsewhere (``"lines"``: always,
+            ``False``: none). Defaults to ``True``.
         **kwargs: forwarded to ``generate_demos`` (``tasks``, ``noise``, ``render``).
 
     Example:
@@ -336,7 +337,8 @@ def make_warmup(
             (see :class:`~torchrl_extoken.modules.BinnedChunkDistribution`).
         checkpoint_dir (path, optional): checkpoints ``warmup_<name>.pt`` there (and
             resume from them).
-        progress (bool): show tqdm bars. Defaults to ``True``.
+        progress (bool or str): bars at a terminal, log lines elsewhere (``"lines"``: always,
+            ``False``: none). Defaults to ``True``.
         early_stopping (int, optional): patience, in validations, of early stopping on
             the held-out BC loss (:func:`~torchrl_extoken.training.warmup`; ``steps`` is
             then the most it trains, and the best weights are kept). Held out: with
@@ -442,7 +444,8 @@ def argmax_mode_tokens(
     Keyword Args:
         n_init_states (int): train init states per task. Defaults to ``10``.
         seed (int): the evaluation seed. Defaults to ``0``.
-        progress (bool): show tqdm bars. Defaults to ``True``.
+        progress (bool or str): bars at a terminal, log lines elsewhere (``"lines"``: always,
+            ``False``: none). Defaults to ``True``.
         **kwargs: forwarded to :func:`~torchrl_extoken.evaluation.evaluate_tokens`
             (``tasks``, ``num_envs``, ``max_steps``); not ``split``.
 

@@ -275,7 +275,8 @@ def prepare_rl(
             cache on two cores (after one of them has made the demos and the book).
         path (path, optional): cache folder. It records the settings its demos and book
             came from (``prepare_rl.json``) and refuses other ones.
-        progress (bool): tqdm bars. Defaults to ``True``.
+        progress (bool or str): bars at a terminal, log lines elsewhere (``"lines"``: always,
+            ``False``: none). Defaults to ``True``.
         demo_modes (str): ``"sample"`` (default; one mode per train init state) or
             ``"all"`` (every feasible mode of each), see
             :func:`~torchrl_extoken.envs.generate_demos`.

@@ -59,12 +59,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm.auto import tqdm
 
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..envs.suites import get_suite
 from ..evaluation.rollout import evaluate, evaluate_tokens
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
+from ..progress import progress_bar
 from ..transforms import ResetPlan
 from ..utils import atomic_write_json
 from .grpo_collection import (
@@ -383,8 +383,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
                           keep_return_bounds=config.keep_return_bounds)
-    bar = tqdm(range(start, config.steps), initial=start, total=config.steps,
-               disable=not config.progress, desc=f"GRPO {config.suite}")
+    bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
+                       progress=config.progress, desc=f"GRPO {config.suite}")
     watchdog = WorkerWatchdog(
         _worker_processes(collector, env), what=f"{config.resolved_collector} worker",
         hint=("Rerun with the same config: it resumes from the last checkpoint in "

@@ -138,8 +138,9 @@ class GRPOConfig:
     """continue from out/checkpoint.pt when it exists"""
     logger: str = "csv"
     """csv or tensorboard (needs out)"""
-    progress: bool = True
-    """tqdm bar with success in its postfix"""
+    progress: bool | str = True
+    """a tqdm bar with success in its postfix at a terminal, plain lines in a log;
+    "lines": lines always; False: none (:func:`~torchrl_extoken.progress.progress_bar`)"""
 
     @classmethod
     def paper(cls, **overrides) -> GRPOConfig:

@@ -19,10 +19,10 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, INSTRUCTION_KEY
-from tqdm.auto import tqdm
 
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..objectives.bc import TokenBCLoss
+from ..progress import progress_bar
 from ..validation import MissingKeyError, TokenPolicy, check_index, check_int, check_one_of
 
 __all__ = ["LR_SCHEDULES", "WarmupResult", "chunk_dataset", "lr_at", "warmup"]
@@ -285,7 +285,8 @@ def warmup(
         resume (bool): continue from ``checkpoint`` when the file exists. Defaults to
             ``True``.
         log_every (int): steps between entries of the returned history. Defaults to ``10``.
-        progress (bool): show a tqdm bar. Defaults to ``True``.
+        progress (bool or str): a bar at a terminal, log lines elsewhere, ``"lines"``
+            or ``False`` (:func:`~torchrl_extoken.progress.progress_bar`). Defaults to ``True``.
         loss_module (TokenBCLoss, optional): a configured loss (e.g. other keys); built
             from ``policy`` when omitted.
         val_data (TensorDictBase, optional): held-out samples (e.g. from demos not in
@@ -378,7 +379,7 @@ def warmup(
 
     stopped = False
     policy.train()
-    bar = tqdm(range(start, steps), desc="warm-up SFT", disable=not progress, initial=start,
+    bar = progress_bar(range(start, steps), desc="warm-up SFT", progress=progress, initial=start,
                total=steps)
     for step in bar:
         batch = data[_batch_indices(step, n, batch_size, seed)]
