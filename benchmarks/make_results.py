@@ -139,6 +139,7 @@ class Context:
         self.results = results
         self.threshold, self.window, self.reference = threshold, window, reference
         self.written: list[Path] = []
+        self.headline: list[str] = []  # the README's results block
 
     def plot(self, fig: Figure, name: str) -> str:
         path = self.plots / name
@@ -309,7 +310,17 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
     lines += [f"Final eval success {final_of} (mean [95% t interval] over seeds):", ""]
     rows = [[str(m)] + [_ci([_result(c, "final_success") for c in groups[(m, b)]])
                         if (m, b) in groups else NA for b in budgets] for m in methods]
-    lines += _table(["method"] + [f"budget={b}" for b in budgets], rows)
+    table = _table(["method"] + [f"budget={b}" for b in budgets], rows)
+    lines += table
+    verdict = [line for line in lines if line.startswith(("**Verdict", "Secondary:"))]
+    st = cells[0]["settings"]
+    setting = (f"{st.get('suite')}, tasks {st.get('tasks') or 'all'}, K={st.get('K', 'n/a')}, "
+               f"{st.get('warmup_steps', 'n/a')} SFT steps, {st.get('steps', 'n/a')} RL steps")
+    ctx.headline = [f"`sample_efficiency` at scale `{cells[0]['scale']}` ({setting}; "
+                    f"{len(cells)} cells; from [benchmarks/RESULTS.md](benchmarks/RESULTS.md)):",
+                    "", *(x for v in verdict for x in (v, "")),
+                    f"Final eval success {final_of}, mean [95% t interval] over seeds:", "",
+                    *table, "", f"![sample efficiency](benchmarks/{ctx.plots_rel}/sample_efficiency.png)"]
     threshold, what = ctx.threshold, "set by --threshold"
     if threshold is None:
         # the paper's question: how many interactions does each method need to reach the
@@ -637,15 +648,39 @@ def render(records: list[dict], ctx: Context, results_label: str) -> str:
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
+DEFAULT_OUT = Path(__file__).parent / "RESULTS.md"
+HEADLINE_START, HEADLINE_END = "<!-- headline:start -->", "<!-- headline:end -->"
+
+
+def write_headline(readme: Path, lines: list[str]) -> None:
+    """Replaces the README's block between the headline markers (atomic; no markers: no-op)."""
+    if not readme.is_file():
+        return
+    text = readme.read_text()
+    if HEADLINE_START not in text or HEADLINE_END not in text:
+        return
+    head, rest = text.split(HEADLINE_START, 1)
+    _, tail = rest.split(HEADLINE_END, 1)
+    body = lines or ["No sample-efficiency records yet."]
+    new = head + HEADLINE_START + "\n" + "\n".join(body) + "\n" + HEADLINE_END + tail
+    if new != text:
+        atomic_write(readme, lambda tmp: Path(tmp).write_text(new))
+
+
 def main(argv=None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", default="results", help="folder searched for cells/*.json")
-    parser.add_argument("--out", default=str(Path(__file__).parent / "RESULTS.md"))
+    parser.add_argument("--out", default=str(DEFAULT_OUT))
     parser.add_argument("--threshold", type=float, default=None,
                         help="success level for interactions-to-threshold (default: the "
                              "reference method's final success at its largest budget)")
     parser.add_argument("--window", type=int, default=1,
                         help="trailing mean over this many evaluations before the threshold test")
+    parser.add_argument("--readme", default=None,
+                        help="README whose headline block (between the headline:start and "
+                             "headline:end comments) gets the sample-efficiency verdict and "
+                             "table (default: the repository's README when --out is the "
+                             "default RESULTS.md, else none)")
     parser.add_argument("--reference", default="grpo",
                         help="the sample-efficiency method the ratios compare against")
     args = parser.parse_args(argv)
@@ -660,6 +695,11 @@ def main(argv=None) -> Path:
             if png not in ctx.written and png.name.startswith(tuple(SECTIONS)):
                 png.unlink()
     atomic_write(out, lambda tmp: Path(tmp).write_text(page))
+    readme = args.readme
+    if readme is None and out.resolve() == DEFAULT_OUT.resolve():
+        readme = DEFAULT_OUT.parents[1] / "README.md"
+    if readme:
+        write_headline(Path(readme), ctx.headline)
     print(f"wrote {out} ({len(records)} cell records, {len(ctx.written)} plots)", file=sys.stderr)
     return out
 

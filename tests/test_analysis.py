@@ -483,6 +483,13 @@ def test_make_results_states_the_verdict_from_paired_final_evals(tmp_path, gain,
     assert f"ExToken@256 {word} GRPO@256" in verdict, verdict
     assert "| extoken@256 - grpo@256 |" in page and "| 3 | 100 |" in page
     assert "Secondary: interactions to reach grpo@512" in page
+    # the README's headline block carries the same verdict; the rest of the README stays
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n<!-- headline:start -->\nold\n<!-- headline:end -->\nafter\n")
+    make_results.main(["--results", str(results), "--out", str(out), "--readme", str(readme)])
+    text = readme.read_text()
+    assert verdict in text and "old" not in text and text.endswith("<!-- headline:end -->\nafter\n")
+    assert text.startswith("# x\n<!-- headline:start -->\n`sample_efficiency` at scale `medium`")
 
 
 def test_make_results_keeps_the_verdict_pending_until_every_seed_is_in(tmp_path):
