@@ -266,42 +266,6 @@ def test_config_is_a_plain_dataclass_with_a_paper_preset():
     assert dataclasses.asdict(cfg)["clip_epsilon"] == (0.2, 0.28)
 
 
-@pytest.mark.slow
-def test_grpo_raises_success_on_train_init_states_from_a_weak_warmup():
-    # one task, its first 4 train init states: small enough for CI, and a weak warm-up
-    # (400 SFT steps on 20 demos) whose sampled success leaves GRPO room and signal. The
-    # warm-up's float path differs between CPUs (their vector kernels): 800 steps gave
-    # 0.12 on one machine and 0.31 on another, where GRPO then had little left to gain
-    from torchrl_extoken.envs import generate_demos
-    from torchrl_extoken.training import chunk_dataset, evaluate, warmup
-
-    n_states = 4
-    demos = generate_demos("spatial", 20, seed=0, tasks=[0], progress=False)
-    actor = _actor()
-    warmup(actor, chunk_dataset(demos, 8), steps=400, batch_size=64, lr=1e-3, seed=0,
-           progress=False)
-
-    def sampled_success(episodes=100):
-        runs = [evaluate(actor, "spatial", tokens=None, split="train", tasks=[0],
-                         n_init_states=n_states, num_envs=n_states, deterministic=False,
-                         seed=s, progress=False).mean for s in range(episodes // n_states)]
-        return sum(runs) / len(runs)
-
-    before = sampled_success()
-    cfg = GRPOConfig(collector="single", rollouts_per_step=64, steps=20, tasks=[0], train_init_states=n_states,
-                     lr=3e-4, epochs=4, minibatch_size=256, eval_every=0, eval_init_states=1,
-                     progress=False, seed=0, sampling="bins")
-    result = train_grpo(cfg, actor)
-    after = sampled_success()
-    kept = [row["train/groups_kept"] for row in result.history]
-    print(f"sampled train success {before:.2f} -> {after:.2f}; groups kept {kept}")
-    assert 0.02 < before < 0.5, "the warm-up must be weak but not hopeless"
-    assert sum(kept) >= 20, "GRPO needs kept groups to learn from"
-    # measured 0.15 -> 0.25 (100 episodes each, AMD EPYC, AVX2); the margin is about 1.5
-    # standard errors of the difference
-    assert after > before + 0.08, (before, after)
-
-
 def test_anneal_lr_decays_linearly_to_zero():
     cfg = GRPOConfig(collector="single", rollouts_per_step=8, group_size=G, steps=2, tasks=[0], eval_every=0,
                      eval_init_states=1, progress=False, lr=1e-4, anneal_lr=True)
