@@ -257,7 +257,33 @@ def _verdict(groups: dict, ctx: Context) -> list[str]:
                   + f"; defined in {ok:.0%} of the bootstrap draws over seeds (> 1: ExToken "
                   "needs fewer).", ""]
     lines += _oracle_lines(groups, ctx)
+    lines += _diagnostics(groups)
     return lines
+
+
+def _tail_mean(values, n: int = 10):
+    values = [v for v in (values or []) if v is not None]
+    return float(np.mean(values[-n:])) if values else None
+
+
+def _diagnostics(groups: dict) -> list[str]:
+    """What the records say about why a method leads or trails: per (method, budget)."""
+    rows = []
+    for (m, b), group in groups.items():
+        res = [c["result"] for c in group]
+        entropy = [_tail_mean(r.get("selector_history", {}).get("train/token_entropy"))
+                   for r in res]
+        rows.append([f"{m}@{b}", str(len(group)),
+                     _ci([_tail_mean(r.get("groups_kept")) for r in res], 1),
+                     _ci([_tail_mean(r.get("train_success")) for r in res]),
+                     _ci([r.get("initial_success") for r in res]),
+                     _ci([r["curve"]["success"][-1] for r in res]),
+                     _ci(entropy) if any(e is not None for e in entropy) else NA])
+    return ["Diagnostics (mean [95% t] over seeds; the last 10 RL steps for groups kept of "
+            "B/8, sampled train success and the token draw's entropy in nats; the periodic "
+            "eval at the start and the end):", "",
+            *_table(["cell", "seeds", "groups kept", "sampled success", "eval start",
+                     "eval end", "token entropy"], rows), ""]
 
 
 def _oracle_lines(groups: dict, ctx: Context) -> list[str]:
