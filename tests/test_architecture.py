@@ -10,19 +10,21 @@ import torchrl_extoken
 ROOT = Path(torchrl_extoken.__file__).parent
 
 # what each top-level unit may import (docs/ARCHITECTURE.md, "Layers")
+_BASE = {"utils", "validation", "progress"}  # layer 0: importable by every layer
 ALLOWED = {
     "utils": set(),
     "validation": set(),
-    "envs": {"utils", "validation"},
-    "transforms": {"utils", "validation"},
-    "tokens": {"utils", "validation", "envs"},
-    "modules": {"utils", "validation", "transforms"},
-    "objectives": {"utils", "validation", "modules"},
-    "checkpoint": {"utils", "validation", "tokens"},
-    "evaluation": {"utils", "validation", "envs", "transforms", "tokens"},
-    "analysis": {"utils", "validation", "envs", "transforms", "tokens", "modules", "evaluation"},
-    "training": {"utils", "validation", "envs", "transforms", "tokens", "modules", "objectives",
-                 "checkpoint", "evaluation", "analysis"},
+    "progress": set(),
+    "envs": _BASE,
+    "transforms": _BASE,
+    "tokens": _BASE | {"envs"},
+    "modules": _BASE | {"transforms"},
+    "objectives": _BASE | {"modules"},
+    "checkpoint": _BASE | {"tokens"},
+    "evaluation": _BASE | {"envs", "transforms", "tokens"},
+    "analysis": _BASE | {"envs", "transforms", "tokens", "modules", "evaluation"},
+    "training": _BASE | {"envs", "transforms", "tokens", "modules", "objectives",
+                         "checkpoint", "evaluation", "analysis"},
 }
 
 
