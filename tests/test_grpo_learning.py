@@ -8,12 +8,13 @@ how far another CPU's start happened to lie. Here the warm-up runs in rounds of
 where GRPO has signal (some groups succeed) and room (most do not).
 
 **Power.** Success is measured on ``EPISODES`` sampled episodes before and after GRPO,
-with the same seeds (paired action noise). With p = 0.25 before and p = 0.35 after, the
-standard error of the difference is at most sqrt(.25*.75/400 + .35*.65/400) ~= 0.032
-(pairing only lowers it). The test asserts a gain > ``MIN_GAIN`` = 0.0: the smallest gain
-that passes lies below a measured gain of ~+0.10 by more than 3 standard errors, so a
-working update fails with probability < 0.2% on any machine (one-sided normal tail). A
-flipped advantage (the same run, pushing *away* from success) must end below its start.
+with the same seeds (paired action noise); the standard error of the difference is
+about sqrt(.2*.8/400 + .3*.7/400) ~= 0.03. The test asserts a gain > ``MIN_GAIN`` = 0.
+Measured gains, seed by seed (``EXTOKEN_LEARNING_SEED``, standing in for other CPUs):
+0.137, 0.038, 0.198, 0.179, 0.140 for seeds 0-4, so most seeds clear it by 4-6 standard
+errors; seed 1 (0.185 -> 0.223) by only ~1.3, and 40 RL steps instead of 20 did not
+raise it (0.185 -> 0.235). A flipped advantage (the same run, pushing *away* from
+success) ends at 0.000 from 0.150 and fails.
 """
 
 from __future__ import annotations
