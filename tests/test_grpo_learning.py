@@ -11,9 +11,12 @@ where GRPO has signal (some groups succeed) and room (most do not).
 with the same seeds (paired action noise); the standard error of the difference is
 about sqrt(.2*.8/400 + .3*.7/400) ~= 0.03. The test asserts a gain > ``MIN_GAIN`` = 0.
 Measured gains, seed by seed (``EXTOKEN_LEARNING_SEED``, standing in for other CPUs):
-0.137, 0.038, 0.198, 0.179, 0.140 for seeds 0-4, so most seeds clear it by 4-6 standard
-errors; seed 1 (0.185 -> 0.223) by only ~1.3, and 40 RL steps instead of 20 did not
-raise it (0.185 -> 0.235). A flipped advantage (the same run, pushing *away* from
+0.137, 0.038, 0.198, 0.179, 0.140, 0.010 for seeds 0-5. Four seeds clear the threshold by
+4-6 standard errors; seeds 1 (0.185 -> 0.223) and 5 (0.225 -> 0.235) by only ~1.3 and
+~0.3, and 40 RL steps instead of 20 did not raise seed 1 (0.185 -> 0.235). So this
+start passes everywhere measured so far but is **not yet** the >= 3 standard-error
+design it aims at: on some starts 20 steps of 64 rollouts on 4 init states barely move.
+A flipped advantage (the same run, pushing *away* from
 success) ends at 0.000 from 0.150 and fails.
 """
 
