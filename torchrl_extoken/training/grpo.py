@@ -178,10 +178,6 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
     return row
 
 
-def _evaluate(actor, config: GRPOConfig, step: int, selector=None):
-    return evaluate_run(actor, config, selector=selector, step=step)
-
-
 def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
     tokens = selector if config.tokens == "selector" else config.tokens
     return evaluate(actor, config.suite, tokens=tokens, split="eval",
@@ -372,7 +368,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
 
     if not evals:
         t0 = time.perf_counter()
-        evals.append({**_evaluate(actor, config, 0, selector), "interactions": 0})
+        evals.append({**evaluate_run(actor, config, selector=selector, step=0), "interactions": 0})
         wall["eval"] += time.perf_counter() - t0
         _log(logger, {"eval/success": evals[-1]["success"]}, 0)
 
@@ -448,7 +444,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 if (config.eval_every and (step + 1) % config.eval_every == 0) or \
                         step + 1 == config.steps:
                     t0 = time.perf_counter()
-                    evals.append({**_evaluate(actor, config, step + 1, selector),
+                    evals.append({**evaluate_run(actor, config, selector=selector, step=step + 1),
                                   "interactions": int(interactions)})
                     row["time/eval"] = time.perf_counter() - t0
                     row["eval/success"] = evals[-1]["success"]
