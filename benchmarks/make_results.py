@@ -181,6 +181,16 @@ PRE_REGISTERED = [
 PRIMARY = ("extoken", 256)
 REFERENCES = (("grpo", 256), ("grpo", 512))
 PRIMARY_SEEDS = 3
+#: the design changes #19 asks for when ExToken trails at 256, each fixed before its
+#: cells ran (benchmarks/sample_efficiency.py's docstring) and judged by the same rule
+#: against the references and against ExToken@256 as it was
+DESIGN_CHANGES = {("extoken_per_rollout", 256): (
+    "**Design change, fixed before its cells ran**: after seeds 0 and 1 of the primary "
+    "cells (ExToken@256 level with GRPO@256 and behind GRPO@512, keeping fewer GRPO groups "
+    "than GRPO), `extoken_per_rollout` gives each rollout its own selector token "
+    "(`token_assignment=\"per_rollout\"`, every other setting the recipe's). It is judged by "
+    "the primary rule: paired final success against GRPO@256, GRPO@512 and ExToken@256, "
+    "seeds 0, 1, 2.")}
 
 
 def _final_episodes(cell: dict) -> np.ndarray:
@@ -218,34 +228,50 @@ def _interactions_ratio_of(ext: list[dict], ref: list[dict], window: int):
                               interactions_to_threshold(ex, ey, threshold, window=window))
 
 
-def _verdict(groups: dict, ctx: Context) -> list[str]:
-    lines = ["### The verdict", "", *PRE_REGISTERED, ""]
-    primary_cells = {k: [c for c in groups.get(k, []) if "final" in c["result"]]
-                     for k in (PRIMARY, *REFERENCES)}
-    have = {k: len(v) for k, v in primary_cells.items()}
-    rows, parts = [], []
-    for ref in REFERENCES:
-        pair = _paired(groups, PRIMARY, ref)
+def _label(key) -> str:
+    name = {"extoken": "ExToken", "grpo": "GRPO"}.get(key[0], f"`{key[0]}`")
+    return f"{name}@{key[1]}"
+
+
+def _paired_verdict(groups: dict, subject, references, title: str) -> list[str]:
+    """The paired-difference table of ``subject`` against each reference, and its verdict
+    sentence once every cell has :data:`PRIMARY_SEEDS` seeds (else "pending")."""
+    have = {k: sum("final" in c["result"] for c in groups.get(k, []))
+            for k in (subject, *references)}
+    lines, rows, parts = [], [], []
+    for ref in references:
+        pair = _paired(groups, subject, ref)
         if pair is None:
             continue
         m = paired_bootstrap(*pair)
         parts.append((ref, m))
-        rows.append([f"{PRIMARY[0]}@{PRIMARY[1]} - {ref[0]}@{ref[1]}",
+        rows.append([f"{subject[0]}@{subject[1]} - {ref[0]}@{ref[1]}",
                      f"{_f(pair[0].mean())} - {_f(pair[1].mean())}",
                      f"{m.mean:+.3f} [{m.lo:+.3f}, {m.hi:+.3f}]", str(m.n), str(pair[0].shape[1])])
     if rows:
         lines += _table(["paired difference", "success", "mean [95% bootstrap]", "seeds",
                          "states per seed"], rows) + [""]
-    complete = all(n >= PRIMARY_SEEDS for n in have.values())
-    if complete and len(parts) == len(REFERENCES):
-        said = " and ".join(f"{_word(m)} {r[0].upper()}@{r[1]} ({m.mean:+.3f} "
+    if all(n >= PRIMARY_SEEDS for n in have.values()) and len(parts) == len(references):
+        said = " and ".join(f"{_word(m)} {_label(r)} ({m.mean:+.3f} "
                             f"[{m.lo:+.3f}, {m.hi:+.3f}])" for r, m in parts)
-        lines += [f"**Verdict: ExToken@256 {said}** in final success on the 500 paired eval "
-                  f"states, {PRIMARY_SEEDS} seeds.", ""]
+        lines += [f"**{title}: {_label(subject)} {said}** in final success on the 500 paired "
+                  f"eval states, {PRIMARY_SEEDS} seeds.", ""]
     else:
-        lines += ["**Verdict pending**: cells with a final paired eval so far: "
+        lines += [f"**{title} pending**: cells with a final paired eval so far: "
                   + ", ".join(f"{k[0]}@{k[1]} {n}/{PRIMARY_SEEDS}" for k, n in have.items())
                   + ".", ""]
+    return lines
+
+
+def _verdict(groups: dict, ctx: Context) -> list[str]:
+    lines = ["### The verdict", "", *PRE_REGISTERED, ""]
+    primary_cells = {k: [c for c in groups.get(k, []) if "final" in c["result"]]
+                     for k in (PRIMARY, *REFERENCES)}
+    lines += _paired_verdict(groups, PRIMARY, REFERENCES, "Verdict")
+    for key, rule in DESIGN_CHANGES.items():
+        if groups.get(key):
+            lines += [rule, "", *_paired_verdict(groups, key, (*REFERENCES, PRIMARY),
+                                                 "Design change")]
     ext, ref = primary_cells[PRIMARY], primary_cells[REFERENCES[-1]]
     if ext and ref:
         point, lo, hi, ok = bootstrap_seeds(
@@ -338,7 +364,8 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
                         if (m, b) in groups else NA for b in budgets] for m in methods]
     table = _table(["method"] + [f"budget={b}" for b in budgets], rows)
     lines += table
-    verdict = [line for line in lines if line.startswith(("**Verdict", "Secondary:"))]
+    verdict = [line for line in lines
+               if line.startswith(("**Verdict", "Secondary:", "**Design change:"))]
     st = cells[0]["settings"]
     setting = (f"{st.get('suite')}, tasks {st.get('tasks') or 'all'}, K={st.get('K', 'n/a')}, "
                f"{st.get('warmup_steps', 'n/a')} SFT steps, {st.get('steps', 'n/a')} RL steps")

@@ -19,6 +19,17 @@ the selector's argmax token, ``uniform`` with a uniform token per episode).
   SFT and selector), so the spread over seeds includes SFT variance; the eval states are
   the eval split's first 50 per task. None of these is tuned after the numbers.
 
+**The design change, fixed before its cells ran** (#19: "if ExToken trails GRPO at 256,
+try a design change and rerun the 256 column"). After seeds 0 and 1 of the primary cells,
+ExToken@256 was level with GRPO@256 (+0.003 [-0.040, +0.044]) and behind GRPO@512
+(-0.033 [-0.070, +0.004]); its records showed fewer GRPO groups kept (~12 of 32 a step
+against ~19 for GRPO@256), because one token per group makes a group's rollouts follow
+one mode and succeed or fail together. The change: ``extoken_per_rollout``, ExToken with
+one selector token per *rollout* (``token_assignment="per_rollout"``, every other setting
+the recipe's). It is judged by the same rule as the primary comparison: paired final
+success of extoken_per_rollout@256 against GRPO@256, GRPO@512 and ExToken@256, seeds
+0, 1, 2, the same 500 eval states.
+
 Each cell (method x budget x seed) writes ``<out>/cells/<name>.json`` as soon as it
 finishes (``recipes.cells``); a rerun skips finished cells, and a cut cell resumes from
 its own GRPO checkpoint. ``benchmarks/make_results.py`` turns the cells into
@@ -71,6 +82,9 @@ BENCHMARK = "sample_efficiency"
 METHODS = ["grpo", "uniform", "extoken"]
 #: modes whose tokens come from the selector
 SELECTOR_METHODS = ("extoken", "selector_only")
+#: design changes tried on the medium grid: method -> (the training mode it runs, the
+#: GRPOConfig fields it changes from the recipe's)
+DESIGN_CHANGES = {"extoken_per_rollout": ("extoken", dict(token_assignment="per_rollout"))}
 
 _RECIPE_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=RECIPE_WARMUP_STEPS)
 
@@ -83,7 +97,8 @@ SCALES = {
     "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budgets=[64, 128, 256], steps=20,
                   seeds=[0, 1, 2], eval_every=5, eval_init_states=40, demos_per_task=50,
                   warmup_steps=3000, K=6),
-    "medium": dict(suite="spatial", **_RECIPE_START, methods=[*METHODS, "selector_only"],
+    "medium": dict(suite="spatial", **_RECIPE_START,
+                   methods=[*METHODS, "selector_only", *DESIGN_CHANGES],
                    budgets=[128, 256, 512], steps=40, seeds=[0, 1, 2], eval_every=10,
                    eval_init_states=20, final_eval_init_states=50, warmup_seed="rl_seed",
                    selector_only_budgets=[256], oracle_budgets=[256]),
@@ -95,8 +110,10 @@ SCALES = {
 
 #: the run order of the medium and paper grids: the primary comparison's cells first
 #: (ExToken@256, GRPO@256, GRPO@512 for every seed), then the rest of the 256 column,
-#: then the 128 column, then the rest of the 512 column
+#: then the design change at 256, then the rest of the 256 column, then the 128 column,
+#: then the rest of the 512 column
 _TIERS = [{("extoken", 256): 0, ("grpo", 256): 1, ("grpo", 512): 2},
+          {("extoken_per_rollout", 256): 0},
           {("uniform", 256): 0, ("selector_only", 256): 1},
           {("grpo", 128): 0, ("extoken", 128): 1, ("uniform", 128): 2},
           {("extoken", 512): 0, ("uniform", 512): 1}]
@@ -118,7 +135,10 @@ def make_grid(scale: str, spec: dict | None = None) -> Grid:
     only = s.get("selector_only_budgets")
 
     def where(p):
-        return p["method"] != "selector_only" or only is None or p["budget"] in only
+        # selector_only and the design changes run only in the 256 column
+        if p["method"] == "selector_only" or p["method"] in DESIGN_CHANGES:
+            return only is None or p["budget"] in only
+        return True
 
     return Grid(BENCHMARK, {"method": methods, "budget": s["budgets"], "seed": s["seeds"]},
                 {**settings, "grpo": RECIPE_GRPO}, where=where,
@@ -150,15 +170,15 @@ def make_cell_fn(out, progress: bool):
         if seed not in starts:
             starts[seed] = load_start(s, seed, out, progress)
         start = starts[seed]
-        oracle = p["method"] in SELECTOR_METHODS and p["budget"] in s.get("oracle_budgets", [])
+        mode, changes = DESIGN_CHANGES.get(p["method"], (p["method"], {}))
+        oracle = mode in SELECTOR_METHODS and p["budget"] in s.get("oracle_budgets", [])
         config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["steps"],
                             rollouts_per_step=p["budget"], eval_every=s["eval_every"],
                             eval_init_states=s["eval_init_states"], seed=cell.seed,
                             out=str(cell.scratch), progress=progress, eval_oracle=oracle,
                             collector="single",  # one process per cell, one cell per core
-                            **s["grpo"])
-        result, actor, selector = run_mode(p["method"], start.warmup, config,
-                                           selector=start.selector)
+                            **{**s["grpo"], **changes})
+        result, actor, selector = run_mode(mode, start.warmup, config, selector=start.selector)
         evals = result.evals
         record = {
             "final_success": evals[-1]["success"],
@@ -169,6 +189,8 @@ def make_cell_fn(out, progress: bool):
             "wall_time": result.wall_time,
             "selector_warmup_accuracy": start.selector_warmup.train_accuracy,
             "warmup_seed": seed,
+            "mode": mode,
+            "design_change": changes,
         }
         selector_keys = [k for k in ("train/token_entropy", "selector/mean_reward",
                                      "selector/entropy", "selector/num_records")
@@ -183,10 +205,10 @@ def make_cell_fn(out, progress: bool):
                                       "token_success": [e["token_success"] for e in evals]}
         if s.get("final_eval_init_states"):
             # all eval states, the same for every method: the paired primary comparison
-            final = evaluate_run(actor, dataclasses.replace(config, **MODE_SETTINGS[p["method"]]),
+            final = evaluate_run(actor, dataclasses.replace(config, **MODE_SETTINGS[mode]),
                                  selector=selector, step=s["steps"],
                                  n_init_states=s["final_eval_init_states"], episodes=True,
-                                 oracle=p["method"] in SELECTOR_METHODS)
+                                 oracle=mode in SELECTOR_METHODS)
             record["final"] = final
             record["final_success"] = final["success"]
         return record

@@ -449,10 +449,15 @@ def test_paired_bootstrap_covers_a_known_difference_and_checks_its_input():
     assert point is None and lo is None and ok == 0.0
 
 
-def _verdict_grid(results: Path, ext_gain: float, seeds=(0, 1, 2)) -> None:
+def _verdict_grid(results: Path, ext_gain: float, seeds=(0, 1, 2), design_gain=None) -> None:
     """sample_efficiency cells with final paired evals: extoken@256 succeeds on a fraction
-    ``0.5 + ext_gain`` of 100 states, grpo@256 on 0.5, grpo@512 on 0.6."""
+    ``0.5 + ext_gain`` of 100 states, grpo@256 on 0.5, grpo@512 on 0.6 (and, with
+    ``design_gain``, the design change extoken_per_rollout@256 on ``0.5 + design_gain``)."""
     p_of = {("extoken", 256): 0.5 + ext_gain, ("grpo", 256): 0.5, ("grpo", 512): 0.6}
+    methods = ["grpo", "extoken"]
+    if design_gain is not None:
+        p_of[("extoken_per_rollout", 256)] = 0.5 + design_gain
+        methods.append("extoken_per_rollout")
 
     def cell(c):
         p = p_of[(c.params["method"], c.params["budget"])]
@@ -464,7 +469,7 @@ def _verdict_grid(results: Path, ext_gain: float, seeds=(0, 1, 2)) -> None:
                 "final": {"success": float(states.mean()),
                           "episodes": {"success": states.tolist()}}}
 
-    grid = Grid("sample_efficiency", {"method": ["grpo", "extoken"], "budget": [256, 512],
+    grid = Grid("sample_efficiency", {"method": methods, "budget": [256, 512],
                                       "seed": list(seeds)},
                 where=lambda p: p["method"] == "grpo" or p["budget"] == 256)
     run_cells(grid, cell, results / "se" / "medium", scale="medium", progress=False)
@@ -490,6 +495,26 @@ def test_make_results_states_the_verdict_from_paired_final_evals(tmp_path, gain,
     text = readme.read_text()
     assert verdict in text and "old" not in text and text.endswith("<!-- headline:end -->\nafter\n")
     assert text.startswith("# x\n<!-- headline:start -->\n`sample_efficiency` at scale `medium`")
+
+
+def test_make_results_judges_the_design_change_by_the_primary_rule(tmp_path):
+    """The design change's cells get their own paired rows, against both GRPO references
+    and ExToken@256 as it was, and their own verdict sentence in the README headline."""
+    make_results = _make_results()
+    results = tmp_path / "results"
+    _verdict_grid(results, -0.3, design_gain=0.4)
+    out, readme = tmp_path / "RESULTS.md", tmp_path / "README.md"
+    readme.write_text("<!-- headline:start -->\n<!-- headline:end -->\n")
+    make_results.main(["--results", str(results), "--out", str(out), "--readme", str(readme)])
+    page = out.read_text()
+    assert "Design change, fixed before its cells ran" in page
+    for ref in ("grpo@256", "grpo@512", "extoken@256"):
+        assert f"| extoken_per_rollout@256 - {ref} |" in page
+    design = next(line for line in page.splitlines() if line.startswith("**Design change:"))
+    assert "`extoken_per_rollout`@256 beats GRPO@256" in design
+    assert "beats ExToken@256" in design
+    assert "ExToken@256 trails GRPO@256" in page  # the primary verdict is unchanged by it
+    assert design in readme.read_text()
 
 
 def test_make_results_keeps_the_verdict_pending_until_every_seed_is_in(tmp_path):

@@ -42,3 +42,32 @@ def test_sample_efficiency_cells_respect_budgets_and_resume(tmp_path, load_bench
     assert "sample_efficiency" in text.lower() or "sample efficiency" in text.lower()
     for rec in records:
         json.dumps(rec)  # JSON-ready
+
+
+def test_medium_grid_runs_the_design_change_only_at_256_right_after_the_primary_cells(
+        tmp_path, load_benchmark):
+    bench = load_benchmark("sample_efficiency")
+    cells = bench.make_grid("medium").cells("medium", tmp_path)
+    keys = [(c.params["method"], c.params["budget"]) for c in cells]
+    assert len(cells) == 3 * 3 * 3 + 3 + 3  # + selector_only and the design change at 256
+    assert {b for m, b in keys if m in ("selector_only", *bench.DESIGN_CHANGES)} == {256}
+    primary = {("extoken", 256), ("grpo", 256), ("grpo", 512)}
+    assert set(keys[:9]) == primary and keys[9:12] == [("extoken_per_rollout", 256)] * 3
+    mode, changes = bench.DESIGN_CHANGES["extoken_per_rollout"]
+    assert mode == "extoken" and changes == {"token_assignment": "per_rollout"}
+
+
+def test_design_change_cell_trains_with_per_rollout_tokens_and_a_paired_final_eval(
+        tmp_path, load_benchmark):
+    bench = load_benchmark("sample_efficiency")
+    from torchrl_extoken.recipes import run_cells
+
+    spec = {**TINY, "methods": ["extoken_per_rollout"], "budgets": [16], "seeds": [0],
+            "final_eval_init_states": 2, "oracle_budgets": [16]}
+    grid = bench.make_grid("small", spec=spec)
+    [rec] = run_cells(grid, bench.make_cell_fn(tmp_path, False), tmp_path, scale="small",
+                      argv=["tiny"], progress=False)
+    res = rec["result"]
+    assert res["mode"] == "extoken" and res["design_change"] == {"token_assignment": "per_rollout"}
+    assert len(res["final"]["episodes"]["success"][0]) == 2  # one task x 2 eval states
+    assert "oracle" in res["final"] and len(res["oracle_curve"]["steps"]) == 3
