@@ -278,9 +278,12 @@ def _verdict(groups: dict, ctx: Context) -> list[str]:
             lambda e, r: _interactions_ratio_of(e, r, ctx.window), [ext, ref])
         lines += [f"Secondary: interactions to reach {REFERENCES[-1][0]}@{REFERENCES[-1][1]}'s "
                   f"final success (its seed-mean curve), its interactions over "
-                  f"{PRIMARY[0]}@{PRIMARY[1]}'s: {_f(point, 2) if point is not None else 'not reached'}"
-                  + (f" [{_f(lo, 2)}, {_f(hi, 2)}]" if lo is not None else " (interval undefined)")
-                  + f"; defined in {ok:.0%} of the bootstrap draws over seeds (> 1: ExToken "
+                  f"{PRIMARY[0]}@{PRIMARY[1]}'s: "
+                  + (f"{_f(point, 2)}" + (f" [{_f(lo, 2)}, {_f(hi, 2)}]" if lo is not None
+                                          else " (interval undefined)")
+                     if point is not None else
+                     f"not reached ({_label(PRIMARY)}'s seed-mean curve never reaches it)")
+                  + f"; reached in {ok:.0%} of the bootstrap draws over seeds (> 1: ExToken "
                   "needs fewer).", ""]
     lines += _oracle_lines(groups, ctx)
     lines += _diagnostics(groups)
