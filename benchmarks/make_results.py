@@ -263,28 +263,34 @@ def _paired_verdict(groups: dict, subject, references, title: str) -> list[str]:
     return lines
 
 
+def _secondary(groups: dict, subject, ctx: Context) -> list[str]:
+    """Interactions to reach the last reference's final success, its over ``subject``'s."""
+    ref_key = REFERENCES[-1]
+    sub = [c for c in groups.get(subject, []) if "final" in c["result"]]
+    ref = [c for c in groups.get(ref_key, []) if "final" in c["result"]]
+    if not (sub and ref):
+        return []
+    point, lo, hi, ok = bootstrap_seeds(
+        lambda e, r: _interactions_ratio_of(e, r, ctx.window), [sub, ref])
+    return [f"Secondary: interactions to reach {ref_key[0]}@{ref_key[1]}'s final success (its "
+            f"seed-mean curve), its interactions over {subject[0]}@{subject[1]}'s: "
+            + (f"{_f(point, 2)}" + (f" [{_f(lo, 2)}, {_f(hi, 2)}]" if lo is not None
+                                    else " (interval undefined)")
+               if point is not None else
+               f"not reached ({_label(subject)}'s seed-mean curve never reaches it)")
+            + f"; reached in {ok:.0%} of the bootstrap draws over seeds (> 1: "
+            f"{_label(subject)} needs fewer).", ""]
+
+
 def _verdict(groups: dict, ctx: Context) -> list[str]:
     lines = ["### The verdict", "", *PRE_REGISTERED, ""]
-    primary_cells = {k: [c for c in groups.get(k, []) if "final" in c["result"]]
-                     for k in (PRIMARY, *REFERENCES)}
     lines += _paired_verdict(groups, PRIMARY, REFERENCES, "Verdict")
+    lines += _secondary(groups, PRIMARY, ctx)
     for key, rule in DESIGN_CHANGES.items():
         if groups.get(key):
             lines += [rule, "", *_paired_verdict(groups, key, (*REFERENCES, PRIMARY),
-                                                 "Design change")]
-    ext, ref = primary_cells[PRIMARY], primary_cells[REFERENCES[-1]]
-    if ext and ref:
-        point, lo, hi, ok = bootstrap_seeds(
-            lambda e, r: _interactions_ratio_of(e, r, ctx.window), [ext, ref])
-        lines += [f"Secondary: interactions to reach {REFERENCES[-1][0]}@{REFERENCES[-1][1]}'s "
-                  f"final success (its seed-mean curve), its interactions over "
-                  f"{PRIMARY[0]}@{PRIMARY[1]}'s: "
-                  + (f"{_f(point, 2)}" + (f" [{_f(lo, 2)}, {_f(hi, 2)}]" if lo is not None
-                                          else " (interval undefined)")
-                     if point is not None else
-                     f"not reached ({_label(PRIMARY)}'s seed-mean curve never reaches it)")
-                  + f"; reached in {ok:.0%} of the bootstrap draws over seeds (> 1: ExToken "
-                  "needs fewer).", ""]
+                                                 "Design change"),
+                      *_secondary(groups, key, ctx)]
     lines += _oracle_lines(groups, ctx)
     lines += _diagnostics(groups)
     return lines

@@ -326,5 +326,8 @@ def bootstrap_seeds(stat, groups: Sequence[Sequence], *, confidence: float = 0.9
     if defined < 0.5:
         return (None if point is None else float(point)), None, None, defined
     tail = (1 - confidence) / 2
-    lo, hi = np.quantile(values, [tail, 1 - tail])
+    # an infinite draw (a ratio against 0 interactions) would make an interpolated
+    # quantile inf - inf = nan: take the draws themselves then
+    method = "inverted_cdf" if np.isinf(values).any() else "linear"
+    lo, hi = np.quantile(values, [tail, 1 - tail], method=method)
     return (None if point is None else float(point)), float(lo), float(hi), defined
