@@ -8,7 +8,8 @@ For each collection setup, at the same batch size B (sub-envs = rollouts per ste
   ClipPPOLoss update (every group kept, so the update is as large as it gets);
 * the ratio of collection env-steps/s to the bare env's;
 * peak RSS of the setup's process (each setup runs in a fresh process; its worker
-  processes' peak is added for the multi-process setups).
+  processes' peak is added for the multi-process setups; Ray's actors are not this
+  process's children, so for ``ray`` it is the trainer's alone).
 
 The "single", "parallel" and "multisync" setups read the task id; "strings" is "single"
 with the per-sub-env instruction strings a hashed-instruction policy needs. The
@@ -24,6 +25,9 @@ B = 512 <= 30 s on 2 cores, peak RSS < 4 GiB. Writes ``results/grpo_step.json`` 
 Usage::
 
     python benchmarks/grpo_step.py [--B 512] [--setups single,parallel,multisync,strings]
+    # Ray against MultiSync in one run (the [ray] extra)
+    python benchmarks/grpo_step.py --setups multisync,ray,extoken_multisync,extoken_ray \
+        --out results/grpo_step_ray.json
 """
 
 from __future__ import annotations
@@ -153,6 +157,9 @@ SETUPS = {
     "multisync": dict(collector="multisync", instruction="task_id"),
     "extoken_single": dict(collector="single", instruction="task_id", tokens="selector"),
     "extoken_multisync": dict(collector="multisync", instruction="task_id", tokens="selector"),
+    # needs the [ray] extra: a local Ray instance, 2 remote TorchRL collectors
+    "ray": dict(collector="ray", instruction="task_id"),
+    "extoken_ray": dict(collector="ray", instruction="task_id", tokens="selector"),
 }
 
 

@@ -199,7 +199,7 @@ def test_reference_kl_is_zero_at_the_start_and_grows():
         (dict(group_size=1, rollouts_per_step=8), "group_size"),
         (dict(temperature=0.0), "temperature"),
         (dict(tokens="selectorr"), "tokens"),
-        (dict(collector="ray"), "collector"),
+        (dict(collector="slurm"), "collector"),
         (dict(suite="spatail"), "spatail"),
         (dict(train_init_states=0), "train_init_states"),
         (dict(sampling="beta"), "sampling must be one of"),

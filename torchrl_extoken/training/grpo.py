@@ -407,7 +407,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                     batch = next(iterator)
                 row["time/collect"] = time.perf_counter() - t0
                 batch = batch.reshape(-1)
-                if config.resolved_collector == "multisync":
+                if config.resolved_collector in ("multisync", "ray"):
                     batch = canonical_order(batch)  # workers' arrival order varies
                 summary = trajectory_summary(batch)
                 interactions += int(summary["env_steps"].sum())

@@ -144,8 +144,8 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
     with the weights of that step.
 
     Args:
-        config (GRPOConfig): ``collector`` picks one process, ``ParallelEnv`` or
-            ``MultiSyncCollector``.
+        config (GRPOConfig): ``collector`` picks one process, ``ParallelEnv``,
+            ``MultiSyncCollector`` or Ray (:mod:`~torchrl_extoken.training.ray_collection`).
         actor: the policy.
 
     Keyword Args:
@@ -158,7 +158,7 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
 
     Returns:
         ``(collector, env)``: ``env`` is the env of this process (``None`` for
-        ``multisync``, whose envs live in the workers).
+        ``multisync`` and ``ray``, whose envs live in the workers).
 
     Examples:
         >>> from torchrl_extoken.modules import ExTokenActor
@@ -183,6 +183,11 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
     common = dict(total_frames=-1, trajs_per_batch=B, traj_format="cat",
                   reset_at_each_iter=True)
     kind = config.resolved_collector
+    if kind == "ray":
+        from .ray_collection import make_ray_collector
+
+        return make_ray_collector(config, actor, plan=plan,
+                                  frames_per_worker=frames // config.num_workers), None
     if kind == "multisync":
         fns = grpo_env_factories(config, actor, plan=plan)
         collector = MultiSyncCollector(

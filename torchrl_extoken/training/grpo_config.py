@@ -10,7 +10,7 @@ from ..validation import check_fraction
 
 __all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS"]
 
-COLLECTORS = ("auto", "single", "parallel", "multisync")
+COLLECTORS = ("auto", "single", "parallel", "multisync", "ray")
 #: where the tokens (and, with them, the init states) of a step are drawn
 TOKEN_DRAWS = ("planned", "at_reset")
 
@@ -124,10 +124,16 @@ class GRPOConfig:
     collector: str = "auto"
     """auto (default): multisync where it applies (the fastest on 2 cores), else single;
     multisync: MultiSyncCollector(num_workers); single: one batched env in this process;
-    parallel: ParallelEnv(num_workers). All are reproducible run to run and on resume.
-    With token_draw="planned" every mode runs on every collector."""
+    parallel: ParallelEnv(num_workers); ray: num_workers remote TorchRL collectors on Ray
+    (TorchRL's RayCollector, needs the [ray] extra; see ray_address). All are
+    reproducible run to run and on resume. With token_draw="planned" every mode runs on
+    every collector."""
     num_workers: int = 2
-    """worker processes for the parallel and multisync collectors"""
+    """worker processes for the parallel and multisync collectors, remote collectors for ray"""
+    ray_address: str | None = None
+    """collector="ray": the cluster to join (ray.init(address=...), e.g. "auto" or
+    "ray://head:10001"); None: the Ray instance this process already joined, else a
+    local one with num_workers CPUs"""
     seed: int = 0
     """seeds the init states, the tokens and the action sampling of every step"""
     out: str | None = None
@@ -206,10 +212,11 @@ class GRPOConfig:
                              "policy), got tokens=None.")
         if self.tokens == "selector":
             if self.token_draw == "at_reset":
-                if self.resolved_collector == "multisync":
+                if self.resolved_collector in ("multisync", "ray"):
                     raise ValueError(
                         "tokens='selector' with token_draw='at_reset' draws on the outer env, "
-                        "in this process: collector='multisync' cannot honour it (its workers "
+                        f"in this process: collector={self.resolved_collector!r} cannot honour "
+                        "it (its workers "
                         "would hold stale selector weights). Use token_draw='planned', or "
                         "collector='single' or 'parallel'.")
                 if self.token_assignment != "per_group":
