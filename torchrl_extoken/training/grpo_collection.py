@@ -224,8 +224,8 @@ def _with_tokens(env, config, actor, selector=None):
 
 
 def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = None,
-                       tokens: bool = True, plan: ResetPlan | None = None
-                       ) -> list[GRPOEnvFactory]:
+                       tokens: bool = True, plan: ResetPlan | None = None,
+                       own_plans: bool = False) -> list[GRPOEnvFactory]:
     """One picklable env constructor per worker, each holding whole GRPO groups.
 
     The step's ``groups_per_step`` groups are split evenly over the workers, and every
@@ -244,6 +244,9 @@ def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = N
             (``False`` when it goes on the outer env). Defaults to ``True``.
         plan (ResetPlan, optional): the step's plan (``token_draw="planned"``), in
             shared memory: worker ``w`` gets its rows, ``plan.view(w * n, n)``.
+        own_plans (bool): without ``plan``, each worker's env keeps a plan of its own,
+            which the trainer writes remotely (Ray, whose workers share no memory).
+            Defaults to ``False``.
 
     Returns:
         a list of :class:`GRPOEnvFactory`.
@@ -260,7 +263,7 @@ def grpo_env_factories(config: GRPOConfig, actor, *, num_workers: int | None = N
         raise ValueError(f"{config.groups_per_step} groups per step do not split evenly over "
                          f"{W} workers.")
     n = config.rollouts_per_step // W
-    if tokens and _planned(config) and plan is None:
+    if tokens and _planned(config) and plan is None and not own_plans:
         raise ValueError("token_draw='planned' workers need the step's ResetPlan (plan=...), "
                          "in shared memory.")
     return [GRPOEnvFactory(config, actor, n, (w + 1) << 36, tokens=tokens,

@@ -8,7 +8,7 @@ at a cluster with ``GRPOConfig(ray_address="ray://head:10001")`` (or call
 ``ray.init(address=...)`` yourself first); without either, a local instance with
 ``num_workers`` CPUs starts.
 
-Two things differ from :class:`~torchrl.collectors.distributed.RayCollector` as it ships,
+Four things differ from :class:`~torchrl.collectors.distributed.RayCollector` as it ships,
 and :class:`GRPORayCollector` does them:
 
 * **Whole-trajectory batches are concatenated, not stacked.** RayCollector's synchronous
@@ -19,8 +19,8 @@ and :class:`GRPORayCollector` does them:
   ``RayWeightSyncScheme`` opens a torch.distributed Gloo group between the trainer and
   the actors; on this machine its rendezvous timed out (60 s, the workers never joined)
   with the actors up and idle. The trainer instead ``ray.put``-s its weights once per
-  step and every remote collector loads them with its own ``update_policy_weights_``,
-  which works on one machine and across nodes alike.
+  step and every remote collector loads them into its policy (``__ray_call__``), which
+  works on one machine and across nodes alike.
 * **Trajectory ids stay unique.** Each remote collector numbers its trajectories from
   0; the gathered batch shifts every worker's ids past the previous workers'.
 * **The step's reset plan travels to the workers.** ``multisync`` workers read the plan
@@ -237,14 +237,13 @@ def make_ray_collector(config: GRPOConfig, actor, *, plan: ResetPlan | None = No
     """
     from torchrl.collectors.distributed import RayCollector
 
-    from .grpo_collection import GRPOEnvFactory, _planned
+    from .grpo_collection import _planned, grpo_env_factories
 
-    _import_ray()
     init_ray(config.ray_address, num_cpus=config.num_workers)
     W = config.num_workers
     n = config.rollouts_per_step // W
-    # plan=None: a planned env makes a local plan of its own, written by _write_worker_plan
-    fns = [GRPOEnvFactory(config, actor, n, (w + 1) << 36) for w in range(W)]
+    # own_plans: a planned env keeps a plan of its own, written by _write_worker_plan
+    fns = grpo_env_factories(config, actor, own_plans=True)
     ray_collector = RayCollector(
         fns, actor, frames_per_batch=frames_per_worker * W, total_frames=_NO_FRAME_LIMIT,
         sync=True, num_collectors=W, weight_sync_schemes={},  # weights: send_weights
