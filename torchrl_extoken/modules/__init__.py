@@ -12,8 +12,9 @@ here for existing code.
 from ..transforms.chunking import ChunkedAction, make_chunked_env
 from ..validation import MissingKeyError, num_tokens_of
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal, TemperedCategorical
-from .policy import ExTokenActor, ExTokenPolicyNet
+from .policy import ExTokenActor
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
+from .policy_net import ExTokenPolicyNet
 from .selector import DEFAULT_SELECTOR_TEMPERATURE, TokenSelector, TokenSelectorNet
 
 __all__ = [

@@ -27,8 +27,8 @@ from torchrl.modules import ProbabilisticActor
 
 from ..validation import check_finite, check_fraction, check_int, num_tokens_of, require_entry
 from .distributions import TemperedCategorical
-from .policy import _index_entry
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
+from .policy_net import _index_entry
 
 __all__ = ["TokenSelectorNet", "TokenSelector", "DEFAULT_SELECTOR_TEMPERATURE"]
 

@@ -1,0 +1,470 @@
+"""The token-conditioned VLA-like network: observation, instruction and token in, chunk-distribution parameters out.
+
+:class:`ExTokenPolicyNet` reads the observation, the instruction and the exploration
+token from a tensordict and writes the parameters of an action-chunk distribution. The
+TorchRL actor around it, :class:`~torchrl_extoken.modules.ExTokenActor`, lives in
+:mod:`torchrl_extoken.modules.policy`.
+
+With ``use_token=False`` the very same class is the GRPO baseline: the token slot of the
+sequence (or of the concatenation) is absent, nothing else changes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data.vla import UniformActionTokenizer
+from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
+
+from ..validation import check_finite, check_index, num_tokens_of, require_entry
+from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
+
+__all__ = ["ExTokenPolicyNet"]
+
+ActionHead = Literal["bins", "continuous"]
+Trunk = Literal["transformer", "mlp"]
+TokenInput = Literal["slot", "queries", "film"]
+TOKEN_INPUTS = ("slot", "queries", "film")
+InstructionMode = Literal["hash", "task_id", "none"]
+
+TOKEN_KEY: NestedKey = "exploration_token"
+TASK_ID_KEY: NestedKey = "task_id"
+
+
+def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
+    return require_entry(td, key, what, owner="ExTokenPolicyNet", hint=hint)
+
+
+def _index_entry(value: torch.Tensor, key: NestedKey, n: int, what: str, batch_shape) -> torch.Tensor:
+    """An id entry ``[*batch, 1]`` (or ``[*batch]``) checked to lie in ``[0, n)``, as ``[*batch]``."""
+    if value.shape == batch_shape + (1,):
+        value = value.squeeze(-1)
+    elif value.shape != batch_shape:
+        raise ValueError(
+            f"{what} at key {key!r} must have shape [*batch, 1] = {list(batch_shape) + [1]}, "
+            f"got {list(value.shape)}."
+        )
+    return check_index(value, n, what=f"{what} at key {key!r}")
+
+
+class ExTokenPolicyNet(TensorDictModuleBase):
+    """A small VLA-like network conditioned on an exploration token.
+
+    Inputs, each optional except the state:
+
+    - the proprioceptive/object state ``("observation", "state")`` ``[*batch, S]``;
+    - a camera image ``("observation", "image")`` ``[*batch, C, H, W]`` through a small CNN
+      (set ``image_shape``);
+    - the language instruction, either hashed from ``"language_instruction"`` (unigrams and
+      bigrams, see :class:`~torchrl_extoken.modules.HashedInstructionEmbedding`) or looked
+      up from ``"task_id"``;
+    - the exploration token ``"exploration_token"`` int64 ``[*batch, 1]`` in ``[0, K)``, a
+      learned embedding.
+
+    **How the token enters.** With ``trunk="transformer"`` (default), every input becomes
+    one ``d_model`` token of a small transformer encoder; the exploration-token embedding is
+    *appended to that input sequence*, after the observation and instruction tokens, the
+    way ExToken adds its tokens to a VLA's token-embedding layer. ``H`` learned action-query
+    tokens follow it; the encoder output at each query is read out as the distribution of
+    that chunk step (bidirectional attention, so the queries see the token). With
+    ``trunk="mlp"`` (cheaper), the same embeddings are concatenated into an MLP.
+    ``token_input="queries"`` adds a second, learned token embedding to *every* action
+    query as well (to every chunk step's feature with the MLP), so each chunk step reads
+    the token directly instead of through attention to one slot. ``token_input="film"``
+    keeps the slot and also modulates the trunk's features after every layer,
+    ``h * (1 + gamma_l(token)) + beta_l(token)`` (FiLM, as RT-1 conditions on language):
+    a token can then flip the sign of a layout-dependent feature, which "go round the
+    obstacle on the left / on the right" needs and an added embedding learns poorly. The
+    FiLM tables start at zero, so the untrained network is the slot network.
+
+    **Outputs.** ``action_head="bins"`` (default) writes logits
+    ``[*batch, H, action_dim, num_bins]`` (OpenVLA-style, 256 uniform bins over ``[-1, 1]``
+    per action dimension); ``"continuous"`` writes ``loc``/``scale`` ``[*batch, H,
+    action_dim]`` for a :class:`~torchrl_extoken.modules.ChunkTanhNormal`.
+
+    With ``use_token=False`` (or ``num_tokens=0``) the token slot is absent: that network
+    is the unconditioned GRPO baseline.
+
+    Keys follow TorchRL's VLA schema (:mod:`torchrl.data.vla.schema`) and can be changed
+    through the constructor or :meth:`set_keys`.
+
+    Keyword Args:
+        state_dim (int): size of the state vector ``S``. Defaults to ``31``.
+        action_dim (int): size of one action. Defaults to ``4``.
+        chunk_size (int): chunk horizon ``H``. Defaults to ``8``.
+        num_tokens (int or TokenBook): number of exploration tokens ``K``, or a
+            TokenBook-like object to read it from (see :func:`num_tokens_of`). Defaults to
+            ``0``.
+        use_token (bool, optional): read the exploration token. Defaults to
+            ``num_tokens > 0``; ``True`` with ``num_tokens=0`` is an error.
+        action_head (str): ``"bins"`` or ``"continuous"``. Defaults to ``"bins"``.
+        num_bins (int): bins per action dimension. Defaults to ``256``.
+        trunk (str): ``"transformer"`` or ``"mlp"``. Defaults to ``"transformer"``.
+        token_input (str): ``"slot"`` (the token is one input of the sequence or the
+            concatenation), ``"queries"`` (also added to every action query) or ``"film"``
+            (also a per-layer feature-wise scale and shift). Defaults to ``"slot"``.
+        d_model (int): width of the embeddings and of the trunk. Defaults to ``64``.
+        num_layers (int): transformer layers, or hidden layers of the MLP. Defaults to ``2``.
+        num_heads (int): attention heads. Defaults to ``4``.
+        instruction (str): ``"hash"`` (read the instruction string), ``"task_id"`` or
+            ``"none"``. Defaults to ``"hash"``.
+        num_tasks (int, optional): size of the task table, required with
+            ``instruction="task_id"``.
+        text_buckets (int): rows of the hashed instruction table. Defaults to ``1024``.
+        image_shape (tuple of int, optional): ``(C, H, W)`` of the camera image; ``None``
+            (default) uses no image.
+        low (float): lower action bound. Defaults to ``-1.0``.
+        high (float): upper action bound. Defaults to ``1.0``.
+        seed (int, optional): seeds the parameter initialisation without touching the
+            global RNG. Defaults to ``None`` (the global RNG).
+        state_key, image_key, instruction_key, task_id_key, token_key (NestedKey): input keys.
+        logits_key, loc_key, scale_key (NestedKey): output keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> net = ExTokenPolicyNet(num_tokens=4, instruction="none", chunk_size=8)
+        >>> td = TensorDict(
+        ...     {("observation", "state"): torch.zeros(2, 31),
+        ...      "exploration_token": torch.tensor([[0], [3]])},
+        ...     batch_size=[2],
+        ... )
+        >>> net(td)["vla_action", "logits"].shape
+        torch.Size([2, 8, 4, 256])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys of :class:`ExTokenPolicyNet`."""
+
+        state: NestedKey = STATE_KEY
+        image: NestedKey = IMAGE_KEY
+        instruction: NestedKey = INSTRUCTION_KEY
+        task_id: NestedKey = TASK_ID_KEY
+        exploration_token: NestedKey = TOKEN_KEY
+        logits: NestedKey = ("vla_action", "logits")
+        loc: NestedKey = ("vla_action", "loc")
+        scale: NestedKey = ("vla_action", "scale")
+
+    def __init__(
+        self,
+        *,
+        state_dim: int = 31,
+        action_dim: int = 4,
+        chunk_size: int = 8,
+        num_tokens=0,
+        use_token: bool | None = None,
+        action_head: ActionHead = "bins",
+        num_bins: int = 256,
+        trunk: Trunk = "transformer",
+        token_input: TokenInput = "slot",
+        d_model: int = 64,
+        num_layers: int = 2,
+        num_heads: int = 4,
+        instruction: InstructionMode = "hash",
+        num_tasks: int | None = None,
+        text_buckets: int = 1024,
+        image_shape: tuple[int, int, int] | None = None,
+        low: float = -1.0,
+        high: float = 1.0,
+        seed: int | None = None,
+        state_key: NestedKey = STATE_KEY,
+        image_key: NestedKey = IMAGE_KEY,
+        instruction_key: NestedKey = INSTRUCTION_KEY,
+        task_id_key: NestedKey = TASK_ID_KEY,
+        token_key: NestedKey = TOKEN_KEY,
+        logits_key: NestedKey = ("vla_action", "logits"),
+        loc_key: NestedKey = ("vla_action", "loc"),
+        scale_key: NestedKey = ("vla_action", "scale"),
+    ) -> None:
+        super().__init__()
+        num_tokens = num_tokens_of(num_tokens)
+        if action_head not in ("bins", "continuous"):
+            raise ValueError(f"action_head must be 'bins' or 'continuous', got {action_head!r}.")
+        if trunk not in ("transformer", "mlp"):
+            raise ValueError(f"trunk must be 'transformer' or 'mlp', got {trunk!r}.")
+        if token_input not in TOKEN_INPUTS:
+            raise ValueError(f"token_input must be one of {TOKEN_INPUTS}, got {token_input!r}.")
+        if instruction not in ("hash", "task_id", "none"):
+            raise ValueError(
+                f"instruction must be 'hash', 'task_id' or 'none', got {instruction!r}."
+            )
+        if num_tokens < 0:
+            raise ValueError(f"num_tokens must be >= 0, got {num_tokens}.")
+        if use_token is None:
+            use_token = num_tokens > 0
+        if use_token and num_tokens == 0:
+            raise ValueError(
+                "use_token=True needs num_tokens >= 1 (the number K of exploration tokens); "
+                "got num_tokens=0. Use use_token=False for the unconditioned baseline."
+            )
+        if instruction == "task_id" and (num_tasks is None or num_tasks < 1):
+            raise ValueError(
+                f"instruction='task_id' needs num_tasks >= 1 (the size of the task table), got "
+                f"num_tasks={num_tasks!r}."
+            )
+        for name, value in (("state_dim", state_dim), ("action_dim", action_dim),
+                            ("chunk_size", chunk_size), ("num_bins", num_bins),
+                            ("d_model", d_model), ("num_layers", num_layers)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}.")
+        if trunk == "transformer" and d_model % num_heads:
+            raise ValueError(f"d_model ({d_model}) must be divisible by num_heads ({num_heads}).")
+
+        self.state_dim = int(state_dim)
+        self.action_dim = int(action_dim)
+        self.chunk_size = int(chunk_size)
+        self.use_token = bool(use_token)
+        self.num_tokens = int(num_tokens) if self.use_token else 0
+        self.action_head = action_head
+        self.num_bins = int(num_bins)
+        self.trunk_type = trunk
+        self.token_input = token_input
+        self.d_model = int(d_model)
+        self.instruction = instruction
+        self.num_tasks = None if num_tasks is None else int(num_tasks)
+        self.image_shape = None if image_shape is None else tuple(int(s) for s in image_shape)
+        self._tensor_keys = self._AcceptedKeys(
+            state=state_key, image=image_key, instruction=instruction_key, task_id=task_id_key,
+            exploration_token=token_key, logits=logits_key, loc=loc_key, scale=scale_key,
+        )
+
+        rng = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
+        with rng:
+            if seed is not None:
+                torch.manual_seed(seed)
+            self._build(num_layers=num_layers, num_heads=num_heads, text_buckets=text_buckets)
+        # the action codec is part of the policy: BC targets and sampled chunks must agree
+        self.tokenizer = UniformActionTokenizer(self.num_bins, low=low, high=high)
+        self._update_keys()
+
+    def _build(self, *, num_layers: int, num_heads: int, text_buckets: int) -> None:
+        d = self.d_model
+        self.state_encoder = nn.Sequential(nn.Linear(self.state_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.image_encoder = None if self.image_shape is None else ImageEncoder(self.image_shape, d)
+        self.text_embedding = None
+        self.task_embedding = None
+        if self.instruction == "hash":
+            self.text_embedding = HashedInstructionEmbedding(d, buckets=text_buckets)
+        elif self.instruction == "task_id":
+            self.task_embedding = nn.Embedding(self.num_tasks, d)
+            nn.init.normal_(self.task_embedding.weight, std=0.02)
+        self.token_embedding = None
+        if self.use_token:
+            self.token_embedding = nn.Embedding(self.num_tokens, d)
+            nn.init.normal_(self.token_embedding.weight, std=0.02)
+        self.token_query_embedding = None
+        if self.use_token and self.token_input == "queries":
+            self.token_query_embedding = nn.Embedding(self.num_tokens, d)
+            nn.init.normal_(self.token_query_embedding.weight, std=0.02)
+        self.token_film = None
+        if self.use_token and self.token_input == "film":
+            # per token, a (gamma, beta) pair per trunk layer; zero: no modulation at first
+            width = d if self.trunk_type == "transformer" else 4 * d
+            self._film_shape = (num_layers, 2, width)
+            self.token_film = nn.Embedding(self.num_tokens, num_layers * 2 * width)
+            nn.init.zeros_(self.token_film.weight)
+        n_inputs = self.num_input_slots
+        out_per_step = self.action_dim * (self.num_bins if self.action_head == "bins" else 2)
+        if self.trunk_type == "transformer":
+            # one learned embedding per sequence slot: which input a token is, and which
+            # chunk step a query is
+            self.slot_embedding = nn.Parameter(torch.randn(n_inputs, d) * 0.02)
+            self.action_queries = nn.Parameter(torch.randn(self.chunk_size, d) * 0.02)
+            layer = nn.TransformerEncoderLayer(
+                d, num_heads, dim_feedforward=4 * d, dropout=0.0, activation="gelu",
+                batch_first=True, norm_first=True,
+            )
+            self.trunk = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
+            self.out_norm = nn.LayerNorm(d)
+            self.head = nn.Linear(d, out_per_step)
+        else:
+            layers: list[nn.Module] = []
+            width = n_inputs * d
+            for _ in range(num_layers):
+                layers += [nn.Linear(width, 4 * d), nn.GELU()]
+                width = 4 * d
+            # the MLP emits one d_model feature per chunk step and shares the step head, so
+            # the head does not grow as H * action_dim * num_bins
+            layers.append(nn.Linear(width, self.chunk_size * d))
+            self.trunk = nn.Sequential(*layers)
+            self.out_norm = nn.LayerNorm(d)
+            self.head = nn.Linear(d, out_per_step)
+        # a small head makes the initial bin distribution close to uniform, a neutral start
+        nn.init.normal_(self.head.weight, std=0.01)
+        nn.init.zeros_(self.head.bias)
+        self._normal_params = NormalParamExtractor() if self.action_head == "continuous" else None
+
+    @property
+    def num_input_slots(self) -> int:
+        """Number of input embeddings (sequence tokens before the action queries)."""
+        return (
+            1
+            + (self.image_encoder is not None)
+            + (self.instruction != "none")
+            + self.use_token
+        )
+
+    @property
+    def tensor_keys(self) -> _AcceptedKeys:
+        """The keys this module reads and writes."""
+        return self._tensor_keys
+
+    def set_keys(self, **kwargs) -> ExTokenPolicyNet:
+        """Sets tensordict keys, e.g. ``set_keys(exploration_token="z")``.
+
+        Must be called before the network is wrapped in :class:`ExTokenActor` (the actor
+        reads the output keys when it is built).
+        """
+        for key, value in kwargs.items():
+            if key not in self._AcceptedKeys.__dataclass_fields__:
+                raise ValueError(
+                    f"{key!r} is not an accepted key; accepted keys are "
+                    f"{list(self._AcceptedKeys.__dataclass_fields__)}."
+                )
+            setattr(self._tensor_keys, key, value)
+        self._update_keys()
+        return self
+
+    def _update_keys(self) -> None:
+        k = self._tensor_keys
+        in_keys = [k.state]
+        if self.image_encoder is not None:
+            in_keys.append(k.image)
+        if self.instruction == "hash":
+            in_keys.append(k.instruction)
+        elif self.instruction == "task_id":
+            in_keys.append(k.task_id)
+        if self.use_token:
+            in_keys.append(k.exploration_token)
+        self.in_keys = in_keys
+        self.out_keys = [k.logits] if self.action_head == "bins" else [k.loc, k.scale]
+
+    def check_num_tokens(self, source) -> None:
+        """Raises if ``source`` (an int or a TokenBook-like object) has another ``K``.
+
+        Args:
+            source: an ``int`` or an object with ``num_tokens`` / ``K``.
+
+        Example:
+            >>> ExTokenPolicyNet(num_tokens=4, instruction="none").check_num_tokens(4)
+        """
+        k = num_tokens_of(source)
+        if not self.use_token:
+            raise ValueError(
+                f"This policy is the unconditioned baseline (use_token=False) and takes no "
+                f"exploration token, but was given a token source with K={k}."
+            )
+        if k != self.num_tokens:
+            raise ValueError(
+                f"The token source has K={k} exploration tokens but the policy was built with "
+                f"num_tokens={self.num_tokens}; rebuild the policy with num_tokens={k}."
+            )
+
+    def _embeddings(self, td: TensorDictBase
+                    ) -> tuple[list[torch.Tensor], torch.Size, torch.Tensor | None]:
+        """The input embeddings ``[B, d]`` each, the batch shape, and the query token embedding."""
+        k = self._tensor_keys
+        state = _get(td, k.state, "the state")
+        if state.shape[-1:] != (self.state_dim,):
+            raise ValueError(
+                f"The state at key {k.state!r} must have shape [*batch, {self.state_dim}], "
+                f"got {list(state.shape)}."
+            )
+        # a NaN would otherwise surface only in torch.multinomial, with no key to go by
+        check_finite(state, f"The state at key {k.state!r}")
+        batch_shape = state.shape[:-1]
+        n = batch_shape.numel()
+        query_token = None
+        feats = [self.state_encoder(state.reshape(n, self.state_dim).float())]
+        if self.image_encoder is not None:
+            image = _get(td, k.image, "the camera image",
+                         "Build the env with pixels, or the policy with image_shape=None.")
+            check_finite(image, f"The camera image at key {k.image!r}", event_dims=3)
+            feats.append(self.image_encoder(image.reshape(n, *image.shape[len(batch_shape):])))
+        if self.instruction == "hash":
+            value = _get(td, k.instruction, "the language instruction",
+                         "Or build the policy with instruction='task_id' or 'none'.")
+            feats.append(self.text_embedding(instruction_strings(value, n)))
+        elif self.instruction == "task_id":
+            task = _get(td, k.task_id, "the task id")
+            task = _index_entry(task, k.task_id, self.num_tasks, "The task id", batch_shape)
+            feats.append(self.task_embedding(task.reshape(n)))
+        if self.use_token:
+            token = _get(
+                td, k.exploration_token, "the exploration token",
+                "Wrap the env in an exploration-token transform, or build the policy with "
+                "use_token=False for the baseline.",
+            )
+            token = _index_entry(
+                token, k.exploration_token, self.num_tokens, "The exploration token", batch_shape
+            )
+            feats.append(self.token_embedding(token.reshape(n)))
+            if self.token_query_embedding is not None:
+                query_token = self.token_query_embedding(token.reshape(n))
+            elif self.token_film is not None:
+                query_token = self.token_film(token.reshape(n))
+        return feats, batch_shape, query_token
+
+    def _features(self, feats: list[torch.Tensor], query_token: torch.Tensor | None = None
+                  ) -> torch.Tensor:
+        """Runs the trunk; returns ``[B, H, out_per_step]``.
+
+        ``query_token`` ``[B, d_model]`` (``token_input="queries"``) is added to every
+        action query (every chunk step's feature with the MLP); with ``token_input="film"``
+        it holds the ``[B, num_layers * 2 * width]`` FiLM parameters.
+        """
+        b = feats[0].shape[0]
+        film = None
+        if self.token_film is not None:
+            film, query_token = query_token.reshape(b, *self._film_shape), None
+        if self.trunk_type == "transformer":
+            seq = torch.stack(feats, 1) + self.slot_embedding
+            queries = self.action_queries.expand(b, -1, -1)
+            if query_token is not None:
+                queries = queries + query_token[:, None]
+            x = torch.cat([seq, queries], 1)
+            if film is None:
+                x = self.trunk(x)
+            else:
+                for i, layer in enumerate(self.trunk.layers):
+                    x = layer(x)
+                    x = x * (1 + film[:, i, 0, None]) + film[:, i, 1, None]
+            return self.head(self.out_norm(x[:, -self.chunk_size :]))
+        if film is None:
+            out = self.trunk(torch.cat(feats, -1))
+        else:
+            out = torch.cat(feats, -1)
+            for i, (linear, act) in enumerate(self._mlp_hidden()):
+                out = act(linear(out)) * (1 + film[:, i, 0]) + film[:, i, 1]
+            out = self.trunk[-1](out)
+        out = out.reshape(b, self.chunk_size, self.d_model)
+        if query_token is not None:
+            out = out + query_token[:, None]
+        return self.head(self.out_norm(out))
+
+    def _mlp_hidden(self) -> list[tuple[nn.Module, nn.Module]]:
+        """The MLP trunk's (linear, activation) hidden layers, before its output layer."""
+        layers = list(self.trunk)[:-1]
+        return list(zip(layers[0::2], layers[1::2]))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the chunk-distribution parameters into ``tensordict``."""
+        feats, batch_shape, query_token = self._embeddings(tensordict)
+        out = self._features(feats, query_token)
+        if self.action_head == "bins":
+            logits = out.reshape(*batch_shape, self.chunk_size, self.action_dim, self.num_bins)
+            tensordict.set(self._tensor_keys.logits, logits)
+        else:
+            out = out.reshape(*batch_shape, self.chunk_size, self.action_dim, 2)
+            loc, scale = self._normal_params(out.movedim(-1, -2).flatten(-2, -1))
+            tensordict.set(self._tensor_keys.loc, loc)
+            tensordict.set(self._tensor_keys.scale, scale)
+        return tensordict
