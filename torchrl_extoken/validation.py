@@ -10,6 +10,9 @@ message wherever it enters: what the value is, what was given, what was expected
 * :func:`check_integer`, :func:`check_int`, :func:`check_one_of`, :func:`check_finite`,
   :func:`num_tokens_of`: dtype, integer, choice and finiteness checks, and the reader of
   ``K``.
+* :func:`check_token_mask`, :func:`allowed_tokens`: the per-task token mask (which of the
+  ``K`` tokens exist for each task, ``TokenBook.token_mask()``) and its rows for a batch
+  of task ids, shared by every component that draws or scores tokens.
 * :class:`ChunkPolicy`, :class:`TokenPolicy` and :func:`policy_interface`: what code that
   runs a policy (the rollout, the warm-up) may read from it.
 """
@@ -34,6 +37,8 @@ __all__ = [
     "check_one_of",
     "check_finite",
     "num_tokens_of",
+    "check_token_mask",
+    "allowed_tokens",
     "ChunkPolicy",
     "TokenPolicy",
     "PolicyInterface",
@@ -276,6 +281,72 @@ def num_tokens_of(source) -> int:
         f"Cannot read a number of exploration tokens from {type(source).__name__}: expected "
         "an int or an object with an integer 'K' or 'num_tokens' attribute."
     )
+
+
+def check_token_mask(mask, num_tokens: int, *, what: str = "token_mask") -> torch.Tensor:
+    """Checks a per-task token mask and returns it as a CPU bool tensor ``[num_tasks, K]``.
+
+    Row ``t`` says which of the ``K`` tokens exist for task id ``t`` (``True``: the
+    token may be drawn). :meth:`~torchrl_extoken.tokens.TokenBook.token_mask` makes one;
+    a book fitted with ``K="auto"`` gives each task its own number of tokens. A row may
+    be all ``False`` (a task id the book does not have): drawing for that task is an
+    error, raised by :func:`allowed_tokens`.
+
+    Args:
+        mask: a bool tensor (or nested sequence) ``[num_tasks, K]``.
+        num_tokens (int): ``K``, the width the mask must have.
+
+    Keyword Args:
+        what (str): the argument's name, for the message.
+
+    Raises:
+        TypeError: for a mask that is not boolean.
+        ValueError: for a mask that is not 2-D, of another width than ``K``, or empty.
+
+    Example:
+        >>> check_token_mask([[True, True, False], [True, True, True]], 3).sum(-1).tolist()
+        [2, 3]
+        >>> check_token_mask([[True, False]], 3)
+        Traceback (most recent call last):
+        ...
+        ValueError: token_mask must have shape [num_tasks, 3] (one column per token), got [1, 2].
+    """
+    mask = torch.as_tensor(mask)
+    if mask.dtype != torch.bool:
+        raise TypeError(f"{what} must be a bool tensor [num_tasks, K] (True: the token exists for "
+                        f"that task), got dtype {mask.dtype}.")
+    if mask.ndim != 2 or mask.shape[1] != int(num_tokens) or mask.shape[0] == 0:
+        raise ValueError(f"{what} must have shape [num_tasks, {int(num_tokens)}] (one column per "
+                         f"token), got {list(mask.shape)}.")
+    return mask.detach().cpu()
+
+
+def allowed_tokens(mask: torch.Tensor, task, *, what: str = "The task ids") -> torch.Tensor:
+    """The mask rows of a batch of task ids: bool ``[*task.shape, K]``.
+
+    Args:
+        mask (torch.Tensor): a mask checked by :func:`check_token_mask`.
+        task: integer task ids, any shape.
+
+    Keyword Args:
+        what (str): what the task ids are, for the message.
+
+    Raises:
+        ValueError: for a task id outside the mask's rows, or a task without any token.
+
+    Example:
+        >>> mask = check_token_mask([[True, False], [True, True]], 2)
+        >>> allowed_tokens(mask, torch.tensor([1, 0])).tolist()
+        [[True, True], [True, False]]
+    """
+    task = check_index(task, mask.shape[0], what=what, hint=" (the token mask's rows)")
+    rows = mask.to(task.device)[task]
+    empty = ~rows.any(-1)
+    if empty.any():
+        raise ValueError(f"{what} {task[empty].unique().tolist()} have no token in the token "
+                         "mask (an all-False row: a task the TokenBook was not fitted on).")
+    return rows
+
 
 
 # ----------------------------------------------------------------------------- policies

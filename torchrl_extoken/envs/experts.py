@@ -26,6 +26,7 @@ from .sim import ACTION_DIM, BatchedSim
 from .suites import get_suite, init_states
 from .tasks import (
     CUBES,
+    ApproachPushTask,
     ChainTask,
     PushPickTask,
     RouteTask,
@@ -228,6 +229,22 @@ def _push_pick(obj: str, mode: str, layout: np.ndarray) -> list[Segment]:
             Segment((goal[0], goal[1], slide_z), grip=-1.0, tol=1.0, hold=8),
             Segment((goal[0], goal[1], 0.12), grip=-1.0, tol=0.02),
         ]
+    return _push(obj, layout, "over")
+
+
+#: how far beside the object (m, across the push) the ``left``/``right`` approaches descend
+_SIDE_OFFSET = 0.10
+
+
+def _push(obj: str, layout: np.ndarray, approach: str) -> list[Segment]:
+    """Push ``obj`` into the zone with the closed gripper, from behind it.
+
+    ``approach`` is how the fingertip gets behind the object: ``"over"`` (hop over it
+    and drop in), ``"left"`` / ``"right"`` (descend beside it, on the side of ``+y`` /
+    ``-y`` in the push frame, and sweep round behind it low). The push itself is the same.
+    """
+    start = layout_object(layout, obj)[:3].copy()
+    goal = _place_target(layout_fixture(layout, "zone")[:2], obj, "zone")
     # push: stand behind the object (opposite the goal), low, gripper closed
     direction = goal[:2] - start[:2]
     direction /= np.linalg.norm(direction)
@@ -235,8 +252,19 @@ def _push_pick(obj: str, mode: str, layout: np.ndarray) -> list[Segment]:
     # stop so that the object's centre lands on the zone centre
     stop = goal[:2] - direction * (object_half_height(obj) + 0.012)
     push_z = 0.018
-    return [
-        Segment((behind[0], behind[1], 0.10), grip=1.0, tol=0.01),
+    if approach == "over":
+        legs = [Segment((behind[0], behind[1], 0.10), grip=1.0, tol=0.01)]
+    else:
+        sign = 1.0 if approach == "left" else -1.0
+        side = np.array([-direction[1], direction[0]]) * sign * _SIDE_OFFSET
+        beside = start[:2] + side
+        corner = behind + side - direction * 0.03
+        legs = [
+            Segment((beside[0], beside[1], 0.10), grip=1.0, tol=0.01),
+            Segment((beside[0], beside[1], push_z), grip=1.0, tol=0.008),
+            Segment((corner[0], corner[1], push_z), grip=1.0, tol=0.01),
+        ]
+    return legs + [
         Segment((behind[0], behind[1], push_z), grip=1.0, tol=0.006),
         Segment((stop[0], stop[1], push_z), grip=1.0, tol=0.006, speed=0.45,
                 max_steps=150),
@@ -248,6 +276,11 @@ def _push_pick(obj: str, mode: str, layout: np.ndarray) -> list[Segment]:
 @register_plan(PushPickTask)
 def _push_pick_plan(task: PushPickTask, mode: str, layout: np.ndarray) -> list[Segment]:
     return _push_pick(task.obj, mode, layout)
+
+
+@register_plan(ApproachPushTask)
+def _approach_push_plan(task: ApproachPushTask, mode: str, layout: np.ndarray) -> list[Segment]:
+    return _push(task.obj, layout, mode)
 
 
 @register_plan(WhichTask)

@@ -27,9 +27,10 @@ from functools import cache
 import numpy as np
 
 from ..validation import check_one_of
-from .tasks import ChainTask, PushPickTask, RouteTask, TaskFamily, WhichTask
+from .tasks import ApproachPushTask, ChainTask, PushPickTask, RouteTask, TaskFamily, WhichTask
 
-__all__ = ["Suite", "SUITES", "get_suite", "get_task", "init_states", "SPLITS", "N_INIT_STATES"]
+__all__ = ["Suite", "SUITES", "HELD_OUT_SUITES", "get_suite", "get_task", "init_states", "SPLITS",
+           "N_INIT_STATES"]
 
 SPLITS = ("train", "eval")
 #: init states per task and split (LIBERO uses 50 per task for evaluation)
@@ -189,8 +190,26 @@ def _long() -> Suite:
     return Suite("long", tasks, max_steps=260, warmup_per_cluster=6)
 
 
+def _held_out() -> Suite:
+    return Suite(
+        "held_out",
+        (
+            ApproachPushTask("push_row_to_zone",
+                             "push the row of cubes until the red cube is in the zone",
+                             obj="red_cube"),
+        ),
+        max_steps=140,
+    )
+
+
 _BUILDERS = {"spatial": _spatial, "object": _object, "goal": _goal, "long": _long}
 SUITES: tuple[str, ...] = tuple(_BUILDERS)
+#: suites outside the LIBERO-like four, for measuring methods on tasks nobody tuned for:
+#: ``held_out`` holds one push task whose object paths are the same in every mode
+#: (:class:`~.tasks.ApproachPushTask`). :func:`get_suite` knows them; :data:`SUITES`,
+#: which benchmarks and the gym registry iterate, does not list them.
+HELD_OUT_SUITES: tuple[str, ...] = ("held_out",)
+_BUILDERS["held_out"] = _held_out
 
 
 @cache
@@ -198,7 +217,7 @@ def get_suite(name: str) -> Suite:
     """Returns the suite called ``name``.
 
     Args:
-        name: one of :data:`SUITES`.
+        name: one of :data:`SUITES` or :data:`HELD_OUT_SUITES`.
 
     Raises:
         ValueError: for an unknown suite name.
@@ -207,7 +226,7 @@ def get_suite(name: str) -> Suite:
         >>> get_suite("spatial").tasks[0].instruction
         'pick up the red cube and place it on the plate'
     """
-    check_one_of("suite", name, SUITES)
+    check_one_of("suite", name, SUITES + HELD_OUT_SUITES)
     return _BUILDERS[name]()
 
 

@@ -22,6 +22,10 @@ selector are meant to discover. The families:
     Two sub-goals: object A onto the plate and object B into the zone. Modes:
     ``a_then_b``, ``b_then_a``, ``a_then_push_b``. A ``bump`` in front of B blocks
     pushing it.
+``approach_push`` (held out, in no suite of :data:`~.suites.SUITES`)
+    Push a row of cubes until the last one is in the zone; modes ``over``, ``left``,
+    ``right``: how the gripper gets behind the row. The push itself, and so every
+    object's path, is the same in every mode.
 
 Success is evaluated on the state vector (docs/CONTRACTS.md) and is the only success
 metric of the suite: the predicate holds at some step, and the episode terminates
@@ -61,6 +65,7 @@ __all__ = [
     "PushPickTask",
     "WhichTask",
     "ChainTask",
+    "ApproachPushTask",
     "CUBES",
     "object_half_height",
     "target_xy",
@@ -508,4 +513,74 @@ class ChainTask(TaskFamily):
     def frame(self, layout):
         start = layout_object(layout, self.obj_a)[:2]
         goal = layout_fixture(layout, "plate")[:2]
+        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+
+
+# ---------------------------------------------------------------------------------
+# approach_push (held out): one push, three ways of getting behind the object
+# ---------------------------------------------------------------------------------
+class ApproachPushTask(TaskFamily):
+    """Push a row of cubes along the table until ``obj``, the last, is in the zone.
+
+    ``obj`` stands behind the cubes of ``row`` (nearly touching, in a line toward the
+    zone); the closed gripper pushes ``obj``, which pushes the row. Every mode ends with
+    the same straight push from behind ``obj``, so the objects' paths (a slide along
+    the table, start to zone) are the same in every mode: only the end-effector's
+    approach tells the modes apart. Modes: ``over`` (hop over ``obj`` and drop in behind
+    it), ``left`` and ``right`` (descend beside it on the ``+y`` or ``-y`` side of the
+    push and sweep round behind it low). The push length varies widely (``0.2`` to
+    ``0.4`` m), variance of every object path that is no mode either: equal feature
+    weights let the objects drown the end-effector's mode signal. It is the task of
+    :data:`~torchrl_extoken.envs.suites.HELD_OUT_SUITES`'s ``held_out`` suite, for
+    testing token fitting on a task nobody tuned the encoder for. Every mode is
+    feasible from every init state (one variant, ``open``).
+
+    Args:
+        name: registry name.
+        instruction: language instruction.
+        obj: the pushed object (success: it rests in the zone).
+        row: the cubes standing in front of it, pushed along.
+
+    Example:
+        >>> task = ApproachPushTask("t", "push the row into the zone", obj="red_cube")
+        >>> lay, var = task.sample_layout(np.random.default_rng(0))
+        >>> task.modes, bool(task.feasible_modes(lay, var).all())
+        (('over', 'left', 'right'), True)
+    """
+
+    modes = ("over", "left", "right")
+    mode_docs = {
+        "over": "hop over the object, drop in behind it, push",
+        "left": "descend on the push's +y side, sweep round behind the object low, push",
+        "right": "descend on the push's -y side, sweep round behind the object low, push",
+    }
+    variants = ("open",)
+    #: centre spacing (m) of the cubes in the row: 5 mm between faces
+    _spacing = 2 * CUBE_HALF + 0.005
+
+    def __init__(self, name, instruction, *, obj, row=("blue_cube", "green_cube")):
+        super().__init__(name, instruction)
+        self.obj, self.row = obj, tuple(row)
+
+    def sample_layout(self, rng):
+        lay = empty_layout(gripper=_gripper_start(rng))
+        y0 = rng.uniform(-0.06, 0.06)
+        x0 = rng.uniform(-0.17, -0.12)
+        set_layout_object(lay, self.obj, (x0, y0, object_half_height(self.obj)), 0.0)
+        for k, name in enumerate(self.row):
+            set_layout_object(lay, name, (x0 + (k + 1) * self._spacing, y0,
+                                          object_half_height(name)), 0.0)
+        zx, zy = x0 + rng.uniform(0.2, 0.4), y0 + rng.uniform(-0.015, 0.015)
+        set_layout_fixture(lay, "zone", (zx, zy, 0.0005))
+        return lay, 0
+
+    def feasible_modes(self, layout, variant):
+        return np.ones(len(self.modes), dtype=bool)
+
+    def success(self, states):
+        return _in_zone(states, self.obj)
+
+    def frame(self, layout):
+        start = layout_object(layout, self.obj)[:2]
+        goal = layout_fixture(layout, "zone")[:2]
         return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)

@@ -294,6 +294,11 @@ class TemperedCategorical(D.Categorical):
             token tried however sure the logits are; the argmax does not move. Defaults
             to ``0.0``.
 
+    A logit of ``-inf`` marks a masked token (a task without that token, see
+    :class:`~torchrl_extoken.modules.TokenSelectorNet`'s ``token_mask``): its probability
+    is 0, with ``epsilon`` too (the uniform share is spread over the unmasked tokens
+    only), and a row whose every logit is ``-inf`` raises ``ValueError``.
+
     Examples:
         >>> logits = torch.tensor([[2.0, 0.0, 0.0]])
         >>> dist = TemperedCategorical(logits, temperature=2.0)
@@ -306,6 +311,8 @@ class TemperedCategorical(D.Categorical):
         True
         >>> TemperedCategorical(torch.tensor([[50.0, 0.0]]), epsilon=0.2).probs
         tensor([[0.9000, 0.1000]])
+        >>> TemperedCategorical(torch.tensor([[50.0, 0.0, -float("inf")]]), epsilon=0.2).probs
+        tensor([[0.9000, 0.1000, 0.0000]])
     """
 
     def __init__(self, logits: torch.Tensor, *, temperature: float = 1.0, epsilon: float = 0.0,
@@ -315,10 +322,23 @@ class TemperedCategorical(D.Categorical):
             raise ValueError(f"temperature must be > 0, got {temperature}.")
         self.temperature, self.epsilon = temperature, epsilon
         self.raw_logits = logits
+        # a -inf logit is a masked token (TokenSelectorNet's token_mask): probability 0
+        masked = torch.isneginf(logits)
+        any_masked = bool(masked.any())
+        if any_masked and bool(masked.all(-1).any()):
+            rows = torch.nonzero(masked.all(-1).reshape(-1)).flatten()[:10].tolist()
+            raise ValueError(f"Every token's logit is -inf in rows {rows} (flattened batch): "
+                             "the token mask leaves those rows no token to draw.")
         if epsilon == 0.0:
             super().__init__(logits=logits / temperature, validate_args=validate_args)
-        else:
+        elif not any_masked:
             probs = (1 - epsilon) * (logits / temperature).softmax(-1) + epsilon / logits.shape[-1]
+            super().__init__(probs=probs, validate_args=validate_args)
+        else:
+            # the uniform share goes to the tokens that exist, never to a masked one
+            allowed = (~masked).to(logits.dtype)
+            uniform = allowed / allowed.sum(-1, keepdim=True)
+            probs = (1 - epsilon) * (logits / temperature).softmax(-1) + epsilon * uniform
             super().__init__(probs=probs, validate_args=validate_args)
 
     def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:

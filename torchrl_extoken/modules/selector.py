@@ -25,7 +25,15 @@ from torch import nn
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 from torchrl.modules import ProbabilisticActor
 
-from ..validation import check_finite, check_fraction, check_int, num_tokens_of, require_entry
+from ..validation import (
+    allowed_tokens,
+    check_finite,
+    check_fraction,
+    check_int,
+    check_token_mask,
+    num_tokens_of,
+    require_entry,
+)
 from .distributions import TemperedCategorical
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 from .policy_net import _index_entry
@@ -60,6 +68,14 @@ class TokenSelectorNet(TensorDictModuleBase):
     The features are concatenated into an MLP whose last layer starts at zero, so an
     untrained selector is the uniform draw of ExToken's exploration.
 
+    **Per-task tokens.** With ``token_mask`` (bool ``[num_tasks, K]``, e.g.
+    ``book.token_mask()`` of a book fitted with ``K="auto"``), the network also reads the
+    task id and sets the logits of the tokens its task does not have to ``-inf``: their
+    probability is 0 at any temperature, the argmax and every sample are tokens the task
+    has, and the log-probabilities of those stay finite (as do their gradients). The
+    mask is a buffer, saved with the ``state_dict``. Without it (default) nothing is
+    masked.
+
     Args:
         num_tokens (int or TokenBook): ``K`` (or an object to read it from, see
             :func:`~torchrl_extoken.validation.num_tokens_of`).
@@ -82,6 +98,8 @@ class TokenSelectorNet(TensorDictModuleBase):
         seed (int, optional): seeds the initialisation without touching the global RNG.
         state_key, image_key, instruction_key, task_id_key (NestedKey): input keys.
         logits_key (NestedKey): output key. Defaults to ``"exploration_token_logits"``.
+        token_mask (torch.Tensor, optional): bool ``[num_tasks, K]``, the tokens each task
+            id has; the task id is then read at ``task_id_key``.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -90,6 +108,10 @@ class TokenSelectorNet(TensorDictModuleBase):
         ...                  "task_id": torch.tensor([[0], [1], [1]])}, [3])
         >>> net(td)["exploration_token_logits"].shape
         torch.Size([3, 4])
+        >>> mask = torch.tensor([[True, True, False, False], [True, True, True, True]])
+        >>> masked = TokenSelectorNet(4, instruction="task_id", num_tasks=2, token_mask=mask)
+        >>> masked(td)["exploration_token_logits"][0].tolist()
+        [0.0, 0.0, -inf, -inf]
     """
 
     @dataclass
@@ -122,9 +144,13 @@ class TokenSelectorNet(TensorDictModuleBase):
         instruction_key: NestedKey = INSTRUCTION_KEY,
         task_id_key: NestedKey = "task_id",
         logits_key: NestedKey = "exploration_token_logits",
+        token_mask: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         self.num_tokens = check_int("num_tokens", num_tokens_of(num_tokens))
+        # a None buffer is left out of the state_dict: unmasked selectors save as before
+        self.register_buffer("token_mask", None if token_mask is None
+                             else check_token_mask(token_mask, self.num_tokens).clone())
         if instruction not in ("hash", "task_id", "none"):
             raise ValueError(
                 f"instruction must be 'hash', 'task_id' or 'none', got {instruction!r}."
@@ -219,6 +245,8 @@ class TokenSelectorNet(TensorDictModuleBase):
             in_keys.append(k.instruction)
         elif self.instruction == "task_id":
             in_keys.append(k.task_id)
+        if self.token_mask is not None and k.task_id not in in_keys:
+            in_keys.append(k.task_id)
         self.in_keys = in_keys
         self.out_keys = [k.logits]
 
@@ -250,6 +278,12 @@ class TokenSelectorNet(TensorDictModuleBase):
             task = _index_entry(task, k.task_id, self.num_tasks, "The task id", batch_shape)
             feats.append(self.task_embedding(task.reshape(n)))
         logits = self.head(self.trunk(torch.cat(feats, -1)))
+        if self.token_mask is not None:
+            task = _index_entry(_get(tensordict, k.task_id, "the task id (for token_mask)"),
+                                k.task_id, self.token_mask.shape[0], "The task id", batch_shape)
+            allowed = allowed_tokens(self.token_mask, task.reshape(n),
+                                     what=f"The task ids at key {k.task_id!r}")
+            logits = logits.masked_fill(~allowed, float("-inf"))
         tensordict.set(k.logits, logits.reshape(*batch_shape, self.num_tokens))
         return tensordict
 
@@ -287,7 +321,9 @@ class TokenSelector(ProbabilisticActor):
             ``"exploration_token_log_prob"``.
         default_interaction_type (InteractionType): used when no exploration context is
             set. Defaults to ``InteractionType.RANDOM``.
-        **net_kwargs: forwarded to :class:`TokenSelectorNet`.
+        **net_kwargs: forwarded to :class:`TokenSelectorNet`, e.g.
+            ``token_mask=book.token_mask()`` for a book with per-task token counts
+            (``fit_tokens(..., K="auto")``): the tokens a task lacks get logit ``-inf``.
 
     Examples:
         >>> from tensordict import TensorDict

@@ -169,6 +169,7 @@ def make_env(
     chunk_size: int | None = None,
     tokens: str | Transform | None = None,
     num_tokens=None,
+    token_mask=None,
     num_workers: int = 0,
     split: str = "train",
     instruction_key: str | None = "language_instruction",
@@ -197,6 +198,9 @@ def make_env(
             from ``num_tokens``, one per group when ``group_repeats`` is set, else one per
             rollout, seeded with ``seed``), or a transform to append as is.
         num_tokens (int or TokenBook, optional): ``K``, required with ``tokens="uniform"``.
+        token_mask (torch.Tensor, optional): with ``tokens="uniform"``, bool
+            ``[num_tasks, K]``, the tokens each task has (``book.token_mask()`` of a book
+            fitted with ``K="auto"``): each rollout draws among its task's tokens only.
         num_workers (int): ``0`` (default) for one process; ``W >= 1`` steps ``W`` worker
             processes of ``num_envs / W`` simulations each (``group_id`` offset by
             :data:`WORKER_GROUP_OFFSET` per worker).
@@ -230,6 +234,9 @@ def make_env(
         offsets = [{"group_id_offset": w * WORKER_GROUP_OFFSET} for w in range(num_workers)]
         env = ParallelEnv(num_workers, make, create_env_kwargs=offsets,
                           **{"use_buffers": False, **(parallel_kwargs or {})})
+    if token_mask is not None and tokens != "uniform":
+        raise ValueError(f"token_mask is used with tokens='uniform' only, got tokens={tokens!r} "
+                         "(give a transform its own token_mask).")
     if tokens is not None:
         if isinstance(tokens, str):
             if tokens != "uniform":
@@ -239,7 +246,7 @@ def make_env(
                 raise ValueError("tokens='uniform' needs num_tokens (an int K or a TokenBook).")
             tokens = ExplorationTokenTransform(
                 num_tokens, assignment="per_group" if group_repeats else "per_rollout",
-                seed=0 if seed is None else seed)
+                seed=0 if seed is None else seed, token_mask=token_mask)
         elif not isinstance(tokens, Transform):
             raise TypeError(f"tokens must be None, 'uniform' or a Transform, got "
                             f"{type(tokens).__name__}.")

@@ -5,6 +5,9 @@ The pipeline (the data flow is in docs/ARCHITECTURE.md)::
     demos --TrajectoryEncoder--> embeddings --KMeans per task--> TokenBook
     TokenBook --warmup_subset--> a few demos per token, labelled, for token-conditioned SFT
 
+``fit_tokens(..., K="auto", features="auto")`` chooses each task's number of tokens and
+feature weighting from its demos (:mod:`~torchrl_extoken.tokens.auto`).
+
 Example:
     >>> from torchrl_extoken.envs.demos import generate_demos
     >>> from torchrl_extoken.tokens import StatePathEncoder, fit_tokens, warmup_subset
@@ -14,6 +17,7 @@ Example:
     torch.Size([3])
 """
 
+from .auto import AUTO, DEFAULT_K_MAX, choose_tokens, feature_candidates, silhouette_gain
 from .book import FORMAT_VERSION, TokenBook, TokenWarning, book_encoder, fit_tokens
 from .encoders import (
     FRAMES,
@@ -62,6 +66,11 @@ __all__ = [
     "check_encoder_type",
     "fit_tokens",
     "book_encoder",
+    "AUTO",
+    "DEFAULT_K_MAX",
+    "choose_tokens",
+    "feature_candidates",
+    "silhouette_gain",
     "warmup_subset",
     "fallback_relabels",
     "default_warmup_per_cluster",

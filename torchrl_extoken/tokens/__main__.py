@@ -9,6 +9,9 @@ Examples::
     python -m torchrl_extoken.tokens --demos data/demos/object --frame world -K 3 \\
         --out results/tokens/object_world_k3.pt --json results/tokens/object_world_k3.json
 
+    # K and feature weighting chosen per task (torchrl_extoken.tokens.auto)
+    python -m torchrl_extoken.tokens --suite object -K auto --features auto --out results/tokens/object_auto.pt
+
 It prints the per-task quality table (NMI and purity against the experts' modes).
 """
 
@@ -19,11 +22,22 @@ import json
 import sys
 from pathlib import Path
 
+from .auto import AUTO
 from .book import fit_tokens
 from .encoders import FRAMES, StatePathEncoder
 from .quality import cluster_quality, format_quality_table, plot_embeddings
 
 __all__ = ["main", "run", "build_parser"]
+
+
+def _k_arg(value: str):
+    """``-K``: an integer, or ``"auto"``."""
+    if value == AUTO:
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"K must be an integer or {AUTO!r}, got {value!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     Example:
         >>> build_parser().parse_args(["--suite", "long"]).K
         6
+        >>> build_parser().parse_args(["-K", "auto", "--features", "auto"]).K
+        'auto'
     """
     p = argparse.ArgumentParser(
         prog="python -m torchrl_extoken.tokens",
@@ -43,7 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="generate demos for this suite in memory (default: spatial)")
     p.add_argument("--demos-per-task", type=int, default=50, help="with --suite")
     p.add_argument("--demo-seed", type=int, default=0, help="with --suite: demo generation seed")
-    p.add_argument("-K", "--K", type=int, default=6, help="tokens per task")
+    p.add_argument("-K", "--K", type=_k_arg, default=6,
+                   help="tokens per task, or 'auto' (chosen per task by silhouette)")
+    p.add_argument("--K-max", dest="K_max", type=int, default=None,
+                   help="with -K auto: the largest K tried (default 6)")
+    p.add_argument("--features", choices=[AUTO], default=None,
+                   help="'auto': weight the encoder's feature blocks per task by silhouette")
     p.add_argument("--seed", type=int, default=0, help="K-means seed")
     p.add_argument("--frame", choices=FRAMES, default="task", help="path frame of the encoder")
     p.add_argument("--num-points", type=int, default=32, help="resampled points per path")
@@ -79,7 +100,7 @@ def run(argv: list[str] | None = None) -> dict:
                             progress=sys.stderr.isatty())
     encoder = StatePathEncoder(num_points=args.num_points, frame=args.frame, pca_dim=args.pca_dim)
     book = fit_tokens(ds, encoder, K=args.K, per_task=args.per_task, seed=args.seed,
-                      success_only=args.success_only)
+                      success_only=args.success_only, features=args.features, K_max=args.K_max)
     report = cluster_quality(book, ds)
     title = f"{ds.meta.get('suite', '?')}: frame={args.frame}, K={args.K}, seed={args.seed}"
     print(format_quality_table(report, title=title))

@@ -18,6 +18,11 @@ task with one behaviour), unknown task ids, a task without demos to fit on.
 Token ids are ordered by cluster size (token 0 is the largest cluster of its task),
 ties broken by the lowest demo index, so a book is a deterministic function of the
 demos, the encoder and the seed.
+
+``K="auto"`` chooses each task's number of tokens, ``features="auto"`` each task's
+weighting of the encoder's feature blocks, by silhouette (the rule is in
+:mod:`~torchrl_extoken.tokens.auto`); the book then has ``num_tokens(task)`` tokens per
+task, ``token_mask()`` says which, and ``selection`` records the scores behind the choice.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from tensordict.utils import NestedKey
 
 from ..utils import atomic_write, load_torch_file
 from ..validation import check_int
+from .auto import AUTO, DEFAULT_K_MAX, DEFAULT_N_REFERENCE, choose_tokens
 from .encoders import StatePathEncoder, TrajectoryEncoder, _get, check_encoder_type
 from .normalize import ALL_TASKS
 
@@ -83,7 +89,8 @@ class TokenBook:
 
     Args:
         K: the requested number of tokens per task (a task may have fewer, see
-            :meth:`num_tokens`).
+            :meth:`num_tokens`); for a book fitted with ``K="auto"``, the largest
+            number chosen for a task (the width of :meth:`token_mask`).
         centroids: task id to float64 centroids ``[k_t, D]``. When ``per_task`` is
             False a single entry, keyed ``-1``, is shared by every task.
         labels: int64 ``[M]``, the token of each demo (its nearest centroid).
@@ -98,6 +105,9 @@ class TokenBook:
         per_task: whether clusters are per task.
         suite: the demo suite's name, if known.
         task_names: task names indexed by task id, if known.
+        selection: how ``K="auto"`` / ``features="auto"`` chose each task's tokens
+            (``{"K", "K_max", "features", "tasks": {task id: record}}``, JSON data), or
+            ``None`` for a book fitted with a fixed ``K`` and the encoder's own features.
 
     Example:
         >>> from torchrl_extoken.envs.demos import generate_demos
@@ -120,6 +130,7 @@ class TokenBook:
     per_task: bool = True
     suite: str | None = None
     task_names: list[str] | None = None
+    selection: dict | None = None
     format_version: int = FORMAT_VERSION
 
     # -- queries --------------------------------------------------------------------
@@ -233,8 +244,12 @@ class TokenBook:
 
     # -- persistence ----------------------------------------------------------------
     def state_dict(self) -> dict:
-        """The book as plain Python and tensors (what :meth:`save` writes)."""
-        return {
+        """The book as plain Python and tensors (what :meth:`save` writes).
+
+        ``"selection"`` is present only for books fitted with ``K="auto"`` or
+        ``features="auto"``, so a fixed-K book's state is what it always was.
+        """
+        state = {
             "kind": _KIND,
             "format_version": self.format_version,
             "K": int(self.K),
@@ -252,6 +267,9 @@ class TokenBook:
             "suite": self.suite,
             "task_names": self.task_names,
         }
+        if self.selection is not None:
+            state["selection"] = json.dumps(self.selection, sort_keys=True)
+        return state
 
     def save(self, path: str | os.PathLike) -> Path:
         """Writes the book to ``path`` with :func:`~torchrl_extoken.utils.atomic_write`.
@@ -341,6 +359,7 @@ class TokenBook:
             per_task=bool(state["per_task"]),
             suite=state.get("suite"),
             task_names=state.get("task_names"),
+            selection=json.loads(state["selection"]) if state.get("selection") is not None else None,
         )
         book._validate(source)
         return book
@@ -358,6 +377,8 @@ class TokenBook:
                     f"{source}: centroids of task {t} have shape {tuple(c.shape)}; "
                     f"expected (k, {self.embedding_dim})."
                 )
+            if c.shape[0] > self.K:
+                raise ValueError(f"{source}: task {t} has {c.shape[0]} tokens, more than K={self.K}.")
 
     def check_encoder(self, encoder: TrajectoryEncoder, restore: bool = False) -> None:
         """Raises ``ValueError`` unless ``encoder`` makes this book's embedding space.
@@ -449,7 +470,7 @@ def _compact(centers: torch.Tensor, x: torch.Tensor, what: str = "clusters") -> 
 def fit_tokens(
     dataset,
     encoder: TrajectoryEncoder | None = None,
-    K: int = 6,
+    K: int | str = 6,
     per_task: bool = True,
     seed: int = 0,
     *,
@@ -458,6 +479,9 @@ def fit_tokens(
     n_init: int = 10,
     task_key: NestedKey = "task_id",
     success_key: NestedKey = "success",
+    features: str | None = None,
+    K_max: int | None = None,
+    n_reference: int = DEFAULT_N_REFERENCE,
 ) -> TokenBook:
     """Fits exploration tokens: embeds the demos, then K-means per task (sklearn).
 
@@ -465,12 +489,27 @@ def fit_tokens(
     keeps its config and fitted state, so the same embedding space can be rebuilt
     from the file alone (:meth:`TokenBook.load`).
 
+    **Per-task K and features.** ``K="auto"`` chooses each task's number of tokens in
+    ``2 .. K_max`` by silhouette; ``features="auto"`` chooses each task's weighting of the
+    encoder's feature blocks (drop a block, or balance the blocks' variances) by
+    silhouette gain over a Gaussian reference. The rule and its tie-breaking are in
+    :mod:`~torchrl_extoken.tokens.auto`; true modes are never read. The book's ``K`` is
+    then the largest task's count, :meth:`TokenBook.num_tokens` each task's,
+    :meth:`TokenBook.token_mask` the mask to hand to every token draw
+    (:class:`~torchrl_extoken.transforms.ExplorationTokenTransform`,
+    :class:`~torchrl_extoken.training.StepPlanner`,
+    :class:`~torchrl_extoken.modules.TokenSelector`), and ``selection`` the scores. The
+    chosen feature weights are fitted state of the encoder
+    (:meth:`~.encoders.StatePathEncoder.set_task_feature_weights`), saved with the book,
+    so ``book.assign(encoder(td), task)`` embeds new trajectories the same way. An integer
+    ``K`` with ``features=None`` (the defaults) fits exactly as before.
+
     Args:
         dataset: a :class:`~torchrl_extoken.envs.demos.DemoDataset` (or any object
             with a ``td`` TensorDict and an optional ``meta`` dict), or the demo
             TensorDict itself, batch ``[D]``.
         encoder: a :class:`TrajectoryEncoder` (default :class:`StatePathEncoder`).
-        K: tokens per task.
+        K: tokens per task, or ``"auto"`` (chosen per task, see above).
         per_task: cluster each task separately (ExToken's setting); otherwise one
             shared K-means over every task's demos.
         seed: K-means seed (``random_state``, derived per task). Same seed, same demos
@@ -482,13 +521,24 @@ def fit_tokens(
             ``success_key``); the others still get the nearest centroid's label.
         n_init: K-means restarts.
         task_key, success_key: entries of the demo TensorDict.
+        features: ``None`` (default: the encoder's own embedding) or ``"auto"`` (a
+            weighting of its feature blocks per task; needs an encoder with
+            ``feature_groups`` and ``set_task_feature_weights``, such as
+            :class:`StatePathEncoder` without ``pca_dim``, and ``per_task=True``).
+        K_max: the largest K ``K="auto"`` tries (default 6, at least 2); only with
+            ``K="auto"``.
+        n_reference: Gaussian reference clouds per silhouette reference
+            (``features="auto"``).
 
     Returns:
         the :class:`TokenBook`.
 
     Raises:
-        ValueError: for ``K < 1``, unknown task ids, a task without demos to fit on,
-            NaN or infinite embeddings, or embeddings constant over all demos.
+        ValueError: for ``K < 1`` or a string other than ``"auto"``, ``K_max < 2`` (or
+            ``K_max`` with an integer ``K``), ``features`` other than ``None``/``"auto"``,
+            ``features="auto"`` with an encoder without feature blocks or with
+            ``per_task=False``, unknown task ids, a task without demos to fit on, NaN or
+            infinite embeddings, or embeddings constant over all demos.
 
     Example:
         >>> from torchrl_extoken.envs.demos import generate_demos
@@ -496,6 +546,9 @@ def fit_tokens(
         >>> book = fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)
         >>> book == fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)
         True
+        >>> auto = fit_tokens(ds, K="auto", features="auto", K_max=4, seed=0)
+        >>> 2 <= auto.num_tokens(0) <= 4, auto.selection["tasks"]["0"]["k"] == auto.num_tokens(0)
+        (True, True)
     """
     if isinstance(dataset, TensorDictBase):
         td, meta = dataset, {}
@@ -505,9 +558,33 @@ def fit_tokens(
         raise TypeError(
             f"dataset must be a DemoDataset (with .td) or a TensorDict, got {type(dataset).__name__}."
         )
-    K = check_int("K", K)
+    auto_k = isinstance(K, str)
+    if auto_k and K != AUTO:
+        raise ValueError(f"K must be an integer >= 1 or {AUTO!r}, got {K!r}.")
+    if not auto_k:
+        K = check_int("K", K)
+        if K_max is not None:
+            raise ValueError(f"K_max={K_max!r} is only used with K={AUTO!r}; got K={K}.")
+    else:
+        K_max = check_int("K_max", DEFAULT_K_MAX if K_max is None else K_max, low=2)
+    if features not in (None, AUTO):
+        raise ValueError(f"features must be None (the encoder's own) or {AUTO!r}, got {features!r}.")
+    n_reference = check_int("n_reference", n_reference)
     encoder = StatePathEncoder() if encoder is None else encoder
     check_encoder_type(encoder)
+    if features == AUTO:
+        missing = [m for m in ("feature_groups", "set_task_feature_weights") if not hasattr(encoder, m)]
+        if missing:
+            raise ValueError(
+                f"features={AUTO!r} weights the encoder's feature blocks per task, but "
+                f"{type(encoder).__name__} has no {missing}: use StatePathEncoder (or features=None)."
+            )
+        if not per_task or not getattr(encoder, "per_task", True):
+            raise ValueError(f"features={AUTO!r} chooses feature weights per task: it needs "
+                             "per_task=True (for fit_tokens and for the encoder).")
+        if getattr(encoder, "pca_dim", None) is not None:
+            raise ValueError(f"features={AUTO!r} needs an encoder without PCA (got pca_dim="
+                             f"{encoder.pca_dim}): principal components mix the feature blocks.")
     if len(td.batch_size) != 1 or td.batch_size[0] == 0:
         raise ValueError(f"Expected a non-empty demo TensorDict with batch [D], got {td.batch_size}.")
     all_tasks = _get(td, task_key, "task id").reshape(-1).long()
@@ -566,15 +643,37 @@ def fit_tokens(
             "nothing that varies (check its keys and input data)."
         )
     names = meta.get("task_names")
+
+    def what(g):
+        return "all tasks" if g == ALL_TASKS else (
+            f"task {g}" + (f" ({names[g]})" if names and g < len(names) else ""))
+
+    k_of = {g: K for g in groups}
+    selection = None
+    if auto_k or features == AUTO:
+        feature_groups = encoder.feature_groups() if features == AUTO else None
+        choices = {g: choose_tokens(x[fit_rows[g]], K=K, K_max=K_max or 0, groups=feature_groups,
+                                    seed=_task_seed(seed, g), n_init=n_init,
+                                    n_reference=n_reference, what=what(g))
+                   for g in groups}
+        k_of = {g: c.k for g, c in choices.items()}
+        reweighted = [g for g, c in choices.items() if c.candidate is not None]
+        for g in reweighted:
+            encoder.set_task_feature_weights(g, choices[g].candidate.weights)
+        if reweighted:
+            # the chosen weights are the encoder's fitted state: embed every demo with them
+            emb = torch.as_tensor(encoder(sub)).float()
+            x = emb.double()
+        selection = {
+            "K": K, "K_max": K_max, "features": features, "n_reference": n_reference,
+            "tasks": {str(int(g)): c.record for g, c in choices.items()},
+        }
     centroids = {}
     for g in groups:
-        what = "all tasks" if g == ALL_TASKS else (
-            f"task {g}" + (f" ({names[g]})" if names and g < len(names) else "")
-        )
-        centroids[int(g)] = _cluster(x[fit_rows[g]], K, _task_seed(seed, g), n_init, what)
+        centroids[int(g)] = _cluster(x[fit_rows[g]], k_of[g], _task_seed(seed, g), n_init, what(g))
 
     book = TokenBook(
-        K=K,
+        K=max(k_of.values()) if auto_k else K,
         centroids=centroids,
         labels=torch.zeros(rows.numel(), dtype=torch.int64),
         task_ids=task_ids.clone(),
@@ -587,6 +686,7 @@ def fit_tokens(
         per_task=bool(per_task),
         suite=meta.get("suite"),
         task_names=list(names) if names else None,
+        selection=selection,
     )
     book.labels = book.assign(emb, task_ids)
     return book

@@ -426,6 +426,105 @@ class StatePathEncoder(_NormalizedEncoder):
             raise NotFittedError("The encoder is not fitted: nothing to export.")
         return {"n_objects": self._n_objects, "normalizer": self._normalizer.state()}
 
+    # -- per-task feature weights (fit_tokens(features="auto")) ------------------------
+    def feature_groups(self) -> dict[str, torch.Tensor]:
+        """The embedding columns of each feature block: ``{name: int64 indices}``.
+
+        In :attr:`features` order; known once fitted (the objects block depends on the
+        number of objects), and only without PCA (components mix the blocks).
+
+        Raises:
+            NotFittedError: if the encoder is not fitted.
+            ValueError: with ``pca_dim`` set.
+
+        Example:
+            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0], progress=False)
+            >>> groups = StatePathEncoder(num_points=8).fit(ds.td).feature_groups()
+            >>> {name: cols.numel() for name, cols in groups.items()}
+            {'ee': 24, 'gripper': 8, 'objects': 96}
+        """
+        if self._normalizer is None:
+            raise NotFittedError("feature_groups() is known once the encoder is fitted: call fit() first.")
+        if self.pca_dim is not None:
+            raise ValueError(f"An encoder with pca_dim={self.pca_dim} mixes its feature blocks in "
+                             "every component: it has no per-block columns (use pca_dim=None).")
+        sizes = {"ee": 3, "gripper": 1, "objects": 3 * (self._n_objects or 0)}
+        out, start = {}, 0
+        for f in self.features:
+            n = self.num_points * sizes[f]
+            out[f] = torch.arange(start, start + n)
+            start += n
+        return out
+
+    def set_task_feature_weights(self, task: int, weights: Mapping[str, float] | None
+                                 ) -> StatePathEncoder:
+        """Scales whole feature blocks of one task's embeddings (on top of :attr:`weights`).
+
+        ``fit_tokens(..., features="auto")`` calls it with the weighting it chose per
+        task; a weight of 0 drops the block from that task's embedding. The weights are
+        fitted state: :meth:`fit_state` exports them (so a TokenBook keeps them) and
+        :meth:`fit` clears them. The config, which names the embedding space's settings,
+        does not change.
+
+        Args:
+            task (int): a task id the encoder was fitted on.
+            weights (mapping or None): block name to a weight ``>= 0`` (missing blocks keep
+                1; at least one included block must stay ``> 0``), or ``None`` to remove the
+                task's weights.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: for an unknown block or task, negative weights, all-zero weights,
+                or an encoder with ``pca_dim``.
+
+        Example:
+            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0], progress=False)
+            >>> enc = StatePathEncoder(num_points=8).fit(ds.td)
+            >>> emb = enc.set_task_feature_weights(0, {"gripper": 0.0, "objects": 0.0})(ds.td)
+            >>> bool((emb[:, 24:] == 0).all()), enc.task_feature_weights(0)
+            (True, {'ee': 1.0, 'gripper': 0.0, 'objects': 0.0})
+        """
+        groups = self.feature_groups()
+        if weights is None:
+            self._normalizer.set_task_weights(task, None)
+            return self
+        weights = dict(weights)
+        bad = [k for k in weights if k not in groups]
+        if bad:
+            raise ValueError(f"Feature weights for {bad} name no included feature; features are "
+                             f"{self.features}.")
+        if any(not float(w) >= 0 for w in weights.values()):
+            raise ValueError(f"Feature weights must be >= 0, got {weights}.")
+        col = torch.ones(self._normalizer.in_dim, dtype=torch.float64)
+        for name, cols in groups.items():
+            col[cols] = float(weights.get(name, 1.0))
+        if not bool((col > 0).any()):
+            raise ValueError(f"Feature weights {weights} drop every block; keep at least one > 0.")
+        self._normalizer.set_task_weights(task, col)
+        return self
+
+    def task_feature_weights(self, task: int) -> dict[str, float] | None:
+        """The block weights set by :meth:`set_task_feature_weights` for ``task``, or None.
+
+        Args:
+            task (int): a task id.
+
+        Example:
+            >>> StatePathEncoder().task_feature_weights(0) is None  # not fitted: none set
+            True
+        """
+        if self._normalizer is None:
+            return None
+        col = self._normalizer.task_weights(task)
+        if col is None:
+            return None
+        return {name: float(col[cols[0]]) if cols.numel() else 1.0
+                for name, cols in self.feature_groups().items()}
+
     def load_fit_state(self, state: dict) -> StatePathEncoder:
         """Restores statistics exported by :meth:`fit_state`. Returns ``self``."""
         n_objects = None if state["n_objects"] is None else int(state["n_objects"])

@@ -7,6 +7,10 @@ network activations). Every feature is centred on the task mean, and each group 
 divided by one scale, its root-mean-square spread over the group's features. One scale
 per group (not per feature) keeps the geometry of a path: a coordinate that barely
 moves stays small instead of having its noise blown up to unit variance.
+
+A task may also get its own feature weights after fitting
+(:meth:`TaskNormalizer.set_task_weights`): ``fit_tokens(..., features="auto")`` uses
+them to weight or drop whole feature blocks per task. They are part of the fitted state.
 """
 
 from __future__ import annotations
@@ -149,6 +153,62 @@ class TaskNormalizer:
         self._stats = stats
         return self
 
+    def set_task_weights(self, task: int, weights: torch.Tensor | None) -> TaskNormalizer:
+        """Multiplies task ``task``'s normalised features by ``weights`` (after the scaling).
+
+        A weight of 0 drops a feature from that task's embedding (it becomes 0); ``None``
+        removes the task's weights. Only without PCA (the components mix features).
+
+        Args:
+            task (int): a fitted task id (``ALL_TASKS`` when not per task).
+            weights (torch.Tensor or None): ``[F]``, finite and ``>= 0``, not all zero.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: for an unknown task, a PCA normaliser, or bad weights.
+
+        Example:
+            >>> norm = TaskNormalizer(groups=[0, 1]).fit(torch.tensor([[0., 0.], [2., 4.]]),
+            ...                                         torch.tensor([0, 0]))
+            >>> norm.set_task_weights(0, torch.tensor([1.0, 0.0])).transform(
+            ...     torch.tensor([[2., 4.]]), torch.tensor([0])).tolist()
+            [[1.0, 0.0]]
+        """
+        if not self.fitted:
+            raise RuntimeError("The normaliser is not fitted: call fit() first (or load_state()).")
+        task = int(task)
+        if task not in self._stats:
+            raise ValueError(f"Unknown task id {task}: the normaliser was fitted on tasks {self.tasks}.")
+        if weights is None:
+            self._stats[task].pop("task_weight", None)
+            return self
+        if self.pca_dim is not None:
+            raise ValueError(f"Per-task feature weights need a normaliser without PCA (got "
+                             f"pca_dim={self.pca_dim}): principal components mix the features.")
+        w = torch.as_tensor(weights, dtype=torch.float64)
+        if w.shape != (self.in_dim,):
+            raise ValueError(f"Expected per-task weights of shape [{self.in_dim}], got {tuple(w.shape)}.")
+        if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or not bool((w > 0).any()):
+            raise ValueError("Per-task weights must be finite and >= 0, with at least one > 0.")
+        self._stats[task]["task_weight"] = w.clone()
+        return self
+
+    def task_weights(self, task: int) -> torch.Tensor | None:
+        """The per-task weights ``[F]`` of task ``task`` (:meth:`set_task_weights`), or None.
+
+        Args:
+            task (int): a task id.
+
+        Example:
+            >>> norm = TaskNormalizer(groups=[0]).fit(torch.tensor([[0.], [1.]]), torch.tensor([0, 0]))
+            >>> norm.task_weights(0) is None
+            True
+        """
+        entry = self._stats.get(int(task))
+        return None if entry is None or "task_weight" not in entry else entry["task_weight"].clone()
+
     def transform(self, x: torch.Tensor, task_ids: torch.Tensor) -> torch.Tensor:
         """Normalises descriptors ``x [N, F]`` with their tasks' statistics.
 
@@ -175,6 +235,8 @@ class TaskNormalizer:
             z = (x[rows] - st["mean"]) / st["scale"]
             if self.pca_dim is not None:
                 z = (z - st["pca_mean"]) @ st["pca_components"].T
+            if "task_weight" in st:
+                z = z * st["task_weight"]
             out[rows] = z
         return out.float()
 
@@ -201,6 +263,9 @@ class TaskNormalizer:
                 self.pca_dim is not None and entry["pca_components"].shape[0] != self.pca_dim
             ):
                 raise ValueError(f"Normaliser state does not match pca_dim={self.pca_dim}.")
+            if "task_weight" in entry and tuple(entry["task_weight"].shape) != (self.in_dim,):
+                raise ValueError(f"Normaliser state has per-task weights of shape "
+                                 f"{tuple(entry['task_weight'].shape)}; expected ({self.in_dim},).")
             stats[int(key)] = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in entry.items()}
         self._stats = stats
         return self

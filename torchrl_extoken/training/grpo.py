@@ -247,7 +247,7 @@ def _make_planner(config: GRPOConfig, actor, selector):
         key = selector.net.tensor_keys.instruction
         instruction_key = key if key in selector.in_keys else None
     planner = StepPlanner(config, num_tokens=iface.num_tokens, selector=selector,
-                          instruction_key=instruction_key)
+                          instruction_key=instruction_key, token_mask=config.token_mask)
     # shared memory: the multi-process collectors' workers read their rows of it
     return planner, ResetPlan(config.rollouts_per_step, share=True)
 

@@ -219,7 +219,8 @@ def _with_tokens(env, config, actor, selector=None):
         env.append_transform(ExplorationTokenTransform(
             iface.num_tokens, source=config.tokens, assignment=config.token_assignment,
             seed=config.seed, token_key=iface.token_key,
-            selector=selector if config.tokens == "selector" else None))
+            selector=selector if config.tokens == "selector" else None,
+            token_mask=config.token_mask))
     return env
 
 

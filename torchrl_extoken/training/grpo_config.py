@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from ..envs import get_suite
-from ..validation import check_fraction
+from ..validation import check_fraction, check_token_mask
 
 __all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS"]
 
@@ -85,6 +85,11 @@ class GRPOConfig:
     token_assignment: str = "per_group"
     """per_group: one token per GRPO group; per_rollout: one per rollout (the G rollouts
     of a group then start from one state with several tokens; see StepPlanner)"""
+    token_mask: tuple[tuple[bool, ...], ...] | None = None
+    """per-task tokens, from a book fitted with K="auto": book.token_mask().tolist(),
+    bool [num_tasks, K], one row per task id; uniform draws (planner and
+    transform) pick only a task's own tokens, and the selector must be built with the
+    same mask (TokenSelector(..., token_mask=...)). None (default): every task has all K"""
     token_draw: str = "planned"
     """planned (default): the step's (task, init state, token) of every rollout are drawn
     in this process before the collection (StepPlanner) and sent to the envs as reset
@@ -191,6 +196,20 @@ class GRPOConfig:
         elif self.rollout_filter is not None:
             raise ValueError(f"rollout_filter={self.rollout_filter!r} filters candidates: set "
                              "candidates_per_group (> group_size), or rollout_filter=None.")
+        if self.token_mask is not None:
+            if self.tokens is None:
+                raise ValueError("token_mask masks the tokens of a token mode: set tokens="
+                                 "'uniform' or 'selector', or token_mask=None.")
+            width = len(self.token_mask[0]) if len(self.token_mask) else 0
+            mask = check_token_mask(self.token_mask, width)
+            suite = get_suite(self.suite)
+            tasks = range(len(suite.tasks)) if self.tasks is None else [
+                suite.resolve_task(t) for t in self.tasks]
+            if mask.shape[0] <= max(tasks):
+                raise ValueError(f"token_mask has {mask.shape[0]} rows, but task id {max(tasks)} "
+                                 "is trained: one row per task id (book.token_mask()).")
+            # plain tuples: the config is compared on resume and written to JSON
+            self.token_mask = tuple(tuple(row) for row in mask.tolist())
         for name in ("steps", "epochs", "minibatch_size", "eval_init_states", "num_workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")

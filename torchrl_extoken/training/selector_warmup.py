@@ -151,6 +151,19 @@ def _split(task: torch.Tensor, held_out: float, gen: torch.Generator) -> tuple[t
     return torch.cat(train).sort().values, torch.cat(test).sort().values
 
 
+def _mean_log_prob(logits: torch.Tensor) -> torch.Tensor:
+    """Mean over rows of the mean log-probability of the tokens each row has.
+
+    A selector with a ``token_mask`` gives the tokens a task lacks a log-probability of
+    ``-inf``; label smoothing spreads its mass over the tokens that exist only.
+    """
+    allowed = torch.isfinite(logits)
+    if bool(allowed.all()):
+        return logits.mean()
+    per_row = logits.masked_fill(~allowed, 0.0).sum(-1) / allowed.sum(-1)
+    return per_row.mean()
+
+
 def warmup_selector(
     selector,
     demos,
@@ -189,7 +202,8 @@ def warmup_selector(
             Defaults to ``0.25``.
         weight_decay (float): AdamW weight decay. Defaults to ``0.0``.
         label_smoothing (float): in ``[0, 1)``: the target puts ``1 - eps`` on the demo's
-            token and spreads ``eps`` evenly over all ``K``. A cross-entropy warm-up to
+            token and spreads ``eps`` evenly over all ``K`` (over the tokens of the demo's
+            task, for a selector built with a ``token_mask``). A cross-entropy warm-up to
             one-hot labels leaves a selector too sure of itself for REINFORCE to try other
             tokens (sampling entropy 0.1-0.4 nats of ln 3); smoothing keeps it exploring.
             Defaults to ``0.0``.
@@ -237,7 +251,7 @@ def warmup_selector(
         if eps > 0:
             # smoothed cross-entropy: (1 - eps) * NLL(label) + eps * mean_k NLL(k)
             # (dist.logits are the tempered, normalised log-probabilities)
-            loss = (1 - eps) * loss - eps * dist.logits.mean()
+            loss = (1 - eps) * loss - eps * _mean_log_prob(dist.logits)
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()

@@ -29,6 +29,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from ..envs import LiberoLikeEnv
+from ..validation import allowed_tokens, check_token_mask
 from .grpo_config import GRPOConfig
 
 __all__ = ["StepPlanner", "StepDraw", "PLAN_STREAM"]
@@ -73,6 +74,13 @@ class StepPlanner:
     initial observation, which the planner rebuilds on its own
     :class:`~torchrl_extoken.envs.LiberoLikeEnv` (one sub-env per group).
 
+    **Per-task tokens.** With ``token_mask`` (bool ``[num_tasks, K]``, e.g.
+    ``book.token_mask()`` of a book fitted with ``K="auto"``), a uniform draw picks only
+    among the tokens of the group's task (log-prob ``-log k_t``), and a selector must give
+    the tokens its task lacks probability 0 (build it with the same ``token_mask``):
+    otherwise :meth:`draw` raises ``ValueError``. Without it every task draws from all
+    ``K`` (unchanged behaviour).
+
     Args:
         config (GRPOConfig): ``suite``, ``tasks``, ``train_init_states``, ``group_size``,
             ``rollouts_per_step``, ``tokens``, ``token_assignment``, ``seed``.
@@ -82,6 +90,8 @@ class StepPlanner:
         selector (TokenSelector, optional): with ``config.tokens="selector"``.
         instruction_key (NestedKey, optional): the instruction entry the selector
             reads, if any (default: none; the recipe's selector reads the task id).
+        token_mask (torch.Tensor, optional): bool ``[num_tasks, K]``, the tokens each task
+            id has (rows indexed by the suite's task ids).
 
     Examples:
         >>> cfg = GRPOConfig(rollouts_per_step=8, group_size=4, tokens="uniform",
@@ -92,10 +102,14 @@ class StepPlanner:
         >>> draw = StepPlanner(cfg, num_tokens=3).draw(step=0)
         >>> bool(torch.equal(draw.token, StepPlanner(cfg, num_tokens=3).draw(0).token))
         True
+        >>> mask = torch.tensor([[True, False, False], [True, True, True]])  # task 0: 1 token
+        >>> draw = StepPlanner(cfg, num_tokens=3, token_mask=mask).draw(step=0)
+        >>> bool((draw.token[draw.task == 0] == 0).all())
+        True
     """
 
     def __init__(self, config: GRPOConfig, *, num_tokens: int | None = None, selector=None,
-                 instruction_key=None) -> None:
+                 instruction_key=None, token_mask: torch.Tensor | None = None) -> None:
         self.config = config
         if config.tokens is not None and num_tokens is None:
             raise ValueError(f"tokens={config.tokens!r} needs num_tokens (K) to plan tokens.")
@@ -103,6 +117,10 @@ class StepPlanner:
             raise ValueError("tokens='selector' needs the token selector to plan tokens "
                              "(selector=...).")
         self.num_tokens = None if num_tokens is None else int(num_tokens)
+        if token_mask is not None and num_tokens is None:
+            raise ValueError("token_mask needs num_tokens (K), the mask's width.")
+        self.token_mask = None if token_mask is None else check_token_mask(token_mask,
+                                                                            self.num_tokens)
         self.selector = selector
         self.groups = config.groups_per_step
         self.G = int(config.group_size)
@@ -133,10 +151,18 @@ class StepPlanner:
         per_rollout = self.config.token_assignment == "per_rollout"
         draws = self.G if per_rollout else 1
         K = self.num_tokens
-        if self.config.tokens == "uniform":
+        allowed = None if self.token_mask is None else allowed_tokens(
+            self.token_mask, task_g, what="The planned task ids")
+        if self.config.tokens == "uniform" and allowed is None:
             token = torch.randint(K, (self.groups, draws), generator=gen)
             log_prob = torch.full((self.groups, draws), -math.log(K))
             out.entropy = math.log(K)
+        elif self.config.tokens == "uniform":
+            # uniform among each group's task's own tokens
+            count = allowed.sum(-1, keepdim=True).float()
+            token = torch.multinomial(allowed.float(), draws, replacement=True, generator=gen)
+            log_prob = (-count.log()).expand(self.groups, draws)
+            out.entropy = float(count.log().mean())
         else:
             self.env.set_reset_targets(task_g, init_g)
             obs = self.env.reset()
@@ -146,6 +172,14 @@ class StepPlanner:
             if probs.shape[-1] != K:
                 raise ValueError(f"The selector picks among {probs.shape[-1]} tokens; the plan "
                                  f"needs K={K}.")
+            if allowed is not None and bool((probs[~allowed] > 0).any()):
+                g = int(torch.nonzero(((probs > 0) & ~allowed).any(-1))[0])
+                raise ValueError(
+                    f"The selector gives task {int(task_g[g])} tokens it does not have by the "
+                    f"token mask (probabilities {probs[g].tolist()}, tokens "
+                    f"{torch.nonzero(allowed[g]).flatten().tolist()} allowed): build the "
+                    "selector with the same token_mask."
+                )
             token = torch.multinomial(probs, draws, replacement=True, generator=gen)
             log_prob = dist.logits.reshape(self.groups, -1).gather(-1, token)
             out.entropy = float(dist.entropy().mean())

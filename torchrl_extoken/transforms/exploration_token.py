@@ -16,7 +16,15 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from ..validation import check_index, check_int, check_one_of, num_tokens_of
+from ..validation import (
+    MissingKeyError,
+    allowed_tokens,
+    check_index,
+    check_int,
+    check_one_of,
+    check_token_mask,
+    num_tokens_of,
+)
 
 __all__ = ["ExplorationTokenTransform", "TOKEN_SOURCES", "TOKEN_ASSIGNMENTS"]
 
@@ -61,7 +69,8 @@ class ExplorationTokenTransform(Transform):
     **Sources.**
 
     * ``"uniform"``: a token drawn uniformly from ``0..K-1`` (ExToken's RL exploration);
-      log-prob ``-log K``.
+      log-prob ``-log K``. With ``token_mask``, uniformly among the tokens its task has
+      (log-prob ``-log k_t``).
     * ``"fixed"``: always ``fixed_token`` (evaluation of one behaviour mode); log-prob 0.
     * ``"selector"``: a token-selector actor is called on the reset observation. The
       interface: a :class:`~tensordict.nn.TensorDictModuleBase` that reads the reset
@@ -78,6 +87,13 @@ class ExplorationTokenTransform(Transform):
       group's mean success is that token's reward. Members may reset at different times:
       the first member to start draws, the later ones reuse (a bounded memory of the
       last ``group_memory`` groups is kept).
+
+    **Per-task tokens.** A book fitted with ``K="auto"`` (or one where a fallback left a
+    task fewer clusters) gives task ``t`` only ``k_t <= K`` tokens. Pass
+    ``token_mask=book.token_mask()`` (bool ``[num_tasks, K]``): each reset sub-env's task
+    id is read from ``task_key``, a uniform draw picks only among its task's tokens, and
+    a fixed or selector token that the task does not have raises ``ValueError``. Without
+    a mask every task draws from all ``K`` (unchanged behaviour).
 
     Transforms are not seeded by ``env.set_seed`` in TorchRL, so this one owns a
     generator: pass ``seed`` or call :meth:`set_seed`. Same seed, same tokens.
@@ -97,6 +113,10 @@ class ExplorationTokenTransform(Transform):
             ``"exploration_token_log_prob"``.
         group_key: the group id entry used by ``"per_group"``. Defaults to ``"group_id"``.
         group_memory: how many recent groups ``"per_group"`` remembers.
+        token_mask: bool ``[num_tasks, K]``, the tokens each task id has (e.g.
+            ``book.token_mask()``); ``None`` (default): every task has all ``K``.
+        task_key: the task id entry of the reset observation, read with
+            ``token_mask``. Defaults to ``"task_id"``.
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
@@ -112,6 +132,12 @@ class ExplorationTokenTransform(Transform):
         >>> td = env.rollout(3)
         >>> bool((td["exploration_token"] == td["exploration_token"][:, :1]).all())
         True
+        >>> from tensordict import TensorDict
+        >>> mask = torch.tensor([[True, True, False], [True, True, True]])  # task 0: 2 tokens
+        >>> t = ExplorationTokenTransform(3, token_mask=mask, seed=0)
+        >>> td = t(TensorDict({"task_id": torch.zeros(100, 1, dtype=torch.long)}, [100]))
+        >>> sorted(td["exploration_token"].unique().tolist())
+        [0, 1]
     """
 
     def __init__(
@@ -127,6 +153,8 @@ class ExplorationTokenTransform(Transform):
         log_prob_key: NestedKey = "exploration_token_log_prob",
         group_key: NestedKey = "group_id",
         group_memory: int = 65536,
+        token_mask: torch.Tensor | None = None,
+        task_key: NestedKey = "task_id",
     ):
         num_tokens = check_int("num_tokens", num_tokens_of(num_tokens))
         check_one_of("token source", source, TOKEN_SOURCES)
@@ -147,6 +175,8 @@ class ExplorationTokenTransform(Transform):
         self.log_prob_key = log_prob_key
         self.group_key = group_key
         self.group_memory = int(group_memory)
+        self.token_mask = None if token_mask is None else check_token_mask(token_mask, num_tokens)
+        self.task_key = task_key
         self._generator = torch.Generator()
         self.set_seed(0 if seed is None else seed)
 
@@ -180,14 +210,48 @@ class ExplorationTokenTransform(Transform):
         self.source, self.fixed_token = "fixed", int(token)
 
     # ------------------------------------------------------------------ drawing
+    def _allowed(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(bool [n, K] tokens of each row's task, task ids [n])``, ``None`` without a mask."""
+        if self.token_mask is None:
+            return None
+        task = td.get(self.task_key, None)
+        if task is None:
+            raise MissingKeyError(
+                f"token_mask needs each reset sub-env's task id at {self.task_key!r}; the reset "
+                f"observation has {sorted(map(str, td.keys(True, True)))}."
+            )
+        task = task.reshape(td.batch_size[0]).cpu()
+        return allowed_tokens(self.token_mask, task, what=f"The task ids at {self.task_key!r}"), task
+
+    @staticmethod
+    def _check_allowed(tokens: torch.Tensor, allowed, what: str) -> None:
+        if allowed is None:
+            return
+        rows, task = allowed
+        bad = ~rows.gather(-1, tokens.reshape(-1, 1)).squeeze(-1)
+        if bad.any():
+            i = int(torch.nonzero(bad)[0])
+            raise ValueError(
+                f"{what} {int(tokens[i])} does not exist for task {int(task[i])}, which has the "
+                f"tokens {torch.nonzero(rows[i]).flatten().tolist()} (token_mask)."
+            )
+
     def _draw(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Tokens and log-probs ``[n]`` for a flat batch of reset observations."""
         n = td.batch_size[0]
+        allowed = self._allowed(td)
         if self.source == "uniform":
-            tokens = torch.randint(self.num_tokens, (n,), generator=self._generator)
-            return tokens, torch.full((n,), -math.log(self.num_tokens))
+            if allowed is None:
+                tokens = torch.randint(self.num_tokens, (n,), generator=self._generator)
+                return tokens, torch.full((n,), -math.log(self.num_tokens))
+            # uniform among each task's own tokens
+            rows = allowed[0].float()
+            tokens = torch.multinomial(rows, 1, generator=self._generator).reshape(n)
+            return tokens, -rows.sum(-1).log()
         if self.source == "fixed":
-            return torch.full((n,), self.fixed_token), torch.zeros(n)
+            tokens = torch.full((n,), self.fixed_token)
+            self._check_allowed(tokens, allowed, "The fixed token")
+            return tokens, torch.zeros(n)
         out = self.selector(td.clone(False))
         if self.token_key not in out.keys(True) or self.log_prob_key not in out.keys(True):
             raise KeyError(
@@ -196,6 +260,7 @@ class ExplorationTokenTransform(Transform):
             )
         tokens = check_index(out.get(self.token_key).reshape(n), self.num_tokens,
                              what=f"The selector's tokens at {self.token_key!r}")
+        self._check_allowed(tokens, allowed, "The selector's tokens")
         log_probs = out.get(self.log_prob_key).reshape(n).to(torch.float32)
         return tokens.detach(), log_probs.detach()
 

@@ -1,0 +1,242 @@
+"""Tokens that fit a task on their own: fit_tokens(K="auto", features="auto").
+
+Real demos from the embedded suite (small), no mocks. A fixed-K book must not change:
+it is checked against K-means run directly with sklearn and the documented per-task seed,
+independently of fit_tokens' new code paths.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from sklearn.cluster import KMeans
+from tensordict import TensorDict
+
+from torchrl_extoken.envs import HELD_OUT_SUITES, SUITES, generate_demos, get_suite
+from torchrl_extoken.envs.tasks import ApproachPushTask
+from torchrl_extoken.tokens import (
+    AUTO,
+    PrecomputedEncoder,
+    StatePathEncoder,
+    TaskNormalizer,
+    TokenBook,
+    TokenWarning,
+    book_encoder,
+    choose_tokens,
+    cluster_quality,
+    feature_candidates,
+    fit_tokens,
+    silhouette_gain,
+)
+from torchrl_extoken.tokens.book import _task_seed
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def spatial():
+    """Three route tasks x 9 demos (modes left / right / over)."""
+    return generate_demos("spatial", demos_per_task=9, seed=0, progress=False, tasks=[0, 1, 2])
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    """The held-out push task (object paths alike in every mode), 30 demos."""
+    return generate_demos("held_out", demos_per_task=30, seed=0, progress=False)
+
+
+@pytest.fixture(scope="module")
+def auto_book(spatial):
+    return fit_tokens(spatial, K=AUTO, features=AUTO, K_max=4, seed=0)
+
+
+def _blobs(centres, n=8, seed=0, scale=0.1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.cat([torch.randn(n, 2, generator=g, dtype=torch.float64) * scale + torch.tensor(c)
+                      for c in centres])
+
+
+# -- fixed K: unchanged ---------------------------------------------------------------------
+def test_fixed_k_book_is_plain_kmeans_with_the_documented_seed(spatial):
+    """The numbers of a fixed-K book do not depend on the auto code: sklearn directly."""
+    book = fit_tokens(spatial, K=3, seed=0)
+    assert book.selection is None and "selection" not in book.state_dict()
+    enc = StatePathEncoder()
+    emb = torch.as_tensor(enc.fit_transform(spatial.td)).float().double()
+    assert torch.equal(book.embeddings, emb.float())
+    for t in book.tasks:
+        rows = (spatial.td["task_id"] == t).numpy()
+        km = KMeans(n_clusters=3, n_init=10, random_state=_task_seed(0, t)).fit(emb[rows].numpy())
+        centres = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
+        # the book orders tokens by cluster size: the same centres, as a set
+        assert sorted(map(tuple, book.centroids[t].tolist())) == sorted(map(tuple, centres.tolist()))
+    assert fit_tokens(spatial, K=3, seed=0) == book
+    # the encoder's state has no per-task weights unless features="auto" set them
+    assert all("task_weight" not in s for s in book.encoder_state["normalizer"]["stats"])
+
+
+# -- argument checks ------------------------------------------------------------------------
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"K": "autox"}, ValueError, "K must be an integer >= 1 or 'auto', got 'autox'"),
+    ({"K": AUTO, "K_max": 1}, ValueError, "K_max must be an integer >= 2, got 1"),
+    ({"K": 3, "K_max": 5}, ValueError, "K_max=5 is only used with K='auto'; got K=3"),
+    ({"K": 3, "features": "all"}, ValueError, "features must be None .* or 'auto', got 'all'"),
+    ({"K": 3, "features": AUTO, "per_task": False}, ValueError, "needs per_task=True"),
+    ({"K": AUTO, "features": AUTO, "encoder": StatePathEncoder(pca_dim=4)}, ValueError,
+     "needs an encoder without PCA"),
+    ({"K": AUTO, "n_reference": 0}, ValueError, "n_reference must be an integer >= 1"),
+])
+def test_bad_auto_arguments(spatial, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        fit_tokens(spatial, **kwargs)
+
+
+def test_features_auto_needs_feature_blocks():
+    td = TensorDict({"embedding": torch.randn(8, 3), "task_id": torch.zeros(8, dtype=torch.long)}, [8])
+    with pytest.raises(ValueError, match="PrecomputedEncoder has no \\['feature_groups'"):
+        fit_tokens(td, PrecomputedEncoder(), K=2, features=AUTO)
+    # K="auto" alone works with any encoder
+    assert fit_tokens(td, PrecomputedEncoder(), K=AUTO, K_max=3).num_tokens(0) in (2, 3)
+
+
+# -- the criterion --------------------------------------------------------------------------
+def test_choose_k_finds_separated_blobs_and_is_deterministic():
+    for centres in ([(0, 0), (3, 0)], [(0, 0), (3, 0), (0, 3)], [(0, 0), (3, 0), (0, 3), (3, 3)]):
+        x = _blobs(centres)
+        choice = choose_tokens(x, K=AUTO, K_max=6, groups=None, seed=0)
+        assert choice.k == len(centres), choice.record
+        assert choose_tokens(x, K=AUTO, K_max=6, groups=None, seed=0).record == choice.record
+    # K_max caps the choice; too few demos fall back with a warning
+    assert choose_tokens(_blobs([(0, 0), (3, 0), (0, 3), (3, 3)]), K=AUTO, K_max=2, groups=None,
+                         seed=0).k == 2
+    with pytest.warns(TokenWarning, match="needs at least 3 demos with distinct embeddings"):
+        assert choose_tokens(torch.tensor([[0.0], [1.0]]), K=AUTO, K_max=4, groups=None, seed=0).k == 2
+
+
+def test_silhouette_gain_separates_clusters_from_a_shapeless_cloud():
+    g = torch.Generator().manual_seed(0)
+    uniform_line = torch.rand(40, 1, generator=g, dtype=torch.float64)
+    blobs = _blobs([(0, 0), (4, 0), (0, 4)], n=12)
+    line = silhouette_gain(uniform_line, [2, 3], seed=0)
+    clustered = silhouette_gain(blobs, [2, 3], seed=0)
+    # a uniform line splits with a high raw silhouette, but no more than its reference
+    assert line[2]["silhouette"] > 0.5 and line[2]["gain"] < 0.15
+    assert clustered[3]["gain"] > 0.3
+    with pytest.raises(ValueError, match="need 2 <= k <= n - 1"):
+        silhouette_gain(blobs, [36], seed=0)
+
+
+def test_feature_candidates_drop_constant_blocks_and_balance():
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.randn(10, 3, generator=g, dtype=torch.float64) * 5,
+                   torch.zeros(10, 1, dtype=torch.float64),  # a gripper that never moves
+                   torch.randn(10, 2, generator=g, dtype=torch.float64)], 1)
+    groups = {"ee": torch.arange(3), "gripper": torch.tensor([3]), "objects": torch.tensor([4, 5])}
+    cands = {c.name: c for c in feature_candidates(x, groups)}
+    assert sorted(cands) == ["ee+objects/balanced", "ee+objects/encoder", "ee/encoder"]
+    assert cands["ee+objects/encoder"].is_identity  # the constant gripper keeps weight 1
+    bal = cands["ee+objects/balanced"].weights
+    var_ee = float(((x[:, :3] - x[:, :3].mean(0)) ** 2).sum()) * bal["ee"] ** 2
+    var_obj = float(((x[:, 4:] - x[:, 4:].mean(0)) ** 2).sum()) * bal["objects"] ** 2
+    assert abs(var_ee - var_obj) < 1e-6 * var_ee
+    assert cands["ee/encoder"].weights == {"ee": 1.0, "gripper": 1.0, "objects": 0.0}
+
+
+# -- the book -------------------------------------------------------------------------------
+def test_auto_book_holds_per_task_k_and_masks(spatial, auto_book):
+    book = auto_book
+    ks = [book.num_tokens(t) for t in book.tasks]
+    assert all(2 <= k <= 4 for k in ks) and book.K == max(ks)
+    mask = book.token_mask()
+    assert mask.shape == (3, book.K) and mask.sum(-1).tolist() == ks
+    assert torch.equal(book.assign(book.embeddings, book.task_ids), book.labels)
+    for t in book.tasks:
+        labels = book.labels[book.task_ids == t]
+        assert sorted(labels.unique().tolist()) == list(range(book.num_tokens(t)))
+    sel = book.selection
+    assert sel["K"] == AUTO and sel["K_max"] == 4 and sel["features"] == AUTO
+    assert {int(t): r["k"] for t, r in sel["tasks"].items()} == dict(zip(book.tasks, ks))
+    json.dumps(sel)  # JSON data
+    assert "K=" in repr(book)
+
+
+def test_auto_book_is_deterministic_and_seeded(spatial, auto_book):
+    again = fit_tokens(spatial, K=AUTO, features=AUTO, K_max=4, seed=0)
+    assert again == auto_book and again.selection == auto_book.selection
+
+
+def test_auto_book_round_trips_through_save_and_load(tmp_path, spatial, auto_book):
+    path = auto_book.save(tmp_path / "auto.pt")
+    loaded = TokenBook.load(path)
+    assert loaded == auto_book and loaded.selection == auto_book.selection
+    assert torch.equal(loaded.token_mask(), auto_book.token_mask())
+    assert [loaded.num_tokens(t) for t in loaded.tasks] == [auto_book.num_tokens(t) for t in auto_book.tasks]
+    # the per-task feature weights travel in the encoder state: new trajectories embed alike
+    enc = book_encoder(loaded)
+    assert torch.equal(loaded.assign(enc(spatial.td), spatial.td["task_id"]), auto_book.labels)
+    fresh = StatePathEncoder()
+    TokenBook.load(path, encoder=fresh)
+    for t in loaded.tasks:
+        chosen = loaded.selection["tasks"][str(t)]["features"]
+        weights = fresh.task_feature_weights(t)
+        assert weights is None or weights == chosen["weights"]
+    # a state whose per-task weights do not fit the normaliser is refused
+    state = loaded.encoder_state["normalizer"]
+    bad = {"tasks": state["tasks"], "stats": [dict(s, task_weight=torch.ones(3)) for s in state["stats"]]}
+    with pytest.raises(ValueError, match="per-task weights of shape \\(3,\\)"):
+        TaskNormalizer(groups=[0] * state["stats"][0]["mean"].numel()).load_state(bad)
+
+
+def test_features_auto_recovers_modes_on_the_held_out_push(held_out):
+    """Object paths alike in every mode: the auto features keep what tells the modes apart."""
+    default = cluster_quality(fit_tokens(held_out, K=3, seed=0), held_out)["mean"]["nmi"]
+    book = fit_tokens(held_out, K=3, features=AUTO, seed=0)
+    auto = cluster_quality(book, held_out)["mean"]["nmi"]
+    chosen = book.selection["tasks"]["0"]["features"]["chosen"]
+    assert "objects" not in chosen.split("/")[0], chosen
+    assert auto >= 0.8 and auto > default, (auto, default)
+
+
+def test_encoder_task_feature_weights_api(spatial):
+    enc = StatePathEncoder(num_points=8).fit(spatial.td)
+    groups = enc.feature_groups()
+    assert [g.numel() for g in groups.values()] == [24, 8, 96]
+    base = enc(spatial.td)
+    enc.set_task_feature_weights(1, {"objects": 0.0, "gripper": 2.0})
+    out = enc(spatial.td)
+    rows = spatial.td["task_id"] == 1
+    assert torch.equal(out[~rows], base[~rows])
+    assert bool((out[rows][:, 32:] == 0).all())
+    assert torch.allclose(out[rows][:, 24:32], 2 * base[rows][:, 24:32])
+    assert enc.task_feature_weights(1) == {"ee": 1.0, "gripper": 2.0, "objects": 0.0}
+    assert enc.task_feature_weights(0) is None
+    with pytest.raises(ValueError, match="name no included feature"):
+        enc.set_task_feature_weights(0, {"wrist": 1.0})
+    with pytest.raises(ValueError, match="drop every block"):
+        enc.set_task_feature_weights(0, {"ee": 0.0, "gripper": 0.0, "objects": 0.0})
+    with pytest.raises(ValueError, match="must be >= 0"):
+        enc.set_task_feature_weights(0, {"ee": -1.0})
+    enc.set_task_feature_weights(1, None)
+    assert torch.equal(enc(spatial.td), base)
+    enc.set_task_feature_weights(1, {"objects": 0.0})
+    enc.fit(spatial.td)  # refitting clears the weights
+    assert enc.task_feature_weights(1) is None
+
+
+# -- the held-out suite ---------------------------------------------------------------------
+def test_held_out_suite_is_separate_and_its_experts_succeed(held_out):
+    assert "held_out" in HELD_OUT_SUITES and "held_out" not in SUITES
+    task = get_suite("held_out").tasks[0]
+    assert isinstance(task, ApproachPushTask) and task.modes == ("over", "left", "right")
+    assert bool(held_out.td["success"].all())
+    assert sorted(held_out.td["mode"].unique().tolist()) == [0, 1, 2]
+    # the objects move alike in every mode: the pushed cube travels as far whatever the mode
+    td = held_out.td
+    ends = td["steps", "object_pos"][torch.arange(len(held_out)), td["length"], 0]
+    shift = (ends - td["steps", "object_pos"][:, 0, 0])[:, :2].norm(dim=-1)
+    assert bool((shift > 0.15).all())
+    assert np.allclose([float(shift[td["mode"] == m].mean()) for m in range(3)],
+                       float(shift.mean()), atol=0.05)
