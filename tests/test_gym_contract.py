@@ -298,3 +298,20 @@ def test_a_wrong_action_shape_is_rejected_by_name():
     with pytest.raises(GRPOEnvContractError, match=r"check_env_specs fails: .*action of "
                                                    r"shape \(1,\), got \(2,\)"):
         check_grpo_env(env)
+
+
+class ConstantStartCar(Continuous_MountainCarEnv):
+    """Always starts from the same state: reproducible, but it ignores the init-state id."""
+
+    def reset(self, *, seed=None, options=None):
+        return super().reset(seed=0, options=options)
+
+
+def test_a_constant_start_that_ignores_the_init_id_is_rejected_by_name():
+    env = GymGRPOEnv(ConstantStartCar, 4, group_repeats=2, success_fn=reached, max_steps=10)
+    with pytest.raises(GRPOEnvContractError) as err:
+        check_grpo_env(env)
+    assert err.value.problems == [
+        "init ids 0 and 1 of task 0 gave the same [('observation', 'state')]: resets ignore "
+        "the init-state id (pass distinct_init_states=False if its init states may coincide)"]
+    check_grpo_env(env, distinct_init_states=False)  # the opt-out

@@ -57,6 +57,7 @@ def check_grpo_env(
     observation_keys: Sequence[NestedKey] = (("observation", "state"),),
     instruction_key: NestedKey | None = None,
     check_specs: bool = True,
+    distinct_init_states: bool = True,
 ) -> None:
     """Checks that ``env`` meets the GRPO env contract; raises one error naming every gap.
 
@@ -73,6 +74,10 @@ def check_grpo_env(
         instruction_key (key, optional): an instruction entry that may stand in for
             ``"task_id"``.
         check_specs (bool): also run TorchRL's ``check_env_specs``. Defaults to ``True``.
+        distinct_init_states (bool): also require that init ids 0 and 1 of one task give
+            different starts, so an env that ignores the id and always starts alike is
+            caught (the reproducibility check alone passes it). Set ``False`` for an env
+            whose init states may coincide. Defaults to ``True``.
 
     Raises:
         GRPOEnvContractError: listing every part of the contract the env misses.
@@ -144,6 +149,17 @@ def check_grpo_env(
             if not torch.equal(blocks, blocks[:, :1].expand_as(blocks)):
                 problems.append(f"the {G} members of a group (group_repeats={G}) start from "
                                 f"different {key!r}")
+    if distinct_init_states and int(n_init) >= 2:
+        # every sub-env onto init 0, then onto init 1, of one task
+        one_task = tasks[:1].expand(n).clone()
+        setter(one_task, torch.zeros(n, dtype=torch.long))
+        at_0 = env.reset()
+        setter(one_task, torch.ones(n, dtype=torch.long))
+        at_1 = env.reset()
+        if all(torch.equal(at_0.get(key), at_1.get(key)) for key in observation_keys):
+            problems.append(f"init ids 0 and 1 of task {int(one_task[0])} gave the same "
+                            f"{list(observation_keys)}: resets ignore the init-state id "
+                            "(pass distinct_init_states=False if its init states may coincide)")
     groups = first["group_id"].reshape(n // G, G)
     if not torch.equal(groups, groups[:, :1].expand_as(groups)):
         problems.append(f"the members of a group carry different group_ids: {groups.tolist()}")
