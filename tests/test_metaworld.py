@@ -95,6 +95,7 @@ def test_demos_have_the_documented_layout(mw, push_demos, tmp_path):
     assert td.batch_size == (D,) and td["steps"].batch_size == (D, T1)
     assert td["task_id"].tolist() == [0] * D and td["init_id"].tolist() == [0, 1, 2, 3, 4]
     assert td["mode"].tolist() == [-1] * D and meta["mode_names"] == [[]]
+    assert push_demos.mode_name(0) == "unknown"
     assert td["success"].dtype == torch.bool and td["length"].dtype == torch.int64
     assert td["frame_origin"].shape == (D, 3) and td["frame_yaw"].shape == (D,)
     steps = td["steps"]

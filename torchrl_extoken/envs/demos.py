@@ -65,9 +65,22 @@ class DemoDataset:
         """The language instruction of demo ``i``."""
         return self.meta["instructions"][int(self.td["task_id"][i])]
 
+    #: the ``"mode"`` of a demo whose behaviour mode nobody labelled (e.g. Meta-World's)
+    UNKNOWN_MODE = -1
+
     def mode_name(self, i: int) -> str:
-        """The expert mode name of demo ``i``."""
-        return self.meta["mode_names"][int(self.td["task_id"][i])][int(self.td["mode"][i])]
+        """The expert mode name of demo ``i``; ``"unknown"`` for ``mode == -1``.
+
+        Example:
+            >>> from torchrl_extoken.envs import generate_demos
+            >>> generate_demos("spatial", 1, tasks=[0], progress=False).mode_name(0) in (
+            ...     "left", "right", "over")
+            True
+        """
+        mode = int(self.td["mode"][i])
+        if mode == self.UNKNOWN_MODE:
+            return "unknown"
+        return self.meta["mode_names"][int(self.td["task_id"][i])][mode]
 
     def task_indices(self, task_id: int) -> torch.Tensor:
         """Indices of the demos of one task."""
