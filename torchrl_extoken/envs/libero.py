@@ -137,9 +137,20 @@ def _import_libero_modules():
     with (contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings()):
         # robosuite 1.4 logs through the deprecated Logger.warn
         warnings.filterwarnings("ignore", category=DeprecationWarning, module="robosuite")
-        from libero.libero import benchmark
-        from libero.libero.envs import bddl_utils
-        from libero.libero.envs.env_wrapper import ControlEnv
+        try:
+            from libero.libero import benchmark
+            from libero.libero.envs import bddl_utils
+            from libero.libero.envs.env_wrapper import ControlEnv
+        except ImportError as err:
+            if "libGL" not in str(err):
+                raise
+            # robosuite imports OpenCV (opencv-python), whose wheel links the system libGL
+            # even when nothing is rendered
+            raise ImportError(
+                f"RealLiberoEnv: robosuite imports OpenCV, which needs the system library "
+                f"libGL.so.1, and loading it failed ({err}). Install it (Debian/Ubuntu: "
+                "`apt-get install libgl1`); the embedded suite, LiberoLikeEnv, needs none of "
+                "it.") from err
     return benchmark, bddl_utils, ControlEnv
 
 
