@@ -11,19 +11,18 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from ..validation import check_integer, check_one_of
+from ..validation import check_one_of
 from .layout import STATE_DIM
 from .scene import SceneConfig
 from .sim import ACTION_DIM, BatchedSim
+from .starts import INIT_STATE_MODES, InstructionCache, StartDrawer, check_grouping, reset_env_ids
 from .suites import N_INIT_STATES, SPLITS, get_suite, init_states
 
 __all__ = ["LiberoLikeEnv"]
-
-_INIT_MODES = ("random", "cycle")
 
 
 class LiberoLikeEnv(EnvBase):
@@ -119,24 +118,17 @@ class LiberoLikeEnv(EnvBase):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
         check_one_of("split", split, SPLITS)
-        check_one_of("init_state_mode", init_state_mode, _INIT_MODES)
-        if group_repeats is not None:
-            if int(group_repeats) < 1:
-                raise ValueError(f"group_repeats must be >= 1, got {group_repeats}.")
-            if int(num_envs) % int(group_repeats):
-                raise ValueError(
-                    f"num_envs={num_envs} must be a multiple of group_repeats={group_repeats}."
-                )
+        check_one_of("init_state_mode", init_state_mode, INIT_STATE_MODES)
         n = int(num_envs)
+        group_repeats = check_grouping(n, group_repeats)
         super().__init__(device=device, batch_size=torch.Size([n]))
         self.num_envs = n
         self.split = split
         self.init_state_mode = init_state_mode
-        self.group_repeats = None if group_repeats is None else int(group_repeats)
+        self.group_repeats = group_repeats
         self.group_id_offset = int(group_id_offset)
         self.from_pixels = bool(from_pixels)
         self.instruction_key = instruction_key
-        self._instruction_cache = None
         self.max_steps = int(max_steps) if max_steps is not None else self.suite.max_steps
         if tasks is None:
             tasks = range(len(self.suite.tasks))
@@ -151,19 +143,17 @@ class LiberoLikeEnv(EnvBase):
             int(t): init_states(suite, int(t), split, self.n_init_states)[0]
             for t in self.task_ids
         }
+        # the start of every sub-env: (task, init state, group), its draws and its targets
+        self._starts = StartDrawer(
+            n, self.task_ids, self.n_init_states, init_state_mode=init_state_mode,
+            group_repeats=group_repeats, group_id_offset=self.group_id_offset,
+            init_text=f"an init-state id in [0, {self.n_init_states}) ({split!r} split)")
+        self._instructions = InstructionCache(self.suite.instructions, n, self.device)
         self.sim = BatchedSim(n, scene_config)
-        self._task = np.zeros(n, dtype=np.int64)
-        self._init = np.zeros(n, dtype=np.int64)
-        self._group = np.zeros(n, dtype=np.int64)
         self._elapsed = np.zeros(n, dtype=np.int64)
         self._terminated = np.zeros(n, dtype=bool)
         self._truncated = np.zeros(n, dtype=bool)
         self._diverged = np.zeros(n, dtype=bool)
-        self._episodes = np.zeros(n, dtype=np.int64)  # per sub-env episode counter
-        self._next_group = 0
-        self._targets = None
-        self._seed = 0
-        self._rng = np.random.default_rng(0)
         self._states = np.zeros((n, STATE_DIM))
         self._make_specs()
 
@@ -205,64 +195,15 @@ class LiberoLikeEnv(EnvBase):
 
     # ------------------------------------------------------------------ seeding
     def _set_seed(self, seed: int | None) -> None:
-        seed = 0 if seed is None else int(seed)
-        self._seed = seed
-        self._rng = np.random.default_rng(seed)
-        self._next_group = 0
-        self._episodes[:] = 0
-
-    # ------------------------------------------------------------------ init states
-    def _draw(self, env_ids: np.ndarray, forced_task, forced_init) -> None:
-        n_states = self.n_init_states
-        n_pairs = len(self.task_ids) * n_states
-        seed_bits = (self._seed & 0x7FFF) << 40
-        for j, i in enumerate(env_ids):
-            # ``slot`` numbers the episode: its group id, and its place in "cycle" order
-            if self.group_repeats is not None:
-                block = i // self.group_repeats
-                k = int(self._episodes[i])
-                slot = k * (self.num_envs // self.group_repeats) + block
-            else:
-                slot = self._next_group
-                self._next_group += 1
-            if self.init_state_mode == "cycle":
-                task, init = self.task_ids[(slot % n_pairs) // n_states], slot % n_states
-            else:
-                # grouped: every member of the block draws the same pair for its k-th episode
-                rng = (np.random.default_rng([self._seed, block, k])
-                       if self.group_repeats is not None else self._rng)
-                task = self.task_ids[rng.integers(len(self.task_ids))]
-                init = rng.integers(n_states)
-            group = slot + seed_bits
-            # forced ids were checked by _target_ids: -1 or a valid id
-            if forced_task is not None and forced_task[j] >= 0:
-                task = int(forced_task[j])
-            if forced_init is not None and forced_init[j] >= 0:
-                init = int(forced_init[j])
-            self._task[i], self._init[i] = task, init
-            self._group[i] = self.group_id_offset + group
-            self._episodes[i] += 1
+        self._starts.set_seed(0 if seed is None else int(seed))
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None
-        if tensordict is not None:
-            mask = tensordict.get("_reset", None)
-        if mask is None:
-            env_ids = np.arange(self.num_envs)
-        else:
-            env_ids = np.flatnonzero(mask.reshape(self.num_envs, -1).any(-1).cpu().numpy())
-        forced_task = forced_init = None
-        if tensordict is not None:
-            forced_task = self._forced(tensordict, "reset_task_id", env_ids)
-            forced_init = self._forced(tensordict, "reset_init_id", env_ids)
-        if self._targets is not None:
-            task_t, init_t = self._targets
-            self._targets = None
-            forced_task = task_t[env_ids] if forced_task is None else forced_task
-            forced_init = init_t[env_ids] if forced_init is None else forced_init
-        self._draw(env_ids, forced_task, forced_init)
-        self.sim.reset(env_ids, [self._layouts[int(self._task[i])][self._init[i]] for i in env_ids])
+        env_ids = reset_env_ids(tensordict, self.num_envs)
+        starts = self._starts
+        starts.draw(env_ids, tensordict)  # targets and reset entries, groups, draws
+        self.sim.reset(env_ids, [self._layouts[int(starts.task[i])][starts.init[i]]
+                                 for i in env_ids])
         self._elapsed[env_ids] = 0
         self._terminated[env_ids] = False
         self._truncated[env_ids] = False
@@ -297,44 +238,7 @@ class LiberoLikeEnv(EnvBase):
             >>> env.reset()["init_id"].squeeze(-1).tolist()
             [7, 8]
         """
-        self._targets = (self._target_ids(task_ids, "task_ids", "task"),
-                         self._target_ids(init_ids, "init_ids", "init"))
-
-    def _forced(self, tensordict, key, env_ids):
-        value = tensordict.get(key, None)
-        if value is None:
-            return None
-        kind = "task" if key == "reset_task_id" else "init"
-        return self._target_ids(value, key, kind)[env_ids]
-
-    def _target_ids(self, value, name: str, kind: str) -> np.ndarray:
-        """One forced id per sub-env: ``-1`` (choose as usual) or a valid task / init-state id.
-
-        Checked when it is given, not at the reset: any other negative value would
-        otherwise also mean "choose as usual", and silently start another task.
-        """
-        if value is None:
-            return np.full(self.num_envs, -1)
-        t = check_integer(value, what=name)
-        ids = t.reshape(-1).cpu().numpy()
-        if ids.shape != (self.num_envs,):
-            raise ValueError(
-                f"{name} must hold one id per sub-env ({self.num_envs}), got shape "
-                f"{tuple(t.shape)}."
-            )
-        if kind == "task":
-            ok = np.isin(ids, self.task_ids)
-            expected = f"one of this env's tasks {self.task_ids.tolist()}"
-        else:
-            ok = (ids >= 0) & (ids < self.n_init_states)
-            expected = f"an init-state id in [0, {self.n_init_states}) ({self.split!r} split)"
-        ok |= ids == -1
-        if not ok.all():
-            raise ValueError(
-                f"{name} must hold -1 (choose as usual) or {expected} for every sub-env; got "
-                f"{np.unique(ids[~ok]).tolist()} at sub-env(s) {np.flatnonzero(~ok)[:10].tolist()}."
-            )
-        return ids
+        self._starts.set_targets(task_ids, init_ids)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
@@ -362,8 +266,9 @@ class LiberoLikeEnv(EnvBase):
         self._states = states
         self._elapsed[active] += 1
         success = np.zeros(self.num_envs, dtype=bool)
-        for t in np.unique(self._task):
-            sel = self._task == t
+        task = self._starts.task
+        for t in np.unique(task):
+            sel = task == t
             success[sel] = self.suite.tasks[t].success(states[sel])
         success &= ~diverged
         truncated = ((self._elapsed >= self.max_steps) | diverged) & ~success
@@ -393,9 +298,7 @@ class LiberoLikeEnv(EnvBase):
         out = TensorDict(
             {
                 "observation": obs,
-                "task_id": torch.tensor(self._task, device=dev).unsqueeze(-1),
-                "init_id": torch.tensor(self._init, device=dev).unsqueeze(-1),
-                "group_id": torch.tensor(self._group, device=dev).unsqueeze(-1),
+                **self._starts.entries(dev),
                 "success": torch.tensor(success, device=dev).unsqueeze(-1),
                 "diverged": torch.tensor(diverged, device=dev).unsqueeze(-1),
             },
@@ -403,24 +306,8 @@ class LiberoLikeEnv(EnvBase):
             device=dev,
         )
         if self.instruction_key is not None:
-            out.set(self.instruction_key, self._instructions())
+            out.set(self.instruction_key, self._instructions(self._starts.task))
         return out
-
-    def _instructions(self):
-        # Per-element string stacks cost about as much as the physics at N=64, so they
-        # are rebuilt only when the task mix changes, and a batch with a single task
-        # carries one shared NonTensorData instead.
-        key = self._task.tobytes()
-        if self._instruction_cache is None or self._instruction_cache[0] != key:
-            texts = self.suite.instructions
-            if (self._task == self._task[0]).all():
-                value = NonTensorData(texts[self._task[0]], batch_size=[self.num_envs],
-                                      device=self.device)
-            else:
-                value = NonTensorStack(*(texts[t] for t in self._task),
-                                       batch_size=[self.num_envs])
-            self._instruction_cache = (key, value)
-        return self._instruction_cache[1]
 
     def close(self, *, raise_if_closed: bool = True):
         self.sim.close()

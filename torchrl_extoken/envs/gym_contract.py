@@ -53,13 +53,13 @@ from torchrl.envs import EnvBase, GymWrapper, ParallelEnv, SerialEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
 from ..validation import check_integer, check_one_of
+from .starts import INIT_STATE_MODES, StartDrawer, check_grouping
 
 __all__ = ["GymGRPOEnv", "TaskSwitchingGymEnv", "SuccessFn"]
 
 #: ``success_fn(obs, reward, terminated, truncated, info) -> bool``, called after every step
 SuccessFn = Callable[[np.ndarray, float, bool, bool, dict], bool]
 
-_INIT_MODES = ("random", "cycle")
 _REWARDS = ("success", "env")
 
 
@@ -265,7 +265,9 @@ class GymGRPOEnv(EnvBase):
     Choosing init states, as in :class:`~torchrl_extoken.envs.LiberoLikeEnv`:
     ``init_state_mode="random"`` (uniform over tasks and init states, from the env's own
     seeded RNG) or ``"cycle"`` (every (task, init) pair in order), unless
-    :meth:`set_reset_targets` forces them for the next reset (``-1``: choose as usual).
+    :meth:`set_reset_targets` forces them for the next reset (``-1``: choose as usual), or
+    ``"reset_task_id"`` / ``"reset_init_id"`` entries (int64 ``[N, 1]``) of the tensordict
+    given to the bare env's :meth:`reset` do (the shared :class:`~.starts.StartDrawer`).
     With ``group_repeats=G``, consecutive blocks of ``G`` sub-envs are GRPO groups: the
     ``k``-th episode of every member of a block starts from the same (task, init state),
     hence the same seed, and carries the same ``group_id``.
@@ -347,16 +349,11 @@ class GymGRPOEnv(EnvBase):
         n = int(num_envs)
         if n < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-        check_one_of("init_state_mode", init_state_mode, _INIT_MODES)
+        check_one_of("init_state_mode", init_state_mode, INIT_STATE_MODES)
         check_one_of("reward", reward, _REWARDS)
         if success_fn is None and success_key is None:
             raise ValueError("Give success_key (the info key holding success) or success_fn.")
-        if group_repeats is not None:
-            if int(group_repeats) < 1:
-                raise ValueError(f"group_repeats must be >= 1, got {group_repeats}.")
-            if n % int(group_repeats):
-                raise ValueError(f"num_envs={n} must be a multiple of group_repeats="
-                                 f"{group_repeats}.")
+        group_repeats = check_grouping(n, group_repeats)
         seed_table = self._seed_table(n_init_states, seed_offset, seeds)
         super().__init__(device=device, batch_size=torch.Size([n]))
         self.seeds = seed_table
@@ -365,7 +362,7 @@ class GymGRPOEnv(EnvBase):
         self.task_names = (list(task_names) if task_names is not None
                            else [f"task_{t}" for t in self.task_ids])
         self.n_init_states = len(self.seeds)
-        self.group_repeats = None if group_repeats is None else int(group_repeats)
+        self.group_repeats = group_repeats
         self.group_id_offset = int(group_id_offset)
         self.init_state_mode = init_state_mode
         self.reward_mode = reward
@@ -402,15 +399,14 @@ class GymGRPOEnv(EnvBase):
         self.envs = (ParallelEnv(n, make) if self.parallel
                      else SerialEnv(n, make, use_buffers=False))
         self._make_specs(spaces["low"], spaces["high"])
-        self._task = np.zeros(n, dtype=np.int64)
-        self._init = np.zeros(n, dtype=np.int64)
-        self._group = np.zeros(n, dtype=np.int64)
-        self._episodes = np.zeros(n, dtype=np.int64)
+        # the start of every sub-env: (task, init state, group), its draws and its targets
+        self._starts = StartDrawer(
+            n, self.task_ids, self.n_init_states, init_state_mode=init_state_mode,
+            group_repeats=group_repeats, group_id_offset=self.group_id_offset,
+            task_text=f"a task id of this env in [0, {len(self.task_ids)})")
         self._obs = torch.zeros(n, self.obs_dim, dtype=torch.float32)
         self._flags = {k: torch.zeros(n, 1, dtype=torch.bool)
                        for k in ("success", "terminated", "truncated", "done")}
-        self._next_group = 0
-        self._targets = None
         self._set_seed(seed)
 
     # ------------------------------------------------------------------ set-up
@@ -471,10 +467,7 @@ class GymGRPOEnv(EnvBase):
         seed = 0 if seed is None else int(seed)
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}.")
-        self._seed = seed
-        self._rng = np.random.default_rng(seed)
-        self._next_group = 0
-        self._episodes[:] = 0
+        self._starts.set_seed(seed)
 
     # ------------------------------------------------------------------ init states
     def reset_seed(self, init_id: int) -> int:
@@ -515,60 +508,12 @@ class GymGRPOEnv(EnvBase):
             >>> env.reset()["init_id"][0].item()
             5
         """
-        self._targets = (self._target_ids(task_ids, "task_ids", len(self.task_ids),
-                                          "a task id of this env"),
-                         self._target_ids(init_ids, "init_ids", self.n_init_states,
-                                          "an init-state id"))
-
-    def _target_ids(self, value, name: str, size: int, what: str) -> np.ndarray:
-        if value is None:
-            return np.full(self.num_envs, -1)
-        t = check_integer(value, what=name)
-        ids = t.reshape(-1).cpu().numpy()
-        if ids.shape != (self.num_envs,):
-            raise ValueError(f"{name} must hold one id per sub-env ({self.num_envs}), got "
-                             f"shape {tuple(t.shape)}.")
-        ok = ((ids >= 0) & (ids < size)) | (ids == -1)
-        if not ok.all():
-            raise ValueError(
-                f"{name} must hold -1 (choose as usual) or {what} in [0, {size}) for every "
-                f"sub-env; got {np.unique(ids[~ok]).tolist()} at sub-env(s) "
-                f"{np.flatnonzero(~ok)[:10].tolist()}."
-            )
-        return ids
-
-    def _draw(self, env_ids: np.ndarray, forced_task, forced_init) -> None:
-        # the (task, init, group) of each reset sub-env: the same scheme as LiberoLikeEnv
-        n_states = self.n_init_states
-        n_pairs = len(self.task_ids) * n_states
-        seed_bits = (self._seed & 0x7FFF) << 40
-        for j, i in enumerate(env_ids):
-            if self.group_repeats is not None:
-                block, k = i // self.group_repeats, int(self._episodes[i])
-                slot = k * (self.num_envs // self.group_repeats) + block
-            else:
-                slot = self._next_group
-                self._next_group += 1
-            if self.init_state_mode == "cycle":
-                task, init = self.task_ids[(slot % n_pairs) // n_states], slot % n_states
-            else:
-                # grouped: every member of a block draws the same pair for its k-th episode
-                rng = (np.random.default_rng([self._seed, block, k])
-                       if self.group_repeats is not None else self._rng)
-                task = self.task_ids[rng.integers(len(self.task_ids))]
-                init = rng.integers(n_states)
-            if forced_task is not None and forced_task[j] >= 0:
-                task = int(forced_task[j])
-            if forced_init is not None and forced_init[j] >= 0:
-                init = int(forced_init[j])
-            self._task[i], self._init[i] = task, init
-            self._group[i] = self.group_id_offset + slot + seed_bits
-            self._episodes[i] += 1
+        self._starts.set_targets(task_ids, init_ids)
 
     def _reset_kwargs(self, i: int) -> dict:
         """The reset keyword arguments of sub-env ``i``: its task and its init state's seed."""
-        return {"seed": int(self.seeds[self._init[i]]),
-                "options": {"task_id": int(self._task[i])}}
+        return {"seed": int(self.seeds[self._starts.init[i]]),
+                "options": {"task_id": int(self._starts.task[i])}}
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -577,12 +522,8 @@ class GymGRPOEnv(EnvBase):
         if mask is not None:
             mask = mask.reshape(n, -1).any(-1).cpu()
         env_ids = np.arange(n) if mask is None else np.flatnonzero(mask.numpy())
-        forced_task = forced_init = None
-        if self._targets is not None:
-            task_t, init_t = self._targets
-            self._targets = None
-            forced_task, forced_init = task_t[env_ids], init_t[env_ids]
-        self._draw(env_ids, forced_task, forced_init)
+        # targets and "reset_task_id" / "reset_init_id" entries, groups, the env's draws
+        self._starts.draw(env_ids, tensordict)
         reset_ids = set(env_ids.tolist())
         per_env = [self._reset_kwargs(i) if i in reset_ids else {} for i in range(n)]
         sub_td = None
@@ -624,9 +565,7 @@ class GymGRPOEnv(EnvBase):
         out = TensorDict(
             {
                 "observation": {"state": self._obs.clone()},
-                "task_id": torch.tensor(self._task).unsqueeze(-1),
-                "init_id": torch.tensor(self._init).unsqueeze(-1),
-                "group_id": torch.tensor(self._group).unsqueeze(-1),
+                **self._starts.entries(),
                 "success": self._flags["success"].clone(),
                 "terminated": self._flags["terminated"].clone(),
                 "truncated": self._flags["truncated"].clone(),
