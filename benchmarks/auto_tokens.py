@@ -11,8 +11,8 @@ task with the default :class:`~torchrl_extoken.tokens.StatePathEncoder` four way
 * ``K=3 features=auto``: the fixed K, feature blocks weighted per task;
 * ``auto`` (``K="auto", features="auto"``): both chosen per task.
 
-Each book is scored with :func:`~torchrl_extoken.tokens.cluster_quality` (NMI against
-the experts' modes, which the fitting never reads). The targets, checked from the
+Each book is fitted and scored by :func:`~torchrl_extoken.tokens.nmi_against_modes` (NMI
+against the experts' modes, which the fitting never reads). The targets, checked from the
 numbers: ``auto`` at least ``K=3``'s mean NMI on every suite of ``SUITES``, and at least
 0.6 on the held-out task.
 
@@ -36,7 +36,7 @@ import torch
 from torchrl_extoken.envs.demos import generate_demos
 from torchrl_extoken.envs.suites import HELD_OUT_SUITES, SUITES
 from torchrl_extoken.recipes import command_line, source_fingerprint, versions, write_results
-from torchrl_extoken.tokens import AUTO, StatePathEncoder, cluster_quality, fit_tokens
+from torchrl_extoken.tokens import AUTO, StatePathEncoder, nmi_against_modes
 
 #: method name -> fit_tokens keyword arguments (K_max is added for K="auto")
 METHODS = {
@@ -59,29 +59,29 @@ def run(args) -> dict:
     results = {}
     for suite in args.suites:
         ds = generate_demos(suite, args.demos_per_task, seed=args.seed, progress=False)
-        by_method = {}
-        for method, kwargs in METHODS.items():
-            kw = dict(kwargs)
-            if kw["K"] == AUTO:
-                kw["K_max"] = args.K_max
-            t = time.perf_counter()
-            book = fit_tokens(ds, StatePathEncoder(), seed=args.seed, **kw)
-            seconds = time.perf_counter() - t
-            report = cluster_quality(book, ds)
-            by_method[method] = {
-                "nmi": report["mean"]["nmi"],
-                "purity": report["mean"]["purity"],
-                "seconds": round(seconds, 2),
+        methods = {m: {**kw, "K_max": args.K_max} if kw["K"] == AUTO else dict(kw)
+                   for m, kw in METHODS.items()}
+
+        def log(method, r, suite=suite):
+            book = r["book"]
+            print(f"{suite:9s} {method:18s} NMI {r['nmi']:.3f}  "
+                  f"K {[book.num_tokens(t) for t in book.tasks]}  {r['seconds']:.1f}s", flush=True)
+
+        scored = nmi_against_modes(ds, methods, seed=args.seed, on_fit=log)
+        results[suite] = {
+            method: {
+                "nmi": r["nmi"],
+                "purity": r["purity"],
+                "seconds": round(r["seconds"], 2),
                 "per_task": {
                     str(task): {"task": v["task"], "nmi": v["nmi"], "k": v["k"],
-                                "features": _chosen_features(book, task)}
-                    for task, v in report["per_task"].items()
+                                "features": _chosen_features(r["book"], task)}
+                    for task, v in r["report"]["per_task"].items()
                 },
-                "selection": book.selection,
+                "selection": r["book"].selection,
             }
-            print(f"{suite:9s} {method:18s} NMI {report['mean']['nmi']:.3f}  "
-                  f"K {[book.num_tokens(t) for t in book.tasks]}  {seconds:.1f}s", flush=True)
-        results[suite] = by_method
+            for method, r in scored.items()
+        }
     targets = {
         suite: {"auto": results[suite]["auto"]["nmi"], "K=3": results[suite]["K=3"]["nmi"],
                 "met": results[suite]["auto"]["nmi"] >= results[suite]["K=3"]["nmi"] - 1e-9}

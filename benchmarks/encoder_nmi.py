@@ -3,7 +3,7 @@
 For every suite, demos are generated (``--demos-per-task`` per task, one dataset per
 seed); tokens are fitted per task with :class:`~torchrl_extoken.tokens.StatePathEncoder`
 (task frame) resampled in *time* and along the end-effector path's *arc length*, for
-each ``K``, and scored with :func:`~torchrl_extoken.tokens.cluster_quality` (NMI, purity)
+each ``K``, and scored with :func:`~torchrl_extoken.tokens.nmi_against_modes` (NMI, purity)
 against the experts' true modes. The seed drives the demos (mode draws, expert noise)
 and K-means.
 
@@ -42,7 +42,7 @@ from tqdm.auto import tqdm
 from torchrl_extoken.envs.demos import generate_demos
 from torchrl_extoken.envs.suites import SUITES
 from torchrl_extoken.recipes import command_line, source_fingerprint, versions, write_results
-from torchrl_extoken.tokens import RESAMPLINGS, StatePathEncoder, cluster_quality, fit_tokens
+from torchrl_extoken.tokens import RESAMPLINGS, StatePathEncoder, nmi_against_modes
 from torchrl_extoken.tokens.paths import resample_at
 
 KS = (6, 3)
@@ -101,17 +101,16 @@ def run(args) -> dict:
             data = {"demos": ds.td.to_tensordict() if hasattr(ds.td, "to_tensordict") else ds.td,
                     "warped": time_warp(ds.td, args.warp, args.warp_block, seed)}
             bar.update()
+            methods = {(how, k): {"encoder": StatePathEncoder(resample=how), "K": k}
+                       for how in RESAMPLINGS for k in args.ks}
             for cond, td in data.items():
-                modes = td["mode"]
-                for how in RESAMPLINGS:
-                    for k in args.ks:
-                        bar.set_postfix_str(f"{suite} {cond} {how} K={k} seed={seed}")
-                        book = fit_tokens(td, StatePathEncoder(resample=how), K=k, seed=seed)
-                        report = cluster_quality(book, modes)
-                        cell = (results.setdefault(suite, {}).setdefault(cond, {})
-                                .setdefault(how, {}).setdefault(f"K={k}", {"per_seed": {}}))
-                        cell["per_seed"][str(seed)] = report
-                        bar.update()
+                bar.set_postfix_str(f"{suite} {cond} seed={seed}")
+                scored = nmi_against_modes(td, methods, seed=seed, modes=td["mode"],
+                                           on_fit=lambda name, result: bar.update())
+                for (how, k), result in scored.items():
+                    cell = (results.setdefault(suite, {}).setdefault(cond, {})
+                            .setdefault(how, {}).setdefault(f"K={k}", {"per_seed": {}}))
+                    cell["per_seed"][str(seed)] = result["report"]
     bar.close()
     for by_cond in results.values():
         for by_how in by_cond.values():

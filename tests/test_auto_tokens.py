@@ -19,6 +19,7 @@ from torchrl_extoken.envs import HELD_OUT_SUITES, SUITES, generate_demos, get_su
 from torchrl_extoken.envs.tasks import ApproachPushTask
 from torchrl_extoken.tokens import (
     AUTO,
+    DEFAULT_N_SE,
     PrecomputedEncoder,
     StatePathEncoder,
     TaskNormalizer,
@@ -29,9 +30,12 @@ from torchrl_extoken.tokens import (
     cluster_quality,
     feature_candidates,
     fit_tokens,
+    parsimonious_k,
     silhouette_gain,
 )
-from torchrl_extoken.tokens.book import _task_seed
+from torchrl_extoken.tokens import book as book_module
+from torchrl_extoken.tokens import fitting as fitting_module
+from torchrl_extoken.tokens.fitting import _task_seed
 
 torch.set_num_threads(1)
 
@@ -78,6 +82,13 @@ def test_fixed_k_book_is_plain_kmeans_with_the_documented_seed(spatial):
     assert all("task_weight" not in s for s in book.encoder_state["normalizer"]["stats"])
 
 
+def test_fit_tokens_lives_in_fitting_and_is_re_exported():
+    import torchrl_extoken.tokens as tokens
+
+    assert fitting_module.fit_tokens is book_module.fit_tokens is tokens.fit_tokens
+    assert fitting_module.fit_tokens.__module__ == "torchrl_extoken.tokens.fitting"
+
+
 # -- argument checks ------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs, error, match", [
     ({"K": "autox"}, ValueError, "K must be an integer >= 1 or 'auto', got 'autox'"),
@@ -116,6 +127,41 @@ def test_choose_k_finds_separated_blobs_and_is_deterministic():
         assert choose_tokens(torch.tensor([[0.0], [1.0]]), K=AUTO, K_max=4, groups=None, seed=0).k == 2
 
 
+def test_parsimonious_k_is_the_smallest_k_the_next_does_not_beat_beyond_its_noise():
+    def scores(*pairs):
+        return {k: {"silhouette": s, "se": se} for k, (s, se) in enumerate(pairs, start=2)}
+
+    rising = scores((0.5, 0.03), (0.8, 0.02), (0.84, 0.03), (0.6, 0.05))
+    # 4 beats 3 by 0.04, less than 3 standard errors (0.09): 3; with n_se=0, the first peak
+    assert DEFAULT_N_SE == 3.0
+    assert parsimonious_k(rising) == 3 and parsimonious_k(rising, n_se=0.0) == 4
+    # a clear gain is taken, and a curve that rises to the end gives the largest k
+    assert parsimonious_k(scores((0.5, 0.03), (0.9, 0.01), (0.6, 0.05))) == 3
+    assert parsimonious_k(scores((0.2, 0.01), (0.4, 0.01), (0.6, 0.01))) == 4
+    # a first plateau stops the scan even if a larger k peaks later (the rule's known limit)
+    assert parsimonious_k(scores((0.6, 0.03), (0.62, 0.03), (0.95, 0.01))) == 2
+    assert parsimonious_k(scores((0.7, 0.02))) == 2
+    with pytest.raises(ValueError, match="at least one k"):
+        parsimonious_k({})
+
+
+def test_choose_k_takes_a_split_only_when_it_beats_the_noise():
+    """A fourth cluster that raises the silhouette by less than 3 standard errors is not taken."""
+    def x_with_split(d):
+        g = torch.Generator().manual_seed(0)
+        parts = [((0.0, 0.0), 10), ((5.0, 0.0), 10), ((0.0, 5.0), 5), ((d, 5.0), 5)]
+        return torch.cat([torch.randn(n, 2, generator=g, dtype=torch.float64) * 0.1
+                          + torch.tensor(c, dtype=torch.float64) for c, n in parts])
+
+    close = choose_tokens(x_with_split(1.2), K=AUTO, K_max=6, groups=None, seed=0)
+    sil = {int(k): v["silhouette"] for k, v in close.record["silhouette"].items()}
+    assert sil[4] > sil[3] and close.k == 3, close.record  # argmax would take 4
+    assert close.record["rule"] == "parsimonious silhouette" and close.record["n_se"] == DEFAULT_N_SE
+    assert choose_tokens(x_with_split(1.2), K=AUTO, K_max=6, groups=None, seed=0,
+                         n_se=0.0).k == 4
+    assert choose_tokens(x_with_split(1.5), K=AUTO, K_max=6, groups=None, seed=0).k == 4
+
+
 def test_silhouette_gain_separates_clusters_from_a_shapeless_cloud():
     g = torch.Generator().manual_seed(0)
     uniform_line = torch.rand(40, 1, generator=g, dtype=torch.float64)
@@ -125,6 +171,9 @@ def test_silhouette_gain_separates_clusters_from_a_shapeless_cloud():
     # a uniform line splits with a high raw silhouette, but no more than its reference
     assert line[2]["silhouette"] > 0.5 and line[2]["gain"] < 0.15
     assert clustered[3]["gain"] > 0.3
+    # the standard error of the mean silhouette: small for clean blobs, none without reference
+    assert 0 < clustered[3]["se"] < 0.01 < line[2]["se"]
+    assert set(silhouette_gain(blobs, [3], seed=0, reference=False)[3]) == {"silhouette", "se"}
     with pytest.raises(ValueError, match="need 2 <= k <= n - 1"):
         silhouette_gain(blobs, [36], seed=0)
 
@@ -161,6 +210,34 @@ def test_auto_book_holds_per_task_k_and_masks(spatial, auto_book):
     assert {int(t): r["k"] for t, r in sel["tasks"].items()} == dict(zip(book.tasks, ks))
     json.dumps(sel)  # JSON data
     assert "K=" in repr(book)
+
+
+def test_auto_book_judges_every_space_at_its_own_k(auto_book):
+    for t in auto_book.tasks:
+        rec = auto_book.selection["tasks"][str(t)]
+        table = rec["features"]["scores"]
+        for entry in table.values():
+            sil = {int(k): v for k, v in entry["silhouette"].items()}
+            assert sorted(sil) == [2, 3, 4]
+            assert entry["k"] == parsimonious_k(sil)
+            assert entry["gain"] == pytest.approx(sil[entry["k"]]["silhouette"] - entry["reference"])
+        best = max(v["gain"] for v in table.values())
+        chosen = table[rec["features"]["chosen"]]
+        assert chosen["gain"] == best and rec["k"] == chosen["k"] == auto_book.num_tokens(t)
+
+
+def test_auto_finds_the_three_modes_where_the_gripper_outliers_fooled_the_old_rule():
+    """spatial cylinder_to_plate, 30 demos: the old rule (features by the best gain at any k,
+    then the largest silhouette) chose K=6 in ee+gripper/balanced on these demos (NMI 0.76
+    on the full suite's): a few demos' gripper values split off small clusters and the
+    silhouette creeps up to K_max there."""
+    ds = generate_demos("spatial", demos_per_task=30, seed=0, progress=False, tasks=[3])
+    book = fit_tokens(ds, K=AUTO, features=AUTO, seed=0)
+    rec = book.selection["tasks"]["3"]
+    creeping = rec["features"]["scores"]["ee+gripper/balanced"]["silhouette"]
+    assert max(creeping, key=lambda k: creeping[k]["silhouette"]) == "6"  # the old trap
+    assert book.num_tokens(3) == 3
+    assert cluster_quality(book, ds)["mean"]["nmi"] == pytest.approx(1.0)
 
 
 def test_auto_book_is_deterministic_and_seeded(spatial, auto_book):

@@ -17,8 +17,16 @@ Example:
     torch.Size([3])
 """
 
-from .auto import AUTO, DEFAULT_K_MAX, choose_tokens, feature_candidates, silhouette_gain
-from .book import FORMAT_VERSION, TokenBook, TokenWarning, book_encoder, fit_tokens
+from .auto import (
+    AUTO,
+    DEFAULT_K_MAX,
+    DEFAULT_N_SE,
+    choose_tokens,
+    feature_candidates,
+    parsimonious_k,
+    silhouette_gain,
+)
+from .book import FORMAT_VERSION, TokenBook, TokenWarning, book_encoder
 from .encoders import (
     FRAMES,
     RESAMPLINGS,
@@ -29,6 +37,7 @@ from .encoders import (
     TrajectoryEncoder,
     check_encoder_type,
 )
+from .fitting import fit_tokens
 from .normalize import ALL_TASKS, TaskNormalizer
 from .paths import (
     arc_length_times,
@@ -43,6 +52,7 @@ from .quality import (
     cluster_modes,
     cluster_quality,
     format_quality_table,
+    nmi_against_modes,
     plot_embeddings,
     purity_score,
 )
@@ -71,11 +81,14 @@ __all__ = [
     "choose_tokens",
     "feature_candidates",
     "silhouette_gain",
+    "parsimonious_k",
+    "DEFAULT_N_SE",
     "warmup_subset",
     "fallback_relabels",
     "default_warmup_per_cluster",
     "cluster_quality",
     "cluster_modes",
+    "nmi_against_modes",
     "purity_score",
     "format_quality_table",
     "plot_embeddings",

@@ -19,21 +19,63 @@ the mean silhouette of K-means with ``k`` clusters on ``n_reference`` Gaussian c
 the same size and the same principal-component variances as the task's embeddings in
 ``c``: what any cloud of that shape scores, clusters or not.
 
+**Parsimony: a larger k must beat the noise.** A mean silhouette over ``n`` demos has a
+standard error ``se(k)``: the standard deviation of the demos' silhouettes over
+``sqrt(n)`` (about 0.03 at 30 demos; 0.003 to 0.06 on the suite below). In the manner
+of Tibshirani's gap-statistic rule ("the smallest ``k`` with
+``gap(k) >= gap(k + 1) - s(k + 1)``"), a space uses
+the smallest ``k`` whose silhouette the next ``k`` does not beat by more than ``n_se``
+standard errors: ``silhouette(k) >= silhouette(k + 1) - n_se * se(k + 1)``
+(:func:`parsimonious_k`, ``n_se = 3`` by default; the largest ``k`` if none).
+
 **The rule** (one task; ``ks = 2 .. min(K_max, n - 1)``):
 
-1. *Features* (``features="auto"``): the candidates are every subset of the task's
-   varying feature blocks that contains the first of them (``ee`` for the default
+1. *Each space's k*: the candidate spaces (``features="auto"``) are every subset of the
+   task's varying feature blocks that contains the first of them (``ee`` for the default
    encoder: the end-effector path is the behaviour itself; the gripper signal is nearly
    binary and untouched objects are all zeros, so on their own they form clusters of
    artefacts), each block weighted as the encoder weights it (``"encoder"``) and, for
    two or more blocks, also with every block scaled to the same total variance
    (``"balanced"``, so that a block of few features such as the gripper counts as much
-   as the end-effector). The candidate with the largest ``max_k gain(c, k)`` wins (with
-   an integer ``K``: the largest ``gain(c, K)``). Ties go to fewer blocks, then to
-   ``"encoder"``, then to the earlier candidate.
-2. *K* (``K="auto"``): in the chosen space (the encoder's own with ``features=None``), the
-   ``k`` of the largest silhouette (one space: no reference needed). Ties go to the
-   smaller ``k``.
+   as the end-effector). Each candidate ``c`` gets ``k_c``, the parsimonious ``k`` of its
+   silhouettes (with an integer ``K``: ``K``).
+2. *Features*: the candidate with the largest ``gain(c, k_c)`` wins: every space is
+   judged at the ``k`` it would use. Ties go to fewer blocks, then to ``"encoder"``, then
+   to the earlier candidate.
+3. *K* (``K="auto"``): the chosen candidate's ``k_c``; with ``features=None`` (or a
+   single varying block), the parsimonious ``k`` in the encoder's own space (one space:
+   no reference needed).
+
+**Why this rule.** On the embedded suite (``benchmarks/auto_tokens.py``, 30 demos per
+task, seed 0; every task of spatial, object, goal and long has 3 modes, and ``K=3``
+scores NMI 1.000 on each) the previous rule (features by the largest gain at *any* k,
+then K by the largest silhouette) chose K = 4-6 on 8 of the 36 tasks (NMI 0.933,
+0.932, 0.948 on spatial, object, goal), for two reasons:
+
+* with the gripper block balanced, gripper columns that are constant but for a few
+  demos (per-task standardisation makes those few values large) split off
+  clusters of 2-3 demos; silhouette and gain then keep creeping up to ``K_max``
+  without a peak, and "the best gain at any k" credited that space with its k = 6
+  score;
+* where k = 3 and k = 4-5 score within noise (silhouette 0.65 against 0.66), the
+  argmax took the larger.
+
+Parsimony removes the second directly, and, with every space scored at its own
+``k_c``, the first: a space whose silhouette only creeps up stops at its first peak
+(k = 3 there), where other spaces gain more. Tried on the same
+numbers and dropped: Tibshirani's gap statistic itself (log within-cluster dispersion
+against Gaussian or uniform reference clouds, its 1-SE rule; 12 to 22 of the 37 tasks
+wrong, mostly K = 2), a fixed tolerance on the silhouette (0.02, 0.05) or on the gain
+(5 to 8 wrong), parsimony against the best k instead of the next one (Breiman's 1-SE
+form; 1 to 5 wrong), a reference that permutes each principal component (keeping the
+marginals; 6 to 19 wrong). ``n_se`` from 2 to 4 picks K = 3 on all 36 tasks for
+demo seeds 0, 1 and 2 (1.5 fails 1 to 2 tasks per seed); 3 is the middle, and gives the
+held-out push task NMI 1.000, 0.803, 1.000 on those seeds (the target is 0.6); the
+sweep replayed the benchmark's K-means fits, and ``--seed 1`` / ``--seed 2`` runs of
+the benchmark itself confirm ``n_se = 3``.
+Known limit: like the gap rule, it stops at the first plateau, so clusters whose
+silhouette rises slowly through k = 2, 3, 4 before peaking at 5 (5 blobs on a line)
+get a small k.
 
 A task with fewer than 3 fitted demos (or fewer than 3 distinct embeddings) has no
 silhouette to compare: it gets ``k = min(2, n_distinct)`` tokens and a
@@ -54,17 +96,19 @@ import warnings
 import numpy as np
 import torch
 from sklearn.cluster import KMeans
-from sklearn.metrics import silhouette_score
+from sklearn.metrics import silhouette_samples, silhouette_score
 
 __all__ = [
     "AUTO",
     "DEFAULT_K_MAX",
     "DEFAULT_N_REFERENCE",
+    "DEFAULT_N_SE",
     "WEIGHTINGS",
     "FeatureCandidate",
     "TaskChoice",
     "feature_candidates",
     "silhouette_gain",
+    "parsimonious_k",
     "choose_tokens",
 ]
 
@@ -74,6 +118,8 @@ AUTO = "auto"
 DEFAULT_K_MAX = 6
 #: Gaussian reference clouds per silhouette reference
 DEFAULT_N_REFERENCE = 10
+#: standard errors by which ``k + 1`` must beat ``k``'s silhouette to be chosen instead
+DEFAULT_N_SE = 3.0
 #: how a multi-block candidate weights its blocks
 WEIGHTINGS = ("encoder", "balanced")
 _EPS = 1e-12
@@ -191,16 +237,37 @@ def _space(x: np.ndarray, groups: dict[str, np.ndarray], weights: dict) -> np.nd
     return u[:, keep] * s[keep]
 
 
-def _silhouette(z: np.ndarray, k: int, seed: int, n_init: int) -> float:
+def _silhouette(z: np.ndarray, k: int, seed: int, n_init: int, per_demo: bool = False):
     labels = KMeans(n_clusters=k, n_init=n_init, random_state=seed).fit(z).labels_
     if np.unique(labels).size < 2:
-        return -1.0
-    return float(silhouette_score(z, labels))
+        return (-1.0, 0.0) if per_demo else -1.0
+    if not per_demo:
+        return float(silhouette_score(z, labels))
+    s = silhouette_samples(z, labels)
+    return float(s.mean()), float(s.std(ddof=1) / math.sqrt(s.size))
+
+
+def _principal(z) -> tuple[np.ndarray, np.ndarray]:
+    """``z`` centred and rotated to its principal components, and their standard deviations."""
+    z = torch.as_tensor(z, dtype=torch.float64).numpy()
+    z = z - z.mean(0)
+    u, s, _ = np.linalg.svd(z, full_matrices=False)
+    keep = s > 1e-9 * max(float(s[0]) if s.size else 0.0, _EPS)
+    return u[:, keep] * s[keep], s[keep] / math.sqrt(z.shape[0])
+
+
+def _reference(shape, spectrum: np.ndarray, k: int, seed: int, n_init: int, n_reference: int) -> float:
+    """Mean silhouette of K-means on Gaussian clouds of the given shape and spectrum."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(k)]))
+    refs = [_silhouette(rng.standard_normal(shape) * spectrum, k, seed + b, max(1, n_init // 2))
+            for b in range(int(n_reference))]
+    return float(np.mean(refs))
 
 
 def silhouette_gain(z, ks, seed: int, *, n_init: int = 10, n_reference: int = DEFAULT_N_REFERENCE,
                     reference: bool = True) -> dict[int, dict[str, float]]:
-    """Silhouette of K-means for each ``k`` in ``ks``, and its gain over the Gaussian reference.
+    """Silhouette of K-means for each ``k`` in ``ks``, its standard error, and its gain over
+    the Gaussian reference.
 
     Args:
         z: embeddings ``[n, d]`` (any coordinates; they are rotated to their principal
@@ -211,40 +278,63 @@ def silhouette_gain(z, ks, seed: int, *, n_init: int = 10, n_reference: int = DE
     Keyword Args:
         n_init (int): K-means restarts on the data.
         n_reference (int): Gaussian reference clouds per ``k``.
-        reference (bool): also compute the reference (else only ``"silhouette"``).
+        reference (bool): also compute the reference (else only ``"silhouette"`` and
+            ``"se"``).
 
     Returns:
-        ``{k: {"silhouette", "reference", "gain"}}`` (the last two with ``reference``).
+        ``{k: {"silhouette", "se", "reference", "gain"}}`` (the last two with
+        ``reference``); ``"se"`` is the standard error of the mean silhouette (the
+        standard deviation of the demos' silhouettes over ``sqrt(n)``).
 
     Example:
         >>> g = torch.Generator().manual_seed(0)
         >>> blobs = torch.cat([torch.randn(10, 3, generator=g) * 0.1 + c for c in (0.0, 3.0)])
         >>> scores = silhouette_gain(blobs, [2, 3], seed=0)
-        >>> scores[2]["gain"] > scores[3]["gain"] > 0
-        True
+        >>> scores[2]["gain"] > scores[3]["gain"] > 0, scores[2]["se"] < 0.05
+        (True, True)
     """
-    z = torch.as_tensor(z, dtype=torch.float64).numpy()
-    z = z - z.mean(0)
-    u, s, _ = np.linalg.svd(z, full_matrices=False)
-    keep = s > 1e-9 * max(float(s[0]) if s.size else 0.0, _EPS)
-    z = u[:, keep] * s[keep]
-    spectrum = s[keep] / math.sqrt(z.shape[0])
+    z, spectrum = _principal(z)
     out = {}
     for k in ks:
         k = int(k)
         if not 2 <= k <= z.shape[0] - 1:
             raise ValueError(f"silhouettes need 2 <= k <= n - 1 = {z.shape[0] - 1}, got k={k}.")
-        entry = {"silhouette": _silhouette(z, k, seed, n_init)}
+        sil, se = _silhouette(z, k, seed, n_init, per_demo=True)
+        entry = {"silhouette": sil, "se": se}
         if reference:
-            rng = np.random.default_rng(np.random.SeedSequence([int(seed), k]))
-            refs = []
-            for b in range(int(n_reference)):
-                cloud = rng.standard_normal(z.shape) * spectrum
-                refs.append(_silhouette(cloud, k, seed + b, max(1, n_init // 2)))
-            entry["reference"] = float(np.mean(refs))
+            entry["reference"] = _reference(z.shape, spectrum, k, seed, n_init, n_reference)
             entry["gain"] = entry["silhouette"] - entry["reference"]
         out[k] = entry
     return out
+
+
+def parsimonious_k(scores: dict, n_se: float = DEFAULT_N_SE) -> int:
+    """The smallest ``k`` whose silhouette the next ``k`` does not beat by more than ``n_se``
+    standard errors (rule step 1 of :mod:`.auto`; Tibshirani's gap rule, on silhouettes).
+
+    Args:
+        scores (dict): ``{k: {"silhouette", "se"}}`` over consecutive ``k``
+            (:func:`silhouette_gain`).
+        n_se (float): how many standard errors of the next ``k``'s silhouette it must
+            gain to be preferred (``0``: the first local maximum).
+
+    Returns:
+        the smallest ``k`` with ``silhouette(k) >= silhouette(k + 1) - n_se * se(k + 1)``;
+        the largest ``k`` if there is none.
+
+    Example:
+        >>> scores = {2: {"silhouette": 0.5, "se": 0.03}, 3: {"silhouette": 0.8, "se": 0.02},
+        ...           4: {"silhouette": 0.84, "se": 0.03}}
+        >>> parsimonious_k(scores), parsimonious_k(scores, n_se=0.0)
+        (3, 4)
+    """
+    ks = sorted(int(k) for k in scores)
+    if not ks:
+        raise ValueError("parsimonious_k needs the scores of at least one k.")
+    for k, nxt in zip(ks, ks[1:]):
+        if scores[k]["silhouette"] >= scores[nxt]["silhouette"] - n_se * scores[nxt]["se"]:
+            return k
+    return ks[-1]
 
 
 def choose_tokens(
@@ -256,6 +346,7 @@ def choose_tokens(
     seed: int,
     n_init: int = 10,
     n_reference: int = DEFAULT_N_REFERENCE,
+    n_se: float = DEFAULT_N_SE,
     what: str = "task",
 ) -> TaskChoice:
     """Chooses one task's number of tokens and feature space (the rule of :mod:`.auto`).
@@ -271,10 +362,13 @@ def choose_tokens(
         seed (int): the task's seed.
         n_init (int): K-means restarts.
         n_reference (int): Gaussian reference clouds per silhouette reference.
+        n_se (float): the standard errors of :func:`parsimonious_k`.
         what (str): names the task in warnings.
 
     Returns:
-        a :class:`TaskChoice`.
+        a :class:`TaskChoice`; its ``record`` holds, per candidate space, the ``k`` it
+        would use, its gain there and its silhouettes (``record["features"]["scores"]``),
+        and the silhouettes behind ``k`` in the chosen space.
 
     Example:
         >>> g = torch.Generator().manual_seed(0)
@@ -300,27 +394,33 @@ def choose_tokens(
         return TaskChoice(k, None, record)
     ks = list(range(2, min(int(K_max), n - 1, n_distinct) + 1)) if auto_k else [int(K)]
 
-    chosen = None
+    def silhouettes(scores: dict) -> dict:
+        return {str(k): {"silhouette": v["silhouette"], "se": v["se"]} for k, v in scores.items()}
+
+    chosen, scores = None, None
     if groups is not None:
         groups = {name: np.asarray(cols, dtype=np.int64) for name, cols in groups.items()}
         candidates = feature_candidates(x, groups)
-        scorable = [k for k in ks if 2 <= k <= min(n, n_distinct) - 1]
+        # every k of ks has a silhouette; an integer K only up to the distinct demos - 1
+        scorable = ks if auto_k else [k for k in ks if 2 <= k <= min(n, n_distinct) - 1]
         if len(candidates) > 1 and scorable:
-            table = {}
+            table, by_name = {}, {}
             for c in candidates:
                 z = _space(x, groups, c.weights)
-                table[c.name] = silhouette_gain(z, scorable, seed, n_init=n_init,
-                                                n_reference=n_reference)
-            best = {c.name: max(v["gain"] for v in table[c.name].values()) for c in candidates}
+                # step 1: the k this space would use; step 2: its gain at that k
+                by_name[c.name] = silhouette_gain(z, scorable, seed, n_init=n_init,
+                                                  reference=False)
+                k_c = parsimonious_k(by_name[c.name], n_se) if auto_k else scorable[0]
+                at = silhouette_gain(z, [k_c], seed, n_init=n_init, n_reference=n_reference)[k_c]
+                table[c.name] = {"k": int(k_c), "gain": at["gain"], "reference": at["reference"],
+                                 "silhouette": silhouettes(by_name[c.name])}
             # ties: fewer blocks, then the encoder's weighting, then the candidate order
             order = {c.name: i for i, c in enumerate(candidates)}
-            chosen = max(candidates, key=lambda c: (best[c.name], -len(c.blocks),
+            chosen = max(candidates, key=lambda c: (table[c.name]["gain"], -len(c.blocks),
                                                     c.weighting == "encoder", -order[c.name]))
-            record["features"] = {
-                "chosen": chosen.name,
-                "weights": dict(chosen.weights),
-                "scores": {name: {str(k): v for k, v in t.items()} for name, t in table.items()},
-            }
+            scores = by_name[chosen.name]
+            record["features"] = {"chosen": chosen.name, "weights": dict(chosen.weights),
+                                  "scores": table}
             if chosen.is_identity:
                 chosen = None
         else:
@@ -329,9 +429,9 @@ def choose_tokens(
     if not auto_k:
         record["k"] = int(K)
         return TaskChoice(int(K), chosen, record)
-    z = _space(x, groups, chosen.weights) if chosen is not None else x
-    scores = silhouette_gain(z, ks, seed, n_init=n_init, reference=False)
-    # ties: the smaller k
-    k = max(ks, key=lambda k: (scores[k]["silhouette"], -k))
-    record.update(k=int(k), silhouette={str(kk): v["silhouette"] for kk, v in scores.items()})
+    if scores is None:
+        scores = silhouette_gain(x, ks, seed, n_init=n_init, reference=False)
+    k = parsimonious_k(scores, n_se)
+    record.update(k=int(k), rule="parsimonious silhouette", n_se=float(n_se),
+                  silhouette=silhouettes(scores))
     return TaskChoice(int(k), chosen, record)

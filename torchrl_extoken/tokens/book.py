@@ -1,28 +1,16 @@
-"""Per-task K-means over trajectory embeddings, and the TokenBook that keeps the result.
+"""The TokenBook: per-task centroids of the demos' embeddings, and every demo's token.
 
 A token is a cluster of one task's demos: token ``k`` of task ``t`` means "behave like
-the demos of cluster ``k`` of task ``t``". Clustering uses sklearn's ``KMeans``.
+the demos of cluster ``k`` of task ``t``". The book is built by
+:func:`~torchrl_extoken.tokens.fitting.fit_tokens` (per-task K-means; its fallbacks and
+``K="auto"`` / ``features="auto"`` are documented there, and it is re-exported here so
+``from torchrl_extoken.tokens.book import fit_tokens`` keeps working).
 
-Fallbacks (each warns with :class:`TokenWarning`):
-
-* a task with fewer demos than ``K`` gets ``K' = n`` clusters (adaptive K);
-* a task with fewer *distinct* embeddings than ``K'`` (duplicates, or all equal) gets
-  one cluster per distinct embedding, since more would be empty;
-* a cluster left empty after K-means is dropped and the others are renumbered.
-
-So a task may have fewer than ``K`` tokens: :meth:`TokenBook.num_tokens` says how many,
-and token ids of a task are always ``0 .. num_tokens - 1``. Errors: NaN or infinite
-embeddings, embeddings constant over the whole dataset (a broken encoder, not a
-task with one behaviour), unknown task ids, a task without demos to fit on.
-
-Token ids are ordered by cluster size (token 0 is the largest cluster of its task),
-ties broken by the lowest demo index, so a book is a deterministic function of the
-demos, the encoder and the seed.
-
-``K="auto"`` chooses each task's number of tokens, ``features="auto"`` each task's
-weighting of the encoder's feature blocks, by silhouette (the rule is in
-:mod:`~torchrl_extoken.tokens.auto`); the book then has ``num_tokens(task)`` tokens per
-task, ``token_mask()`` says which, and ``selection`` records the scores behind the choice.
+A task may have fewer than ``K`` tokens: :meth:`TokenBook.num_tokens` says how many,
+token ids of a task are always ``0 .. num_tokens - 1``, ordered by cluster size (token
+0 is the largest cluster of its task), and :meth:`TokenBook.token_mask` says which
+exist. ``selection`` records how a ``K="auto"`` / ``features="auto"`` book chose them.
+:func:`book_encoder` rebuilds the fitted encoder of a book's embedding space.
 """
 
 from __future__ import annotations
@@ -30,20 +18,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from sklearn.cluster import KMeans
-from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
 
 from ..utils import atomic_write, load_torch_file
-from ..validation import check_int
-from .auto import AUTO, DEFAULT_K_MAX, DEFAULT_N_REFERENCE, choose_tokens
-from .encoders import StatePathEncoder, TrajectoryEncoder, _get, check_encoder_type
+from .encoders import StatePathEncoder, TrajectoryEncoder
 from .normalize import ALL_TASKS
 
 __all__ = ["TokenBook", "TokenWarning", "fit_tokens", "FORMAT_VERSION"]
@@ -418,280 +399,6 @@ class TokenBook:
         )
 
 
-def _task_seed(seed: int, task: int) -> int:
-    # independent, reproducible streams per task: one task's clusters do not shift when
-    # another task is added to the dataset
-    return int(np.random.SeedSequence([int(seed), int(task) + 1]).generate_state(1)[0])
-
-
-def _cluster(x: torch.Tensor, k: int, seed: int, n_init: int, what: str) -> torch.Tensor:
-    """K-means of ``x [n, D]`` into at most ``k`` non-empty clusters, canonically ordered."""
-    n = x.shape[0]
-    if n < k:
-        warnings.warn(
-            f"{what}: K={k} is larger than its {n} demos; using K={n} (adaptive K = min(K, n)).",
-            TokenWarning, stacklevel=3,
-        )
-        k = n
-    n_distinct = torch.unique(x, dim=0).shape[0]
-    if n_distinct < k:
-        warnings.warn(
-            f"{what}: only {n_distinct} distinct embeddings among {n} demos; using "
-            f"K={n_distinct}, since more clusters would be empty.",
-            TokenWarning, stacklevel=3,
-        )
-        k = n_distinct
-    km = KMeans(n_clusters=k, n_init=n_init, random_state=seed).fit(x.numpy())
-    centers = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
-    return _compact(centers, x, what)
-
-
-def _compact(centers: torch.Tensor, x: torch.Tensor, what: str = "clusters") -> torch.Tensor:
-    """Drops empty clusters and orders the rest by size, then by their first member."""
-    labels = torch.cdist(x, centers).argmin(1)
-    counts = torch.bincount(labels, minlength=centers.shape[0])
-    empty = torch.nonzero(counts == 0).flatten().tolist()
-    if empty:
-        warnings.warn(
-            f"{what}: clusters {empty} are empty after K-means; dropping them and "
-            f"renumbering the remaining {centers.shape[0] - len(empty)}.",
-            TokenWarning, stacklevel=3,
-        )
-    first = torch.full((centers.shape[0],), x.shape[0], dtype=torch.int64)
-    for c in range(centers.shape[0]):
-        members = torch.nonzero(labels == c).flatten()
-        if members.numel():
-            first[c] = members[0]
-    order = sorted((c for c in range(centers.shape[0]) if counts[c] > 0),
-                   key=lambda c: (-int(counts[c]), int(first[c])))
-    return centers[order]
-
-
-def fit_tokens(
-    dataset,
-    encoder: TrajectoryEncoder | None = None,
-    K: int | str = 6,
-    per_task: bool = True,
-    seed: int = 0,
-    *,
-    tasks: list[int] | None = None,
-    success_only: bool = True,
-    n_init: int = 10,
-    task_key: NestedKey = "task_id",
-    success_key: NestedKey = "success",
-    features: str | None = None,
-    K_max: int | None = None,
-    n_reference: int = DEFAULT_N_REFERENCE,
-) -> TokenBook:
-    """Fits exploration tokens: embeds the demos, then K-means per task (sklearn).
-
-    The encoder is fitted on the demos first (its per-task normalisation); the book
-    keeps its config and fitted state, so the same embedding space can be rebuilt
-    from the file alone (:meth:`TokenBook.load`).
-
-    **Per-task K and features.** ``K="auto"`` chooses each task's number of tokens in
-    ``2 .. K_max`` by silhouette; ``features="auto"`` chooses each task's weighting of the
-    encoder's feature blocks (drop a block, or balance the blocks' variances) by
-    silhouette gain over a Gaussian reference. The rule and its tie-breaking are in
-    :mod:`~torchrl_extoken.tokens.auto`; true modes are never read. The book's ``K`` is
-    then the largest task's count, :meth:`TokenBook.num_tokens` each task's,
-    :meth:`TokenBook.token_mask` the mask to hand to every token draw
-    (:class:`~torchrl_extoken.transforms.ExplorationTokenTransform`,
-    :class:`~torchrl_extoken.training.StepPlanner`,
-    :class:`~torchrl_extoken.modules.TokenSelector`), and ``selection`` the scores. The
-    chosen feature weights are fitted state of the encoder
-    (:meth:`~.encoders.StatePathEncoder.set_task_feature_weights`), saved with the book,
-    so ``book.assign(encoder(td), task)`` embeds new trajectories the same way. An integer
-    ``K`` with ``features=None`` (the defaults) fits exactly as before.
-
-    Args:
-        dataset: a :class:`~torchrl_extoken.envs.demos.DemoDataset` (or any object
-            with a ``td`` TensorDict and an optional ``meta`` dict), or the demo
-            TensorDict itself, batch ``[D]``.
-        encoder: a :class:`TrajectoryEncoder` (default :class:`StatePathEncoder`).
-        K: tokens per task, or ``"auto"`` (chosen per task, see above).
-        per_task: cluster each task separately (ExToken's setting); otherwise one
-            shared K-means over every task's demos.
-        seed: K-means seed (``random_state``, derived per task). Same seed, same demos
-            and same encoder give an identical book.
-
-    Keyword Args:
-        tasks: task ids to fit (default: every task in the dataset).
-        success_only: fit K-means on successful demos only (when the dataset has
-            ``success_key``); the others still get the nearest centroid's label.
-        n_init: K-means restarts.
-        task_key, success_key: entries of the demo TensorDict.
-        features: ``None`` (default: the encoder's own embedding) or ``"auto"`` (a
-            weighting of its feature blocks per task; needs an encoder with
-            ``feature_groups`` and ``set_task_feature_weights``, such as
-            :class:`StatePathEncoder` without ``pca_dim``, and ``per_task=True``).
-        K_max: the largest K ``K="auto"`` tries (default 6, at least 2); only with
-            ``K="auto"``.
-        n_reference: Gaussian reference clouds per silhouette reference
-            (``features="auto"``).
-
-    Returns:
-        the :class:`TokenBook`.
-
-    Raises:
-        ValueError: for ``K < 1`` or a string other than ``"auto"``, ``K_max < 2`` (or
-            ``K_max`` with an integer ``K``), ``features`` other than ``None``/``"auto"``,
-            ``features="auto"`` with an encoder without feature blocks or with
-            ``per_task=False``, unknown task ids, a task without demos to fit on, NaN or
-            infinite embeddings, or embeddings constant over all demos.
-
-    Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
-        >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
-        >>> book = fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)
-        >>> book == fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)
-        True
-        >>> auto = fit_tokens(ds, K="auto", features="auto", K_max=4, seed=0)
-        >>> 2 <= auto.num_tokens(0) <= 4, auto.selection["tasks"]["0"]["k"] == auto.num_tokens(0)
-        (True, True)
-    """
-    if isinstance(dataset, TensorDictBase):
-        td, meta = dataset, {}
-    elif hasattr(dataset, "td"):
-        td, meta = dataset.td, dict(getattr(dataset, "meta", None) or {})
-    else:
-        raise TypeError(
-            f"dataset must be a DemoDataset (with .td) or a TensorDict, got {type(dataset).__name__}."
-        )
-    auto_k = isinstance(K, str)
-    if auto_k and K != AUTO:
-        raise ValueError(f"K must be an integer >= 1 or {AUTO!r}, got {K!r}.")
-    if not auto_k:
-        K = check_int("K", K)
-        if K_max is not None:
-            raise ValueError(f"K_max={K_max!r} is only used with K={AUTO!r}; got K={K}.")
-    else:
-        K_max = check_int("K_max", DEFAULT_K_MAX if K_max is None else K_max, low=2)
-    if features not in (None, AUTO):
-        raise ValueError(f"features must be None (the encoder's own) or {AUTO!r}, got {features!r}.")
-    n_reference = check_int("n_reference", n_reference)
-    encoder = StatePathEncoder() if encoder is None else encoder
-    check_encoder_type(encoder)
-    if features == AUTO:
-        missing = [m for m in ("feature_groups", "set_task_feature_weights") if not hasattr(encoder, m)]
-        if missing:
-            raise ValueError(
-                f"features={AUTO!r} weights the encoder's feature blocks per task, but "
-                f"{type(encoder).__name__} has no {missing}: use StatePathEncoder (or features=None)."
-            )
-        if not per_task or not getattr(encoder, "per_task", True):
-            raise ValueError(f"features={AUTO!r} chooses feature weights per task: it needs "
-                             "per_task=True (for fit_tokens and for the encoder).")
-        if getattr(encoder, "pca_dim", None) is not None:
-            raise ValueError(f"features={AUTO!r} needs an encoder without PCA (got pca_dim="
-                             f"{encoder.pca_dim}): principal components mix the feature blocks.")
-    if len(td.batch_size) != 1 or td.batch_size[0] == 0:
-        raise ValueError(f"Expected a non-empty demo TensorDict with batch [D], got {td.batch_size}.")
-    all_tasks = _get(td, task_key, "task id").reshape(-1).long()
-    present = sorted(set(all_tasks.tolist()))
-    if tasks is None:
-        tasks = present
-    else:
-        tasks = sorted({int(t) for t in tasks})
-        unknown = [t for t in tasks if t not in present]
-        if unknown:
-            raise ValueError(f"Unknown task id(s) {unknown}: the dataset has tasks {present}.")
-    rows = torch.nonzero(torch.isin(all_tasks, torch.tensor(tasks))).flatten()
-    task_ids = all_tasks[rows]
-    if success_only and success_key in td.keys(True):
-        fitted = _get(td, success_key, "success").reshape(-1).bool()[rows]
-    else:
-        fitted = torch.ones(rows.numel(), dtype=torch.bool)
-    for t in tasks:
-        if not fitted[task_ids == t].any():
-            raise ValueError(
-                f"Task {t} has no successful demos to fit tokens on; expected at least one "
-                "(or pass success_only=False)."
-            )
-
-    sub = td[rows]
-    fit_td = sub[fitted]
-    if hasattr(encoder, "fit_transform"):
-        fit_emb = encoder.fit_transform(fit_td)
-    else:
-        fit_emb = encoder.fit(fit_td)(fit_td)
-    fit_emb = torch.as_tensor(fit_emb).float()
-    if fit_emb.ndim != 2 or fit_emb.shape[0] != int(fitted.sum()):
-        raise ValueError(
-            f"The encoder returned embeddings of shape {tuple(fit_emb.shape)}; expected "
-            f"[{int(fitted.sum())}, D]."
-        )
-    emb = torch.empty(rows.numel(), fit_emb.shape[1])
-    emb[fitted] = fit_emb
-    if (~fitted).any():
-        emb[~fitted] = torch.as_tensor(encoder(sub[~fitted])).float()
-    bad = ~torch.isfinite(emb).all(1)
-    if bad.any():
-        raise ValueError(
-            f"The encoder produced NaN or infinite embeddings for demos "
-            f"{rows[bad][:10].tolist()} (of {int(bad.sum())}); expected finite values."
-        )
-
-    x = emb.double()
-    groups = tasks if per_task else [ALL_TASKS]
-    fit_rows = {g: torch.nonzero(fitted & ((task_ids == g) if g != ALL_TASKS else True)).flatten()
-                for g in groups}
-    n_distinct = {g: torch.unique(x[r], dim=0).shape[0] for g, r in fit_rows.items()}
-    if all(v == 1 for v in n_distinct.values()) and int(fitted.sum()) > len(groups):
-        raise ValueError(
-            "The encoder produced the same embedding for every demo of every task: it sees "
-            "nothing that varies (check its keys and input data)."
-        )
-    names = meta.get("task_names")
-
-    def what(g):
-        return "all tasks" if g == ALL_TASKS else (
-            f"task {g}" + (f" ({names[g]})" if names and g < len(names) else ""))
-
-    k_of = {g: K for g in groups}
-    selection = None
-    if auto_k or features == AUTO:
-        feature_groups = encoder.feature_groups() if features == AUTO else None
-        choices = {g: choose_tokens(x[fit_rows[g]], K=K, K_max=K_max or 0, groups=feature_groups,
-                                    seed=_task_seed(seed, g), n_init=n_init,
-                                    n_reference=n_reference, what=what(g))
-                   for g in groups}
-        k_of = {g: c.k for g, c in choices.items()}
-        reweighted = [g for g, c in choices.items() if c.candidate is not None]
-        for g in reweighted:
-            encoder.set_task_feature_weights(g, choices[g].candidate.weights)
-        if reweighted:
-            # the chosen weights are the encoder's fitted state: embed every demo with them
-            emb = torch.as_tensor(encoder(sub)).float()
-            x = emb.double()
-        selection = {
-            "K": K, "K_max": K_max, "features": features, "n_reference": n_reference,
-            "tasks": {str(int(g)): c.record for g, c in choices.items()},
-        }
-    centroids = {}
-    for g in groups:
-        centroids[int(g)] = _cluster(x[fit_rows[g]], k_of[g], _task_seed(seed, g), n_init, what(g))
-
-    book = TokenBook(
-        K=max(k_of.values()) if auto_k else K,
-        centroids=centroids,
-        labels=torch.zeros(rows.numel(), dtype=torch.int64),
-        task_ids=task_ids.clone(),
-        demo_index=rows.clone(),
-        embeddings=emb,
-        fitted=fitted.clone(),
-        encoder_config=_json_normal(encoder.config),
-        encoder_state=encoder.fit_state() if hasattr(encoder, "fit_state") else None,
-        seed=int(seed),
-        per_task=bool(per_task),
-        suite=meta.get("suite"),
-        task_names=list(names) if names else None,
-        selection=selection,
-    )
-    book.labels = book.assign(emb, task_ids)
-    return book
-
-
 def book_encoder(book: TokenBook, encoder: TrajectoryEncoder | None = None) -> TrajectoryEncoder:
     """The fitted encoder of a book's embedding space, so ``book.assign(encoder(td), task)``
     is meaningful.
@@ -726,3 +433,8 @@ def book_encoder(book: TokenBook, encoder: TrajectoryEncoder | None = None) -> T
         encoder = StatePathEncoder.from_config(book.encoder_config)
     book.check_encoder(encoder, restore=True)
     return encoder
+
+
+# fit_tokens lives in .fitting (which imports this module); re-exported for existing imports
+# (``from torchrl_extoken.tokens.book import fit_tokens``), and for the examples above
+from .fitting import _compact, _task_seed, fit_tokens  # noqa: E402, F401

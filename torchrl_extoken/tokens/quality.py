@@ -8,11 +8,17 @@ experts record (``dataset.td["mode"]``), over the demos the clusters were fitted
 * **NMI**: sklearn's ``normalized_mutual_info_score`` (arithmetic normalisation). With
   3 true modes and ``K = 6`` clusters, a perfect refinement (each cluster pure, each
   mode split in two) scores about 0.75, not 1, since the split itself costs entropy.
+
+:func:`nmi_against_modes` is the loop the token benchmarks share: several ways of
+fitting tokens (``fit_tokens`` arguments) on the same demos, each book scored here.
 """
 
 from __future__ import annotations
 
+import copy
 import os
+import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +27,14 @@ from sklearn.decomposition import PCA
 from sklearn.metrics import normalized_mutual_info_score
 
 from .book import TokenBook
-from .encoders import _get
+from .encoders import StatePathEncoder, _get
+from .fitting import fit_tokens
 
 __all__ = [
     "purity_score",
     "cluster_quality",
     "cluster_modes",
+    "nmi_against_modes",
     "format_quality_table",
     "plot_embeddings",
 ]
@@ -153,6 +161,67 @@ def cluster_modes(book: TokenBook, modes, *, mode_key="mode", fitted_only: bool 
                 counts = torch.bincount(members)
                 majority[k] = int(counts.argmax())  # the first maximum: the lowest mode id
         out[int(t)] = majority
+    return out
+
+
+def nmi_against_modes(
+    demos,
+    methods: Mapping[str, Mapping],
+    *,
+    seed: int = 0,
+    modes=None,
+    mode_key="mode",
+    on_fit: Callable[[str, dict], None] | None = None,
+) -> dict[str, dict]:
+    """Fits one book per method on the same demos and scores each against the true modes.
+
+    For every method (a name and the keyword arguments of
+    :func:`~.fitting.fit_tokens`), in order: a book is fitted with a fresh copy of the
+    method's encoder (so one unfitted encoder can serve several methods), timed, and
+    scored by :func:`cluster_quality`. The fitting never sees the modes.
+
+    Args:
+        demos: what :func:`~.fitting.fit_tokens` fits on (a demo dataset or its
+            TensorDict).
+        methods (mapping): method name to ``fit_tokens`` keyword arguments. An
+            ``"encoder"`` entry (an unfitted encoder) is deep-copied for the fit (default
+            :class:`~.encoders.StatePathEncoder`); a ``"seed"`` entry overrides ``seed``.
+
+    Keyword Args:
+        seed (int): ``fit_tokens``' seed.
+        modes: the true modes (the dataset the books are fitted on, or ``[D]`` labels);
+            default ``demos``.
+        mode_key: the ground-truth entry of the dataset.
+        on_fit (callable, optional): called as ``on_fit(name, result)`` after each
+            method (progress bars, logs).
+
+    Returns:
+        ``{name: {"nmi", "purity", "seconds", "report", "book"}}`` in ``methods``' order:
+        the mean NMI and purity over tasks, the fit's wall time, the full
+        :func:`cluster_quality` report and the fitted book.
+
+    Example:
+        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> ds = generate_demos("spatial", demos_per_task=9, tasks=[0], progress=False)
+        >>> out = nmi_against_modes(ds, {"K=2": {"K": 2}, "K=3": {"K": 3}})
+        >>> list(out), out["K=3"]["book"].num_tokens(0), 0 <= out["K=2"]["nmi"] <= 1
+        (['K=2', 'K=3'], 3, True)
+    """
+    modes = demos if modes is None else modes
+    out = {}
+    for name, kwargs in methods.items():
+        kw = dict(kwargs)
+        encoder = kw.pop("encoder", None)
+        encoder = StatePathEncoder() if encoder is None else copy.deepcopy(encoder)
+        kw.setdefault("seed", seed)
+        start = time.perf_counter()
+        book = fit_tokens(demos, encoder, **kw)
+        seconds = time.perf_counter() - start
+        report = cluster_quality(book, modes, mode_key=mode_key)
+        out[name] = {"nmi": report["mean"]["nmi"], "purity": report["mean"]["purity"],
+                     "seconds": seconds, "report": report, "book": book}
+        if on_fit is not None:
+            on_fit(name, out[name])
     return out
 
 
