@@ -6,7 +6,8 @@
 #   benchmarks/same_outputs.sh /tmp/before . /tmp/same_outputs
 set -euo pipefail
 BEFORE=$(realpath "$1"); AFTER=$(realpath "$2"); OUT=$(realpath -m "$3")
-PY=${PYTHON:-$(realpath "$(dirname "$0")/../.venv/bin/python")}
+# the venv's python by its own path: resolving the link would leave the venv
+PY=${PYTHON:-$(cd "$(dirname "$0")/.." && pwd)/.venv/bin/python}
 for side in before after; do
   tree=$([ $side = before ] && echo "$BEFORE" || echo "$AFTER"); mkdir -p "$OUT/$side"
   (cd "$tree" && PYTHONPATH="$tree" "$PY" examples/libero_like_grpo.py --demos-per-task 6 \

@@ -31,3 +31,32 @@ def test_flagship_example_runs_small(tmp_path):
     assert 0.0 <= summary["expert_success"] <= 1.0
     assert (out / "summary.png").stat().st_size > 0
     assert (out / "token_book.pt").is_file() and (out / "demos" / "meta.json").is_file()
+
+
+def test_metaworld_example_runs_small(tmp_path):
+    """The Meta-World example, tiny: every stage, every mode, its JSON, PNG and throughput."""
+    import pytest
+
+    pytest.importorskip("metaworld")
+    out = tmp_path / "mw"
+    cmd = [
+        sys.executable, str(ROOT / "examples" / "metaworld_extoken.py"),
+        "--tasks", "reach-v3,push-v3", "--demos-per-task", "3", "--max-steps", "100",
+        "--num-tokens", "2", "--warmup-steps", "5", "--selector-warmup-steps", "3",
+        "--rl-steps", "1", "--budget", "16", "--eval-init-states", "2",
+        "--periodic-eval-init-states", "1", "--throughput-steps", "50", "--out", str(out),
+        "--no-progress",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "## held-out success (2 eval seeds per task; 95% interval)" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["tasks"] == ["reach-v3", "push-v3"]
+    assert set(summary["held_out"]) == {f"{m}: {s}, {k}" for m in ("grpo", "uniform", "extoken")
+                                        for s in ("warm-up", "after RL")
+                                        for k in ("greedy", "sampled")}
+    assert summary["eval"]["extoken: after RL, greedy"]["token_source"] == "selector"
+    assert summary["eval"]["grpo: warm-up, sampled"]["deterministic"] is False
+    assert summary["throughput"]["bare_env_steps_per_s"] > 0
+    assert set(summary["throughput"]["pipeline_env_steps_per_s"]) == {"grpo", "uniform", "extoken"}
+    assert (out / "summary.png").stat().st_size > 0

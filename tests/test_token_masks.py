@@ -259,3 +259,32 @@ def test_grpo_config_token_mask_reaches_the_planner_and_the_training_env():
         GRPOConfig(tokens="uniform", token_mask=mask[:3], tasks=[0, 5]).validate()
     with pytest.raises(ValueError, match="token mode"):
         GRPOConfig(token_mask=mask).validate()
+
+
+def test_evaluation_draws_and_sweeps_only_each_tasks_own_tokens():
+    from torchrl_extoken.evaluation import evaluate, evaluate_tokens, uniform_tokens
+    from torchrl_extoken.modules import ExTokenActor
+
+    mask = torch.tensor([[True, True, False], [True, False, False]])
+
+    def never_masked(tokens):
+        return bool(torch.gather(mask, 1, tokens).all())
+
+    table = uniform_tokens(3, 2, 200, seed=0, allowed=mask)
+    assert never_masked(table)
+    assert set(table[0].tolist()) == {0, 1}  # both of task 0's tokens are drawn
+    actor = ExTokenActor(num_tokens=3, instruction="task_id", num_tasks=2, chunk_size=8,
+                         seed=0)
+    small = dict(tasks=[0, 1], n_init_states=4, max_steps=8, progress=False)
+    res = evaluate(actor, "spatial", tokens="uniform", token_mask=mask, **small)
+    assert never_masked(res.tokens)
+    with pytest.raises(ValueError, match=r"Token 1 of task row 1 .* is masked: that task has "
+                                         r"tokens \[0\] only"):
+        evaluate(actor, "spatial", tokens=1, token_mask=mask, **small)
+    sweep = evaluate_tokens(actor, "spatial", token_mask=mask, **small)
+    assert sweep.success.shape == (3, 2, 4)
+    assert sweep.token_mask.tolist() == mask.T.tolist()
+    # masked cells were not run: failures, and never a task's best token
+    assert not sweep.success[~mask.T].any()
+    best = sweep.best_token_per_task()
+    assert bool(mask[torch.arange(2), best].all())

@@ -29,6 +29,7 @@ from .stats import (
     interactions_to_threshold,
     mean_ci,
     paired_bootstrap,
+    success_ci,
 )
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
     "hull_volume_per_group",
     "plot_token_scatter",
     "mean_ci",
+    "success_ci",
     "paired_bootstrap",
     "bootstrap_seeds",
     "MeanCI",

@@ -21,7 +21,7 @@ from scipy import stats as _scipy_stats
 from ..validation import check_int
 from ._inputs import as_vector
 
-__all__ = ["MeanCI", "CurveBand", "mean_ci", "curve_bands", "interactions_to_threshold",
+__all__ = ["MeanCI", "CurveBand", "mean_ci", "success_ci", "curve_bands", "interactions_to_threshold",
            "interactions_ratio", "paired_bootstrap", "bootstrap_seeds"]
 
 
@@ -93,6 +93,36 @@ def mean_ci(values, confidence: float = 0.95) -> MeanCI:
     mean = float(x.mean())
     half = float(_t_half_width(np.asarray(x.std(ddof=1) if n > 1 else 0.0), n, confidence))
     return MeanCI(mean, mean - half, mean + half, n)
+
+
+def success_ci(successes, confidence: float = 0.95) -> MeanCI:
+    """The success rate of binary episodes with its Wilson score interval.
+
+    Episodes, not seeds: a t-interval on 0/1 outcomes leaves ``[0, 1]`` near the ends and
+    collapses to a point at 0 or 1 successes; Wilson's interval does neither.
+
+    Args:
+        successes: one 0/1 (or bool) outcome per episode, non-empty.
+        confidence (float): the coverage in ``(0, 1)``. Defaults to ``0.95``.
+
+    Returns:
+        a :class:`MeanCI` ``(rate, lo, hi, n)``.
+
+    Example:
+        >>> m = success_ci([1] * 8 + [0] * 2)
+        >>> round(m.mean, 2), round(m.lo, 3), round(m.hi, 3), m.n
+        (0.8, 0.49, 0.943, 10)
+    """
+    confidence = _check_confidence(confidence)
+    x = as_vector(successes, "success_ci() successes")
+    if not np.isin(x, (0.0, 1.0)).all():
+        raise ValueError(f"success_ci() takes 0/1 outcomes, got values such as "
+                         f"{np.unique(x[~np.isin(x, (0.0, 1.0))])[:3].tolist()}.")
+    n, p = x.size, float(x.mean())
+    z = float(_scipy_stats.norm.ppf(0.5 + confidence / 2))
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return MeanCI(p, max(0.0, centre - half), min(1.0, centre + half), n)
 
 
 def curve_bands(

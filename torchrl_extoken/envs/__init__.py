@@ -11,8 +11,9 @@ from .experts import ScriptedExpert
 from .gym_contract import GymGRPOEnv, TaskSwitchingGymEnv
 from .layout import LAYOUT_DIM, STATE_DIM
 from .libero import RealLiberoEnv, libero_available
-from .metaworld import make_metaworld_env, metaworld_demos
+from .metaworld import make_metaworld_env, metaworld_demos, metaworld_env_spec
 from .sim import ACTION_DIM, BatchedSim
+from .spec import GRPOEnvSpec, env_sizes, env_spec, suite_env_spec
 from .suites import HELD_OUT_SUITES, SPLITS, SUITES, Suite, get_suite, get_task, init_states
 
 __all__ = [
@@ -40,6 +41,11 @@ __all__ = [
     "libero_available",
     "make_metaworld_env",
     "metaworld_demos",
+    "metaworld_env_spec",
+    "GRPOEnvSpec",
+    "env_spec",
+    "suite_env_spec",
+    "env_sizes",
 ]
 
 from .gym_env import LiberoLikeGymEnv, gym_id, register_envs  # noqa: E402

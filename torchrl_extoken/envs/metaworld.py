@@ -32,8 +32,8 @@ displacement, gripper).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-import math
 import os
 import warnings
 from collections.abc import Sequence
@@ -41,15 +41,17 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 import torch
-from tensordict import TensorDict
 
-from ..progress import progress_bar
 from ..validation import check_one_of
-from .demos import FORMAT_VERSION, DemoDataset
+from .demos import DemoDataset
 from .gym_contract import GymGRPOEnv
+from .user_demos import StateLayout, collect_demos
 
 __all__ = [
     "make_metaworld_env",
+    "metaworld_env_spec",
+    "MetaWorldExperts",
+    "METAWORLD_LAYOUT",
     "metaworld_demos",
     "metaworld_task_env",
     "SeededMetaWorldEnv",
@@ -262,6 +264,66 @@ def make_metaworld_env(
     return env
 
 
+@dataclasses.dataclass(frozen=True)
+class _MetaWorldFactory:
+    """The factory of :func:`metaworld_env_spec` (picklable: the workers rebuild envs)."""
+
+    tasks: tuple[str, ...]
+    max_steps: int
+    reward: str = "success"
+
+    def __call__(self, num_envs, *, tasks=None, split="train", n_init_states=None,
+                 init_state_mode="random", group_repeats=None, group_id_offset=0,
+                 instruction_key=None, max_steps=None):
+        # every task of the spec, so that task ids stay the spec's: the trainer plans
+        # the starts of a task subset itself (GRPOEnvSpec.selects_tasks=False)
+        return make_metaworld_env(
+            list(self.tasks), num_envs, group_repeats=group_repeats,
+            group_id_offset=group_id_offset, split=split,
+            n_init_states=50 if n_init_states is None else int(n_init_states),
+            init_state_mode=init_state_mode,
+            max_steps=self.max_steps if max_steps is None else int(max_steps),
+            reward=self.reward)
+
+
+def metaworld_env_spec(tasks: str | Sequence[str] = DEFAULT_TASKS, *,
+                       max_steps: int = MAX_PATH_LENGTH, n_init_states: int = 50,
+                       reward: str = "success"):
+    """Meta-World as the pipeline's env: a :class:`~.spec.GRPOEnvSpec` of
+    :func:`make_metaworld_env`.
+
+    Pass it wherever the pipeline takes a suite name (``GRPOConfig(suite=spec)``,
+    :func:`~torchrl_extoken.evaluation.evaluate`, ``prepare_rl``). Its envs write no
+    language instruction: policies read the task id (``instruction="task_id"``).
+
+    Args:
+        tasks: Meta-World v3 task names, or ``"MT10"``. Defaults to :data:`DEFAULT_TASKS`.
+
+    Keyword Args:
+        max_steps (int): the episode length, at most 500. Defaults to 500.
+        n_init_states (int): init states (reset seeds) per task and split. Defaults to 50.
+        reward (str): ``"success"`` (sparse, what GRPO reads) or ``"env"``.
+
+    Raises:
+        ImportError: without Meta-World, naming the ``[metaworld]`` extra.
+
+    Example:
+        >>> spec = metaworld_env_spec(["push-v3"], max_steps=150)  # doctest: +SKIP
+        >>> spec.make(2, group_repeats=2).batch_size  # doctest: +SKIP
+        torch.Size([2])
+    """
+    from .spec import GRPOEnvSpec
+
+    names = resolve_metaworld_tasks(tasks)
+    if not 1 <= int(max_steps) <= MAX_PATH_LENGTH:
+        raise ValueError(f"max_steps must be in [1, {MAX_PATH_LENGTH}] (Meta-World's "
+                         f"max_path_length), got {max_steps}.")
+    check_one_of("reward", reward, ("success", "env"))
+    return GRPOEnvSpec("metaworld", _MetaWorldFactory(tuple(names), int(max_steps), reward),
+                       tuple(names), int(max_steps), n_init_states=int(n_init_states),
+                       instructions=None, selects_tasks=False)
+
+
 def _instruction(task: str) -> str:
     # Meta-World has no language instructions: a stand-in from the task name
     return task.rsplit("-v", 1)[0].replace("-", " ")
@@ -329,76 +391,43 @@ def metaworld_demos(
     """
     metaworld = _require_metaworld()
     names = resolve_metaworld_tasks(tasks)
-    if int(demos_per_task) < 1:
-        raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}.")
-    if float(action_noise) < 0 or not math.isfinite(float(action_noise)):
-        raise ValueError(f"action_noise must be a finite std >= 0, got {action_noise}.")
-    D, T1 = int(demos_per_task), int(max_steps) + 1
-    B = max(1, min(int(num_envs), D))
-    env = make_metaworld_env(names, B, split=split, n_init_states=n_init_states,
-                             max_steps=max_steps, init_state_mode="cycle")
-    rng = np.random.default_rng(seed)
-    policies = {name: metaworld.policies.ENV_POLICY_MAP[name]() for name in names}
-    parts = []
-    try:
-        for task_id in progress_bar(range(len(names)), desc="demos[metaworld]",
-                                    progress=progress):
-            policy = policies[names[task_id]]
-            for start in range(0, D, B):
-                inits = np.arange(start, min(start + B, D)) % int(n_init_states)
-                parts.append(_rollout(env, policy, task_id, inits, T1, action_noise, rng))
-    finally:
-        env.close()
-    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    states = torch.as_tensor(cat["states"], dtype=torch.float32)
-    length = torch.as_tensor(cat["length"], dtype=torch.int64)
-    n = states.shape[0]
-    steps = TensorDict(
-        {
-            ("observation", "state"): states,
-            "action": torch.as_tensor(cat["actions"], dtype=torch.float32),
-            "ee_pos": states[..., _EE].clone(),
-            "gripper": states[..., _GRIPPER].clone(),
-            "object_pos": states[..., _OBJECT].clone().unsqueeze(-2),
-            "mask": torch.arange(T1)[None, :] <= length[:, None],
-        },
-        batch_size=[n, T1],
-    )
-    origin = states[:, 0, _OBJECT]
-    heading = states[:, 0, _GOAL] - origin
-    td = TensorDict(
-        {
-            "task_id": torch.as_tensor(cat["task_id"], dtype=torch.int64),
-            "init_id": torch.as_tensor(cat["init_id"], dtype=torch.int64),
-            "mode": torch.full((n,), -1, dtype=torch.int64),
-            "success": torch.as_tensor(cat["success"], dtype=torch.bool),
-            "length": length,
-            "frame_origin": origin.clone(),
-            "frame_yaw": torch.atan2(heading[:, 1], heading[:, 0]),
-            "steps": steps,
-        },
-        batch_size=[n],
-    )
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "suite": "metaworld",
-        "task_names": names,
-        "instructions": [_instruction(t) for t in names],
-        "mode_names": [[] for _ in names],
-        "modes": "unknown",
-        "state_dim": STATE_DIM,
-        "action_dim": ACTION_DIM,
-        "max_steps": int(max_steps),
-        "demos_per_task": D,
-        "tasks": list(range(len(names))),
-        "split": split,
-        "seed": int(seed),
-        "noise": float(action_noise),
-        "render": False,
-        "metaworld_version": _metaworld_version(),
-    }
-    ds = DemoDataset(td, meta)
-    return ds.save(path) if path is not None else ds
+    spec = metaworld_env_spec(names, max_steps=max_steps, n_init_states=n_init_states)
+    return collect_demos(
+        spec, MetaWorldExperts(names, metaworld), METAWORLD_LAYOUT,
+        demos_per_task=demos_per_task, action_noise=action_noise, seed=seed, split=split,
+        n_init_states=n_init_states, num_envs=num_envs,
+        instructions=[_instruction(t) for t in names],
+        meta={"metaworld_version": _metaworld_version()}, path=path, progress=progress)
+
+
+#: Meta-World's observation in the demo layout: end effector, gripper, the first object,
+#: and the goal (the task frame points from the object's start to it)
+METAWORLD_LAYOUT = StateLayout(ee=_EE, gripper=_GRIPPER, objects=(_OBJECT,), goal=_GOAL)
+
+
+class MetaWorldExperts:
+    """Meta-World's scripted policy of each task, as a :data:`~.user_demos.ScriptedPolicy`.
+
+    Args:
+        tasks (sequence of str): the task of each task id.
+
+    Example:
+        >>> experts = MetaWorldExperts(["push-v3"])  # doctest: +SKIP
+        >>> experts(metaworld_task_env("push-v3").reset(seed=0)[0], 0).shape  # doctest: +SKIP
+        (4,)
+    """
+
+    def __init__(self, tasks: Sequence[str], metaworld=None):
+        metaworld = _require_metaworld() if metaworld is None else metaworld
+        self.tasks = list(tasks)
+        self.policies = [metaworld.policies.ENV_POLICY_MAP[name]() for name in self.tasks]
+
+    def __call__(self, observation: np.ndarray, task_id: int) -> np.ndarray:
+        with warnings.catch_warnings():
+            # the policies warn when their gains exceed the action box; the caller clips
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high",
+                                    category=UserWarning)
+            return np.asarray(self.policies[int(task_id)].get_action(observation), np.float64)
 
 
 def _metaworld_version() -> str:
@@ -408,52 +437,3 @@ def _metaworld_version() -> str:
         return version("metaworld")
     except PackageNotFoundError:  # pragma: no cover - imported from a source tree
         return "unknown"
-
-
-def _rollout(env: GymGRPOEnv, policy, task_id: int, inits: np.ndarray, T1: int,
-             noise: float, rng: np.random.Generator) -> dict:
-    """Runs ``policy`` from ``inits`` of task ``task_id`` in the first ``len(inits)`` sub-envs."""
-    n, m = env.num_envs, len(inits)
-    task_t = np.full(n, task_id)
-    init_t = np.full(n, -1)
-    init_t[:m] = inits
-    env.set_reset_targets(torch.as_tensor(task_t), torch.as_tensor(init_t))
-    td = env.reset()
-    states = np.zeros((m, T1, STATE_DIM), np.float32)
-    actions = np.zeros((m, T1, ACTION_DIM), np.float32)
-    length = np.full(m, T1 - 1)
-    success = np.zeros(m, dtype=bool)
-    alive = np.zeros(n, dtype=bool)
-    alive[:m] = True
-    states[:, 0] = td["observation", "state"][:m].numpy()
-    low, high = env.action_spec.space.low[0].numpy(), env.action_spec.space.high[0].numpy()
-    for t in range(T1 - 1):
-        obs = td["observation", "state"].numpy()
-        act = np.zeros((n, ACTION_DIM), np.float32)
-        for i in np.flatnonzero(alive):
-            with warnings.catch_warnings():
-                # the policies warn when their gains exceed the action box; clipped below
-                warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high",
-                                        category=UserWarning)
-                a = np.asarray(policy.get_action(obs[i]), np.float64)
-            if noise > 0:
-                a = a + rng.normal(0.0, noise, size=a.shape)
-            act[i] = np.clip(a, low, high)
-        td["action"] = torch.as_tensor(act)
-        # sub-envs that ended (and the unused ones) are not stepped (TorchRL's "_step" mask)
-        td["_step"] = torch.as_tensor(alive)
-        nxt = env.step(td)["next"]
-        live = alive[:m]
-        actions[live, t] = act[:m][live]
-        states[:, t + 1] = np.where(live[:, None], nxt["observation", "state"][:m].numpy(),
-                                    states[:, t])
-        done = nxt["done"].reshape(-1).numpy()
-        ended = live & done[:m]
-        success[ended] = nxt["success"].reshape(-1).numpy()[:m][ended]
-        length[ended] = t + 1
-        alive[:m] &= ~done[:m]
-        if not alive.any():
-            break
-        td = nxt
-    return {"task_id": np.full(m, task_id), "init_id": inits, "states": states,
-            "actions": actions, "length": length, "success": success}

@@ -238,6 +238,9 @@ class TokenSweep:
 
     Args:
         results (list of EvalResult): ``results[k]``: every episode with token ``k``.
+        token_mask (torch.Tensor, optional): bool ``[K, n_tasks]``, whether task row ``t``
+            has token ``k`` (a per-task token mask's rows; the episodes of a token a task
+            lacks were not run and count as failures). ``None``: every task has all K.
 
     Example:
         >>> from torchrl_extoken.evaluation import evaluate_tokens
@@ -250,10 +253,16 @@ class TokenSweep:
     """
 
     results: list[EvalResult]
+    token_mask: torch.Tensor | None = None
 
     def __post_init__(self):
         if not self.results:
             raise ValueError("A TokenSweep needs at least one EvalResult.")
+        if self.token_mask is not None:
+            want = (len(self.results), self.results[0].n_tasks)
+            if tuple(self.token_mask.shape) != want or self.token_mask.dtype != torch.bool:
+                raise ValueError(f"token_mask must be bool [K, n_tasks] = {list(want)}, got "
+                                 f"{self.token_mask.dtype} {list(self.token_mask.shape)}.")
         first = self.results[0]
         for k, r in enumerate(self.results):
             if r.success.shape != first.success.shape or r.task_ids != first.task_ids:
@@ -328,6 +337,8 @@ class TokenSweep:
                                  f"got {idx.tolist()}.")
             success = self.success[..., idx]
         rates = success.float().mean(-1)  # [K, n_tasks]
+        if self.token_mask is not None:
+            rates = rates.masked_fill(~self.token_mask, -1.0)  # a missing token never wins
         # argmax returns the first maximum: ties go to the lowest token id
         return rates.argmax(0)
 

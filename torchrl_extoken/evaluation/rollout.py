@@ -25,18 +25,27 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from ..envs.batched_env import LiberoLikeEnv
 from ..envs.layout import STATE_DIM
-from ..envs.suites import N_INIT_STATES, SPLITS, Suite, get_suite, init_states
+from ..envs.spec import GRPOEnvSpec, env_spec
+from ..envs.suites import SPLITS, init_states
 from ..progress import progress_bar
 from ..transforms import ExplorationTokenTransform, make_chunked_env
-from ..validation import PolicyInterface, check_int, check_one_of, num_tokens_of, policy_interface
+from ..validation import (
+    PolicyInterface,
+    allowed_tokens,
+    check_int,
+    check_one_of,
+    check_token_mask,
+    num_tokens_of,
+    policy_interface,
+)
 from .results import NO_TOKEN, EvalResult, TokenSweep, token_table
 
 __all__ = ["evaluate", "evaluate_tokens", "uniform_tokens"]
 
 
-def uniform_tokens(K: int, n_tasks: int, n_init_states: int, seed: int = 0) -> torch.Tensor:
+def uniform_tokens(K: int, n_tasks: int, n_init_states: int, seed: int = 0, *,
+                   allowed: torch.Tensor | None = None) -> torch.Tensor:
     """The uniform random tokens :func:`evaluate` uses for ``tokens="uniform"``.
 
     One draw per (task row, init state), from a generator seeded with ``seed``, so the
@@ -49,17 +58,30 @@ def uniform_tokens(K: int, n_tasks: int, n_init_states: int, seed: int = 0) -> t
         n_init_states (int): init states per task.
         seed (int): the evaluation seed. Defaults to ``0``.
 
+    Keyword Args:
+        allowed (torch.Tensor, optional): bool ``[n_tasks, K]``, the tokens of each task
+            row (a per-task token mask's rows): a row draws among its own tokens only.
+
     Returns:
         int64 ``[n_tasks, n_init_states]`` in ``[0, K)``.
 
     Example:
         >>> uniform_tokens(6, 2, 3, seed=0).shape
         torch.Size([2, 3])
+        >>> allowed = torch.tensor([[True, False, False], [True, True, True]])
+        >>> uniform_tokens(3, 2, 4, allowed=allowed)[0].tolist()
+        [0, 0, 0, 0]
     """
     K = check_int("K", num_tokens_of(K))
+    n_tasks, n_init = check_int("n_tasks", n_tasks), check_int("n_init_states", n_init_states)
     gen = torch.Generator().manual_seed(int(seed))
-    return torch.randint(K, (check_int("n_tasks", n_tasks), check_int("n_init_states", n_init_states)),
-                         generator=gen)
+    if allowed is None:
+        return torch.randint(K, (n_tasks, n_init), generator=gen)
+    allowed = check_token_mask(allowed, K, what="allowed")
+    if allowed.shape[0] != n_tasks or not bool(allowed.any(-1).all()):
+        raise ValueError(f"allowed must hold one row per task ({n_tasks}) with at least one "
+                         f"token each, got {allowed.int().tolist()}.")
+    return torch.multinomial(allowed.float(), n_init, replacement=True, generator=gen)
 
 
 # ----------------------------------------------------------------------------- env pieces
@@ -164,19 +186,19 @@ class _Episodes:
 
 
 # ----------------------------------------------------------------------------- evaluate
-def _task_ids(s: Suite, tasks: Sequence[int | str] | None) -> list[int]:
-    """Suite-local ids of ``tasks`` (ids or names), in the given order."""
+def _task_ids(s: GRPOEnvSpec, tasks: Sequence[int | str] | None) -> list[int]:
+    """The env's ids of ``tasks`` (ids or names), in the given order."""
     if tasks is None:
-        return list(range(len(s.tasks)))
-    task_ids = [s.resolve_task(t) for t in tasks]
-    if not task_ids:
+        return s.task_ids(None)
+    if len(tasks) == 0:
         raise ValueError("tasks must name at least one task.")
+    task_ids = s.task_ids(tasks)
     if len(set(task_ids)) != len(task_ids):
         raise ValueError(f"tasks must be distinct, got {task_ids}.")
     return task_ids
 
 
-def _check_policy(actor, s: Suite, task_ids: list[int]) -> PolicyInterface:
+def _check_policy(actor, s: GRPOEnvSpec, task_ids: list[int]) -> PolicyInterface:
     """The policy's declared interface, checked against the tasks it is evaluated on."""
     policy = policy_interface(actor)
     table = policy.task_table_size
@@ -184,13 +206,15 @@ def _check_policy(actor, s: Suite, task_ids: list[int]) -> PolicyInterface:
         raise ValueError(
             f"The policy looks tasks up in a table of num_tasks={table}, but suite "
             f"{s.name!r} task id {max(task_ids)} is evaluated: build it with num_tasks >= "
-            f"{max(task_ids) + 1} (the suite has {len(s.tasks)} tasks)."
+            f"{max(task_ids) + 1} (it has {s.num_tasks} tasks)."
         )
     return policy
 
 
-def _token_plan(tokens, policy: PolicyInterface, n_tasks: int, n_init: int, seed: int) -> _TokenPlan:
-    """Validates ``tokens`` against the policy, before any env is built."""
+def _token_plan(tokens, policy: PolicyInterface, n_tasks: int, n_init: int, seed: int,
+                allowed: torch.Tensor | None = None) -> _TokenPlan:
+    """Validates ``tokens`` against the policy (and the tasks' token mask rows,
+    ``allowed``), before any env is built."""
     k = policy.num_tokens
     if tokens is None:
         if policy.use_token:
@@ -213,19 +237,30 @@ def _token_plan(tokens, policy: PolicyInterface, n_tasks: int, n_init: int, seed
         if tokens != "uniform":
             raise ValueError(f"Unknown tokens {tokens!r}; expected None, 'uniform', an int or "
                              "a LongTensor.")
+        if allowed is not None:
+            # a uniform draw among each task's own tokens: its log-prob varies per task,
+            # and the plan's single log-prob is the mean (evaluation reads none of it)
+            table = uniform_tokens(k, n_tasks, n_init, seed, allowed=allowed)
+            return _TokenPlan(table, "uniform", float(-allowed.sum(-1).float().log().mean()))
         return _TokenPlan(uniform_tokens(k, n_tasks, n_init, seed), "uniform", -math.log(k))
     table = token_table(tokens, k, n_tasks, n_init)
+    if allowed is not None:
+        bad = ~allowed.gather(1, table)
+        if bool(bad.any()):
+            r, i = (int(v) for v in torch.nonzero(bad)[0])
+            raise ValueError(f"Token {int(table[r, i])} of task row {r} (init state {i}) is "
+                             f"masked: that task has tokens "
+                             f"{torch.nonzero(allowed[r]).flatten().tolist()} only.")
     source = {0: "fixed", 1: "per_task"}.get(torch.as_tensor(tokens).ndim, "per_episode")
     return _TokenPlan(table, source, 0.0)
 
 
-def _make_env(s: Suite, task_ids, split, n_init, n_envs, max_steps, policy: PolicyInterface,
-              plan: _TokenPlan, seed: int, record_paths: bool):
+def _make_env(s: GRPOEnvSpec, task_ids, split, n_init, n_envs, max_steps,
+              policy: PolicyInterface, plan: _TokenPlan, seed: int, record_paths: bool):
     """The chunked, token-assigning eval env and the recorder inside it."""
-    base = LiberoLikeEnv(
-        s.name, num_envs=n_envs, tasks=task_ids, split=split, init_state_mode="cycle",
-        n_init_states=n_init, instruction_key=policy.instruction_key, max_steps=max_steps,
-    )
+    base = s.make(n_envs, tasks=task_ids, split=split, init_state_mode="cycle",
+                  n_init_states=n_init, instruction_key=policy.instruction_key,
+                  max_steps=max_steps)
     recorder = _EpisodeRecorder(record_paths)
     env = make_chunked_env(TransformedEnv(base, recorder), policy.chunk_size)
     if plan.selector is not None:
@@ -233,7 +268,7 @@ def _make_env(s: Suite, task_ids, split, n_init, n_envs, max_steps, policy: Poli
             policy.num_tokens, source="selector", seed=seed, token_key=policy.token_key,
             selector=plan.selector))
     elif plan.table is not None:
-        full = torch.full((len(s.tasks), n_init), NO_TOKEN, dtype=torch.long)
+        full = torch.full((s.num_tasks, n_init), NO_TOKEN, dtype=torch.long)
         full[torch.tensor(task_ids)] = plan.table
         env.append_transform(ExplorationTokenTransform(
             policy.num_tokens, source="selector", seed=seed, token_key=policy.token_key,
@@ -277,7 +312,10 @@ def _run_batch(env, actor, batch, n_real: int, *, token_key, with_tokens: bool,
         nxt = td.get("next")
         ended = nxt.get("done").reshape(-1) & ~done
         ok |= nxt.get("success").reshape(-1) & ended
-        div |= nxt.get("diverged").reshape(-1) & ended
+        # "diverged" is the embedded suite's own entry (a simulation that blew up)
+        diverged = nxt.get("diverged", None)
+        if diverged is not None:
+            div |= diverged.reshape(-1) & ended
         done |= ended
         bar.update(int(ended[:n_real].sum()))
         td = env.step_mdp(td)
@@ -302,14 +340,17 @@ def _eval_mode(actor):
             actor.train()
 
 
-def _task_frames(s: Suite, task_ids, split: str, n_init: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each episode's task frame: origin ``[n_tasks, n_init, 3]`` and yaw ``[n_tasks, n_init]``."""
+def _task_frames(s: GRPOEnvSpec, task_ids, split: str, n_init: int):
+    """Each episode's task frame: origin ``[n_tasks, n_init, 3]`` and yaw ``[n_tasks, n_init]``
+    (the embedded suite's; ``(None, None)`` for another env)."""
+    if s.suite is None:
+        return None, None
     origin = torch.zeros(len(task_ids), n_init, 3)
     yaw = torch.zeros(len(task_ids), n_init)
     for r, t in enumerate(task_ids):
         layouts = init_states(s.name, t, split, n_init)[0]
         for i in range(n_init):
-            o, y = s.tasks[t].frame(layouts[i])
+            o, y = s.suite.tasks[t].frame(layouts[i])
             origin[r, i] = torch.as_tensor(np.asarray(o), dtype=torch.float32)
             yaw[r, i] = float(y)
     return origin, yaw
@@ -317,7 +358,7 @@ def _task_frames(s: Suite, task_ids, split: str, n_init: int) -> tuple[torch.Ten
 
 def evaluate(
     actor,
-    suite: str,
+    suite: str | GRPOEnvSpec,
     *,
     tokens: str | int | torch.Tensor | TensorDictModuleBase | None = "uniform",
     split: str = "eval",
@@ -329,6 +370,7 @@ def evaluate(
     progress: bool = True,
     num_envs: int | None = None,
     max_steps: int | None = None,
+    token_mask: torch.Tensor | None = None,
 ) -> EvalResult:
     """Evaluates a policy once on every (task, init state) pair of a split.
 
@@ -358,7 +400,10 @@ def evaluate(
             :class:`~torchrl_extoken.validation.ChunkPolicy` (a TensorDict module with
             ``chunk_size`` that writes an action chunk ``[N, chunk_size, 4]``), which is
             then run without tokens.
-        suite (str): ``"spatial"``, ``"object"``, ``"goal"`` or ``"long"``.
+        suite (str or GRPOEnvSpec): an embedded suite (``"spatial"``, ``"object"``,
+            ``"goal"``, ``"long"``, ``"held_out"``), or the spec of any env that meets the
+            GRPO env contract (:class:`~torchrl_extoken.envs.GRPOEnvSpec`, e.g.
+            :func:`~torchrl_extoken.envs.metaworld_env_spec`).
 
     Keyword Args:
         tokens: the exploration token of each episode:
@@ -388,6 +433,10 @@ def evaluate(
         num_envs (int, optional): episodes stepped together; default: all pairs in one
             batch. Smaller values run several balanced batches.
         max_steps (int, optional): override the suite's episode length (tests, smoke runs).
+        token_mask (torch.Tensor, optional): bool ``[num_tasks, K]``, the tokens each task
+            id has (``book.token_mask()`` of a book fitted with ``K="auto"``): a uniform
+            draw picks only a task's own tokens, and a given token that a task lacks is an
+            error. (A selector masks its own logits.)
 
     Returns:
         an :class:`~torchrl_extoken.evaluation.EvalResult`.
@@ -408,17 +457,24 @@ def evaluate(
         [0, 2]
     """
     t0 = time.perf_counter()
-    s = get_suite(suite)  # raises on an unknown suite
+    s = env_spec(suite)  # raises on an unknown suite
     check_one_of("split", split, SPLITS)
     n_init = check_int("n_init_states", n_init_states)
-    if n_init > N_INIT_STATES:
+    if n_init > s.n_init_states:
         raise ValueError(
-            f"n_init_states={n_init} exceeds the {N_INIT_STATES} fixed init states per task "
+            f"n_init_states={n_init} exceeds the {s.n_init_states} fixed init states per task "
             "and split."
         )
+    if record_paths and s.suite is None:
+        raise ValueError(f"record_paths=True records the embedded suite's state layout; "
+                         f"{s.name!r} has its own: evaluate it with record_paths=False.")
     task_ids = _task_ids(s, tasks)
     policy = _check_policy(actor, s, task_ids)
-    plan = _token_plan(tokens, policy, len(task_ids), n_init, seed)
+    allowed = None
+    if token_mask is not None and policy.use_token:
+        mask = check_token_mask(token_mask, policy.num_tokens)
+        allowed = allowed_tokens(mask, torch.tensor(task_ids), what="The evaluated task ids")
+    plan = _token_plan(tokens, policy, len(task_ids), n_init, seed, allowed)
 
     # every (task, init) pair once, in balanced batches; sub-env j of batch b runs pair
     # b * n_envs + j
@@ -432,7 +488,7 @@ def evaluate(
     episodes = _Episodes.empty(len(task_ids), n_init, horizon, record_paths)
     max_decisions = math.ceil(horizon / policy.chunk_size) + 1
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    bar = progress_bar(total=n_pairs, desc=f"eval[{suite}/{split}/{plan.source}]", progress=progress,
+    bar = progress_bar(total=n_pairs, desc=f"eval[{s.name}/{split}/{plan.source}]", progress=progress,
                leave=False)
     try:
         with (_eval_mode(actor), torch.random.fork_rng(devices=[]), torch.no_grad(),
@@ -456,7 +512,8 @@ def evaluate(
 
     origin, yaw = _task_frames(s, task_ids, split, n_init)
     return EvalResult(
-        suite=suite, split=split, task_ids=task_ids, task_names=[s.task_names[t] for t in task_ids],
+        suite=s.name, split=split, task_ids=task_ids,
+        task_names=[s.task_names[t] for t in task_ids],
         success=episodes.success, tokens=episodes.tokens, lengths=episodes.lengths,
         diverged=episodes.diverged, token_source=plan.source, deterministic=bool(deterministic),
         seed=int(seed), max_steps=horizon, chunk_size=policy.chunk_size,
@@ -465,16 +522,21 @@ def evaluate(
     )
 
 
-def evaluate_tokens(actor, suite: str, K: int | None = None, **kwargs) -> TokenSweep:
+def evaluate_tokens(actor, suite: str | GRPOEnvSpec, K: int | None = None, *,
+                    token_mask: torch.Tensor | None = None, **kwargs) -> TokenSweep:
     """Evaluates every fixed token ``k`` in ``0 .. K-1`` on the same init states.
 
     Args:
         actor: a token-conditioned policy (see :func:`evaluate`).
-        suite (str): the suite.
+        suite (str or GRPOEnvSpec): the suite, or an env's spec (see :func:`evaluate`).
         K (int or TokenBook, optional): tokens to sweep (an int, or a TokenBook-like
             object to read ``K`` from); default: the actor's ``num_tokens``.
 
     Keyword Args:
+        token_mask (torch.Tensor, optional): bool ``[num_tasks, K]``, the tokens each task
+            id has (a book fitted with ``K="auto"``): token ``k`` runs only on the tasks
+            that have it; the episodes of the others are not run, count as failures and
+            are marked in the sweep's ``token_mask`` (never a task's best token).
         **kwargs: forwarded to :func:`evaluate` (``split``, ``n_init_states``, ``tasks``,
             ``seed``, ``deterministic``, ``record_paths``, ``progress``, ``num_envs``,
             ``max_steps``); not ``tokens``.
@@ -493,11 +555,62 @@ def evaluate_tokens(actor, suite: str, K: int | None = None, **kwargs) -> TokenS
         raise TypeError("evaluate_tokens() sweeps every token itself: do not pass tokens=.")
     policy = policy_interface(actor)
     if not policy.use_token:
-        raise ValueError("evaluate_tokens() needs a token-conditioned policy (use_token=True).")
+        raise ValueError("evaluate_tokens() needs a token-conditioned policy (use_token=False).")
     n_actor = policy.num_tokens
     K = n_actor if K is None else check_int("K", num_tokens_of(K))
     if K > n_actor:
         raise ValueError(f"K={K} exceeds the policy's num_tokens={n_actor}: tokens lie in "
                          f"[0, {n_actor}).")
-    return TokenSweep([evaluate(actor, suite, tokens=k, **kwargs) for k in range(K)])
+    if token_mask is None:
+        return TokenSweep([evaluate(actor, suite, tokens=k, **kwargs) for k in range(K)])
+    spec = env_spec(suite)
+    task_ids = _task_ids(spec, kwargs.pop("tasks", None))
+    mask = check_token_mask(token_mask, n_actor)
+    rows = allowed_tokens(mask, torch.tensor(task_ids), what="The evaluated task ids")[:, :K]
+    results = []
+    for k in range(K):
+        have = [t for t, ok in zip(task_ids, rows[:, k].tolist()) if ok]
+        if len(have) == len(task_ids):
+            results.append(evaluate(actor, spec, tokens=k, tasks=task_ids, **kwargs))
+            continue
+        part = evaluate(actor, spec, tokens=k, tasks=have, **kwargs) if have else None
+        results.append(_expand_rows(part, spec, task_ids, have, k, kwargs))
+    return TokenSweep(results, token_mask=rows.T.clone())
 
+
+def _expand_rows(part: EvalResult | None, spec: GRPOEnvSpec, task_ids: list[int],
+                 have: list[int], k: int, kwargs: dict) -> EvalResult:
+    """Token ``k``'s result on every task row: the rows of ``have`` from ``part``, failures
+    (not run) elsewhere."""
+    split = kwargs.get("split", "eval")
+    n_init = int(kwargs.get("n_init_states", 50))
+    n = len(task_ids)
+    index = torch.tensor([task_ids.index(t) for t in have], dtype=torch.long)
+
+    def full(value, like_shape, dtype):
+        out = torch.full((n, *like_shape), value, dtype=dtype)
+        return out
+
+    success = full(False, (n_init,), torch.bool)
+    lengths = full(0, (n_init,), torch.long)
+    diverged = full(False, (n_init,), torch.bool)
+    tokens = full(k, (n_init,), torch.long)
+    origin, yaw = _task_frames(spec, task_ids, split, n_init)
+    paths = None
+    if part is not None:
+        success[index], lengths[index] = part.success, part.lengths
+        diverged[index], tokens[index] = part.diverged, part.tokens
+        if part.state_paths is not None:
+            paths = torch.zeros(n, *part.state_paths.shape[1:])
+            paths[index] = part.state_paths
+    ref = part
+    return EvalResult(
+        suite=spec.name, split=split, task_ids=list(task_ids),
+        task_names=[spec.task_names[t] for t in task_ids], success=success, tokens=tokens,
+        lengths=lengths, diverged=diverged, token_source="fixed",
+        deterministic=bool(kwargs.get("deterministic", True)), seed=int(kwargs.get("seed", 0)),
+        max_steps=ref.max_steps if ref is not None else int(kwargs.get("max_steps") or spec.max_steps),
+        chunk_size=ref.chunk_size if ref is not None else 0,
+        wall_time_s=0.0 if ref is None else ref.wall_time_s, state_paths=paths,
+        frame_origin=origin, frame_yaw=yaw,
+    )

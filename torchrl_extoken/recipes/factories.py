@@ -25,7 +25,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 
-from ..envs import DemoDataset, LiberoLikeEnv, generate_demos, get_suite
+from ..envs import DemoDataset, LiberoLikeEnv, env_sizes, env_spec, generate_demos
 from ..evaluation import TokenSweep, evaluate_tokens
 from ..modules import ExTokenActor
 from ..tokens import (
@@ -48,6 +48,8 @@ __all__ = [
     "make_warmup",
     "WarmupRun",
     "argmax_mode_tokens",
+    "demo_num_tasks",
+    "demo_sizes",
     "WORKER_GROUP_OFFSET",
 ]
 
@@ -127,9 +129,13 @@ def make_actor(
     seed: int = 0,
     instruction: str = "hash",
     num_tasks: int | None = None,
+    env=None,
     **net_kwargs,
 ) -> ExTokenActor:
     """The token-conditioned policy, or (``use_token=False``) the unconditioned baseline.
+
+    Its state and action sizes come from ``env``'s specs when given (the embedded
+    suite's 31 and 4 otherwise, or ``state_dim=`` / ``action_dim=``).
 
     Args:
         num_tokens (int or TokenBook): ``K``, or the book to read it from.
@@ -139,7 +145,11 @@ def make_actor(
         chunk_size (int): ``H``, env steps per decision. Defaults to ``8``.
         seed (int): seeds the initial weights. Defaults to ``0``.
         instruction (str): ``"hash"``, ``"task_id"`` or ``"none"``. Defaults to ``"hash"``.
-        num_tasks (int, optional): the task table size for ``instruction="task_id"``.
+        num_tasks (int, optional): the task table size for ``instruction="task_id"``
+            (default with ``env``: its number of tasks).
+        env (str, GRPOEnvSpec or EnvBase, optional): the env the policy acts in; its
+            ``("observation", "state")`` and action specs give the sizes
+            (:func:`~torchrl_extoken.envs.env_sizes`).
         **net_kwargs: ``decoding``, ``temperature`` and ``log_prob_level`` go to the
             actor (:class:`~torchrl_extoken.modules.ExTokenActor`), the rest to
             :class:`~torchrl_extoken.modules.ExTokenPolicyNet`.
@@ -147,7 +157,14 @@ def make_actor(
     Example:
         >>> make_actor(3, chunk_size=4).num_tokens, make_actor(3, use_token=False).num_tokens
         (3, 0)
+        >>> make_actor(3, instruction="task_id", env="spatial").net.task_embedding.num_embeddings
+        10
     """
+    if env is not None:
+        state_dim, action_dim = env_sizes(env)
+        net_kwargs = {"state_dim": state_dim, "action_dim": action_dim, **net_kwargs}
+        if num_tasks is None and instruction == "task_id" and not isinstance(env, EnvBase):
+            num_tasks = env_spec(env).num_tasks
     actor_kwargs = {k: net_kwargs.pop(k) for k in ("decoding", "temperature", "log_prob_level")
                     if k in net_kwargs}
     return ExTokenActor(num_tokens=num_tokens_of(num_tokens), use_token=use_token,
@@ -405,8 +422,7 @@ def make_warmup(
             parts.append(chunk_dataset(demos, chunk_size, demo_indices=rows,
                                        tokens=torch.full((len(demos),), k, dtype=torch.int64)))
         data = torch.cat(parts)
-    suite = book.suite or demos.meta.get("suite")
-    num_tasks = len(get_suite(suite).tasks) if instruction == "task_id" else None
+    num_tasks = demo_num_tasks(demos) if instruction == "task_id" else None
     run = WarmupRun({}, {}, subset, data, int(per_cluster))
     if not (token_policy or baseline):
         raise ValueError("make_warmup with token_policy=False and baseline=False trains nothing.")
@@ -415,7 +431,7 @@ def make_warmup(
         t0 = time.perf_counter()
         actor = make_actor(book, use_token=use_token, chunk_size=chunk_size, seed=seed,
                            instruction=instruction, num_tasks=num_tasks, decoding=decoding,
-                           **(net_kwargs or {}))
+                           **{**demo_sizes(demos), **(net_kwargs or {})})
         ckpt = None if checkpoint_dir is None else Path(checkpoint_dir) / f"warmup_{name}.pt"
         result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr,
                         lr_schedule=lr_schedule, seed=seed,
@@ -425,6 +441,33 @@ def make_warmup(
         run.results[name] = result
         run.seconds[f"sft_{name}"] = round(time.perf_counter() - t0, 1)
     return run
+
+
+def demo_num_tasks(demos: DemoDataset) -> int:
+    """The task-id range of a demo dataset: ``len(meta["task_names"])`` (every task of its
+    env, also when the demos cover a few).
+
+    Example:
+        >>> demo_num_tasks(make_demos("spatial", 1, tasks=[0], progress=False))
+        10
+    """
+    names = demos.meta.get("task_names")
+    if not names:
+        raise ValueError("The demo dataset's meta has no task_names (one name per task id of "
+                         "its env): see docs/CONTRACTS.md, 'Demo dataset'.")
+    return len(names)
+
+
+def demo_sizes(demos: DemoDataset) -> dict:
+    """``{"state_dim": S, "action_dim": A}`` of a demo dataset's steps, for the policies.
+
+    Example:
+        >>> demo_sizes(make_demos("spatial", 1, tasks=[0], progress=False))
+        {'state_dim': 31, 'action_dim': 4}
+    """
+    steps = demos.td["steps"]
+    return {"state_dim": int(steps["observation", "state"].shape[-1]),
+            "action_dim": int(steps["action"].shape[-1])}
 
 
 def argmax_mode_tokens(

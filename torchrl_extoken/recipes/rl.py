@@ -19,7 +19,9 @@ import dataclasses
 import json
 from pathlib import Path
 
-from ..envs.suites import get_suite
+import torch
+
+from ..envs.spec import GRPOEnvSpec, env_spec
 from ..modules import TokenSelector
 from ..tokens import TokenBook
 from ..training import MODES, GRPOConfig, GRPOResult, train_grpo
@@ -27,7 +29,7 @@ from ..training.grpo import MODE_SETTINGS
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..utils import atomic_write_json
 from ..validation import check_one_of
-from .factories import WarmupRun, make_book, make_demos, make_warmup
+from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
            "RECIPE_GRPO", "RECIPE_K", "RECIPE_WARMUP_STEPS", "start_path"]
@@ -112,8 +114,14 @@ def make_selector(
         >>> selector.num_tokens, 0.0 <= result.train_accuracy <= 1.0
         (2, True)
     """
-    suite = book.suite or demos.meta.get("suite")
-    num_tasks = len(get_suite(suite).tasks) if instruction == "task_id" else None
+    num_tasks = demo_num_tasks(demos) if instruction == "task_id" else None
+    net_kwargs = {"state_dim": demo_sizes(demos)["state_dim"], **net_kwargs}
+    mask = book.token_mask()
+    if instruction == "task_id" and not bool(mask[list(book.tasks)].all()):
+        # per-task K (a book fitted with K="auto"): a task's missing tokens get logit -inf
+        full = torch.zeros(num_tasks, book.K, dtype=torch.bool)
+        full[: mask.shape[0]] = mask
+        net_kwargs.setdefault("token_mask", full)
     selector = TokenSelector(num_tokens=book.K, instruction=instruction, num_tasks=num_tasks,
                              seed=seed, **net_kwargs)
     result = warmup_selector(selector, demos, book, steps=steps, lr=lr, seed=seed,
@@ -230,8 +238,9 @@ def _check_cache(path: Path, settings: dict) -> None:
 
 
 def prepare_rl(
-    suite: str,
+    suite: str | GRPOEnvSpec,
     *,
+    demos=None,
     tasks=None,
     demos_per_task: int = 50,
     K: int = RECIPE_K,
@@ -255,9 +264,16 @@ def prepare_rl(
     benchmark cells share one warm-up.
 
     Args:
-        suite (str): the embedded suite.
+        suite (str or GRPOEnvSpec): the embedded suite, or the spec of any env that meets
+            the GRPO env contract (then ``demos`` is required: the embedded experts act in
+            the embedded suite only).
 
     Keyword Args:
+        demos (DemoDataset, optional): the demos to start from, e.g. the user's own
+            (:func:`~torchrl_extoken.envs.demos_from_trajectories`) or a scripted policy's
+            (:func:`~torchrl_extoken.envs.collect_demos`); default: the embedded experts'
+            (``demos_per_task``, ``demo_modes``). With ``path``, the cache records their
+            size and seed, not their content.
         tasks (list of int, optional): task ids (default: every task of the suite).
         demos_per_task (int): expert demos per task. Defaults to ``50``.
         K (int): tokens per task. Defaults to :data:`RECIPE_K` (``3``: one token per
@@ -295,13 +311,23 @@ def prepare_rl(
         >>> sorted(start.warmup.policies), start.selector.num_tokens
         (['baseline', 'extoken'], 2)
     """
+    spec = env_spec(suite)
+    if demos is None and spec.suite is None:
+        raise ValueError(f"prepare_rl on {spec.name!r} needs demos=: the embedded experts act "
+                         "in the embedded suite only (see collect_demos / "
+                         "demos_from_trajectories).")
     path = None if path is None else Path(path)
     if path is not None:
-        _check_cache(path, {"suite": suite, "tasks": None if tasks is None else list(tasks),
+        given = None if demos is None else {"demos": len(demos), "seed": demos.meta.get("seed")}
+        _check_cache(path, {"suite": spec.name,
+                            "tasks": None if tasks is None else list(tasks),
                             "demos_per_task": int(demos_per_task), "seed": int(seed),
-                            "demo_modes": demo_modes, "blocked_tokens": blocked_tokens})
-    demos = make_demos(suite, demos_per_task, seed=seed, tasks=tasks, progress=progress,
-                       path=None if path is None else path / "demos", modes=demo_modes)
+                            "demo_modes": demo_modes, "blocked_tokens": blocked_tokens,
+                            **({} if given is None else {"given_demos": given})})
+    if demos is None:
+        demos = make_demos(spec.name, demos_per_task, seed=seed, tasks=tasks,
+                           progress=progress, path=None if path is None else path / "demos",
+                           modes=demo_modes)
     book_path = None if path is None else path / f"token_book_K{K}.pt"
     if book_path is not None and book_path.exists():
         # the cached book, not a refit: the cached warm-up was trained on its labels, even

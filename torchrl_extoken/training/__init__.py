@@ -19,6 +19,7 @@ from ..evaluation import (
     uniform_tokens,
 )
 from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, evaluate_run, train_grpo
+from .grpo_config import config_record
 from .selector import SelectorTrainer, token_records
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .step_plan import StepDraw, StepPlanner
@@ -27,6 +28,7 @@ from .warmup import LR_SCHEDULES, WarmupResult, chunk_dataset, lr_at, warmup
 __all__ = [
     "GRPOConfig",
     "GRPOResult",
+    "config_record",
     "train_grpo",
     "evaluate_run",
     "MODES",

@@ -61,7 +61,6 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from ..checkpoint import load_checkpoint, save_checkpoint
-from ..envs.suites import get_suite
 from ..evaluation.rollout import evaluate, evaluate_tokens
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
 from ..progress import progress_bar
@@ -81,7 +80,7 @@ from .grpo_collection import (
     make_grpo_env,
     trajectory_summary,
 )
-from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult
+from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult, config_record
 from .rollout_filter import RandomRolloutFilter
 from .selector import SelectorTrainer, token_records
 from .step_plan import StepPlanner
@@ -159,7 +158,7 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
         if oracle:
             sweep = evaluate_tokens(actor, config.suite, split="eval", n_init_states=n,
                                     tasks=config.tasks, seed=config.seed, deterministic=True,
-                                    progress=False)
+                                    progress=False, token_mask=_mask(config))
     finally:
         actor.set_distribution(decoding=previous)
     row = {"step": step, "success": res.mean, "per_task": res.per_task()}
@@ -178,11 +177,17 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
     return row
 
 
+def _mask(config: GRPOConfig):
+    return None if config.token_mask is None else torch.tensor(config.token_mask)
+
+
 def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
     tokens = selector if config.tokens == "selector" else config.tokens
+    # the uniform draw picks among each task's own tokens; a selector masks its own logits
+    mask = _mask(config) if config.tokens == "uniform" else None
     return evaluate(actor, config.suite, tokens=tokens, split="eval",
-                   n_init_states=n_init_states, tasks=config.tasks,
-                   seed=config.seed, deterministic=True, progress=False)
+                    n_init_states=n_init_states, tasks=config.tasks,
+                    seed=config.seed, deterministic=True, progress=False, token_mask=mask)
 
 
 def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
@@ -196,8 +201,7 @@ def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
 
 
 def _jsonable_config(config: GRPOConfig) -> dict:
-    return {k: list(v) if isinstance(v, tuple) else v
-            for k, v in dataclasses.asdict(config).items()}
+    return config_record(config)
 
 
 def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None):
@@ -230,7 +234,7 @@ def _make_selector_trainer(config: GRPOConfig, actor, selector):
     selector.set_temperature(config.selector_temperature)
     selector.set_epsilon(config.selector_epsilon)
     return SelectorTrainer(selector, update_every=config.selector_every, lr=config.selector_lr,
-                           num_tasks=len(get_suite(config.suite).tasks),
+                           num_tasks=config.env.num_tasks,
                            baseline_decay=config.selector_baseline_decay,
                            entropy_coef=config.selector_entropy_coef,
                            baseline=config.selector_baseline,
@@ -301,7 +305,9 @@ def _collection_config(config: GRPOConfig) -> GRPOConfig:
 
 def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                rollout_filter=None) -> GRPOResult:
-    """Fine-tunes ``actor`` with GRPO on the embedded suite (see the module docstring).
+    """Fine-tunes ``actor`` with GRPO on ``config.suite`` (see the module docstring): an
+    embedded suite, or any env that meets the GRPO env contract through its
+    :class:`~torchrl_extoken.envs.GRPOEnvSpec`.
 
     The actor is trained in place. Its sampling temperature and log-prob level are set
     from ``config`` (the same distribution collects and enters the loss, so the PPO ratio
@@ -380,7 +386,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
                           keep_return_bounds=config.keep_return_bounds)
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
-                       progress=config.progress, desc=f"GRPO {config.suite}")
+                       progress=config.progress, desc=f"GRPO {config.env.name}")
     watchdog = WorkerWatchdog(
         _worker_processes(collector, env), what=f"{config.resolved_collector} worker",
         hint=("Rerun with the same config: it resumes from the last checkpoint in "

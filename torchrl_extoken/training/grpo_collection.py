@@ -11,7 +11,6 @@ import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
 
-from ..envs import LiberoLikeEnv, get_suite
 from ..transforms import ExplorationTokenTransform, PlannedResets, ResetPlan, make_chunked_env
 from ..validation import PolicyInterface, policy_interface
 from .grpo_config import GRPOConfig
@@ -56,8 +55,7 @@ def _interface(policy) -> PolicyInterface:
 
 
 def _planned(config: GRPOConfig) -> bool:
-    # plain GRPO keeps the env's own init-state draws (its results predate the plan)
-    return config.tokens is not None and config.token_draw == "planned"
+    return config.plans_every_start
 
 
 def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
@@ -94,13 +92,10 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
     """
     n = config.rollouts_per_step if num_envs is None else int(num_envs)
     iface = _interface(policy)
-    base = LiberoLikeEnv(
-        config.suite, num_envs=n, tasks=config.tasks, split="train",
-        group_repeats=config.group_size, group_id_offset=group_id_offset,
-        instruction_key=iface.instruction_key,
-        **({} if config.train_init_states is None
-           else {"n_init_states": config.train_init_states}),
-    )
+    base = config.env.make(
+        n, tasks=config.tasks, split="train", group_repeats=config.group_size,
+        group_id_offset=group_id_offset, instruction_key=iface.instruction_key,
+        n_init_states=config.train_init_states)
     # counts env steps, not decisions: an episode stops inside its last chunk
     env = make_chunked_env(GRPOTrainingEnv(base, StepCounter(step_count_key=ENV_STEPS_KEY)),
                            iface.chunk_size)
@@ -110,8 +105,10 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
         if plan.num_envs != n:
             raise ValueError(f"The reset plan holds {plan.num_envs} rows for an env of {n} "
                              "sub-envs.")
-        env.append_transform(PlannedResets(plan, token_key=iface.token_key,
-                                           num_tokens=iface.num_tokens))
+        # plain GRPO on a planned env: the plan forces the starts, and writes no token
+        with_token = config.tokens is not None
+        env.append_transform(PlannedResets(plan, token_key=iface.token_key if with_token else None,
+                                           num_tokens=iface.num_tokens if with_token else None))
         return env
     return _with_tokens(env, config, iface, selector)
 
@@ -131,7 +128,7 @@ def _check_token_input(config: GRPOConfig, iface) -> None:
 
 
 def _max_decisions(config: GRPOConfig, chunk_size: int) -> int:
-    return math.ceil(get_suite(config.suite).max_steps / chunk_size)
+    return math.ceil(config.env.max_steps / chunk_size)
 
 
 def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,

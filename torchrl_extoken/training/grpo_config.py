@@ -5,10 +5,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from ..envs import get_suite
+from ..envs.spec import GRPOEnvSpec, env_spec
 from ..validation import check_fraction, check_token_mask
 
-__all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS"]
+__all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS", "config_record"]
 
 COLLECTORS = ("auto", "single", "parallel", "multisync", "ray")
 #: where the tokens (and, with them, the init states) of a step are drawn
@@ -30,8 +30,10 @@ class GRPOConfig:
         512
     """
 
-    suite: str = "spatial"
-    """suite of the embedded benchmark: spatial, object, goal or long"""
+    suite: str | GRPOEnvSpec = "spatial"
+    """the env: an embedded suite's name (spatial, object, goal, long, held_out), or the
+    GRPOEnvSpec of any env that meets the GRPO env contract (e.g. metaworld_env_spec());
+    records, logs and a resume compare its name"""
     tasks: list[int] | None = None
     """task ids to train and evaluate on (default: every task of the suite)"""
     train_init_states: int | None = None
@@ -172,6 +174,21 @@ class GRPOConfig:
         return "multisync"
 
     @property
+    def env(self) -> GRPOEnvSpec:
+        """The :class:`~torchrl_extoken.envs.GRPOEnvSpec` that ``suite`` stands for."""
+        return env_spec(self.suite)
+
+    @property
+    def plans_every_start(self) -> bool:
+        """Whether the trainer plans every rollout's start (task, init state) itself:
+        with tokens, or on an env that cannot restrict its own draws to ``tasks``. Plain
+        GRPO on the embedded suite keeps the env's own draws (its results predate the
+        plan). Only with ``token_draw="planned"``."""
+        if self.token_draw != "planned":
+            return False
+        return self.tokens is not None or not self.env.selects_tasks
+
+    @property
     def groups_per_step(self) -> int:
         """Initial states per step, ``rollouts_per_step // group_size``."""
         return self.rollouts_per_step // self.group_size
@@ -202,9 +219,7 @@ class GRPOConfig:
                                  "'uniform' or 'selector', or token_mask=None.")
             width = len(self.token_mask[0]) if len(self.token_mask) else 0
             mask = check_token_mask(self.token_mask, width)
-            suite = get_suite(self.suite)
-            tasks = range(len(suite.tasks)) if self.tasks is None else [
-                suite.resolve_task(t) for t in self.tasks]
+            tasks = self.env.task_ids(self.tasks)
             if mask.shape[0] <= max(tasks):
                 raise ValueError(f"token_mask has {mask.shape[0]} rows, but task id {max(tasks)} "
                                  "is trained: one row per task id (book.token_mask()).")
@@ -213,9 +228,11 @@ class GRPOConfig:
         for name in ("steps", "epochs", "minibatch_size", "eval_init_states", "num_workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
-        if self.train_init_states is not None and not 1 <= self.train_init_states <= 50:
-            raise ValueError(f"train_init_states must be in [1, 50] (the train split holds 50 "
-                             f"per task) or None, got {self.train_init_states}.")
+        n_train = self.env.n_init_states
+        if self.train_init_states is not None and not 1 <= self.train_init_states <= n_train:
+            raise ValueError(f"train_init_states must be in [1, {n_train}] (the train split "
+                             f"holds {n_train} per task) or None, got "
+                             f"{self.train_init_states}.")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}.")
         if self.token_draw not in TOKEN_DRAWS:
@@ -276,14 +293,17 @@ class GRPOConfig:
                 f"num_workers={self.num_workers} workers, which does not divide: a group must "
                 "not straddle two workers. Make groups_per_step a multiple of num_workers."
             )
-        suite = get_suite(self.suite)  # raises on an unknown suite
+        spec = self.env  # raises on an unknown suite
         if self.tasks is not None:
             if len(self.tasks) == 0:
                 raise ValueError(
-                    f"tasks is empty: no train init states to sample. Give task ids of suite "
-                    f"{self.suite!r} (0..{len(suite.tasks) - 1}) or None for all of them.")
-            for t in self.tasks:
-                suite.resolve_task(t)
+                    f"tasks is empty: no train init states to sample. Give task ids of "
+                    f"{spec.name!r} (0..{spec.num_tasks - 1}) or None for all of them.")
+            spec.task_ids(self.tasks)
+        if not spec.selects_tasks and self.token_draw != "planned":
+            raise ValueError(f"{spec.name!r} envs cannot restrict their starts to tasks "
+                             "(GRPOEnvSpec.selects_tasks=False): the trainer must plan them, "
+                             "token_draw='planned'.")
         return self
 
 
@@ -306,7 +326,7 @@ class GRPOResult:
 
     def to_dict(self) -> dict:
         """A JSON-ready dict."""
-        return {"config": dataclasses.asdict(self.config), "history": self.history,
+        return {"config": config_record(self.config), "history": self.history,
                 "evals": self.evals, "wall_time": self.wall_time}
 
     def eval_curve(self) -> dict:
@@ -325,3 +345,23 @@ class GRPOResult:
         return {"interactions": [e["interactions"] for e in self.evals],
                 "steps": [e["step"] for e in self.evals],
                 "success": [e["success"] for e in self.evals]}
+
+
+def config_record(config: GRPOConfig) -> dict:
+    """The config as a JSON-ready dict: tuples as lists, an env spec as its name.
+
+    Example:
+        >>> config_record(GRPOConfig(clip_epsilon=(0.2, 0.28)))["clip_epsilon"]
+        [0.2, 0.28]
+    """
+    out = {}
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        if isinstance(value, GRPOEnvSpec):
+            value = value.name
+        elif isinstance(value, tuple):
+            value = list(value)
+        elif isinstance(value, list):
+            value = list(value)
+        out[field.name] = value
+    return out

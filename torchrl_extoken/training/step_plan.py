@@ -28,7 +28,6 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from ..envs import LiberoLikeEnv
 from ..validation import allowed_tokens, check_token_mask
 from .grpo_config import GRPOConfig
 
@@ -71,8 +70,8 @@ class StepPlanner:
     first ``train_init_states`` train states, from a generator seeded by ``(seed, step)``
     only; so is every token draw. A selector's tokens are sampled (with that generator,
     not torch's global one) from its tempered, epsilon-mixed distribution at the group's
-    initial observation, which the planner rebuilds on its own
-    :class:`~torchrl_extoken.envs.LiberoLikeEnv` (one sub-env per group).
+    initial observation, which the planner rebuilds on an env of its own
+    (``config.env.make``, one sub-env per group).
 
     **Per-task tokens.** With ``token_mask`` (bool ``[num_tasks, K]``, e.g.
     ``book.token_mask()`` of a book fitted with ``K="auto"``), a uniform draw picks only
@@ -124,13 +123,13 @@ class StepPlanner:
         self.selector = selector
         self.groups = config.groups_per_step
         self.G = int(config.group_size)
-        kwargs = {} if config.train_init_states is None else \
-            {"n_init_states": config.train_init_states}
-        # one sub-env per group: the initial observations the selector reads
-        self.env = LiberoLikeEnv(config.suite, num_envs=self.groups, tasks=config.tasks,
-                                 split="train", instruction_key=instruction_key, **kwargs)
-        self.task_ids = torch.as_tensor(np.asarray(self.env.task_ids), dtype=torch.int64)
-        self.n_init_states = int(self.env.n_init_states)
+        spec = config.env
+        self.task_ids = torch.as_tensor(spec.task_ids(config.tasks), dtype=torch.int64)
+        self.n_init_states = int(config.train_init_states or spec.n_init_states)
+        # one sub-env per group: the initial observations the selector reads (only it)
+        self.env = None if config.tokens != "selector" else spec.make(
+            self.groups, tasks=config.tasks, split="train", instruction_key=instruction_key,
+            n_init_states=config.train_init_states)
 
     def _generators(self, step: int):
         seq = np.random.SeedSequence([int(self.config.seed), int(step), PLAN_STREAM])
@@ -191,4 +190,5 @@ class StepPlanner:
 
     def close(self) -> None:
         """Closes the planner's env."""
-        self.env.close(raise_if_closed=False)
+        if self.env is not None:
+            self.env.close(raise_if_closed=False)
