@@ -76,13 +76,22 @@ def _f(x, digits: int = 3) -> str:
     return f"{x:.{digits}f}"
 
 
-def _ci(values, digits: int = 3) -> str:
-    """``mean [lo, hi] (n=N)`` for a list of per-seed values."""
+def _ci(values, digits: int = 3, low: float | None = None, high: float | None = None) -> str:
+    """``mean [lo, hi] (n=N)`` for a list of per-seed values; the t-interval is clipped to
+    the metric's range ``[low, high]`` (a rate lies in [0, 1]: with 2-3 seeds the raw
+    interval can leave it)."""
     values = [v for v in values if v is not None]
     if not values:
         return NA
     m = mean_ci(values)
-    return f"{_f(m.mean, digits)} [{_f(m.lo, digits)}, {_f(m.hi, digits)}] (n={m.n})"
+    lo = m.lo if low is None else max(low, m.lo)
+    hi = m.hi if high is None else min(high, m.hi)
+    return f"{_f(m.mean, digits)} [{_f(lo, digits)}, {_f(hi, digits)}] (n={m.n})"
+
+
+def _rate(values, digits: int = 3) -> str:
+    """:func:`_ci` of a success rate, clipped to [0, 1]."""
+    return _ci(values, digits, 0.0, 1.0)
 
 
 def _order(value):
@@ -310,9 +319,9 @@ def _diagnostics(groups: dict) -> list[str]:
                    for r in res]
         rows.append([f"{m}@{b}", str(len(group)),
                      _ci([_tail_mean(r.get("groups_kept")) for r in res], 1),
-                     _ci([_tail_mean(r.get("train_success")) for r in res]),
-                     _ci([r.get("initial_success") for r in res]),
-                     _ci([r["curve"]["success"][-1] for r in res]),
+                     _rate([_tail_mean(r.get("train_success")) for r in res]),
+                     _rate([r.get("initial_success") for r in res]),
+                     _rate([r["curve"]["success"][-1] for r in res]),
                      _ci(entropy) if any(e is not None for e in entropy) else NA])
     return ["Diagnostics (mean [95% t] over seeds; the last 10 RL steps for groups kept of "
             "B/8, sampled train success and the token draw's entropy in nats; the periodic "
@@ -338,10 +347,10 @@ def _oracle_lines(groups: dict, ctx: Context) -> list[str]:
         for i, step in enumerate(steps):
             succ = [c["result"]["oracle_curve"]["success"][i] for c in group]
             orac = [c["result"]["oracle_curve"]["oracle"][i] for c in group]
-            rows.append([str(step), _ci(succ), _ci(orac), _ci([o - s for o, s in zip(orac, succ)])])
+            rows.append([str(step), _rate(succ), _rate(orac), _ci([o - s for o, s in zip(orac, succ)])])
         finals = [c["result"]["final"] for c in group if "oracle" in c["result"].get("final", {})]
         if finals:
-            rows.append(["final", _ci([f["success"] for f in finals]), _ci([f["oracle"] for f in finals]),
+            rows.append(["final", _rate([f["success"] for f in finals]), _rate([f["oracle"] for f in finals]),
                          _ci([f["oracle"] - f["success"] for f in finals])])
         lines += [f"`{m}` @ {b}:", ""] + _table(["RL step", "selector", "oracle", "regret"], rows) + [""]
         band = curve_bands([c["result"]["oracle_curve"]["steps"] for c in group],
@@ -369,7 +378,7 @@ def sample_efficiency(cells: list[dict], ctx: Context) -> list[str]:
     final_of = ("on all eval states (the final paired eval)"
                 if all("final" in c["result"] for c in cells) else "at the last eval")
     lines += [f"Final eval success {final_of} (mean [95% t interval] over seeds):", ""]
-    rows = [[str(m)] + [_ci([_result(c, "final_success") for c in groups[(m, b)]])
+    rows = [[str(m)] + [_rate([_result(c, "final_success") for c in groups[(m, b)]])
                         if (m, b) in groups else NA for b in budgets] for m in methods]
     table = _table(["method"] + [f"budget={b}" for b in budgets], rows)
     lines += table
@@ -455,9 +464,9 @@ def diversity(cells: list[dict], ctx: Context) -> list[str]:
         ends = {key: ([_curve(c, key)[1][0] for c in group], [_curve(c, key)[1][-1] for c in group])
                 for key in ("similarity", "mode_entropy")}
         success = [_result(c, "final_success", required=False) for c in group]
-        rows.append([str(m), f"{_ci(ends['similarity'][0])} -> {_ci(ends['similarity'][1])}",
-                     f"{_ci(ends['mode_entropy'][0])} -> {_ci(ends['mode_entropy'][1])}",
-                     _ci(success)])
+        rows.append([str(m), f"{_ci(ends['similarity'][0], 3, -1, 1)} -> {_ci(ends['similarity'][1], 3, -1, 1)}",
+                     f"{_ci(ends['mode_entropy'][0], 3, 0)} -> {_ci(ends['mode_entropy'][1], 3, 0)}",
+                     _rate(success)])
     lines += _table(["method", "similarity", "mode entropy", "final success"], rows)
     fig = Figure(figsize=(10, 3.6))
     for i, (key, label) in enumerate((("similarity", "pairwise similarity"),
@@ -485,7 +494,7 @@ def _diversity_arms(groups: dict, ctx: Context) -> list[str]:
         kept = arm["rollouts_per_step"]
         rows.append([str(m), str(arm["mode"]), str(arm["collected_per_step"]), str(kept),
                      str(arm["group_size"]), str(arm.get("rollout_filter") or "-"),
-                     _ci([_result(c, "final_success") for c in group]),
+                     _rate([_result(c, "final_success") for c in group]),
                      _f(float(np.mean([_curve(c, "similarity")[0][-1] for c in group])), 0)])
     lines += _table(["method", "mode", "collected/step", "trained/step", "G", "filter",
                      "final success", "interactions"], rows)
@@ -538,7 +547,7 @@ def k_ablation(cells: list[dict], ctx: Context) -> list[str]:
     for (k,), group in groups.items():
         success = [_result(c, "final_success") for c in group]
         oracle = [_result(c, "oracle_success", required=False) for c in group]
-        rows.append([str(k), _ci(success), _ci(oracle)])
+        rows.append([str(k), _rate(success), _rate(oracle)])
         m = mean_ci(success)
         ks.append(k)
         means.append(m.mean)
