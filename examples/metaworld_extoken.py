@@ -37,7 +37,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torchrl_extoken.analysis import success_ci  # noqa: E402
+from torchrl_extoken.analysis import paired_bootstrap, success_ci  # noqa: E402
 from torchrl_extoken.envs import metaworld_demos, metaworld_env_spec  # noqa: E402
 from torchrl_extoken.envs.metaworld import metaworld_task_env  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
@@ -59,7 +59,7 @@ class Args:
     seed: int = 0
     demos_per_task: int = 30
     """scripted demos per task, on train seeds 0..demos_per_task - 1"""
-    action_noise: float = 0.3
+    action_noise: float = 0.1
     """std of the Gaussian noise added to the scripted actions (the box is [-1, 1])"""
     max_steps: int = 150
     """episode length (Meta-World allows 500)"""
@@ -67,8 +67,9 @@ class Args:
     """K per task, or "auto" (chosen per task, up to 6)"""
     chunk_size: int = 8
     """H, env steps per policy decision"""
-    warmup_steps: int = 1000
-    """SFT steps per policy (batch 128, lr 3e-4): short on purpose, so RL has room"""
+    warmup_steps: int = 3000
+    """SFT steps per policy (batch 128, lr 3e-4): a start that leaves RL room (push-v3:
+    0.77 greedy held-out success, results/metaworld/push_grpo/)"""
     selector_warmup_steps: int = 200
     modes: str = "grpo,uniform,extoken"
     """comma-separated RL modes"""
@@ -206,9 +207,22 @@ def main() -> None:
         table[name] = {"per_task": per_task,
                        "mean": success_ci(res.success.float().reshape(-1))._asdict()}
         cells = [f"{c['mean']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}]" for c in per_task.values()]
-        print(f"| {name} | " + " | ".join(cells) + f" | {res.mean:.2f} |")
+        print(f"| {name} | " + " | ".join(cells) + f" | {table[name]['mean']['mean']:.2f} |")
     report["held_out"] = table
-    report["eval"] = {name: res.to_dict() for name, res in evals.items()}
+    # the gain of RL on the same held-out seeds: after - before, paired by seed
+    print("\n## RL's gain on the same held-out seeds (after - before; paired bootstrap 95%)")
+    gains = {}
+    for mode in results:
+        for kind in ("greedy", "sampled"):
+            after = evals[f"{mode}: after RL, {kind}"].success.float().reshape(1, -1)
+            before = evals[f"{mode}: warm-up, {kind}"].success.float().reshape(1, -1)
+            g = paired_bootstrap(after, before, seed=args.seed)
+            gains[f"{mode}, {kind}"] = g._asdict()
+            print(f"- {mode}, {kind}: {g.mean:+.3f} [{g.lo:+.3f}, {g.hi:+.3f}] "
+                  f"({after.shape[1]} episodes)")
+    report["gains"] = gains
+    report["eval"] = {name: {**res.to_dict(), "episodes": res.success.int().tolist()}
+                      for name, res in evals.items()}
     report["grpo"] = {mode: r.to_dict() for mode, r in results.items()}
 
     bare = bare_steps_per_second(spec.task_names[0], args.throughput_steps, args.seed)

@@ -57,6 +57,8 @@ def test_metaworld_example_runs_small(tmp_path):
                                         for k in ("greedy", "sampled")}
     assert summary["eval"]["extoken: after RL, greedy"]["token_source"] == "selector"
     assert summary["eval"]["grpo: warm-up, sampled"]["deterministic"] is False
+    assert set(summary["gains"]) == {f"{m}, {k}" for m in ("grpo", "uniform", "extoken")
+                                     for k in ("greedy", "sampled")}
     assert summary["throughput"]["bare_env_steps_per_s"] > 0
     assert set(summary["throughput"]["pipeline_env_steps_per_s"]) == {"grpo", "uniform", "extoken"}
     assert (out / "summary.png").stat().st_size > 0

@@ -91,6 +91,8 @@ def test_the_spec_builds_contract_envs_and_reads_sizes():
     check_grpo_env(SPEC.make(4, group_repeats=2))
     assert env_sizes(SPEC) == (7, 3)
     assert env_spec(SPEC) is SPEC and SPEC.task_ids(["reach"]) == [0]
+    # the factory gets the spec's init-state count: the planner draws ids from that range
+    assert dataclasses.replace(SPEC, n_init_states=35).make(2).n_init_states == 35
     cfg = GRPOConfig(suite=SPEC, rollouts_per_step=8, group_size=4).validate()
     assert config_record(cfg)["suite"] == "point_reach"
     # the env cannot keep its own draws to a task subset: every start is planned

@@ -148,7 +148,8 @@ class GRPOEnvSpec:
             tasks: the task ids the env starts from (an env with ``selects_tasks=False``
                 holds all of them; the pipeline then forces its starts).
             split (str): ``"train"`` or ``"eval"``.
-            n_init_states (int, optional): init states per task (default: the spec's).
+            n_init_states (int, optional): init states per task (default: the spec's; the
+                factory always receives an int).
             init_state_mode (str): ``"random"`` or ``"cycle"``.
             group_repeats (int, optional): G, sub-envs per group sharing a start.
             group_id_offset (int): added to the group ids.
@@ -169,8 +170,10 @@ class GRPOEnvSpec:
             raise ValueError(
                 f"{self.name!r} envs write no language instruction, but the policy reads one "
                 f"at {instruction_key!r}: build the policy with instruction='task_id'.")
+        # the spec's count unless narrowed: the planner draws init ids from the same range
+        n_init = self.n_init_states if n_init_states is None else int(n_init_states)
         return self.factory(int(num_envs), tasks=None if tasks is None else self.task_ids(tasks),
-                            split=split, n_init_states=n_init_states,
+                            split=split, n_init_states=n_init,
                             init_state_mode=init_state_mode, group_repeats=group_repeats,
                             group_id_offset=group_id_offset, instruction_key=instruction_key,
                             max_steps=max_steps)
