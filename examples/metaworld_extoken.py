@@ -1,7 +1,7 @@
 """ExToken on Meta-World: the same pipeline as the embedded suite's, on a foreign benchmark.
 
     pip install -e ".[metaworld]"
-    python examples/metaworld_extoken.py                          # 3 tasks, ~1 h on 2 cores
+    python examples/metaworld_extoken.py                          # 3 tasks x 3 modes: over an hour on 2 cores
     python examples/metaworld_extoken.py --tasks push-v3 --modes grpo --eval-init-states 200
 
 Nothing here is Meta-World-specific but the first two lines of ``main``: the env spec
