@@ -2,7 +2,8 @@
 
     pip install -e ".[metaworld]"
     python examples/metaworld_extoken.py                          # 3 tasks x 3 modes: over an hour on 2 cores
-    python examples/metaworld_extoken.py --tasks push-v3 --modes grpo --eval-init-states 200
+    python examples/metaworld_extoken.py --tasks push-v3 --modes grpo --budget 128 \
+        --rl-steps 20 --eval-init-states 200        # results/metaworld/push_grpo/: 23 min here
 
 Nothing here is Meta-World-specific but the first two lines of ``main``: the env spec
 (:func:`~torchrl_extoken.envs.metaworld_env_spec`, Meta-World v3 through TorchRL's
