@@ -19,7 +19,16 @@ from ..validation import check_one_of
 from .layout import STATE_DIM
 from .scene import SceneConfig
 from .sim import ACTION_DIM, BatchedSim
-from .starts import INIT_STATE_MODES, InstructionCache, StartDrawer, check_grouping, reset_env_ids
+from .starts import (
+    INIT_STATE_MODES,
+    InstructionCache,
+    StartDrawer,
+    check_grouping,
+    done_spec,
+    reset_env_ids,
+    set_step_outcome,
+    sim_observation,
+)
 from .suites import N_INIT_STATES, SPLITS, get_suite, init_states
 
 __all__ = ["LiberoLikeEnv"]
@@ -186,12 +195,7 @@ class LiberoLikeEnv(EnvBase):
             low=-1.0, high=1.0, shape=(n, ACTION_DIM), dtype=torch.float32, device=dev
         )
         self.reward_spec = Bounded(low=0.0, high=1.0, shape=(n, 1), dtype=torch.float32, device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            shape=(n,),
-        )
+        self.done_spec = done_spec(n, dev)
 
     # ------------------------------------------------------------------ seeding
     def _set_seed(self, seed: int | None) -> None:
@@ -277,37 +281,14 @@ class LiberoLikeEnv(EnvBase):
         truncated = np.where(active, truncated, self._truncated)
         diverged = np.where(active, diverged, self._diverged)
         self._terminated, self._truncated, self._diverged = success, truncated, diverged
-        out = self._observation(success, diverged)
-        dev = self.device
-        # torch.tensor copies: the flag arrays are cleared in place by the next partial
-        # reset, and outputs sharing their memory would rewrite already-collected steps
-        out.set("reward", torch.tensor(reward, dtype=torch.float32, device=dev).unsqueeze(-1))
-        out.set("terminated", torch.tensor(success, device=dev).unsqueeze(-1))
-        out.set("truncated", torch.tensor(truncated, device=dev).unsqueeze(-1))
-        out.set("done", torch.tensor(success | truncated, device=dev).unsqueeze(-1))
-        return out
+        return set_step_outcome(self._observation(success, diverged), reward, success,
+                                truncated)
 
     def _observation(self, success: np.ndarray, diverged: np.ndarray) -> TensorDict:
-        dev, n = self.device, self.num_envs
-        # torch.tensor copies every entry: the id and flag arrays are updated in place at
-        # the next reset, and tensors that shared their memory would rewrite
-        # already-collected steps
-        obs = {"state": torch.tensor(self._states, dtype=torch.float32, device=dev)}
-        if self.from_pixels:
-            obs["image"] = torch.tensor(self.sim.render(), device=dev)
-        out = TensorDict(
-            {
-                "observation": obs,
-                **self._starts.entries(dev),
-                "success": torch.tensor(success, device=dev).unsqueeze(-1),
-                "diverged": torch.tensor(diverged, device=dev).unsqueeze(-1),
-            },
-            batch_size=[n],
-            device=dev,
-        )
-        if self.instruction_key is not None:
-            out.set(self.instruction_key, self._instructions(self._starts.task))
-        return out
+        return sim_observation(self._starts, self._states, success, diverged,
+                               image=self.sim.render() if self.from_pixels else None,
+                               device=self.device, instruction_key=self.instruction_key,
+                               instructions=self._instructions)
 
     def close(self, *, raise_if_closed: bool = True):
         self.sim.close()

@@ -53,7 +53,7 @@ from torchrl.envs import EnvBase, GymWrapper, ParallelEnv, SerialEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
 from ..validation import check_integer, check_one_of
-from .starts import INIT_STATE_MODES, StartDrawer, check_grouping
+from .starts import INIT_STATE_MODES, StartDrawer, check_grouping, done_spec
 
 __all__ = ["GymGRPOEnv", "TaskSwitchingGymEnv", "SuccessFn"]
 
@@ -454,12 +454,7 @@ class GymGRPOEnv(EnvBase):
                                        device=dev)
         else:
             self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            shape=(n,),
-        )
+        self.done_spec = done_spec(n, dev)
 
     def _set_seed(self, seed: int | None) -> None:
         # Seeds the env's own (task, init) draws only: the sub-envs need no seeding, every

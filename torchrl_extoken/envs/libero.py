@@ -66,7 +66,16 @@ from .libero_scenes import (
     resolve_task,
 )
 from .libero_scenes import import_libero as _import_libero
-from .starts import INIT_STATE_MODES, InstructionCache, StartDrawer, check_grouping, reset_env_ids
+from .starts import (
+    INIT_STATE_MODES,
+    InstructionCache,
+    StartDrawer,
+    check_grouping,
+    done_spec,
+    reset_env_ids,
+    set_step_outcome,
+    sim_observation,
+)
 
 __all__ = [
     "RealLiberoEnv",
@@ -339,12 +348,7 @@ class RealLiberoEnv(EnvBase):
                                    dtype=torch.float32, device=dev)
         self.reward_spec = Bounded(low=0.0, high=1.0, shape=(n, 1), dtype=torch.float32,
                                    device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            shape=(n,),
-        )
+        self.done_spec = done_spec(n, dev)
 
     # ------------------------------------------------------------------ simulations
     def _build(self, task: int):
@@ -529,33 +533,14 @@ class RealLiberoEnv(EnvBase):
             reward[i] = success[i]
         self._terminated, self._truncated, self._diverged = success, truncated, diverged
         self._success = success.copy()
-        out = self._observation(success, diverged)
-        dev = self.device
-        out.set("reward", torch.tensor(reward, dtype=torch.float32, device=dev).unsqueeze(-1))
-        out.set("terminated", torch.tensor(success, device=dev).unsqueeze(-1))
-        out.set("truncated", torch.tensor(truncated, device=dev).unsqueeze(-1))
-        out.set("done", torch.tensor(success | truncated, device=dev).unsqueeze(-1))
-        return out
+        return set_step_outcome(self._observation(success, diverged), reward, success,
+                                truncated)
 
     def _observation(self, success: np.ndarray, diverged: np.ndarray) -> TensorDict:
-        dev, n = self.device, self.num_envs
-        # torch.tensor copies: the arrays are updated in place by the next step or reset
-        obs = {"state": torch.tensor(self._states, dtype=torch.float32, device=dev)}
-        if self.from_pixels:
-            obs["image"] = torch.tensor(self._images, device=dev)
-        out = TensorDict(
-            {
-                "observation": obs,
-                **self._starts.entries(dev),
-                "success": torch.tensor(success, device=dev).unsqueeze(-1),
-                "diverged": torch.tensor(diverged, device=dev).unsqueeze(-1),
-            },
-            batch_size=[n],
-            device=dev,
-        )
-        if self.instruction_key is not None:
-            out.set(self.instruction_key, self._instructions(self._starts.task))
-        return out
+        return sim_observation(self._starts, self._states, success, diverged,
+                               image=self._images if self.from_pixels else None,
+                               device=self.device, instruction_key=self.instruction_key,
+                               instructions=self._instructions)
 
     def close(self, *, raise_if_closed: bool = True):
         # also reached from __del__ after a failed __init__

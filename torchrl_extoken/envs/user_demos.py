@@ -348,7 +348,9 @@ def collect_demos(
     if own:
         spec = env_spec(env)
         task_ids = spec.task_ids(tasks)
-        name, task_names, spec_instructions = spec.name, list(spec.task_names), spec.instructions
+        name, task_names = spec.name, list(spec.task_names)
+        if instructions is None:
+            instructions = spec.instructions
         env = spec.make(max(1, min(int(num_envs), D)), tasks=task_ids, split=split,
                         n_init_states=n_init_states, init_state_mode="cycle",
                         max_steps=max_steps)
@@ -356,8 +358,6 @@ def collect_demos(
         task_ids = [int(t) for t in (tasks if tasks is not None else env.task_ids)]
         name = str(getattr(getattr(env, "suite", None), "name", getattr(env, "suite", "custom")))
         task_names = list(getattr(env, "task_names", [f"task_{t}" for t in range(max(task_ids) + 1)]))
-        spec_instructions = None
-    instructions = instructions if instructions is not None else spec_instructions
     n_init = int(n_init_states or env.n_init_states)
     T1 = int(env.max_steps if max_steps is None else max_steps) + 1
     rng = np.random.default_rng(seed)

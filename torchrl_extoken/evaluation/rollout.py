@@ -587,14 +587,10 @@ def _expand_rows(part: EvalResult | None, spec: GRPOEnvSpec, task_ids: list[int]
     n = len(task_ids)
     index = torch.tensor([task_ids.index(t) for t in have], dtype=torch.long)
 
-    def full(value, like_shape, dtype):
-        out = torch.full((n, *like_shape), value, dtype=dtype)
-        return out
-
-    success = full(False, (n_init,), torch.bool)
-    lengths = full(0, (n_init,), torch.long)
-    diverged = full(False, (n_init,), torch.bool)
-    tokens = full(k, (n_init,), torch.long)
+    success = torch.zeros(n, n_init, dtype=torch.bool)
+    lengths = torch.zeros(n, n_init, dtype=torch.long)
+    diverged = torch.zeros(n, n_init, dtype=torch.bool)
+    tokens = torch.full((n, n_init), k, dtype=torch.long)
     origin, yaw = _task_frames(spec, task_ids, split, n_init)
     paths = None
     if part is not None:
@@ -603,14 +599,14 @@ def _expand_rows(part: EvalResult | None, spec: GRPOEnvSpec, task_ids: list[int]
         if part.state_paths is not None:
             paths = torch.zeros(n, *part.state_paths.shape[1:])
             paths[index] = part.state_paths
-    ref = part
     return EvalResult(
         suite=spec.name, split=split, task_ids=list(task_ids),
         task_names=[spec.task_names[t] for t in task_ids], success=success, tokens=tokens,
         lengths=lengths, diverged=diverged, token_source="fixed",
         deterministic=bool(kwargs.get("deterministic", True)), seed=int(kwargs.get("seed", 0)),
-        max_steps=ref.max_steps if ref is not None else int(kwargs.get("max_steps") or spec.max_steps),
-        chunk_size=ref.chunk_size if ref is not None else 0,
-        wall_time_s=0.0 if ref is None else ref.wall_time_s, state_paths=paths,
+        max_steps=part.max_steps if part is not None
+        else int(kwargs.get("max_steps") or spec.max_steps),
+        chunk_size=part.chunk_size if part is not None else 0,
+        wall_time_s=0.0 if part is None else part.wall_time_s, state_paths=paths,
         frame_origin=origin, frame_yaw=yaw,
     )

@@ -193,15 +193,11 @@ def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
 def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
                 selector_trainer=None):
     extra = {"history": history, "evals": evals, "wall": wall,
-             "config": _jsonable_config(config)}
+             "config": config_record(config)}
     if selector_trainer is not None:
         extra["selector_trainer"] = selector_trainer.state_dict()
     save_checkpoint(path, step=step, modules={"policy": actor}, optimizers={"optimizer": optim},
                     extra=extra)
-
-
-def _jsonable_config(config: GRPOConfig) -> dict:
-    return config_record(config)
 
 
 def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None):
@@ -209,9 +205,9 @@ def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trai
     saved = ckpt.extra.get("config", {})
     # a resumed run must be the same run: only its length and bookkeeping may change
     free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger"}
-    now = _jsonable_config(config)
+    now = config_record(config)
     # a field added after the checkpoint was written ran at its default value then
-    defaults = _jsonable_config(GRPOConfig())
+    defaults = config_record(GRPOConfig())
     changed = sorted(k for k in now if k not in free and saved.get(k, defaults[k]) != now[k])
     if changed:
         raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "

@@ -359,9 +359,7 @@ def config_record(config: GRPOConfig) -> dict:
         value = getattr(config, field.name)
         if isinstance(value, GRPOEnvSpec):
             value = value.name
-        elif isinstance(value, tuple):
-            value = list(value)
-        elif isinstance(value, list):
+        elif isinstance(value, tuple | list):
             value = list(value)
         out[field.name] = value
     return out
