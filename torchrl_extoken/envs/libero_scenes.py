@@ -144,6 +144,10 @@ def _import_libero_modules():
             from libero.libero.envs import bddl_utils
             from libero.libero.envs.env_wrapper import ControlEnv
         except ImportError as err:
+            # OpenCV's loader puts its own folder (site-packages/cv2) on sys.path and leaves
+            # it there when loading fails; its cv2/typing would then shadow the standard
+            # typing in every process spawned later (their workers fail at import)
+            sys.path[:] = [p for p in sys.path if os.path.basename(os.path.normpath(p)) != "cv2"]
             if "libGL" not in str(err):
                 raise
             # robosuite imports OpenCV (opencv-python), whose wheel links the system libGL
