@@ -9,6 +9,8 @@ cloning.
 
 from __future__ import annotations
 
+import copy
+
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType
 from tensordict.utils import NestedKey
@@ -267,6 +269,64 @@ class ExTokenActor(ProbabilisticActor):
     def task_table_size(self) -> int | None:
         """Task ids the policy can look up (``instruction="task_id"``), else ``None``."""
         return self.net.num_tasks if self.net.instruction == "task_id" else None
+
+    @property
+    def advantage_input(self) -> bool:
+        """Whether the policy reads RECAP's advantage indicator (see :class:`ExTokenPolicyNet`)."""
+        return self.net.advantage_input
+
+    @property
+    def advantage_key(self) -> NestedKey:
+        """Where the policy reads the advantage indicator (when it reads one)."""
+        return self.net.tensor_keys.advantage
+
+    @property
+    def fixed_advantage(self):
+        """The indicator fixed by :meth:`set_advantage` (``"input"``: read from the input)."""
+        return self.net.fixed_advantage
+
+    def set_advantage(self, advantage) -> ExTokenActor:
+        """Fixes the advantage indicator: ``1`` at deployment, ``None`` for unconditioned,
+        ``"input"`` to read it from the tensordict (RECAP's SFT). See
+        :meth:`ExTokenPolicyNet.set_advantage`.
+
+        Returns:
+            ``self``.
+
+        Example:
+            >>> actor = ExTokenActor(instruction="none", seed=0).with_advantage_input()
+            >>> actor.set_advantage(1).fixed_advantage
+            1
+        """
+        self.net.set_advantage(advantage)
+        return self
+
+    def with_advantage_input(self) -> ExTokenActor:
+        """A copy of this actor that also reads RECAP's advantage indicator.
+
+        The copy's indicator table starts at zero, so it acts bit-identically to this
+        actor until RECAP trains it: a warmed-up policy starts RECAP unchanged. Its
+        distribution settings are this actor's; this actor is left untouched.
+
+        Returns:
+            a new :class:`ExTokenActor`.
+
+        Example:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> actor = ExTokenActor(instruction="none", seed=0)
+            >>> recap = actor.with_advantage_input().set_advantage(1)
+            >>> td = TensorDict({("observation", "state"): torch.zeros(2, 31)}, [2])
+            >>> a = actor.get_dist(td.clone()).logits
+            >>> bool(torch.equal(a, recap.get_dist(td.clone()).logits))
+            True
+        """
+        net = copy.deepcopy(self.net).add_advantage_input()
+        return type(self)(net, action_key=self.action_key, temperature=self.temperature,
+                          log_prob_level=self.log_prob_level, decoding=self.decoding,
+                          sampling=self.sampling, noise_std=self.noise_std,
+                          default_interaction_type=self.default_interaction_type,
+                          return_dist_params=self.return_dist_params)
 
     def check_num_tokens(self, source) -> None:
         """See :meth:`ExTokenPolicyNet.check_num_tokens`."""

@@ -36,6 +36,11 @@ InstructionMode = Literal["hash", "task_id", "none"]
 
 TOKEN_KEY: NestedKey = "exploration_token"
 TASK_ID_KEY: NestedKey = "task_id"
+#: where an advantage-conditioned policy reads its indicator I (RECAP): int64 [*batch, 1],
+#: 1 (advantage above the threshold), 0 (below) or -1 (dropped: unconditioned)
+ADVANTAGE_KEY: NestedKey = "advantage_indicator"
+#: :meth:`ExTokenPolicyNet.set_advantage` value that reads the indicator from the input
+ADVANTAGE_FROM_INPUT = "input"
 
 
 def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
@@ -84,6 +89,19 @@ class ExTokenPolicyNet(TensorDictModuleBase):
     obstacle on the left / on the right" needs and an added embedding learns poorly. The
     FiLM tables start at zero, so the untrained network is the slot network.
 
+    **The advantage indicator** (RECAP, :func:`~torchrl_extoken.training.train_recap`).
+    With ``advantage_input=True`` the network also reads a binary indicator ``I``
+    (``"advantage_indicator"``, int64 ``[*batch, 1]``: ``1`` for a step whose advantage
+    exceeds the threshold, ``0`` below it, ``-1`` for "dropped", the unconditioned
+    query). Its own three-row embedding table (dropped, ``I=0``, ``I=1``) is added to
+    every action query (to every chunk step's feature with the MLP): an input
+    independent of the exploration token, which keeps its own table and slot. The table
+    starts at zero, so adding the indicator to a warmed-up policy
+    (:meth:`~torchrl_extoken.modules.ExTokenActor.with_advantage_input`) leaves its
+    actions bit-identical until RECAP trains it. :meth:`set_advantage` fixes the
+    indicator for collection and deployment (``1``, or ``None`` for unconditioned), so
+    that no env has to write it.
+
     **Outputs.** ``action_head="bins"`` (default) writes logits
     ``[*batch, H, action_dim, num_bins]`` (OpenVLA-style, 256 uniform bins over ``[-1, 1]``
     per action dimension); ``"continuous"`` writes ``loc``/``scale`` ``[*batch, H,
@@ -124,7 +142,10 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         high (float): upper action bound. Defaults to ``1.0``.
         seed (int, optional): seeds the parameter initialisation without touching the
             global RNG. Defaults to ``None`` (the global RNG).
-        state_key, image_key, instruction_key, task_id_key, token_key (NestedKey): input keys.
+        advantage_input (bool): read the RECAP advantage indicator (see above). Defaults
+            to ``False``.
+        state_key, image_key, instruction_key, task_id_key, token_key, advantage_key
+            (NestedKey): input keys.
         logits_key, loc_key, scale_key (NestedKey): output keys.
 
     Examples:
@@ -149,6 +170,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         instruction: NestedKey = INSTRUCTION_KEY
         task_id: NestedKey = TASK_ID_KEY
         exploration_token: NestedKey = TOKEN_KEY
+        advantage: NestedKey = ADVANTAGE_KEY
         logits: NestedKey = ("vla_action", "logits")
         loc: NestedKey = ("vla_action", "loc")
         scale: NestedKey = ("vla_action", "scale")
@@ -175,11 +197,13 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         low: float = -1.0,
         high: float = 1.0,
         seed: int | None = None,
+        advantage_input: bool = False,
         state_key: NestedKey = STATE_KEY,
         image_key: NestedKey = IMAGE_KEY,
         instruction_key: NestedKey = INSTRUCTION_KEY,
         task_id_key: NestedKey = TASK_ID_KEY,
         token_key: NestedKey = TOKEN_KEY,
+        advantage_key: NestedKey = ADVANTAGE_KEY,
         logits_key: NestedKey = ("vla_action", "logits"),
         loc_key: NestedKey = ("vla_action", "loc"),
         scale_key: NestedKey = ("vla_action", "scale"),
@@ -233,7 +257,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         self.image_shape = None if image_shape is None else tuple(int(s) for s in image_shape)
         self._tensor_keys = self._AcceptedKeys(
             state=state_key, image=image_key, instruction=instruction_key, task_id=task_id_key,
-            exploration_token=token_key, logits=logits_key, loc=loc_key, scale=scale_key,
+            exploration_token=token_key, advantage=advantage_key, logits=logits_key,
+            loc=loc_key, scale=scale_key,
         )
 
         rng = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
@@ -241,6 +266,10 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             if seed is not None:
                 torch.manual_seed(seed)
             self._build(num_layers=num_layers, num_heads=num_heads, text_buckets=text_buckets)
+        self.advantage_embedding = None
+        self.fixed_advantage: int | str | None = ADVANTAGE_FROM_INPUT
+        if advantage_input:
+            self.add_advantage_input()
         # the action codec is part of the policy: BC targets and sampled chunks must agree
         self.tokenizer = UniformActionTokenizer(self.num_bins, low=low, high=high)
         self._update_keys()
@@ -344,8 +373,91 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             in_keys.append(k.task_id)
         if self.use_token:
             in_keys.append(k.exploration_token)
+        if self.advantage_input:
+            in_keys.append(k.advantage)
         self.in_keys = in_keys
         self.out_keys = [k.logits] if self.action_head == "bins" else [k.loc, k.scale]
+
+    @property
+    def advantage_input(self) -> bool:
+        """Whether the network reads the RECAP advantage indicator."""
+        return self.advantage_embedding is not None
+
+    def add_advantage_input(self) -> ExTokenPolicyNet:
+        """Adds the advantage-indicator input in place, with a zero embedding table.
+
+        The network's outputs stay bit-identical until the table is trained (an added
+        zero changes no float). Call it before wrapping the network in an actor, or use
+        :meth:`~torchrl_extoken.modules.ExTokenActor.with_advantage_input`.
+
+        Returns:
+            ``self``.
+
+        Example:
+            >>> net = ExTokenPolicyNet(instruction="none").add_advantage_input()
+            >>> net.advantage_input, net.in_keys[-1]
+            (True, 'advantage_indicator')
+        """
+        if self.advantage_input:
+            raise ValueError("This network already reads the advantage indicator.")
+        device = self.head.weight.device
+        # rows: dropped (-1), I = 0, I = 1
+        self.advantage_embedding = nn.Embedding(3, self.d_model, device=device)
+        nn.init.zeros_(self.advantage_embedding.weight)
+        self._update_keys()
+        return self
+
+    def set_advantage(self, advantage: int | str | None) -> ExTokenPolicyNet:
+        """Fixes the indicator for every input, or reads it from the input again.
+
+        Args:
+            advantage: ``1`` (condition on a positive advantage: RECAP's deployment and
+                collection), ``0``, ``None`` (unconditioned: the dropped indicator), or
+                ``"input"`` (default state: read ``"advantage_indicator"`` from the
+                tensordict, as RECAP's SFT does).
+
+        Returns:
+            ``self``.
+
+        Example:
+            >>> net = ExTokenPolicyNet(instruction="none", advantage_input=True)
+            >>> net.set_advantage(1).fixed_advantage
+            1
+        """
+        if not self.advantage_input:
+            raise ValueError(
+                f"set_advantage({advantage!r}) conditions on the advantage indicator, but this "
+                "policy was built without one (advantage_input=False): build it with "
+                "advantage_input=True, or take actor.with_advantage_input().")
+        if advantage not in (0, 1, None, ADVANTAGE_FROM_INPUT) or isinstance(advantage, bool):
+            raise ValueError(f"advantage must be 1, 0, None (unconditioned) or "
+                             f"{ADVANTAGE_FROM_INPUT!r} (read from the input), got {advantage!r}.")
+        self.fixed_advantage = advantage
+        return self
+
+    def _advantage(self, td: TensorDictBase, batch_shape, n: int) -> torch.Tensor:
+        """The indicator's embedding ``[n, d_model]`` (rows: dropped, ``I=0``, ``I=1``)."""
+        fixed = self.fixed_advantage
+        device = self.advantage_embedding.weight.device
+        if fixed != ADVANTAGE_FROM_INPUT:
+            row = 0 if fixed is None else int(fixed) + 1
+            index = torch.full((n,), row, dtype=torch.long, device=device)
+        else:
+            key = self._tensor_keys.advantage
+            value = _get(td, key, "the advantage indicator",
+                         "Fix it with set_advantage(1) (deployment) or None (unconditioned).")
+            if value.shape == batch_shape + (1,):
+                value = value.squeeze(-1)
+            if value.shape != batch_shape:
+                raise ValueError(f"The advantage indicator at key {key!r} must have shape "
+                                 f"[*batch, 1] = {list(batch_shape) + [1]}, got "
+                                 f"{list(value.shape)}.")
+            bad = value[(value < -1) | (value > 1)]
+            if bad.numel():
+                raise ValueError(f"The advantage indicator at key {key!r} must be 1, 0 or -1 "
+                                 f"(dropped), got {sorted(set(bad.tolist()))[:5]}.")
+            index = value.reshape(n).long().to(device) + 1
+        return self.advantage_embedding(index)
 
     def check_num_tokens(self, source) -> None:
         """Raises if ``source`` (an int or a TokenBook-like object) has another ``K``.
@@ -413,13 +525,14 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                 query_token = self.token_film(token.reshape(n))
         return feats, batch_shape, query_token
 
-    def _features(self, feats: list[torch.Tensor], query_token: torch.Tensor | None = None
-                  ) -> torch.Tensor:
+    def _features(self, feats: list[torch.Tensor], query_token: torch.Tensor | None = None,
+                  advantage: torch.Tensor | None = None) -> torch.Tensor:
         """Runs the trunk; returns ``[B, H, out_per_step]``.
 
         ``query_token`` ``[B, d_model]`` (``token_input="queries"``) is added to every
         action query (every chunk step's feature with the MLP); with ``token_input="film"``
-        it holds the ``[B, num_layers * 2 * width]`` FiLM parameters.
+        it holds the ``[B, num_layers * 2 * width]`` FiLM parameters. ``advantage``
+        ``[B, d_model]``, the indicator's embedding, is added to every action query too.
         """
         b = feats[0].shape[0]
         film = None
@@ -430,6 +543,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             queries = self.action_queries.expand(b, -1, -1)
             if query_token is not None:
                 queries = queries + query_token[:, None]
+            if advantage is not None:
+                queries = queries + advantage[:, None]
             x = torch.cat([seq, queries], 1)
             if film is None:
                 x = self.trunk(x)
@@ -448,6 +563,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         out = out.reshape(b, self.chunk_size, self.d_model)
         if query_token is not None:
             out = out + query_token[:, None]
+        if advantage is not None:
+            out = out + advantage[:, None]
         return self.head(self.out_norm(out))
 
     def _mlp_hidden(self) -> list[tuple[nn.Module, nn.Module]]:
@@ -458,7 +575,10 @@ class ExTokenPolicyNet(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes the chunk-distribution parameters into ``tensordict``."""
         feats, batch_shape, query_token = self._embeddings(tensordict)
-        out = self._features(feats, query_token)
+        advantage = None
+        if self.advantage_input:
+            advantage = self._advantage(tensordict, batch_shape, batch_shape.numel())
+        out = self._features(feats, query_token, advantage)
         if self.action_head == "bins":
             logits = out.reshape(*batch_shape, self.chunk_size, self.action_dim, self.num_bins)
             tensordict.set(self._tensor_keys.logits, logits)

@@ -1,5 +1,7 @@
 """Training loops: the token-conditioned warm-up SFT (:func:`warmup` on :func:`chunk_dataset`),
-GRPO fine-tuning (:func:`train_grpo` with a :class:`GRPOConfig`), and the token selector's
+GRPO fine-tuning (:func:`train_grpo` with a :class:`GRPOConfig`), RECAP's advantage-
+conditioned improvement (:func:`train_recap` with a :class:`RecapConfig`, its dataset
+:class:`RecapDataset`), and the token selector's
 warm-up (:func:`warmup_selector`) and REINFORCE schedule (:class:`SelectorTrainer`).
 
 The evaluation functions now live in :mod:`torchrl_extoken.evaluation`; they are
@@ -20,6 +22,15 @@ from ..evaluation import (
 )
 from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, evaluate_run, train_grpo
 from .grpo_config import config_record
+from .recap import (
+    RecapConfig,
+    advantage_labels,
+    fit_value,
+    recap_config,
+    recap_samples,
+    train_recap,
+)
+from .recap_data import RecapDataset, demo_rows, rollout_rows, success_to_go
 from .selector import SelectorTrainer, token_records
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .step_plan import StepDraw, StepPlanner
@@ -30,6 +41,16 @@ __all__ = [
     "GRPOResult",
     "config_record",
     "train_grpo",
+    "RecapConfig",
+    "recap_config",
+    "train_recap",
+    "fit_value",
+    "advantage_labels",
+    "recap_samples",
+    "RecapDataset",
+    "demo_rows",
+    "rollout_rows",
+    "success_to_go",
     "evaluate_run",
     "MODES",
     "MODE_SETTINGS",

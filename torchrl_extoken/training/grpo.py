@@ -89,7 +89,7 @@ from .watchdog import WorkerWatchdog
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
            "grpo_update", "COLLECTORS", "ENV_STEPS_KEY", "MODES", "MODE_SETTINGS",
-           "evaluate_run"]
+           "evaluate_run", "collect_step"]
 
 #: the trainer's modes and the ``GRPOConfig.tokens`` each one sets
 MODES = {"grpo": None, "uniform": "uniform", "extoken": "selector", "selector_only": "selector"}
@@ -101,13 +101,13 @@ MODE_SETTINGS = {"grpo": {"tokens": None, "update_policy": True},
                  "selector_only": {"tokens": "selector", "update_policy": False}}
 
 
-def _make_logger(config: GRPOConfig):
+def _make_logger(config: GRPOConfig, exp_name: str = "grpo"):
     if config.out is None:
         return None
     from torchrl.record.loggers import CSVLogger, TensorboardLogger
 
     cls = CSVLogger if config.logger == "csv" else TensorboardLogger
-    return cls(exp_name="grpo", log_dir=str(Path(config.out) / "logs"))
+    return cls(exp_name=exp_name, log_dir=str(Path(config.out) / "logs"))
 
 
 def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
@@ -202,20 +202,38 @@ def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
 
 def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None):
     ckpt = load_checkpoint(path, restore_rng=False)
-    saved = ckpt.extra.get("config", {})
-    # a resumed run must be the same run: only its length and bookkeeping may change
-    free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger"}
-    now = config_record(config)
-    # a field added after the checkpoint was written ran at its default value then
-    defaults = config_record(GRPOConfig())
-    changed = sorted(k for k in now if k not in free and saved.get(k, defaults[k]) != now[k])
-    if changed:
-        raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "
-                         "resume with the same config, or use another out directory.")
+    check_same_run(path, ckpt.extra.get("config", {}), config)
     ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
     if selector_trainer is not None:
         selector_trainer.load_state_dict(ckpt.extra["selector_trainer"])
     return ckpt.step, ckpt.extra["history"], ckpt.extra["evals"], ckpt.extra["wall"]
+
+
+def check_same_run(path, saved: dict, config: GRPOConfig) -> None:
+    """Refuses to resume from a checkpoint whose run had other settings.
+
+    Only a run's length and bookkeeping (``steps``, ``out``, ``resume``, ``progress``,
+    ``checkpoint_every``, ``logger``) may change; a field added after the checkpoint
+    was written ran at its default value then.
+
+    Args:
+        path: the checkpoint (for the message).
+        saved (dict): the :func:`config_record` the checkpoint holds.
+        config (GRPOConfig): this run's config (or a subclass's, e.g. ``RecapConfig``).
+
+    Example:
+        >>> check_same_run("ckpt.pt", config_record(GRPOConfig(seed=1)), GRPOConfig(seed=2))
+        Traceback (most recent call last):
+        ...
+        ValueError: 'ckpt.pt' was saved by a run with other settings (['seed']); resume with the same config, or use another out directory.
+    """
+    free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger"}
+    now = config_record(config)
+    defaults = config_record(type(config)())
+    changed = sorted(k for k in now if k not in free and saved.get(k, defaults[k]) != now[k])
+    if changed:
+        raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "
+                         "resume with the same config, or use another out directory.")
 
 
 def _make_selector_trainer(config: GRPOConfig, actor, selector):
@@ -398,19 +416,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                         group["lr"] = config.lr * (1.0 - step / config.steps)
                 row["charts/lr"] = optim.param_groups[0]["lr"]
                 # ---- plan (tokens, init states) in this process, then collect
-                if planner is not None:
-                    draw = planner.draw(step)
-                    plan.write(task=draw.task, init=draw.init, token=draw.token,
-                               log_prob=draw.log_prob)
-                    row["train/token_entropy"] = draw.entropy
-                _seed_step(collector, config, step)
-                t0 = time.perf_counter()
-                with set_exploration_type(ExplorationType.RANDOM):
-                    batch = next(iterator)
-                row["time/collect"] = time.perf_counter() - t0
-                batch = batch.reshape(-1)
-                if config.resolved_collector in ("multisync", "ray"):
-                    batch = canonical_order(batch)  # workers' arrival order varies
+                batch = collect_step(iterator, collector, config, step, row,
+                                     planner=planner, plan=plan)
                 summary = trajectory_summary(batch)
                 interactions += int(summary["env_steps"].sum())
                 row["train/success"] = float(summary["success"].mean())
@@ -473,6 +480,48 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())
     return result
+
+
+def collect_step(iterator, collector, config: GRPOConfig, step: int, row: dict, *,
+                 planner: StepPlanner | None = None, plan: ResetPlan | None = None):
+    """One step's collection: the plan drawn and written, the seeds set, ``B`` episodes.
+
+    Shared by :func:`train_grpo` and :func:`~torchrl_extoken.training.train_recap`: the
+    step's (task, init state, token) plan is drawn in this process (when planned), every
+    RNG is reseeded from ``(config.seed, step)``, and the batch is put in a canonical
+    order, so a step's data is a pure function of the weights, the seed and the step.
+
+    Args:
+        iterator: ``iter(collector)``.
+        collector: from :func:`~torchrl_extoken.training.make_grpo_collector`.
+        config (GRPOConfig): the run.
+        step (int): the RL step (or RECAP iteration), 0-based.
+        row (dict): the step's log row; ``time/collect`` (and ``train/token_entropy``
+            when planned) are written into it.
+
+    Keyword Args:
+        planner (StepPlanner, optional), plan (ResetPlan, optional): the step planner and
+            its shared reset plan (``token_draw="planned"`` with tokens).
+
+    Returns:
+        the flat batch of decisions.
+
+    Example:
+        >>> batch = collect_step(iterator, collector, config, 0, row)  # doctest: +SKIP
+    """
+    if planner is not None:
+        draw = planner.draw(step)
+        plan.write(task=draw.task, init=draw.init, token=draw.token, log_prob=draw.log_prob)
+        row["train/token_entropy"] = draw.entropy
+    _seed_step(collector, config, step)
+    t0 = time.perf_counter()
+    with set_exploration_type(ExplorationType.RANDOM):
+        batch = next(iterator)
+    row["time/collect"] = time.perf_counter() - t0
+    batch = batch.reshape(-1)
+    if config.resolved_collector in ("multisync", "ray"):
+        batch = canonical_order(batch)  # workers' arrival order varies
+    return batch
 
 
 def _worker_processes(collector, env):

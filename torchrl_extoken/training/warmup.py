@@ -197,7 +197,8 @@ class WarmupResult:
 LR_SCHEDULES = ("constant", "cosine")
 
 
-def lr_at(step: int, steps: int, lr: float, schedule: str = "constant") -> float:
+def lr_at(step: int, steps: int, lr: float, schedule: str = "constant",
+          floor: float = 0.0) -> float:
     """The warm-up's learning rate at ``step`` (0-based) of ``steps``.
 
     ``"cosine"`` decays from ``lr`` at step 0 towards zero at ``steps`` along a half
@@ -210,15 +211,24 @@ def lr_at(step: int, steps: int, lr: float, schedule: str = "constant") -> float
         steps (int): the run's total steps.
         lr (float): the peak (initial) rate.
         schedule (str): one of :data:`LR_SCHEDULES`.
+        floor (float): ``"cosine"`` decays to ``floor * lr`` instead of zero (RECAP's
+            iterations decay to 0.1 of the peak). Defaults to ``0.0``.
 
     Example:
         >>> lr_at(0, 100, 1e-3, "cosine"), lr_at(50, 100, 1e-3, "cosine"), lr_at(50, 100, 1e-3)
         (0.001, 0.0005, 0.001)
+        >>> round(lr_at(100, 100, 1e-3, "cosine", floor=0.1), 6)
+        0.0001
     """
     check_one_of("schedule", schedule, LR_SCHEDULES)
+    if not 0.0 <= float(floor) <= 1.0:
+        raise ValueError(f"floor must be in [0, 1] (a fraction of the peak rate), got {floor}.")
     if schedule == "constant" or steps <= 0:
         return float(lr)
-    return float(lr) * 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / steps))
+    decay = 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / steps))
+    if floor == 0.0:
+        return float(lr) * decay  # the same floats as before the floor existed
+    return float(lr) * (float(floor) + (1.0 - float(floor)) * decay)
 
 
 def _batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:
@@ -239,6 +249,7 @@ def warmup(
     batch_size: int = 128,
     lr: float = 3e-4,
     lr_schedule: str = "constant",
+    lr_floor: float = 0.0,
     weight_decay: float = 0.0,
     max_grad_norm: float | None = 1.0,
     seed: int = 0,
@@ -272,6 +283,8 @@ def warmup(
         lr_schedule (str): ``"constant"`` (default) or ``"cosine"``: the rate decays from
             ``lr`` to zero over ``steps`` along a half cosine (:func:`lr_at`). The rate is
             a function of the step alone, so a resumed run follows the same schedule.
+        lr_floor (float): ``"cosine"`` decays to ``lr_floor * lr`` (:func:`lr_at`).
+            Defaults to ``0.0``.
         weight_decay (float): AdamW weight decay. Defaults to ``0.0``.
         max_grad_norm (float, optional): gradient-norm clip; ``None`` disables it.
             Defaults to ``1.0``.
@@ -338,11 +351,12 @@ def warmup(
     # a decaying rate depends on the run's length, so a cosine run resumes only to the
     # same total steps; a constant one may be resumed to more steps
     run = {"seed": seed, "batch_size": batch_size, "num_samples": n, "lr_schedule": lr_schedule,
-           "schedule_steps": None if lr_schedule == "constant" else steps}
+           "schedule_steps": None if lr_schedule == "constant" else steps,
+           "lr_floor": float(lr_floor)}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         ckpt = load_checkpoint(checkpoint, restore_rng=False)
         # checkpoints written before the schedule option trained at a constant rate
-        older = {"lr_schedule": "constant", "schedule_steps": None}
+        older = {"lr_schedule": "constant", "schedule_steps": None, "lr_floor": 0.0}
         saved = {k: ckpt.extra.get(k, older.get(k)) for k in run}
         if saved != run:
             diff = [k for k in run if saved[k] != run[k]]
@@ -384,7 +398,7 @@ def warmup(
     for step in bar:
         batch = data[_batch_indices(step, n, batch_size, seed)]
         for group in optim.param_groups:
-            group["lr"] = lr_at(step, steps, lr, lr_schedule)
+            group["lr"] = lr_at(step, steps, lr, lr_schedule, lr_floor)
         out = loss_fn(batch)
         optim.zero_grad(set_to_none=True)
         out["loss_bc"].backward()
