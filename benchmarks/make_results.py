@@ -59,6 +59,7 @@ SECTIONS = {
     "coverage": "Coverage",
     "k_ablation": "Number of tokens K",
     "selector_learning": "Selector learning (selector_only)",
+    "recap": "RECAP against GRPO at equal interactions",
 }
 
 NA = "n/a"
@@ -656,9 +657,80 @@ def selector_learning(cells: list[dict], ctx: Context) -> list[str]:
     return lines
 
 
+
+#: the RECAP comparison, fixed before its cells ran (also in benchmarks/recap.py)
+RECAP_RULE = (
+    "**The comparison's rule, fixed before the cells ran.** Primary: final success of "
+    "`recap_tokens` and of `recap` against `grpo` after the same number of collected "
+    "episodes, on all 500 eval init states of spatial (50 per task, the same states for "
+    "every method), as paired differences over init states with a bootstrap over seeds "
+    "(95% percentile interval). An interval above 0: the RECAP variant is more "
+    "sample-efficient here; below 0: less; else not resolved. Secondary: the curves "
+    "against interactions with bands over seeds, and `recap_tokens` against `recap` by "
+    "the same rule. Seeds 0, 1, 2 (RL and warm-up seed); RECAP's settings are "
+    "`RecapConfig`'s defaults, not tuned after the numbers.")
+RECAP_PAIRS = (("recap_tokens", "grpo"), ("recap", "grpo"), ("recap_tokens", "recap"))
+
+
+def recap(cells: list[dict], ctx: Context) -> list[str]:
+    groups = _group(cells, "method")
+    lines = [RECAP_RULE, ""]
+    rows = []
+    for a, b in RECAP_PAIRS:
+        pair = _paired(groups, (a,), (b,))
+        if pair is None:
+            continue
+        m = paired_bootstrap(*pair)
+        rows.append([f"`{a}` - `{b}`", f"{_f(pair[0].mean())} - {_f(pair[1].mean())}",
+                     f"{m.mean:+.3f} [{m.lo:+.3f}, {m.hi:+.3f}]", str(m.n),
+                     str(pair[0].shape[1])])
+        seeds = {k: sum("final" in c["result"] for c in groups.get((k,), [])) for k in (a, b)}
+        if min(seeds.values()) >= PRIMARY_SEEDS:
+            rows[-1].append(f"`{a}` {_word(m)} `{b}`")
+        else:
+            rows[-1].append(f"pending ({', '.join(f'{k} {n}/{PRIMARY_SEEDS}' for k, n in seeds.items())})")
+    if rows:
+        lines += _table(["paired difference", "success", "mean [95% bootstrap]", "seeds",
+                         "states per seed", "verdict"], rows) + [""]
+    lines += ["Success (greedy, `I = 1` for RECAP), mean [95% t interval] over seeds:", ""]
+    table = []
+    for (method,), group in groups.items():
+        res = [c["result"] for c in group]
+        table.append([f"`{method}`", _rate([r["initial_success"] for r in res]),
+                      _rate([r["final_success"] for r in res]),
+                      _f(float(np.mean([r["curve"]["interactions"][-1] for r in res])), 0),
+                      str(res[0].get("episodes", NA)),
+                      _f(float(np.mean([c["wall_time_s"] for c in group])), 0)])
+    lines += _table(["method", "start", "final", "env steps (mean)", "episodes", "wall s / cell"],
+                    table)
+    diag = []
+    for (method,), group in groups.items():
+        hist = [c["result"].get("recap_history") for c in group]
+        if not all(hist):
+            continue
+        def last(key):
+            return [h[key][-1] for h in hist if h.get(key) and h[key][-1] is not None]
+        diag.append([f"`{method}`", _f(float(np.mean(last("data/rows"))), 0),
+                     _f(float(np.mean(last("data/positive")))),
+                     _f(float(np.mean(last("value/mae")))),
+                     _f(float(np.mean(last("sft/loss_bc"))))])
+    if diag:
+        lines += ["", "RECAP at its last iteration (seed means): dataset rows, share labelled "
+                  "`I = 1`, the value's mean absolute error on the whole dataset, the SFT "
+                  "loss:", "", *_table(["method", "rows", "positive", "value MAE",
+                                        "SFT loss"], diag)]
+    fig = Figure(figsize=(6, 3.8))
+    ax = fig.add_subplot(1, 1, 1)
+    _band_axes(ax, groups, "success", lambda k: str(k[0]))
+    ax.set_ylabel("eval success (periodic evals)")
+    fig.tight_layout()
+    lines += ["", "Bands: 95% t intervals over seeds.", "", ctx.plot(fig, "recap.png")]
+    return lines
+
+
 RENDERERS = {"sample_efficiency": sample_efficiency, "diversity": diversity,
              "coverage": coverage, "k_ablation": k_ablation,
-             "selector_learning": selector_learning}
+             "selector_learning": selector_learning, "recap": recap}
 
 
 # ---------------------------------------------------------------- page

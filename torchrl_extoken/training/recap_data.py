@@ -82,9 +82,9 @@ def _finish(rows: dict, n: int, gamma: float) -> TensorDict:
     return TensorDict(rows, batch_size=[n])
 
 
-def demo_rows(demos, chunk_size: int, *, tokens=None, gamma: float, episode_offset: int = 0
-              ) -> TensorDict:
-    """The dataset rows of a demo set (every step of every successful demo, as the warm-up).
+def demo_rows(demos, chunk_size: int, *, tokens=None, gamma: float, episode_offset: int = 0,
+              every: int | None = None) -> TensorDict:
+    """The dataset rows of a demo set: its successful demos, one row per decision.
 
     Args:
         demos: a :class:`~torchrl_extoken.envs.demos.DemoDataset` (or its TensorDict).
@@ -95,6 +95,10 @@ def demo_rows(demos, chunk_size: int, *, tokens=None, gamma: float, episode_offs
             :func:`~torchrl_extoken.training.chunk_dataset`); none: token ``-1``.
         gamma (float): discount per env step.
         episode_offset (int): the first episode id.
+        every (int, optional): a row every ``every`` env steps of a demo (default
+            ``chunk_size``: a demo's decisions, as a rollout of the chunk policy has them;
+            the warm-up's every-step samples would outnumber the rollouts eight to one);
+            ``1`` keeps every step.
 
     Returns:
         a TensorDict of the rows (see the module docstring).
@@ -106,6 +110,10 @@ def demo_rows(demos, chunk_size: int, *, tokens=None, gamma: float, episode_offs
     # the TensorDict, not the DemoDataset: no instruction strings (a memory map holds
     # tensors; the trainer adds the instructions from the task ids where a policy reads them)
     samples = chunk_dataset(td, chunk_size, tokens=tokens, include_image=False)
+    every = chunk_size if every is None else every
+    if int(every) < 1:
+        raise ValueError(f"every must be >= 1, got {every}.")
+    samples = samples[samples["t"] % int(every) == 0]
     n = samples.batch_size[0]
     demo = samples["demo_index"]
     token = samples.get(_TOKEN, None)
