@@ -150,6 +150,7 @@ class Context:
         self.threshold, self.window, self.reference = threshold, window, reference
         self.written: list[Path] = []
         self.headline: list[str] = []  # the README's results block
+        self.blocks: dict[str, list[str]] = {}  # other README blocks, by marker name
 
     def plot(self, fig: Figure, name: str) -> str:
         path = self.plots / name
@@ -719,6 +720,15 @@ def recap(cells: list[dict], ctx: Context) -> list[str]:
                   "`I = 1`, the value's mean absolute error on the whole dataset, the SFT "
                   "loss:", "", *_table(["method", "rows", "positive", "value MAE",
                                         "SFT loss"], diag)]
+    st = cells[0]["settings"]
+    ctx.blocks["recap"] = [
+        f"`recap` at scale `{cells[0]['scale']}` ({st.get('suite')}, tasks "
+        f"{st.get('tasks') or 'all'}, {st.get('iterations')} iterations x {st.get('budget')} "
+        f"episodes; {len(cells)} cells; from [benchmarks/RESULTS.md](benchmarks/RESULTS.md)):",
+        "", *(_table(["paired difference", "success", "mean [95% bootstrap]", "seeds",
+                      "states per seed", "verdict"], rows) if rows else []), "",
+        *_table(["method", "start", "final", "env steps (mean)", "episodes", "wall s / cell"],
+                table), "", "![recap](benchmarks/plots/recap.png)"]
     fig = Figure(figsize=(6, 3.8))
     ax = fig.add_subplot(1, 1, 1)
     _band_axes(ax, groups, "success", lambda k: str(k[0]))
@@ -792,20 +802,22 @@ def render(records: list[dict], ctx: Context, results_label: str) -> str:
 
 
 DEFAULT_OUT = Path(__file__).parent / "RESULTS.md"
-HEADLINE_START, HEADLINE_END = "<!-- headline:start -->", "<!-- headline:end -->"
 
 
-def write_headline(readme: Path, lines: list[str]) -> None:
-    """Replaces the README's block between the headline markers (atomic; no markers: no-op)."""
+def write_headline(readme: Path, lines: list[str], name: str = "headline",
+                   empty: str = "No sample-efficiency records yet.") -> None:
+    """Replaces the README's block between the ``<!-- name:start -->`` and
+    ``<!-- name:end -->`` markers (atomic; no markers: no-op)."""
     if not readme.is_file():
         return
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
     text = readme.read_text()
-    if HEADLINE_START not in text or HEADLINE_END not in text:
+    if start not in text or end not in text:
         return
-    head, rest = text.split(HEADLINE_START, 1)
-    _, tail = rest.split(HEADLINE_END, 1)
-    body = lines or ["No sample-efficiency records yet."]
-    new = head + HEADLINE_START + "\n" + "\n".join(body) + "\n" + HEADLINE_END + tail
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    body = lines or [empty]
+    new = head + start + "\n" + "\n".join(body) + "\n" + end + tail
     if new != text:
         atomic_write(readme, lambda tmp: Path(tmp).write_text(new))
 
@@ -843,6 +855,8 @@ def main(argv=None) -> Path:
         readme = DEFAULT_OUT.parents[1] / "README.md"
     if readme:
         write_headline(Path(readme), ctx.headline)
+        write_headline(Path(readme), ctx.blocks.get("recap", []), "recap",
+                       "No RECAP records yet.")
     print(f"wrote {out} ({len(records)} cell records, {len(ctx.written)} plots)", file=sys.stderr)
     return out
 

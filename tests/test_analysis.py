@@ -334,6 +334,18 @@ def _record_all_benchmarks(results: Path) -> None:
                 "history": [{"step": 5, "train/token_entropy": 0.5}],
                 "policy_bit_identical": True}
 
+    def recap(c):
+        # 2 tasks x 10 eval states; recap_tokens succeeds on 8, recap on 6, grpo on 4 of 10
+        level = {"recap_tokens": 8, "recap": 6, "grpo": 4}[c.params["method"]]
+        episodes = [[1] * level + [0] * (10 - level)] * 2
+        res = {"final_success": level / 10, "initial_success": 0.4, "episodes": 64,
+               "curve": {"interactions": x, "success": [0.4, 0.4, 0.5, 0.5, level / 10]},
+               "final": {"success": level / 10, "episodes": {"success": episodes}}}
+        if c.params["method"] != "grpo":
+            res["recap_history"] = {"data/rows": [100, 200], "data/positive": [0.3, 0.3],
+                                    "value/mae": [0.2, 0.1], "sft/loss_bc": [1.0, 0.9]}
+        return res
+
     # greedy: token 0 succeeds on 1 of 4 layouts, token 1 on 3; sampled p: 0.25 and 0.75
     # everywhere, so the reachable value is 0.75 and the selector closes the whole gap
     reference = {"K": 2, "sampled_rollouts": 2,
@@ -353,7 +365,9 @@ def _record_all_benchmarks(results: Path) -> None:
              (Grid("coverage", {"method": ["extoken"], "seed": [0, 1]}), coverage),
              (Grid("k_ablation", {"K": [2, 4], "seed": [0]}), k_ablation),
              (Grid("selector_learning", {"variant": ["paper"], "seed": [0, 1]}),
-              selector_learning)]
+              selector_learning),
+             (Grid("recap", {"seed": [0, 1, 2], "method": ["recap_tokens", "recap", "grpo"]}),
+              recap)]
     for grid, fn in grids:
         run_cells(grid, fn, results / grid.benchmark / "small", argv=["x.py"], progress=False)
 
@@ -368,7 +382,7 @@ def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     first = out.read_bytes()
     pngs = {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()}
     assert sorted(pngs) == ["coverage_extoken.png", "diversity.png", "k_ablation.png",
-                            "sample_efficiency.png", "selector_learning.png"]
+                            "recap.png", "sample_efficiency.png", "selector_learning.png"]
     make_results.main(argv)
     assert out.read_bytes() == first
     assert {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()} == pngs
@@ -386,6 +400,13 @@ def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     row = next(line for line in page.splitlines() if line.startswith("| paper |"))
     assert "| 1.000 [1.000, 1.000] (n=2) |" in row and "| 2/2 | 2/2 |" in row
     assert "| 0.500 [0.500, 0.500] (n=2) |" in row  # paired greedy end - start
+    # recap: paired differences over the 20 states of each of 3 seeds, and their verdicts
+    rows = {line.split(" | ")[0]: line for line in page.splitlines() if " - `" in line}
+    assert rows["| `recap_tokens` - `grpo`"].startswith("| `recap_tokens` - `grpo` | 0.800 - "
+                                                     "0.400 | +0.400 [")
+    assert rows["| `recap_tokens` - `grpo`"].endswith("| 3 | 20 | `recap_tokens` beats `grpo` |")
+    assert rows["| `recap` - `grpo`"].endswith("`recap` beats `grpo` |")
+    assert "| `recap_tokens` - `recap` | 0.800 - 0.600 | +0.200 [" in page
 
 
 def test_make_results_skips_absent_sections(tmp_path):
@@ -399,13 +420,13 @@ def test_make_results_skips_absent_sections(tmp_path):
     (tmp_path / "plots" / "diversity.png").write_bytes(b"old")  # from records now gone
     make_results.main(["--results", str(results), "--out", str(out)])
     page = out.read_text()
-    for bench in ("sample_efficiency", "diversity", "coverage"):
+    for bench in ("sample_efficiency", "diversity", "coverage", "recap"):
         assert f"No results yet: no `{bench}` cell records." in page
     assert "| 2 | 0.300 [" in page and "(n=2) | n/a |" in page  # no oracle recorded
     assert _files(tmp_path / "plots") == ["k_ablation.png"]
     # nothing at all: every section says so
     make_results.main(["--results", str(tmp_path / "none"), "--out", str(out)])
-    assert out.read_text().count("No results yet") == 5
+    assert out.read_text().count("No results yet") == 6
 
 
 def test_default_threshold_is_reached_by_the_reference_itself(tmp_path):
