@@ -709,12 +709,11 @@ def recap(cells: list[dict], ctx: Context) -> list[str]:
         hist = [c["result"].get("recap_history") for c in group]
         if not all(hist):
             continue
-        def last(key):
-            return [h[key][-1] for h in hist if h.get(key) and h[key][-1] is not None]
-        diag.append([f"`{method}`", _f(float(np.mean(last("data/rows"))), 0),
-                     _f(float(np.mean(last("data/positive")))),
-                     _f(float(np.mean(last("value/mae")))),
-                     _f(float(np.mean(last("sft/loss_bc"))))])
+        means = {key: float(np.mean([h[key][-1] for h in hist
+                                     if h.get(key) and h[key][-1] is not None] or [np.nan]))
+                 for key in ("data/rows", "data/positive", "value/mae", "sft/loss_bc")}
+        diag.append([f"`{method}`", _f(means["data/rows"], 0), _f(means["data/positive"]),
+                     _f(means["value/mae"]), _f(means["sft/loss_bc"])])
     if diag:
         lines += ["", "RECAP at its last iteration (seed means): dataset rows, share labelled "
                   "`I = 1`, the value's mean absolute error on the whole dataset, the SFT "

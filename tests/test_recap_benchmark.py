@@ -16,7 +16,7 @@ def test_recap_cells_spend_equal_episodes_and_render(tmp_path, load_benchmark):
                         argv=["tiny"], progress=False)
     by = {r["params"]["method"]: r["result"] for r in records}
     assert sorted(by) == ["grpo", "recap", "recap_tokens"]
-    for method, res in by.items():
+    for res in by.values():
         assert res["curve"]["steps"] == [0, 1, 2]
         x = res["curve"]["interactions"]
         # 2 x 8 whole episodes of at most 110 env steps, whichever the method
