@@ -308,3 +308,31 @@ def test_bad_input_is_named(start):
             _config(**change).validate()
     with pytest.raises(ValueError, match="demo_tokens"):
         train_recap(_config(), recap, start.selector, demos=start.demos)
+
+
+def test_multisync_workers_act_at_i1_with_the_weights_of_the_last_sft(start):
+    # RECAP changes the weights between collections (SFT) and fixes I = 1 in every
+    # worker's copy; a stale copy, or one reading no indicator, would log other log-probs
+    config = _config(tokens=None, collector="multisync", num_workers=2, rollouts_per_step=16)
+    actor = start.warmup.policies["baseline"].with_advantage_input()
+    from torchrl_extoken.training.grpo import _configure_actor, collect_step
+
+    _configure_actor(actor, config)
+    actor.set_advantage(1)
+    collector, _ = make_grpo_collector(config, actor)
+    try:
+        iterator = iter(collector)
+        collect_step(iterator, collector, config, 0, {})
+        with torch.no_grad():  # what an SFT step does: the weights change in place
+            actor.net.advantage_embedding.weight.normal_(std=0.5)
+        batch = collect_step(iterator, collector, config, 1, {})
+    finally:
+        collector.shutdown()
+    logged = batch["action_log_prob"]
+
+    def recomputed(fixed):
+        actor.set_advantage(fixed)
+        return actor.get_dist(batch.copy()).log_prob(batch["action"])
+
+    assert torch.allclose(logged, recomputed(1), atol=1e-4)
+    assert not torch.allclose(logged, recomputed(None), atol=1e-2)
