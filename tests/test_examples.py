@@ -62,3 +62,23 @@ def test_metaworld_example_runs_small(tmp_path):
     assert summary["throughput"]["bare_env_steps_per_s"] > 0
     assert set(summary["throughput"]["pipeline_env_steps_per_s"]) == {"grpo", "uniform", "extoken"}
     assert (out / "summary.png").stat().st_size > 0
+
+
+def test_recap_example_runs_small(tmp_path):
+    """The RECAP example, tiny: both modes, the three indicator settings, JSON and PNG."""
+    out = tmp_path / "recap"
+    cmd = [sys.executable, str(ROOT / "examples" / "recap_extoken.py"), "--tasks", "0",
+           "--iterations", "1", "--budget", "16", "--sft-steps", "3", "--demos-per-task", "4",
+           "--warmup-steps", "5", "--eval-init-states", "1", "--start", str(tmp_path / "start"),
+           "--out", str(out), "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["modes"]) == {"recap", "recap_tokens"}
+    for mode in summary["modes"].values():
+        assert set(mode["eval"]) == {"I=1 (deployed)", "unconditioned", "I=0"}
+        assert mode["curve"]["steps"] == [0, 1]
+        lo, hi = mode["eval"]["I=1 (deployed)"]["ci"]
+        assert 0.0 <= lo <= mode["eval"]["I=1 (deployed)"]["success"] <= hi <= 1.0
+    assert "## recap_tokens: warm-up" in proc.stdout
+    assert (out / "summary.png").stat().st_size > 0
