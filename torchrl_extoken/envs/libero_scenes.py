@@ -134,7 +134,16 @@ def _robosuite_macro_notice(record) -> bool:
     return "macro file" not in message and "setup_macros" not in message
 
 
+#: the ImportError of a failed import, raised again by every later attempt: OpenCV's
+#: loader leaves a marker on ``sys`` when it fails, and a second try would report a
+#: "recursion" instead of the missing library
+_IMPORT_ERROR: ImportError | None = None
+
+
 def _import_libero_modules():
+    global _IMPORT_ERROR
+    if _IMPORT_ERROR is not None:
+        raise ImportError(str(_IMPORT_ERROR)) from _IMPORT_ERROR
     logging.getLogger("robosuite_logs").addFilter(_robosuite_macro_notice)
     with (contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings()):
         # robosuite 1.4 logs through the deprecated Logger.warn
@@ -148,15 +157,19 @@ def _import_libero_modules():
             # it there when loading fails; its cv2/typing would then shadow the standard
             # typing in every process spawned later (their workers fail at import)
             sys.path[:] = [p for p in sys.path if os.path.basename(os.path.normpath(p)) != "cv2"]
+            if hasattr(sys, "OpenCV_LOADER"):
+                del sys.OpenCV_LOADER
             if "libGL" not in str(err):
+                _IMPORT_ERROR = err
                 raise
             # robosuite imports OpenCV (opencv-python), whose wheel links the system libGL
             # even when nothing is rendered
-            raise ImportError(
+            _IMPORT_ERROR = ImportError(
                 f"RealLiberoEnv: robosuite imports OpenCV, which needs the system library "
                 f"libGL.so.1, and loading it failed ({err}). Install it (Debian/Ubuntu: "
                 "`apt-get install libgl1`); the embedded suite, LiberoLikeEnv, needs none of "
-                "it.") from err
+                "it.")
+            raise _IMPORT_ERROR from err
     return benchmark, bddl_utils, ControlEnv
 
 

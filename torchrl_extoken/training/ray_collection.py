@@ -144,10 +144,12 @@ class GRPORayCollector:
         """Remote collectors."""
         return len(self._workers)
 
-    def _get(self, refs: list) -> list:
-        """``ray.get`` of one reference per worker; a dead worker raises WorkerDiedError."""
+    def _get(self, refs: list, workers: list[int] | None = None) -> list:
+        """``ray.get`` of one reference per worker (``workers``: their indices, default
+        ``0..len(refs)-1``); a dead worker raises WorkerDiedError."""
         out = []
-        for i, ref in enumerate(refs):
+        for j, ref in enumerate(refs):
+            i = j if workers is None else workers[j]
             try:
                 out.append(self._ray.get(ref))
             except self._ray.exceptions.RayActorError as err:
@@ -199,8 +201,13 @@ class GRPORayCollector:
             yield self.next()
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        """Seeds every worker's env in turn (as TorchRL's collectors do)."""
-        return self.ray_collector.set_seed(seed, static_seed)
+        """Seeds every worker's env in turn (as TorchRL's collectors do: each worker's
+        seed follows from the previous one's); a dead worker raises WorkerDiedError."""
+        # RayCollector.set_seed, through _get: its own ray.get would raise Ray's
+        # ActorDiedError, which names no worker, when a worker dies between two steps
+        for i, worker in enumerate(self._workers):
+            [seed] = self._get([worker.set_seed.remote(seed, static_seed)], workers=[i])
+        return seed
 
     def shutdown(self, timeout: float | None = None) -> None:
         """Stops the remote collectors (the Ray instance stays up)."""
