@@ -83,7 +83,9 @@ class RecapConfig(GRPOConfig):
     ``steps`` counts RECAP **iterations** here, and ``lr`` is the SFT rate of the
     iterations. GRPO's loss fields (``clip_epsilon``, ``epochs``, ``minibatch_size``,
     ``kl_coef``, ``entropy_coef``, ``keep_return_bounds``, ``log_prob_level``,
-    ``anneal_lr``) play no part; ``candidates_per_group`` is refused.
+    ``anneal_lr``) play no part, nor does ``checkpoint_every`` (RECAP checkpoints at every
+    phase, and its SFT every ``sft_checkpoint_every`` steps); ``candidates_per_group`` is
+    refused.
 
     What changed from the paper's settings, and why (a CPU-sized policy, not pi0.5):
     the paper's 20K SFT steps per iteration at 2.5e-7 would not move a 64-wide policy
