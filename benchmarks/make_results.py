@@ -693,17 +693,21 @@ def recap(cells: list[dict], ctx: Context) -> list[str]:
     if rows:
         lines += _table(["paired difference", "success", "mean [95% bootstrap]", "seeds",
                          "states per seed", "verdict"], rows) + [""]
-    lines += ["Success (greedy, `I = 1` for RECAP), mean [95% t interval] over seeds:", ""]
+    lines += ["Success (greedy, `I = 1` for RECAP), mean [95% t interval] over seeds: at the "
+              "start and the end on the periodic eval states (the same states), and on all "
+              "eval states at the end (the paired final eval):", ""]
     table = []
     for (method,), group in groups.items():
         res = [c["result"] for c in group]
-        table.append([f"`{method}`", _rate([r["initial_success"] for r in res]),
-                      _rate([r["final_success"] for r in res]),
+        final = [r["final"]["success"] if "final" in r else None for r in res]
+        table.append([f"`{method}`", _rate([r["curve"]["success"][0] for r in res]),
+                      _rate([r["curve"]["success"][-1] for r in res]), _rate(final),
                       _f(float(np.mean([r["curve"]["interactions"][-1] for r in res])), 0),
                       str(res[0].get("episodes", NA)),
                       _f(float(np.mean([c["wall_time_s"] for c in group])), 0)])
-    lines += _table(["method", "start", "final", "env steps (mean)", "episodes", "wall s / cell"],
-                    table)
+    header = ["method", "start", "end", "final, all states", "env steps (mean)", "episodes",
+              "wall s / cell"]
+    lines += _table(header, table)
     diag = []
     for (method,), group in groups.items():
         hist = [c["result"].get("recap_history") for c in group]
@@ -726,8 +730,7 @@ def recap(cells: list[dict], ctx: Context) -> list[str]:
         f"episodes; {len(cells)} cells; from [benchmarks/RESULTS.md](benchmarks/RESULTS.md)):",
         "", *(_table(["paired difference", "success", "mean [95% bootstrap]", "seeds",
                       "states per seed", "verdict"], rows) if rows else []), "",
-        *_table(["method", "start", "final", "env steps (mean)", "episodes", "wall s / cell"],
-                table), "", "![recap](benchmarks/plots/recap.png)"]
+        *_table(header, table), "", "![recap](benchmarks/plots/recap.png)"]
     fig = Figure(figsize=(6, 3.8))
     ax = fig.add_subplot(1, 1, 1)
     _band_axes(ax, groups, "success", lambda k: str(k[0]))
