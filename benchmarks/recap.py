@@ -58,13 +58,12 @@ import torch
 from torchrl_extoken.recipes import (
     RECIPE_GRPO,
     RECIPE_K,
-    RECIPE_WARMUP_STEPS,
+    RECIPE_START,
     Grid,
     add_cell_arguments,
+    benchmark_start,
     default_out,
-    prepare_rl,
     run_cells,
-    start_path,
 )
 from torchrl_extoken.training import (
     GRPOConfig,
@@ -79,13 +78,12 @@ METHODS = ["recap_tokens", "recap", "grpo"]
 #: the RECAP methods and the GRPOConfig.tokens each one runs
 RECAP_TOKENS = {"recap": None, "recap_tokens": "selector"}
 
-_RECIPE_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=RECIPE_WARMUP_STEPS)
 
 SCALES = {
     "small": dict(suite="spatial", tasks=[0, 2], budget=32, iterations=3, seeds=[0, 1],
                   eval_every=1, eval_init_states=4, final_eval_init_states=None,
                   demos_per_task=8, warmup_steps=300, K=RECIPE_K, recap={}),
-    "medium": dict(suite="spatial", **_RECIPE_START, budget=128, iterations=12,
+    "medium": dict(suite="spatial", **RECIPE_START, budget=128, iterations=12,
                    seeds=[0, 1, 2], eval_every=3, eval_init_states=20,
                    final_eval_init_states=50, recap={}),
 }
@@ -101,12 +99,8 @@ def make_grid(scale: str, spec: dict | None = None) -> Grid:
 
 def load_start(s: dict, seed: int, out: Path, progress: bool):
     """The RL start of warm-up ``seed``: the shared recipe cache where the settings are the
-    recipe's (``recipes.start_path``), else a cache under ``out``."""
-    recipe = all(s.get(k) == v for k, v in _RECIPE_START.items())
-    path = start_path(s["suite"], seed) if recipe else out / "shared" / f"seed{seed}"
-    return prepare_rl(s["suite"], tasks=s["tasks"], demos_per_task=s["demos_per_task"],
-                      K=s.get("K", RECIPE_K), warmup_steps=s["warmup_steps"], seed=seed,
-                      path=path, progress=progress)
+    recipe's (``recipes.benchmark_start``), else a cache under ``out``."""
+    return benchmark_start(s, seed, out / "shared" / f"seed{seed}", progress=progress)
 
 
 def make_cell_fn(out, progress: bool):

@@ -66,15 +66,13 @@ import torch
 
 from torchrl_extoken.recipes import (
     RECIPE_GRPO,
-    RECIPE_K,
-    RECIPE_WARMUP_STEPS,
+    RECIPE_START,
     Grid,
     add_cell_arguments,
+    benchmark_start,
     default_out,
-    prepare_rl,
     run_cells,
     run_mode,
-    start_path,
 )
 from torchrl_extoken.training import MODE_SETTINGS, GRPOConfig, evaluate_run
 
@@ -86,7 +84,6 @@ SELECTOR_METHODS = ("extoken", "selector_only")
 #: GRPOConfig fields it changes from the recipe's)
 DESIGN_CHANGES = {"extoken_per_rollout": ("extoken", dict(token_assignment="per_rollout"))}
 
-_RECIPE_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=RECIPE_WARMUP_STEPS)
 
 #: the RL settings every cell of a scale shares (recorded in each cell)
 SCALES = {
@@ -97,12 +94,12 @@ SCALES = {
     "small": dict(suite="spatial", tasks=[0, 2, 5, 9], budgets=[64, 128, 256], steps=20,
                   seeds=[0, 1, 2], eval_every=5, eval_init_states=40, demos_per_task=50,
                   warmup_steps=3000, K=6),
-    "medium": dict(suite="spatial", **_RECIPE_START,
+    "medium": dict(suite="spatial", **RECIPE_START,
                    methods=[*METHODS, "selector_only", *DESIGN_CHANGES],
                    budgets=[128, 256, 512], steps=40, seeds=[0, 1, 2], eval_every=10,
                    eval_init_states=20, final_eval_init_states=50, warmup_seed="rl_seed",
                    selector_only_budgets=[256], oracle_budgets=[256]),
-    "paper": dict(suite="spatial", **_RECIPE_START, methods=[*METHODS, "selector_only"],
+    "paper": dict(suite="spatial", **RECIPE_START, methods=[*METHODS, "selector_only"],
                   budgets=[128, 256, 512], steps=100, seeds=[0, 1, 2], eval_every=10,
                   eval_init_states=50, final_eval_init_states=50, warmup_seed="rl_seed",
                   selector_only_budgets=[256], oracle_budgets=[256]),
@@ -152,12 +149,8 @@ def warmup_seeds(s: dict) -> list[int]:
 
 def load_start(s: dict, seed: int, out: Path, progress: bool):
     """The RL start of warm-up ``seed``: the shared recipe cache where the settings are the
-    recipe's (``recipes.start_path``), else a cache under ``out``."""
-    recipe = all(s.get(k) == v for k, v in _RECIPE_START.items())
-    path = start_path(s["suite"], seed) if recipe else out / "shared"
-    return prepare_rl(s["suite"], tasks=s["tasks"], demos_per_task=s["demos_per_task"],
-                      K=s.get("K", RECIPE_K), warmup_steps=s["warmup_steps"], seed=seed,
-                      path=path, progress=progress)
+    recipe's (``recipes.benchmark_start``), else a cache under ``out``."""
+    return benchmark_start(s, seed, out / "shared", progress=progress)
 
 
 def make_cell_fn(out, progress: bool):

@@ -32,7 +32,8 @@ from ..validation import check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
-           "RECIPE_GRPO", "RECIPE_K", "RECIPE_WARMUP_STEPS", "start_path"]
+           "RECIPE_GRPO", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
+           "benchmark_start"]
 
 #: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
 #: modes, and K=6 splits each in two, which costs skill (token_following k3_check)
@@ -48,6 +49,38 @@ RECIPE_WARMUP_STEPS = 12000
 RECIPE_GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
                    minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
                    selector_every=5)
+
+
+#: a benchmark scale's start settings that make it the recipe's own RL start (every task,
+#: 50 demos per task, K=3, the converged warm-up): those scales share one cache per seed
+RECIPE_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=RECIPE_WARMUP_STEPS)
+
+
+def benchmark_start(settings: dict, seed: int, cache, *, progress=True) -> RLStart:
+    """The RL start a benchmark cell of warm-up ``seed`` begins from.
+
+    Where ``settings`` are the recipe's (:data:`RECIPE_START`), the shared cache of
+    :func:`start_path`, so every benchmark starts from the same warm-up; else ``cache``,
+    the benchmark's own folder.
+
+    Args:
+        settings (dict): the scale's settings: ``suite``, ``tasks``, ``demos_per_task``,
+            ``warmup_steps`` and optionally ``K``.
+        seed (int): the warm-up seed.
+        cache (path): where a non-recipe start is cached.
+
+    Keyword Args:
+        progress (bool or str): see :func:`prepare_rl`.
+
+    Example:
+        >>> start = benchmark_start(SCALES["medium"], 0, out / "shared")  # doctest: +SKIP
+    """
+    recipe = all(settings.get(k) == v for k, v in RECIPE_START.items())
+    path = start_path(settings["suite"], seed) if recipe else cache
+    return prepare_rl(settings["suite"], tasks=settings["tasks"],
+                      demos_per_task=settings["demos_per_task"], K=settings.get("K", RECIPE_K),
+                      warmup_steps=settings["warmup_steps"], seed=seed, path=path,
+                      progress=progress)
 
 
 def start_path(suite: str, seed: int = 0, root="results") -> Path:

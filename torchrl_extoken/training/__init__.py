@@ -24,6 +24,7 @@ from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, evaluate_run, tr
 from .grpo_config import config_record
 from .recap import (
     RecapConfig,
+    RecapResult,
     advantage_labels,
     fit_value,
     recap_config,
@@ -42,6 +43,7 @@ __all__ = [
     "config_record",
     "train_grpo",
     "RecapConfig",
+    "RecapResult",
     "recap_config",
     "train_recap",
     "fit_value",

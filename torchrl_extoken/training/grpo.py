@@ -472,10 +472,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                     _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config,
                                 selector_trainer)
     finally:
-        _shutdown(collector, watchdog)
-        if planner is not None:
-            planner.close()
-            plan.close()
+        close_collection(collector, watchdog, planner, plan)
     result = GRPOResult(history, evals, config, wall)
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())
@@ -522,6 +519,19 @@ def collect_step(iterator, collector, config: GRPOConfig, step: int, row: dict, 
     if config.resolved_collector in ("multisync", "ray"):
         batch = canonical_order(batch)  # workers' arrival order varies
     return batch
+
+
+def close_collection(collector, watchdog: WorkerWatchdog, planner: StepPlanner | None = None,
+                     plan: ResetPlan | None = None) -> None:
+    """Shuts the collector down (boundedly after a worker died) and frees the step plan.
+
+    Example:
+        >>> close_collection(collector, watchdog, planner, plan)  # doctest: +SKIP
+    """
+    _shutdown(collector, watchdog)
+    if planner is not None:
+        planner.close()
+        plan.close()
 
 
 def _worker_processes(collector, env):

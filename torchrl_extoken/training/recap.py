@@ -57,9 +57,9 @@ from .grpo import (
     _make_planner,
     _make_selector_trainer,
     _selector_step,
-    _shutdown,
     _worker_processes,
     check_same_run,
+    close_collection,
     collect_step,
     evaluate_run,
 )
@@ -69,7 +69,7 @@ from .recap_data import RecapDataset, demo_rows, rollout_rows
 from .warmup import warmup
 from .watchdog import WorkerWatchdog
 
-__all__ = ["RecapConfig", "recap_config", "train_recap", "fit_value", "predict_value",
+__all__ = ["RecapConfig", "RecapResult", "recap_config", "train_recap", "fit_value", "predict_value",
            "advantage_labels", "recap_samples"]
 
 _ADVANTAGE = "advantage_indicator"
@@ -156,6 +156,20 @@ class RecapConfig(GRPOConfig):
             raise ValueError(f"advantage_threshold must be finite or None, got "
                              f"{self.advantage_threshold}.")
         return self
+
+
+@dataclass
+class RecapResult(GRPOResult):
+    """What :func:`train_recap` returns: :class:`GRPOResult`'s record (``to_dict`` is
+    the same JSON), plus the run's dataset and its fitted value.
+
+    Attributes:
+        dataset (RecapDataset): every row, with the last iteration's labels.
+        value: the success value (a ``ValueOperator``).
+    """
+
+    dataset: RecapDataset | None = None
+    value: object = None
 
 
 def fit_value(value, optimizer, data: TensorDict, *, steps: int, batch_size: int, seed: int,
@@ -348,7 +362,7 @@ class _Run:
 
 
 def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_tokens=None
-                ) -> GRPOResult:
+                ) -> RecapResult:
     """RECAP on ``config.suite`` (see the module docstring), with or without tokens.
 
     The modes are :func:`~torchrl_extoken.training.train_grpo`'s: ``tokens=None`` (RECAP
@@ -374,8 +388,8 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
             with ``demos`` in a token mode).
 
     Returns:
-        a :class:`~torchrl_extoken.training.GRPOResult` (history, evals, config, wall
-        time), also written to ``out/result.json``.
+        a :class:`RecapResult` (history, evals, config, wall time, the dataset and the
+        value), its record also written to ``out/result.json``.
 
     Example:
         >>> recap_actor = warmup_policy.with_advantage_input()  # doctest: +SKIP
@@ -447,7 +461,7 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
             iterator = iter(collector)
             for it in bar:
                 i = it + 1
-                if phase == "collected" and pending_row is not None:
+                if phase == "collected":
                     row = dict(pending_row)  # this iteration's rollouts are in the dataset
                 else:
                     row = {"step": i}
@@ -528,15 +542,10 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                              evals=evals, wall=wall, interactions=interactions, config=config,
                              selector_trainer=selector_trainer, pending_row=None)
     finally:
-        _shutdown(collector, watchdog)
-        if planner is not None:
-            planner.close()
-            plan.close()
-    result = GRPOResult(history, evals, config, wall)
+        close_collection(collector, watchdog, planner, plan)
+    result = RecapResult(history, evals, config, wall, dataset=dataset, value=value)
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())
-    result.dataset = dataset
-    result.value = value
     return result
 
 
