@@ -730,7 +730,7 @@ def recap(cells: list[dict], ctx: Context) -> list[str]:
         f"episodes; {len(cells)} cells; from [benchmarks/RESULTS.md](benchmarks/RESULTS.md)):",
         "", *(_table(["paired difference", "success", "mean [95% bootstrap]", "seeds",
                       "states per seed", "verdict"], rows) if rows else []), "",
-        *_table(header, table), "", "![recap](benchmarks/plots/recap.png)"]
+        "![recap](benchmarks/plots/recap.png)"]
     fig = Figure(figsize=(6, 3.8))
     ax = fig.add_subplot(1, 1, 1)
     _band_axes(ax, groups, "success", lambda k: str(k[0]))
