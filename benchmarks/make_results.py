@@ -572,6 +572,36 @@ def _lookup(tokens, table) -> np.ndarray:
     return np.take_along_axis(np.asarray(table, dtype=np.float64), t, 0)[0]
 
 
+def _selector_replay(path: Path) -> list[str]:
+    """The offline replay's table (``benchmarks/selector_replay.py``), when it has run."""
+    import json
+
+    if not path.exists():
+        return ["", f"No selector replay yet (`{path.name}`): run "
+                "`python benchmarks/selector_replay.py`."]
+    rec = json.loads(path.read_text())
+    proto = rec["protocol"]
+    lines = ["", "### Offline replay of the selector's update", "",
+             f"`benchmarks/selector_replay.py`: the library's `SelectorTrainer` learns from "
+             f"outcomes drawn from the reference's `p_k(s)` ({proto['outcomes']}), "
+             f"{proto['budget']} rollouts x {proto['steps']} steps, G = {proto['group_size']}, "
+             f"learning on {proto['learn_score_split']} and scoring `p_sel` on the other half, "
+             f"{len(proto['seeds'])} seeds. The full-information fit is the start selector "
+             "fitted by cross-entropy to softmax(10 p) over every token of every learning "
+             "layout: whether the best token is predictable from s0 at all. Mean over seeds "
+             "(standard error):", ""]
+
+    def row(name, m):
+        se = "" if m["gap_closed_se"] is None else f" ({_f(m['gap_closed_se'], 2)})"
+        return [name, f"{_f(m['gap_closed_mean'], 2)}{se}", _f(m["p_sel_gain_mean"]),
+                _f(m["worst_dip"]), f"{m['seeds_below_start']}/{len(m['runs'])}"]
+
+    rows = [row(f"`{name}`", m) for name, m in rec["variants"].items()]
+    rows.append(row("full-information fit", rec["full_information_fit"]))
+    return lines + _table(["variant", "gap closed", "p_sel gain", "worst dip",
+                           "seeds ending below start"], rows)
+
+
 def selector_learning(cells: list[dict], ctx: Context) -> list[str]:
     import json
 
@@ -614,6 +644,7 @@ def selector_learning(cells: list[dict], ctx: Context) -> list[str]:
     for (variant,), group in _group(cells, "variant").items():
         start_g, end_g, start_p, end_p, closed, paired, ent, match, frozen = \
             [], [], [], [], [], [], [], [], []
+        below = 0
         for c in group:
             evals = _result(c, "evals")
             first, last = evals[0], evals[-1]
@@ -622,6 +653,7 @@ def selector_learning(cells: list[dict], ctx: Context) -> list[str]:
                          and abs(g0.mean() - first["success"]) < 1e-6)
             start_g.append(first["success"])
             end_g.append(last["success"])
+            below += last["success"] < first["success"]
             paired.append(float((g1 - g0).mean()))
             p0, p1 = _lookup(first["tokens"], p).mean(), _lookup(last["tokens"], p).mean()
             start_p.append(float(p0))
@@ -634,11 +666,12 @@ def selector_learning(cells: list[dict], ctx: Context) -> list[str]:
                 ([e["step"] for e in evals], [e["success"] for e in evals],
                  [float(_lookup(e["tokens"], p).mean()) for e in evals]))
         rows.append([variant, _ci(start_g), _ci(end_g), _ci(paired), _ci(start_p), _ci(end_p),
-                     _ci(closed), _ci(ent, 2),
+                     _ci(closed), f"{below}/{len(group)}", _ci(ent, 2),
                      f"{sum(match)}/{len(match)}", f"{sum(frozen)}/{len(frozen)}"])
     lines += _table(["variant", "greedy start", "greedy end", "paired d", "p_sel start",
-                     "p_sel end", "gap closed", "sampling entropy (end)", "lookup = eval",
-                     "policy frozen"], rows)
+                     "p_sel end", "gap closed", "seeds ending below start",
+                     "sampling entropy (end)", "lookup = eval", "policy frozen"], rows)
+    lines += _selector_replay(ref_path.parent / "replay.json")
     fig = Figure(figsize=(9, 3.4))
     ax_g, ax_p = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     for variant, runs in curves.items():

@@ -104,6 +104,23 @@ EXTRA_VARIANTS = {
     # every 5 steps): the per-rollout lever alone, against "paper"
     "rollout_state_every5": dict(token_assignment="per_rollout", selector_baseline="state",
                                  selector_temperature=2.0, selector_every=5),
+    # smaller, repeated steps: T=1, 5 gradient steps at lr 3e-4 per update (every 5 RL
+    # steps), chosen on an offline replay of the reference's outcomes
+    # (benchmarks/selector_replay.py) before these cells ran
+    "rollout_state_t1_ep5": dict(token_assignment="per_rollout", selector_baseline="state",
+                                 selector_temperature=1.0, selector_every=5,
+                                 selector_lr=3e-4, selector_epochs=5),
+    # the same update on the paper's one token per group and per-task baseline: which of
+    # the two levers (the update, the per-rollout tokens) carries the gain
+    "paper_t1_ep5": dict(token_assignment="per_group", selector_baseline="task",
+                         selector_temperature=1.0, selector_every=5, selector_lr=3e-4,
+                         selector_epochs=5),
+    # rollout_state_t1_ep5 with an epsilon-uniform floor: more groups hold several tokens,
+    # so more of them give the same-state baseline something to compare
+    "rollout_state_t1_ep5_eps0.3": dict(token_assignment="per_rollout",
+                                        selector_baseline="state", selector_temperature=1.0,
+                                        selector_every=5, selector_lr=3e-4, selector_epochs=5,
+                                        selector_epsilon=0.3),
 }
 
 SCALES = {
@@ -112,8 +129,9 @@ SCALES = {
 }
 
 
-def make_grid(scale: str = "small", variants=None) -> Grid:
-    """The variant x seed grid (``variants``: a subset, in this order; default: VARIANTS)."""
+def make_grid(scale: str = "small", variants=None, seeds=None) -> Grid:
+    """The variant x seed grid (``variants``: a subset, in this order; default: VARIANTS;
+    ``seeds``: default the scale's)."""
     s = SCALES[scale]
     settings = {k: v for k, v in s.items() if k != "seeds"}
     names = list(VARIANTS) if variants is None else list(variants)
@@ -121,7 +139,8 @@ def make_grid(scale: str = "small", variants=None) -> Grid:
     if unknown:
         raise ValueError(f"Unknown variant(s) {unknown}; expected some of "
                          f"{[*VARIANTS, *EXTRA_VARIANTS]}.")
-    return Grid(BENCHMARK, {"variant": names, "seed": s["seeds"]},
+    seeds = s["seeds"] if seeds is None else [int(x) for x in seeds]
+    return Grid(BENCHMARK, {"variant": names, "seed": seeds},
                 {**settings, "grpo": RECIPE_GRPO, "variants": VARIANTS})
 
 
@@ -307,6 +326,8 @@ def main(argv=None):
                         help="measure the frozen policy's per-token success table only")
     parser.add_argument("--variants", default=None,
                         help="comma-separated variants to run (default: every one of VARIANTS)")
+    parser.add_argument("--seeds", default=None,
+                        help="comma-separated RL seeds (default: the scale's, 0,1,2)")
     parser.add_argument("--following", action="store_true",
                         help="token following before and after extoken RL, per assignment")
     args = parser.parse_args(argv)
@@ -318,7 +339,9 @@ def main(argv=None):
     if args.following:
         return run_following(out, scale, args.progress)
     variants = None if args.variants is None else args.variants.split(",")
-    return run_cells(make_grid(scale, variants), make_cell_fn(args.progress), out, scale=scale,
+    seeds = None if args.seeds is None else args.seeds.split(",")
+    return run_cells(make_grid(scale, variants, seeds), make_cell_fn(args.progress), out,
+                     scale=scale,
                      argv=argv, progress=args.progress, shard=args.shard)
 
 

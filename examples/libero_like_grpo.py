@@ -36,6 +36,7 @@ from torchrl_extoken.envs import get_suite  # noqa: E402
 from torchrl_extoken.envs.demos import format_success_table  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import (  # noqa: E402
+    RECIPE_SELECTOR,
     RECIPE_WARMUP_STEPS,
     make_book,
     make_demos,
@@ -161,7 +162,9 @@ def main() -> None:
                             eval_every=max(args.rl_steps // 2, 1),
                             eval_init_states=args.periodic_eval_init_states,
                             eval_decoding="mean", seed=args.seed, progress=progress,
-                            out=str(out / f"grpo_{mode}"))
+                            out=str(out / f"grpo_{mode}"),
+                            # the recipe's selector update (T=1, 5 steps at 3e-4 per update)
+                            **RECIPE_SELECTOR)
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
         ev = dict(n_init_states=args.eval_init_states, seed=args.seed, progress=progress)
         evals[f"{mode}: warm-up"] = evaluate(mode_policy(mode, run), args.suite, tokens=tokens,

@@ -43,6 +43,7 @@ from torchrl_extoken.envs import metaworld_demos, metaworld_env_spec  # noqa: E4
 from torchrl_extoken.envs.metaworld import metaworld_task_env  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import (  # noqa: E402
+    RECIPE_SELECTOR,
     make_book,
     make_selector,
     make_warmup,
@@ -184,7 +185,9 @@ def main() -> None:
                             eval_every=max(args.rl_steps // 3, 1),
                             eval_init_states=args.periodic_eval_init_states,
                             eval_decoding="mean", seed=args.seed, progress=progress,
-                            out=str(out / f"grpo_{mode}"))
+                            out=str(out / f"grpo_{mode}"),
+                            # the recipe's selector update (T=1, 5 steps at 3e-4 per update)
+                            **RECIPE_SELECTOR)
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
         for kind in ("greedy", "sampled"):
             evals[f"{mode}: warm-up, {kind}"] = held_out(mode_policy(mode, run), tokens,

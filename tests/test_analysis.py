@@ -359,6 +359,17 @@ def _record_all_benchmarks(results: Path) -> None:
     (results / "selector_learning" / "small").mkdir(parents=True)
     (results / "selector_learning" / "small" / "reference.json").write_text(
         json.dumps(reference))
+    run = {"gap_closed": 0.5, "start": 0.25, "end": 0.5, "worst_dip": 0.0}
+    replay = {"protocol": {"seeds": [0, 1], "steps": 2, "budget": 16, "group_size": 8,
+                           "learn_score_split": "1/1 eval layouts per task",
+                           "outcomes": "Bernoulli(p_k(s))"},
+              "variants": {"paper": {"gap_closed_mean": 0.5, "gap_closed_se": 0.1,
+                                     "p_sel_gain_mean": 0.25, "worst_dip": -0.125,
+                                     "seeds_below_start": 1, "runs": [run, run]}},
+              "full_information_fit": {"gap_closed_mean": 0.8, "gap_closed_se": None,
+                                       "p_sel_gain_mean": 0.4, "worst_dip": 0.0,
+                                       "seeds_below_start": 0, "runs": [run]}}
+    (results / "selector_learning" / "small" / "replay.json").write_text(json.dumps(replay))
     grids = [(Grid("sample_efficiency", {"method": ["grpo", "extoken"], "budget": [8, 16],
                                          "seed": [0, 1]}), sample_efficiency),
              (Grid("diversity", {"method": ["B", "diverse_B", "2B"], "seed": [0, 1]}), diversity),
@@ -398,7 +409,10 @@ def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     # selector learning: greedy 0.25 -> 0.75 by lookup (= the recorded evals), p_sel
     # 0.25 -> 0.75, the whole gap to the reachable 0.75 closed
     row = next(line for line in page.splitlines() if line.startswith("| paper |"))
-    assert "| 1.000 [1.000, 1.000] (n=2) |" in row and "| 2/2 | 2/2 |" in row
+    assert "| 1.000 [1.000, 1.000] (n=2) | 0/2 |" in row and "| 2/2 | 2/2 |" in row
+    # the offline replay's table, from replay.json
+    assert "| `paper` | 0.50 (0.10) | 0.250 | -0.125 | 1/2 |" in page
+    assert "| full-information fit | 0.80 | 0.400 | 0.000 | 0/1 |" in page
     assert "| 0.500 [0.500, 0.500] (n=2) |" in row  # paired greedy end - start
     # recap: paired differences over the 20 states of each of 3 seeds, and their verdicts
     rows = {line.split(" | ")[0]: line for line in page.splitlines() if " - `" in line}

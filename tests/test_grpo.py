@@ -339,6 +339,10 @@ def test_extoken_mode_bad_input():
         GRPOConfig(tokens="selector", selector_baseline="state").validate()
     with pytest.raises(ValueError, match="selector_epsilon"):
         GRPOConfig(tokens="selector", selector_epsilon=1.0).validate()
+    with pytest.raises(ValueError, match="selector_epochs must be an integer >= 1, got 0"):
+        GRPOConfig(tokens="selector", selector_epochs=0).validate()
+    with pytest.raises(ValueError, match="selector_every must be an integer >= 1, got 2.5"):
+        GRPOConfig(tokens="selector", selector_every=2.5).validate()
     with pytest.raises(ValueError, match="K"):
         train_grpo(GRPOConfig(tokens="selector", **cfg), actor,
                    selector=_biased_selector(K=4, token=0))

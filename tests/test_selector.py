@@ -240,6 +240,35 @@ def test_trainer_updates_every_n_steps_and_resumes():
         torch.testing.assert_close(pa, pb)
 
 
+def test_an_update_takes_epochs_gradient_steps_and_moves_the_baseline_once():
+    def trained(epochs):
+        torch.manual_seed(0)
+        selector = _selector(3)
+        trainer = SelectorTrainer(selector, update_every=1, lr=0.01, epochs=epochs, num_tasks=2)
+        rec = selector(_obs(6)).select(("observation", "state"), "task_id",
+                                       "exploration_token")
+        rec["reward"] = torch.tensor([[1.0], [0.0], [0.5], [0.0], [1.0], [0.25]])
+        trainer.add_records(rec)
+        metrics = trainer.step(0)
+        return selector, trainer, metrics, rec
+
+    one, t1, m1, rec = trained(1)
+    three, t3, m3, _ = trained(3)
+    assert t3.optimizer.state_dict()["state"][0]["step"] == 3
+    assert t1.optimizer.state_dict()["state"][0]["step"] == 1
+    # the baseline is the batch's per-task mean once, not decayed three times
+    torch.testing.assert_close(t3.loss.baseline, t1.loss.baseline)
+    assert m3["mean_advantage"] == m1["mean_advantage"]
+    # two more steps on the same records move the policy further the same way
+    base = _selector(3)
+    with torch.no_grad():
+        lp = [s.get_dist(rec.copy()).log_prob(rec["exploration_token"]).reshape(-1)
+              for s in (base, one, three)]
+    adv = (rec["reward"].reshape(-1) - t1.loss.baseline[rec["task_id"].reshape(-1)])
+    gain = lambda i: float((adv * (lp[i] - lp[0])).sum())  # noqa: E731
+    assert gain(2) > gain(1) > 0
+
+
 # ----------------------------------------------------------------------------- bad input
 def _records(k=3):
     return TensorDict({("observation", "state"): torch.zeros(2, S),

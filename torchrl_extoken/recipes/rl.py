@@ -32,7 +32,7 @@ from ..validation import check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
-           "RECIPE_GRPO", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
+           "RECIPE_GRPO", "RECIPE_SELECTOR", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
            "benchmark_start"]
 
 #: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
@@ -49,6 +49,16 @@ RECIPE_WARMUP_STEPS = 12000
 RECIPE_GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
                    minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
                    selector_every=5)
+
+#: The selector's update of the recipe, on top of RECIPE_GRPO's one token per group and
+#: update every 5 RL steps: sampling at temperature 1 and 5 Adam steps at lr 3e-4 on each
+#: update's records (GRPOConfig's defaults are the paper's: T=2, one step at 3e-3). Chosen
+#: by benchmarks/selector_learning.py (variant ``paper_t1_ep5``; benchmarks/RESULTS.md,
+#: "Selector learning"), where it closes more of the gap to the best token per layout than
+#: the paper's update. Pass as ``GRPOConfig(**RECIPE_GRPO, **RECIPE_SELECTOR, ...)``. The
+#: grids recorded before it (sample_efficiency, recap, k_ablation) ran the paper's update
+#: and keep it.
+RECIPE_SELECTOR = dict(selector_temperature=1.0, selector_lr=3e-4, selector_epochs=5)
 
 
 #: a benchmark scale's start settings that make it the recipe's own RL start (every task,

@@ -248,6 +248,7 @@ def _make_selector_trainer(config: GRPOConfig, actor, selector):
     selector.set_temperature(config.selector_temperature)
     selector.set_epsilon(config.selector_epsilon)
     return SelectorTrainer(selector, update_every=config.selector_every, lr=config.selector_lr,
+                           epochs=config.selector_epochs,
                            num_tasks=config.env.num_tasks,
                            baseline_decay=config.selector_baseline_decay,
                            entropy_coef=config.selector_entropy_coef,

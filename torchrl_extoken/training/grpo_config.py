@@ -106,6 +106,9 @@ class GRPOConfig:
     """tokens="selector": RL steps between selector updates (on the records since the last)"""
     selector_lr: float = 3e-3
     """tokens="selector": the selector's Adam learning rate"""
+    selector_epochs: int = 1
+    """tokens="selector": gradient steps of each selector update on its records (the
+    baseline moves once, on the first)"""
     selector_temperature: float = 2.0
     """tokens="selector": sampling temperature of the selector during RL"""
     selector_entropy_coef: float = 0.0
@@ -270,8 +273,10 @@ class GRPOConfig:
             if not self.selector_lr > 0 or not self.selector_temperature > 0:
                 raise ValueError(f"selector_lr and selector_temperature must be > 0, got "
                                  f"{self.selector_lr} and {self.selector_temperature}.")
-            if int(self.selector_every) < 1:
-                raise ValueError(f"selector_every must be >= 1, got {self.selector_every}.")
+            for name in ("selector_every", "selector_epochs"):
+                if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                    raise ValueError(f"{name} must be an integer >= 1, got "
+                                     f"{getattr(self, name)!r}.")
         if not self.noise_std > 0:
             raise ValueError(f"noise_std must be > 0, got {self.noise_std}.")
         if self.lr <= 0:
