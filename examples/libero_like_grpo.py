@@ -78,14 +78,24 @@ class Args:
     """GRPO learning rate"""
     noise_std: float = 0.1
     """std of the Gaussian rollout noise around the policy's mean action"""
-    token_assignment: str = "per_group"
-    """per_group or per_rollout"""
+    token_assignment: str = RECIPE_SELECTOR["token_assignment"]
+    """per_rollout (the recipe's: a group's rollouts compare tokens at the same state) or
+    per_group (the paper's)"""
     eval_init_states: int = 20
     """eval init states per task (the eval split holds 50, disjoint from train)"""
     periodic_eval_init_states: int = 5
     """eval init states per task of the evaluations during GRPO (the curves; the first
     ones of the eval split, a subset of the table's)"""
     out: str = "runs/libero_like_grpo"
+
+
+def selector_settings(token_assignment: str) -> dict:
+    """The recipe's selector training (RECIPE_SELECTOR) with the chosen token assignment:
+    the same-state baseline needs one token per rollout, one token per group the per-task
+    baseline."""
+    baseline = "state" if token_assignment == "per_rollout" else "task"
+    return {**RECIPE_SELECTOR, "token_assignment": token_assignment,
+            "selector_baseline": baseline}
 
 
 def parse_args() -> Args:
@@ -158,13 +168,11 @@ def main() -> None:
     for mode in modes:
         config = GRPOConfig(suite=args.suite, steps=args.rl_steps, rollouts_per_step=args.budget,
                             lr=args.lr, sampling="gaussian", noise_std=args.noise_std,
-                            token_assignment=args.token_assignment,
+                            **selector_settings(args.token_assignment),
                             eval_every=max(args.rl_steps // 2, 1),
                             eval_init_states=args.periodic_eval_init_states,
                             eval_decoding="mean", seed=args.seed, progress=progress,
-                            out=str(out / f"grpo_{mode}"),
-                            # the recipe's selector update (T=1, 5 steps at 3e-4 per update)
-                            **RECIPE_SELECTOR)
+                            out=str(out / f"grpo_{mode}"))
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
         ev = dict(n_init_states=args.eval_init_states, seed=args.seed, progress=progress)
         evals[f"{mode}: warm-up"] = evaluate(mode_policy(mode, run), args.suite, tokens=tokens,

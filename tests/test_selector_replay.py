@@ -54,3 +54,16 @@ def test_reinforce_replay_and_the_full_information_fit_learn_a_state_dependent_t
     assert again == run  # the same seed, the same replay
     fit = bench.full_information_fit(selector, obs, p, sampled, seed=0)
     assert fit["gap_closed"] > 0.5, fit
+
+
+def test_the_recipes_selector_training_is_the_measured_variant(load_benchmark):
+    from torchrl_extoken.recipes import RECIPE_GRPO, RECIPE_SELECTOR
+    from torchrl_extoken.training import GRPOConfig
+
+    bench = load_benchmark("selector_learning")
+    measured = {**bench.VARIANTS, **bench.EXTRA_VARIANTS}["rollout_state_t1_ep5_eps0.3"]
+    recipe = {**RECIPE_GRPO, **RECIPE_SELECTOR}
+    assert {k: recipe[k] for k in measured} == measured
+    GRPOConfig(tokens="selector", **recipe).validate()
+    # the replay replays the same variant
+    assert load_benchmark("selector_replay").VARIANTS["rollout_state_t1_ep5_eps0.3"] == measured
