@@ -121,6 +121,12 @@ EXTRA_VARIANTS = {
                                         selector_baseline="state", selector_temperature=1.0,
                                         selector_every=5, selector_lr=3e-4, selector_epochs=5,
                                         selector_epsilon=0.3),
+    # rollout_state_t1_ep5 with an entropy bonus instead of the floor (the entropy
+    # lever; the best of the offline replay's variants, run after the three above)
+    "rollout_state_t1_ep5_entropy": dict(token_assignment="per_rollout",
+                                         selector_baseline="state", selector_temperature=1.0,
+                                         selector_every=5, selector_lr=3e-4,
+                                         selector_epochs=5, selector_entropy_coef=0.05),
 }
 
 SCALES = {

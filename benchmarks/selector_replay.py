@@ -30,7 +30,7 @@ token on a layout is the reference's, not a fresh simulation.
 Usage::
 
     python benchmarks/selector_learning.py --reference   # first, once
-    python benchmarks/selector_replay.py                  # ~3 min on one core
+    python benchmarks/selector_replay.py                  # minutes on one core; resumable
     python benchmarks/make_results.py
 """
 
@@ -94,6 +94,13 @@ VARIANTS = {
                                          selector_baseline="state", selector_temperature=1.0,
                                          selector_every=5, selector_lr=3e-4,
                                          selector_epochs=5, selector_entropy_coef=0.05),
+    "rollout_state_t1_ep5_eps0.3_entropy": dict(
+        token_assignment="per_rollout", selector_baseline="state", selector_temperature=1.0,
+        selector_every=5, selector_lr=3e-4, selector_epochs=5, selector_epsilon=0.3,
+        selector_entropy_coef=0.05),
+    "rollout_state_t1_ep5_entropy0.1": dict(
+        token_assignment="per_rollout", selector_baseline="state", selector_temperature=1.0,
+        selector_every=5, selector_lr=3e-4, selector_epochs=5, selector_entropy_coef=0.1),
 }
 
 #: GRPOConfig's selector defaults (the fields a variant may leave out)
@@ -234,6 +241,8 @@ def main(argv=None):
                         "(default: results/selector_learning/small)")
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--variants", default=None, help="comma-separated (default: all)")
+    parser.add_argument("--force", action="store_true",
+                        help="replay every variant again (default: keep those in replay.json)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     out = Path(default_out(BENCHMARK, "small") if args.out is None else args.out)
@@ -253,12 +262,20 @@ def main(argv=None):
         raise ValueError(f"Unknown variant(s) {unknown}; expected some of {list(VARIANTS)}.")
     seeds = list(range(args.seeds))
     began = time.time()
-    record = {"protocol": {"seeds": seeds, "steps": s["steps"], "budget": s["budget"],
-                           "group_size": 8, "learn_score_split": "25/25 eval layouts per task",
-                           "outcomes": "Bernoulli(p_k(s)), p from reference.json's sampled "
-                                       "rollouts"},
-              "variants": {}}
+    protocol = {"seeds": seeds, "steps": s["steps"], "budget": s["budget"], "group_size": 8,
+                "learn_score_split": "25/25 eval layouts per task",
+                "outcomes": "Bernoulli(p_k(s)), p from reference.json's sampled rollouts"}
+    path = out / "replay.json"
+    record = {"protocol": protocol, "variants": {}, "wall_time": 0.0}
+    if path.exists() and not args.force:
+        # resumable: a variant already replayed with the same protocol and settings is kept
+        saved = json.loads(path.read_text())
+        if saved["protocol"] == protocol:
+            record = saved
     for name in names:
+        kept = record["variants"].get(name)
+        if kept is not None and kept["settings"] == VARIANTS[name]:
+            continue
         runs = [replay(selector, obs, p, sampled, VARIANTS[name], seed=sd, steps=s["steps"],
                        budget=s["budget"], group_size=8, eval_every=s["eval_every"])
                 for sd in seeds]
@@ -267,14 +284,18 @@ def main(argv=None):
         m = record["variants"][name]
         print(f"{name:32s} gap closed {m['gap_closed_mean']:+.2f} (se {m['gap_closed_se']:.2f}), "
               f"p_sel {m['p_sel_gain_mean']:+.3f}, worst dip {m['worst_dip']:+.3f}", flush=True)
-    fits = [full_information_fit(selector, obs, p, sampled, seed=sd) for sd in seeds]
-    record["full_information_fit"] = {**_summary(fits), "runs": fits,
-                                      "settings": {"steps": 200, "lr": 1e-3, "beta": 10.0}}
+        atomic_write_json(path, record)
+    if "full_information_fit" not in record:
+        fits = [full_information_fit(selector, obs, p, sampled, seed=sd) for sd in seeds]
+        record["full_information_fit"] = {**_summary(fits), "runs": fits,
+                                          "settings": {"steps": 200, "lr": 1e-3, "beta": 10.0}}
     print(f"full-information fit: gap closed "
           f"{record['full_information_fit']['gap_closed_mean']:+.2f}", flush=True)
-    record["wall_time"] = time.time() - began
-    atomic_write_json(out / "replay.json", record)
-    print(f"wrote {out / 'replay.json'}")
+    # the variants in VARIANTS order, whichever run replayed them
+    record["variants"] = {k: record["variants"][k] for k in VARIANTS if k in record["variants"]}
+    record["wall_time"] = record.get("wall_time", 0.0) + time.time() - began
+    atomic_write_json(path, record)
+    print(f"wrote {path}")
     return record
 
 
