@@ -57,6 +57,7 @@ import torch
 from torchrl_extoken.evaluation import evaluate
 from torchrl_extoken.recipes import (
     RECIPE_GRPO,
+    RECIPE_SELECTOR,
     Grid,
     add_cell_arguments,
     default_out,
@@ -306,10 +307,13 @@ def run_following(out: Path, scale: str = "small", progress: bool = False,
     if "before" not in record:
         record["before"] = following(copy.deepcopy(start.warmup.policies["extoken"]))
         atomic_write_json(path, record)
-    for assignment in ("per_group", "per_rollout"):
+    # per token assignment with the schedules of the first cells, then the recipe's
+    # selector training (RECIPE_SELECTOR: per-rollout tokens and its own update)
+    runs = {"per_group": VARIANTS["paper"], "per_rollout": VARIANTS["rollout_state"],
+            "recipe": {**RECIPE_SELECTOR, "selector_every": g["selector_every"]}}
+    for assignment, variant in runs.items():
         if assignment in record:
             continue
-        variant = VARIANTS["paper"] if assignment == "per_group" else VARIANTS["rollout_state"]
         config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["steps"],
                             rollouts_per_step=s["budget"], eval_every=0, eval_init_states=5,
                             seed=seed, tokens="selector", progress=progress,

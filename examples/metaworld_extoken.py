@@ -186,8 +186,8 @@ def main() -> None:
                             eval_init_states=args.periodic_eval_init_states,
                             eval_decoding="mean", seed=args.seed, progress=progress,
                             out=str(out / f"grpo_{mode}"),
-                            # the recipe's selector training: per-rollout tokens,
-                            # same-state baseline, T=1, 5 steps at 3e-4 per update
+                            # the recipe's selector training: per-rollout tokens, the
+                            # same-state baseline, T=1, an entropy bonus, 5 steps at 3e-4
                             **RECIPE_SELECTOR)
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
         for kind in ("greedy", "sampled"):

@@ -61,9 +61,9 @@ def test_the_recipes_selector_training_is_the_measured_variant(load_benchmark):
     from torchrl_extoken.training import GRPOConfig
 
     bench = load_benchmark("selector_learning")
-    measured = {**bench.VARIANTS, **bench.EXTRA_VARIANTS}["rollout_state_t1_ep5_eps0.3"]
+    measured = {**bench.VARIANTS, **bench.EXTRA_VARIANTS}["rollout_state_t1_ep5_entropy"]
     recipe = {**RECIPE_GRPO, **RECIPE_SELECTOR}
     assert {k: recipe[k] for k in measured} == measured
     GRPOConfig(tokens="selector", **recipe).validate()
     # the replay replays the same variant
-    assert load_benchmark("selector_replay").VARIANTS["rollout_state_t1_ep5_eps0.3"] == measured
+    assert load_benchmark("selector_replay").VARIANTS["rollout_state_t1_ep5_entropy"] == measured

@@ -53,17 +53,17 @@ RECIPE_GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, ep
 #: The token selector's training in the recipe, on top of RECIPE_GRPO (which keeps the
 #: paper's one token per group, for the grids recorded with it): one token per *rollout*,
 #: so a group's G rollouts compare tokens at the same initial state, the same-state
-#: (leave-one-out) baseline, sampling at temperature 1 with an epsilon-uniform floor of 0.3
-#: (every token keeps >= 0.1), and 5 Adam steps at lr 3e-4 per update (every 5 RL steps).
-#: GRPOConfig's defaults are the paper's: one token per group, the per-task baseline, T=2,
-#: one step at 3e-3. Chosen by benchmarks/selector_learning.py (variant
-#: ``rollout_state_t1_ep5_eps0.3``; benchmarks/RESULTS.md, "Selector learning"): of the
+#: (leave-one-out) baseline, sampling at temperature 1, an entropy bonus of 0.05 in the
+#: REINFORCE loss, and 5 Adam steps at lr 3e-4 per update (every 5 RL steps). GRPOConfig's
+#: defaults are the paper's: one token per group, the per-task baseline, T=2, no bonus, one
+#: step at 3e-3. Chosen by benchmarks/selector_learning.py (variant
+#: ``rollout_state_t1_ep5_entropy``; benchmarks/RESULTS.md, "Selector learning"): of the
 #: variants measured with 5 seeds it closes the most of the gap to the best token per
-#: layout, and no seed's greedy success fell below its start at any evaluation. Pass as
+#: layout, and no seed ends below its start. Pass as
 #: ``GRPOConfig(**{**RECIPE_GRPO, **RECIPE_SELECTOR}, ...)``. The grids recorded before it
 #: (sample_efficiency, recap, k_ablation) ran the paper's schedule.
 RECIPE_SELECTOR = dict(token_assignment="per_rollout", selector_baseline="state",
-                       selector_temperature=1.0, selector_epsilon=0.3, selector_lr=3e-4,
+                       selector_temperature=1.0, selector_entropy_coef=0.05, selector_lr=3e-4,
                        selector_epochs=5)
 
 
