@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -46,67 +47,53 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_extoken.recipes import default_out
-from torchrl_extoken.training import SelectorTrainer
+from torchrl_extoken.training import GRPOConfig, SelectorTrainer
 from torchrl_extoken.utils import atomic_write_json
+
+# the sibling benchmark defines the cells' variants and the start; the folder is not a
+# package, so it is imported from this file's folder
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import selector_learning  # noqa: E402
 
 BENCHMARK = "selector_learning"
 
+#: the cells' variants (selector_learning.py), which the replay also runs
+CELLS = {**selector_learning.VARIANTS, **selector_learning.EXTRA_VARIANTS}
+
+
+def _lever(**overrides) -> dict:
+    """A replay-only variant: rollout_state_every5 (per-rollout tokens, same-state
+    baseline, T=2, every 5 steps) with ``overrides``."""
+    return {**CELLS["rollout_state_every5"], **overrides}
+
+
 #: the replayed variants: GRPOConfig's selector fields (the missing ones at their
-#: defaults); the first ones are the cells' variants of selector_learning.py
+#: defaults); the cells' variants first, then levers one at a time (replay only)
 VARIANTS = {
-    "paper": dict(token_assignment="per_group", selector_baseline="task",
-                  selector_temperature=2.0, selector_every=5),
-    "t1_every1": dict(token_assignment="per_group", selector_baseline="task",
-                      selector_temperature=1.0, selector_every=1),
-    "rollout_state": dict(token_assignment="per_rollout", selector_baseline="state",
-                          selector_temperature=2.0, selector_every=1),
-    "rollout_state_every5": dict(token_assignment="per_rollout", selector_baseline="state",
-                                 selector_temperature=2.0, selector_every=5),
-    "rollout_state_t1_ep5": dict(token_assignment="per_rollout", selector_baseline="state",
-                                 selector_temperature=1.0, selector_every=5,
-                                 selector_lr=3e-4, selector_epochs=5),
-    "paper_t1_ep5": dict(token_assignment="per_group", selector_baseline="task",
-                         selector_temperature=1.0, selector_every=5, selector_lr=3e-4,
-                         selector_epochs=5),
-    # the levers one at a time, around rollout_state_every5
-    "rollout_state_lr3e-4": dict(token_assignment="per_rollout", selector_baseline="state",
-                                 selector_temperature=2.0, selector_every=5,
-                                 selector_lr=3e-4),
-    "rollout_state_lr3e-4_ep5": dict(token_assignment="per_rollout", selector_baseline="state",
-                                     selector_temperature=2.0, selector_every=5,
-                                     selector_lr=3e-4, selector_epochs=5),
-    "rollout_state_lr3e-4_ep10": dict(token_assignment="per_rollout",
-                                      selector_baseline="state", selector_temperature=2.0,
-                                      selector_every=5, selector_lr=3e-4, selector_epochs=10),
-    "rollout_state_ep10": dict(token_assignment="per_rollout", selector_baseline="state",
-                               selector_temperature=2.0, selector_every=5, selector_epochs=10),
-    "rollout_state_t1_ep5_lr1e-3": dict(token_assignment="per_rollout",
-                                        selector_baseline="state", selector_temperature=1.0,
-                                        selector_every=5, selector_lr=1e-3, selector_epochs=5),
-    "rollout_state_t4_ep5": dict(token_assignment="per_rollout", selector_baseline="state",
-                                 selector_temperature=4.0, selector_every=5,
-                                 selector_lr=3e-4, selector_epochs=5),
-    "rollout_state_t1_ep5_eps0.3": dict(token_assignment="per_rollout",
-                                        selector_baseline="state", selector_temperature=1.0,
-                                        selector_every=5, selector_lr=3e-4, selector_epochs=5,
-                                        selector_epsilon=0.3),
-    "rollout_state_t1_ep5_entropy": dict(token_assignment="per_rollout",
-                                         selector_baseline="state", selector_temperature=1.0,
-                                         selector_every=5, selector_lr=3e-4,
-                                         selector_epochs=5, selector_entropy_coef=0.05),
-    "rollout_state_t1_ep5_eps0.3_entropy": dict(
-        token_assignment="per_rollout", selector_baseline="state", selector_temperature=1.0,
-        selector_every=5, selector_lr=3e-4, selector_epochs=5, selector_epsilon=0.3,
-        selector_entropy_coef=0.05),
-    "rollout_state_t1_ep5_entropy0.1": dict(
-        token_assignment="per_rollout", selector_baseline="state", selector_temperature=1.0,
-        selector_every=5, selector_lr=3e-4, selector_epochs=5, selector_entropy_coef=0.1),
+    **{name: CELLS[name] for name in ("paper", "t1_every1", "rollout_state",
+                                      "rollout_state_every5", "rollout_state_t1_ep5",
+                                      "paper_t1_ep5")},
+    "rollout_state_lr3e-4": _lever(selector_lr=3e-4),
+    "rollout_state_lr3e-4_ep5": _lever(selector_lr=3e-4, selector_epochs=5),
+    "rollout_state_lr3e-4_ep10": _lever(selector_lr=3e-4, selector_epochs=10),
+    "rollout_state_ep10": _lever(selector_epochs=10),
+    "rollout_state_t1_ep5_lr1e-3": _lever(selector_temperature=1.0, selector_lr=1e-3,
+                                          selector_epochs=5),
+    "rollout_state_t4_ep5": _lever(selector_temperature=4.0, selector_lr=3e-4,
+                                   selector_epochs=5),
+    **{name: CELLS[name] for name in ("rollout_state_t1_ep5_eps0.3",
+                                      "rollout_state_t1_ep5_entropy")},
+    "rollout_state_t1_ep5_eps0.3_entropy": {**CELLS["rollout_state_t1_ep5_eps0.3"],
+                                            "selector_entropy_coef": 0.05},
+    "rollout_state_t1_ep5_entropy0.1": {**CELLS["rollout_state_t1_ep5_entropy"],
+                                        "selector_entropy_coef": 0.1},
 }
 
 #: GRPOConfig's selector defaults (the fields a variant may leave out)
-DEFAULTS = dict(token_assignment="per_group", selector_baseline="task", selector_temperature=2.0,
-                selector_every=5, selector_lr=3e-3, selector_epochs=1, selector_epsilon=0.0,
-                selector_entropy_coef=0.0, selector_baseline_decay=0.9)
+DEFAULTS = {name: getattr(GRPOConfig(), name) for name in (
+    "token_assignment", "selector_baseline", "selector_temperature", "selector_every",
+    "selector_lr", "selector_epochs", "selector_epsilon", "selector_entropy_coef",
+    "selector_baseline_decay")}
 
 
 def eval_observations(tasks: int, init_states: int) -> TensorDict:
@@ -247,15 +234,13 @@ def main(argv=None):
     torch.set_num_threads(1)
     out = Path(default_out(BENCHMARK, "small") if args.out is None else args.out)
     ref = json.loads((out / "reference.json").read_text())
-    from selector_learning import SCALES, load_start
-
-    s = SCALES["small"]
+    s = selector_learning.SCALES["small"]
     sampled = torch.tensor(ref["sampled"]).float()  # [rollouts, K, tasks, init states]
     n_rollouts, n_tokens, n_tasks, n_init = sampled.shape
     sampled = sampled.permute(0, 2, 3, 1).reshape(n_rollouts, n_tasks * n_init, n_tokens)
     p = sampled.mean(0)
     obs = eval_observations(n_tasks, n_init)
-    selector = load_start().selector
+    selector = selector_learning.load_start().selector
     names = list(VARIANTS) if args.variants is None else args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
