@@ -77,8 +77,11 @@ class BinnedChunkDistribution(D.Distribution):
             decoding that evaluation deploys and shrinks to it as ``noise_std -> 0``;
             its gradient moves the expected bin value (through the softmax) towards
             the chunks that succeeded. Behaviour cloning should keep ``"bins"``.
-        noise_std (float): the Normal's standard deviation with ``sampling="gaussian"``,
-            in action units (the box is ``[low, high]``). Defaults to ``0.1``.
+        noise_std (float or torch.Tensor): the Normal's standard deviation with
+            ``sampling="gaussian"``, in action units (the box is ``[low, high]``); a tensor
+            broadcast against ``[*batch, H, action_dim]`` is a learned std
+            (:meth:`~torchrl_extoken.modules.ExTokenPolicyNet.add_learned_noise`). Defaults
+            to ``0.1``.
 
     Examples:
         >>> import torch
@@ -104,14 +107,20 @@ class BinnedChunkDistribution(D.Distribution):
         log_prob_level: str = "chunk",
         decoding: str = "argmax",
         sampling: str = "bins",
-        noise_std: float = 0.1,
+        noise_std: float | torch.Tensor = 0.1,
     ) -> None:
         self.log_prob_level = _check_choice("log_prob_level", log_prob_level, LOG_PROB_LEVELS)
         self.decoding = _check_choice("decoding", decoding, DECODINGS)
         self.sampling = _check_choice("sampling", sampling, SAMPLINGS)
-        if not noise_std > 0:
-            raise ValueError(f"noise_std must be > 0, got {noise_std}.")
-        self.noise_std = float(noise_std)
+        if isinstance(noise_std, torch.Tensor):
+            if not bool((noise_std > 0).all()):
+                raise ValueError(f"noise_std must be > 0, got a tensor with minimum "
+                                 f"{float(noise_std.min())}.")
+            self.noise_std = noise_std
+        else:
+            if not noise_std > 0:
+                raise ValueError(f"noise_std must be > 0, got {noise_std}.")
+            self.noise_std = float(noise_std)
         if logits.ndim < 3:
             raise ValueError(
                 "BinnedChunkDistribution expects logits of shape [*batch, H, action_dim, n_bins], "
@@ -156,6 +165,8 @@ class BinnedChunkDistribution(D.Distribution):
 
     def _normal(self) -> D.Normal:
         mean = self.mean
+        if isinstance(self.noise_std, torch.Tensor):
+            return D.Normal(mean, self.noise_std.to(mean.dtype).expand_as(mean))
         return D.Normal(mean, torch.full_like(mean, self.noise_std))
 
     def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:

@@ -117,6 +117,10 @@ class ExTokenActor(ProbabilisticActor):
             dist_kwargs = {"tokenizer": net.tokenizer, "temperature": temperature,
                            "log_prob_level": log_prob_level, "decoding": decoding,
                            "sampling": sampling, "noise_std": noise_std}
+            if net.learned_noise:
+                # the std is the network's output, read like the logits
+                in_keys["noise_std"] = keys.noise_std
+                del dist_kwargs["noise_std"]
         else:
             if temperature != 1.0:
                 raise ValueError(
@@ -228,12 +232,55 @@ class ExTokenActor(ProbabilisticActor):
                 kwargs["sampling"] = sampling
             self.sampling = sampling
         if noise_std is not None:
+            if self.learned_noise:
+                raise ValueError(f"noise_std={noise_std} fixes the rollout std, but this actor "
+                                 "learns it (with_learned_noise()): build it without.")
             if not float(noise_std) > 0:
                 raise ValueError(f"noise_std must be > 0, got {noise_std}.")
             if binned:
                 kwargs["noise_std"] = float(noise_std)
             self.noise_std = float(noise_std)
         return self
+
+    @property
+    def learned_noise(self) -> bool:
+        """Whether the Gaussian rollouts' std is learned (:meth:`with_learned_noise`)."""
+        return self.net.learned_noise
+
+    @property
+    def noise_bounds(self) -> tuple[float, float] | None:
+        """The learned std's ``(low, high)``, or ``None`` when the std is fixed."""
+        return self.net.noise_bounds
+
+    def with_learned_noise(self, init: float | None = None,
+                           bounds: tuple[float, float] = (0.01, 0.2)) -> ExTokenActor:
+        """A copy of this actor whose Gaussian rollout std is a learned, bounded parameter.
+
+        See :meth:`ExTokenPolicyNet.add_learned_noise`: one std per action dimension,
+        starting at ``init`` (default: this actor's ``noise_std``), so the copy samples
+        from exactly this actor's distribution until RL trains it. This actor is left
+        untouched; use ``sampling="gaussian"`` for the std to matter.
+
+        Args:
+            init (float, optional): the starting std.
+            bounds (tuple of float): ``(low, high)``. Defaults to ``(0.01, 0.2)`` (DPPO's).
+
+        Returns:
+            a new :class:`ExTokenActor`.
+
+        Example:
+            >>> actor = ExTokenActor(instruction="none", seed=0, sampling="gaussian")
+            >>> learned = actor.with_learned_noise(bounds=(0.01, 0.2))
+            >>> learned.learned_noise, [round(v, 4) for v in learned.net.noise_std_value().tolist()]
+            (True, [0.1, 0.1, 0.1, 0.1])
+        """
+        net = copy.deepcopy(self.net).add_learned_noise(
+            self.noise_std if init is None else init, bounds)
+        return type(self)(net, action_key=self.action_key, temperature=self.temperature,
+                          log_prob_level=self.log_prob_level, decoding=self.decoding,
+                          sampling=self.sampling, noise_std=self.noise_std,
+                          default_interaction_type=self.default_interaction_type,
+                          return_dist_params=self.return_dist_params)
 
     @property
     def net(self) -> ExTokenPolicyNet:

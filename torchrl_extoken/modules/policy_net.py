@@ -12,6 +12,7 @@ sequence (or of the concatenation) is absent, nothing else changes.
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -174,6 +175,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         logits: NestedKey = ("vla_action", "logits")
         loc: NestedKey = ("vla_action", "loc")
         scale: NestedKey = ("vla_action", "scale")
+        noise_std: NestedKey = ("vla_action", "noise_std")
 
     def __init__(
         self,
@@ -267,6 +269,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                 torch.manual_seed(seed)
             self._build(num_layers=num_layers, num_heads=num_heads, text_buckets=text_buckets)
         self.advantage_embedding = None
+        self.noise_logit = None
+        self.noise_bounds: tuple[float, float] | None = None
         self.fixed_advantage: int | str | None = ADVANTAGE_FROM_INPUT
         if advantage_input:
             self.add_advantage_input()
@@ -377,6 +381,61 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             in_keys.append(k.advantage)
         self.in_keys = in_keys
         self.out_keys = [k.logits] if self.action_head == "bins" else [k.loc, k.scale]
+        if self.learned_noise:
+            self.out_keys.append(k.noise_std)
+
+    @property
+    def learned_noise(self) -> bool:
+        """Whether the Gaussian rollouts' std is a learned parameter (:meth:`add_learned_noise`)."""
+        return self.noise_logit is not None
+
+    def add_learned_noise(self, init: float = 0.1, bounds: tuple[float, float] = (0.01, 0.2)
+                          ) -> ExTokenPolicyNet:
+        """Makes the std of the Gaussian rollouts a learned, bounded parameter, in place.
+
+        One state-independent value per action dimension (ResiP's log-std; DPPO's
+        bounds), ``std = low + (high - low) * sigmoid(theta)``: smooth inside the bounds, so
+        that GRPO can narrow the exploration where precision pays (a grasp, a stack) and
+        widen it elsewhere, and never leave ``[low, high]``. It starts at ``init``, so the
+        distribution is the fixed-std one until RL moves it. The network then also writes
+        ``("vla_action", "noise_std")`` ``[*batch, H, action_dim]``. Bins head only.
+
+        Args:
+            init (float): the starting std, strictly inside ``bounds``. Defaults to ``0.1``.
+            bounds (tuple of float): ``(low, high)``, ``0 < low < high``. Defaults to
+                ``(0.01, 0.2)``.
+
+        Returns:
+            ``self``.
+
+        Example:
+            >>> net = ExTokenPolicyNet(instruction="none").add_learned_noise(0.1, (0.01, 0.2))
+            >>> round(float(net.noise_std_value()[0]), 6), net.out_keys[-1]
+            (0.1, ('vla_action', 'noise_std'))
+        """
+        if self.action_head != "bins":
+            raise ValueError("add_learned_noise() learns the std of the bins head's Gaussian "
+                             f"rollouts; this network has action_head={self.action_head!r}.")
+        if self.learned_noise:
+            raise ValueError("This network already learns its rollout std.")
+        low, high = (float(b) for b in bounds)
+        if not (0 < low < high) or not math.isfinite(high):
+            raise ValueError(f"bounds must be (low, high) with 0 < low < high < inf, got {bounds!r}.")
+        if not low < float(init) < high:
+            raise ValueError(f"init must lie strictly inside bounds {bounds!r}, got {init!r}.")
+        frac = (float(init) - low) / (high - low)
+        self.noise_bounds = (low, high)
+        self.noise_logit = nn.Parameter(torch.full((self.action_dim,), math.log(frac / (1 - frac)),
+                                                   device=self.head.weight.device))
+        self._update_keys()
+        return self
+
+    def noise_std_value(self) -> torch.Tensor:
+        """The learned rollout std ``[action_dim]`` (see :meth:`add_learned_noise`)."""
+        if not self.learned_noise:
+            raise ValueError("This network's rollout std is not learned (add_learned_noise()).")
+        low, high = self.noise_bounds
+        return low + (high - low) * torch.sigmoid(self.noise_logit)
 
     @property
     def advantage_input(self) -> bool:
@@ -582,6 +641,9 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         if self.action_head == "bins":
             logits = out.reshape(*batch_shape, self.chunk_size, self.action_dim, self.num_bins)
             tensordict.set(self._tensor_keys.logits, logits)
+            if self.learned_noise:
+                std = self.noise_std_value().expand(*batch_shape, self.chunk_size, self.action_dim)
+                tensordict.set(self._tensor_keys.noise_std, std)
         else:
             out = out.reshape(*batch_shape, self.chunk_size, self.action_dim, 2)
             loc, scale = self._normal_params(out.movedim(-1, -2).flatten(-2, -1))

@@ -36,6 +36,7 @@ from .factories import (
 from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
 from .rl import (
     RECIPE_GRPO,
+    RECIPE_GRPO_V1,
     RECIPE_K,
     RECIPE_SELECTOR,
     RECIPE_START,
@@ -63,6 +64,7 @@ __all__ = [
     "prepare_rl",
     "RLStart",
     "RECIPE_GRPO",
+    "RECIPE_GRPO_V1",
     "RECIPE_K",
     "RECIPE_SELECTOR",
     "RECIPE_START",

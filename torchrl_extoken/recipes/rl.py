@@ -32,7 +32,7 @@ from ..validation import check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
-           "RECIPE_GRPO", "RECIPE_SELECTOR", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
+           "RECIPE_GRPO", "RECIPE_GRPO_V1", "RECIPE_SELECTOR", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
            "benchmark_start"]
 
 #: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
@@ -42,13 +42,19 @@ RECIPE_K = 3
 #: tokens are followed >= 0.79 on every suite (results/token_following/k3_12k_check.md)
 RECIPE_WARMUP_STEPS = 12000
 
-#: The GRPO settings the recipe's benchmarks share (every mode alike): G = 8, Gaussian
-#: rollouts of std 0.1 around the expected bin value at lr 3e-5, 4 epochs of 256-decision
-#: minibatches, greedy evaluation with the expected value, one token per group, and the
-#: selector updated every 5 steps. Pass as ``GRPOConfig(**RECIPE_GRPO, ...)``.
-RECIPE_GRPO = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
-                   minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
-                   selector_every=5)
+#: The GRPO settings of the grids recorded before "RL that climbs" (#31), frozen so that
+#: their cells still resume (sample_efficiency, recap, k_ablation, selector_learning):
+#: G = 8, Gaussian rollouts of std 0.1 around the expected bin value at lr 3e-5, 4 epochs
+#: of 256-decision minibatches, greedy evaluation with the expected value, one token per
+#: group, and the selector updated every 5 steps.
+RECIPE_GRPO_V1 = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
+                      minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
+                      selector_every=5)
+
+#: The GRPO settings the recipe's benchmarks share (every mode alike). Pass as
+#: ``GRPOConfig(**RECIPE_GRPO, ...)``. benchmarks/rl_climb.py decides, by the rule written
+#: in its docstring, whether a lever replaces these; until then they are RECIPE_GRPO_V1.
+RECIPE_GRPO = dict(RECIPE_GRPO_V1)
 
 #: The token selector's training in the recipe, on top of RECIPE_GRPO (which keeps the
 #: paper's one token per group, for the grids recorded with it): one token per *rollout*,
@@ -227,6 +233,9 @@ def run_mode(
     """
     actor = mode_policy(mode, warmup)
     config = dataclasses.replace(config, **MODE_SETTINGS[mode])
+    if config.noise_std_bounds is not None:
+        # the learned rollout std starts at the fixed one: the first step's ratio stays 1
+        actor = actor.with_learned_noise(config.noise_std, tuple(config.noise_std_bounds))
     trained_selector = None
     if MODES[mode] == "selector":
         if selector is None:

@@ -191,11 +191,13 @@ def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
 
 
 def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
-                selector_trainer=None):
+                selector_trainer=None, planner=None):
     extra = {"history": history, "evals": evals, "wall": wall,
              "config": config_record(config)}
     if selector_trainer is not None:
         extra["selector_trainer"] = selector_trainer.state_dict()
+    if planner is not None:
+        extra["planner"] = planner.state_dict()
     save_checkpoint(path, step=step, modules={"policy": actor}, optimizers={"optimizer": optim},
                     extra=extra)
 
@@ -206,7 +208,8 @@ def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trai
     ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
     if selector_trainer is not None:
         selector_trainer.load_state_dict(ckpt.extra["selector_trainer"])
-    return ckpt.step, ckpt.extra["history"], ckpt.extra["evals"], ckpt.extra["wall"]
+    return (ckpt.step, ckpt.extra["history"], ckpt.extra["evals"], ckpt.extra["wall"],
+            ckpt.extra.get("planner"))
 
 
 def check_same_run(path, saved: dict, config: GRPOConfig) -> None:
@@ -380,10 +383,10 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     out = None if config.out is None else Path(config.out)
     ckpt = None if out is None else out / "checkpoint.pt"
     history, evals, wall = [], [], {"collect": 0.0, "update": 0.0, "eval": 0.0}
-    start = 0
+    start, planner_state = 0, None
     if ckpt is not None and config.resume and ckpt.exists():
-        start, history, evals, wall = _load_checkpoint(ckpt, actor, optim, config,
-                                                       selector_trainer)
+        start, history, evals, wall, planner_state = _load_checkpoint(
+            ckpt, actor, optim, config, selector_trainer)
     logger = _make_logger(config)
     interactions = history[-1]["charts/interactions"] if history else 0
 
@@ -395,6 +398,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
 
     collection = _collection_config(config)
     planner, plan = _make_planner(collection, actor, selector)
+    if planner is not None and planner_state is not None:
+        planner.load_state_dict(planner_state)
     collector, env = make_grpo_collector(collection, actor, selector=selector, plan=plan)
     chunk, token_key = _interface(actor).chunk_size, _interface(actor).token_key
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
@@ -422,6 +427,11 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 summary = trajectory_summary(batch)
                 interactions += int(summary["env_steps"].sum())
                 row["train/success"] = float(summary["success"].mean())
+                row.update(_per_task_success(summary, config))
+                if config.skip_solved:
+                    row["train/starts_solved"] = planner.record(
+                        summary["task"], summary["init"], summary["success"])
+                    row["train/starts_marked"] = len(planner.solved)
                 row["charts/env_decisions"] = int(batch.numel())
                 row["charts/interactions"] = int(interactions)
                 if rollout_filter is not None:
@@ -447,6 +457,10 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 else:
                     row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
                     row["train/skipped"] = 0
+                    if config.adaptive_lr:
+                        _adapt_lr(optim, config, row["losses/approx_kl"])
+                    if getattr(actor, "learned_noise", False):
+                        row["train/noise_std"] = float(actor.net.noise_std_value().detach().mean())
                 if selector_trainer is not None:
                     row.update(_selector_step(selector_trainer, batch, step, token_key))
                 row["time/update"] = time.perf_counter() - t0
@@ -471,7 +485,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 if ckpt is not None and ((step + 1) % config.checkpoint_every == 0
                                          or step + 1 == config.steps):
                     _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config,
-                                selector_trainer)
+                                selector_trainer, planner)
     finally:
         close_collection(collector, watchdog, planner, plan)
     result = GRPOResult(history, evals, config, wall)
@@ -572,9 +586,32 @@ def _configure_actor(actor, config: GRPOConfig) -> None:
     if not hasattr(actor, "set_distribution"):
         raise TypeError(f"train_grpo needs an ExTokenActor-like actor with set_distribution(); "
                         f"got {type(actor).__name__}.")
+    learned = bool(getattr(actor, "learned_noise", False))
+    if config.noise_std_bounds is not None:
+        bounds = tuple(float(b) for b in config.noise_std_bounds)
+        if not learned or tuple(actor.noise_bounds) != bounds:
+            raise ValueError(
+                f"noise_std_bounds={bounds} learns the rollout std, but the actor "
+                + ("learns it within " + str(tuple(actor.noise_bounds)) if learned
+                   else "has a fixed one")
+                + f": pass actor.with_learned_noise({config.noise_std}, {bounds}) (run_mode "
+                "does this).")
+    elif learned:
+        raise ValueError(f"The actor learns its rollout std (bounds {actor.noise_bounds}), but "
+                         "config.noise_std_bounds is None: set it to those bounds.")
     actor.set_distribution(temperature=config.temperature,
-                           log_prob_level=config.log_prob_level,
-                           sampling=config.sampling, noise_std=config.noise_std)
+                           log_prob_level=config.log_prob_level, sampling=config.sampling,
+                           noise_std=None if learned else config.noise_std)
+
+
+def _per_task_success(summary: dict, config: GRPOConfig) -> dict:
+    """``train/success/<task name>``: the step's sampled success per task it collected."""
+    names = config.env.task_names
+    row = {}
+    for task in summary["task"].unique().tolist():
+        mask = summary["task"] == task
+        row[f"train/success/{names[int(task)]}"] = float(summary["success"][mask].mean())
+    return row
 
 
 def _kept_groups(rb) -> int:
@@ -607,11 +644,16 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
     """
     n = len(rb)
     per_epoch = math.ceil(n / config.minibatch_size)
-    stats = {"clip": [], "kl": [], "ent": [], "ref_kl": []}
+    stats = {"clip": [], "kl": [], "ent": [], "ref_kl": [], "grad_norm": []}
     ratio_first = None
+    steps_done = 0
     for it in range(config.epochs * per_epoch):
         mb = rb.sample()
         out = loss_module(mb)
+        if config.target_kl is not None and it > 0 and \
+                float(out["kl_approx"]) > 1.5 * config.target_kl:
+            # KL control (Stable-Baselines3): the policy has moved far enough this step
+            break
         loss = out["loss_objective"] + out.get("loss_entropy", 0.0)
         if kl_term is not None:
             ref_kl = kl_term(mb)
@@ -626,9 +668,12 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
                 ratio_first = _mean_ratio(loss_module, mb)
         optim.zero_grad(set_to_none=True)
         loss.backward()
-        if config.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+        # the norm before clipping: how far the clip scales the step (inf: no clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(
+            params, math.inf if config.max_grad_norm is None else config.max_grad_norm)
         optim.step()
+        stats["grad_norm"].append(float(grad_norm))
+        steps_done += 1
         stats["clip"].append(float(out["clip_fraction"]))
         stats["kl"].append(float(out["kl_approx"]))
         stats["ent"].append(float(out["entropy"]))
@@ -636,11 +681,27 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
            "losses/approx_kl": float(np.mean(stats["kl"])),
            "losses/entropy": float(np.mean(stats["ent"])),
            "losses/ratio_first": ratio_first,
+           "losses/grad_norm": float(np.mean(stats["grad_norm"])),
            "train/decisions_kept": n,
-           "train/optim_steps": config.epochs * per_epoch}
+           "train/optim_steps": steps_done}
     if stats["ref_kl"]:
         row["losses/ref_kl"] = float(np.mean(stats["ref_kl"]))
     return row
+
+
+#: adaptive_lr's factor and its range around config.lr
+_LR_FACTOR, _LR_RANGE = 1.5, 10.0
+
+
+def _adapt_lr(optim, config: GRPOConfig, kl: float) -> None:
+    """RSL-RL's adaptive schedule: the step's KL against ``config.target_kl`` sets the next lr."""
+    lr = optim.param_groups[0]["lr"]
+    if kl > 2 * config.target_kl:
+        lr = max(lr / _LR_FACTOR, config.lr / _LR_RANGE)
+    elif kl < config.target_kl / 2:
+        lr = min(lr * _LR_FACTOR, config.lr * _LR_RANGE)
+    for group in optim.param_groups:
+        group["lr"] = lr
 
 
 def _mean_ratio(loss_module, mb) -> float:

@@ -93,7 +93,7 @@ def make_grpo_env(config: GRPOConfig, policy, *, num_envs: int | None = None,
     n = config.rollouts_per_step if num_envs is None else int(num_envs)
     iface = _interface(policy)
     base = config.env.make(
-        n, tasks=config.tasks, split="train", group_repeats=config.group_size,
+        n, tasks=config.tasks, split=config.train_split, group_repeats=config.group_size,
         group_id_offset=group_id_offset, instruction_key=iface.instruction_key,
         n_init_states=config.train_init_states)
     # counts env steps, not decisions: an episode stops inside its last chunk
@@ -313,9 +313,9 @@ def trajectory_summary(batch, group_key="group_id") -> dict:
 
     Returns:
         a dict of tensors: ``success`` ``[n]`` (float), ``decisions`` ``[n]`` (int),
-        ``group`` ``[n]`` (int), ``task`` ``[n]`` (int), and ``env_steps`` ``[n]`` when
-        the batch counts env steps (``("next", "env_steps")``, as :func:`make_grpo_env`
-        writes).
+        ``group`` ``[n]`` (int), ``task`` ``[n]`` (int), ``init`` ``[n]`` when the batch
+        has ``"init_id"``, and ``env_steps`` ``[n]`` when the batch counts env steps
+        (``("next", "env_steps")``, as :func:`make_grpo_env` writes).
 
     Examples:
         >>> import torch
@@ -344,6 +344,9 @@ def trajectory_summary(batch, group_key="group_id") -> dict:
         "group": batch.get(group_key).reshape(-1)[starts],
         "task": batch.get("task_id").reshape(-1)[starts],
     }
+    init = batch.get("init_id", None)
+    if init is not None:
+        out["init"] = init.reshape(-1)[starts]
     steps = batch.get(("next", ENV_STEPS_KEY), None)
     if steps is not None:
         out["env_steps"] = steps.reshape(-1)[ends]

@@ -38,6 +38,10 @@ class GRPOConfig:
     """task ids to train and evaluate on (default: every task of the suite)"""
     train_init_states: int | None = None
     """train on the first n train init states of each task (default: all 50)"""
+    train_split: str = "train"
+    """the init states RL trains on: "train" (the held-out protocol: evaluation runs on
+    the disjoint eval split) or "eval" (the peer protocol of SimpleVLA-RL and RIPT-VLA:
+    train on the very eval init states that are reported; label such numbers so)"""
     group_size: int = 8
     """G, rollouts per initial state (the peers' 8)"""
     rollouts_per_step: int = 128
@@ -58,7 +62,13 @@ class GRPOConfig:
     the expected bin value, i.e. centred on the "mean" decoding that evaluation deploys)
     or "bins" (the categoricals themselves, the peers' token sampling)"""
     noise_std: float = 0.1
-    """std of the "gaussian" rollout distribution, in action units of the [-1, 1] box"""
+    """std of the "gaussian" rollout distribution, in action units of the [-1, 1] box
+    (with noise_std_bounds: its starting value)"""
+    noise_std_bounds: tuple[float, float] | None = None
+    """(low, high): learn the "gaussian" rollout std, one state-independent value per
+    action dimension kept inside the bounds (DPPO: (0.01, 0.2)); the actor must carry it
+    (actor.with_learned_noise(noise_std, noise_std_bounds); run_mode does this). None:
+    the std stays noise_std"""
     log_prob_level: str = "element"
     """"element": one PPO ratio per action token (SimpleVLA-RL); "chunk": one per decision"""
     lr: float = 3e-5
@@ -66,6 +76,13 @@ class GRPOConfig:
     gaussian rollouts near 0.01 (1e-4 reached 0.07-0.5 and fell; "bins" suits 1e-4)"""
     anneal_lr: bool = False
     """decay the learning rate linearly to 0 at the last step (CleanRL's anneal_lr)"""
+    target_kl: float | None = None
+    """KL control: a step's epochs stop at the first minibatch whose approximate KL
+    exceeds 1.5 x target_kl (Stable-Baselines3's rule); None: every epoch runs"""
+    adaptive_lr: bool = False
+    """with target_kl: after each step the learning rate is divided by 1.5 when the step's
+    mean approximate KL exceeded 2 x target_kl and multiplied by 1.5 when it stayed under
+    target_kl / 2 (RSL-RL's adaptive schedule), within [lr / 10, 10 x lr]"""
     epochs: int = 4
     """PPO passes over each step's kept decisions"""
     minibatch_size: int = 256
@@ -80,6 +97,11 @@ class GRPOConfig:
     """weight of KL(pi || warm-up policy) (the peers use none)"""
     keep_return_bounds: tuple[float, float] | None = (0.1, 0.9)
     """dynamic sampling: keep groups whose mean success is inside (low, high)"""
+    skip_solved: int = 0
+    """dynamic init-state sampling (RIPT-VLA): a train init state whose last group all
+    succeeded is passed over by the next skip_solved draws that land on it, then
+    re-admitted (RIPT-VLA: 3), so the budget goes to states not yet solved; 0: off.
+    The trainer then plans every start (plans_every_start)"""
     tokens: str | None = None
     """None: plain GRPO (mode grpo); "uniform": a uniform exploration token per group
     (mode uniform); "selector": the token selector's draw per group, trained by
@@ -189,7 +211,7 @@ class GRPOConfig:
         plan). Only with ``token_draw="planned"``."""
         if self.token_draw != "planned":
             return False
-        return self.tokens is not None or not self.env.selects_tasks
+        return self.tokens is not None or not self.env.selects_tasks or self.skip_solved > 0
 
     @property
     def groups_per_step(self) -> int:
@@ -238,6 +260,31 @@ class GRPOConfig:
                              f"{self.train_init_states}.")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}.")
+        if self.train_split not in ("train", "eval"):
+            raise ValueError(f"train_split must be 'train' (held-out protocol) or 'eval' (peer "
+                             f"protocol), got {self.train_split!r}.")
+        if self.noise_std_bounds is not None:
+            low, high = (float(b) for b in self.noise_std_bounds)
+            if not 0 < low < float(self.noise_std) < high:
+                raise ValueError(f"noise_std_bounds must be (low, high) with 0 < low < noise_std "
+                                 f"({self.noise_std}) < high, got {self.noise_std_bounds!r}.")
+            if self.sampling != "gaussian":
+                raise ValueError("noise_std_bounds learns the std of the Gaussian rollouts: it "
+                                 f"needs sampling='gaussian', got {self.sampling!r}.")
+        if self.target_kl is not None and not self.target_kl > 0:
+            raise ValueError(f"target_kl must be > 0 or None, got {self.target_kl!r}.")
+        if self.adaptive_lr and self.target_kl is None:
+            raise ValueError("adaptive_lr=True adapts the learning rate to target_kl: set "
+                             "target_kl (e.g. 0.01), or adaptive_lr=False.")
+        if self.adaptive_lr and self.anneal_lr:
+            raise ValueError("adaptive_lr and anneal_lr both set the learning rate every step: "
+                             "choose one.")
+        if int(self.skip_solved) != self.skip_solved or self.skip_solved < 0:
+            raise ValueError(f"skip_solved must be an integer >= 0 (0: off), got "
+                             f"{self.skip_solved!r}.")
+        if self.skip_solved and self.token_draw != "planned":
+            raise ValueError("skip_solved plans the starts in the trainer: it needs "
+                             "token_draw='planned'.")
         if self.token_draw not in TOKEN_DRAWS:
             raise ValueError(f"token_draw must be one of {list(TOKEN_DRAWS)}, got "
                              f"{self.token_draw!r}.")

@@ -397,6 +397,13 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
         ...                      selector, demos=demos, demo_tokens=book)  # doctest: +SKIP
     """
     config.validate()
+    grpo_only = {"skip_solved": 0, "target_kl": None, "adaptive_lr": False,
+                 "noise_std_bounds": None}
+    for name, off in grpo_only.items():
+        if getattr(config, name) != off:
+            raise ValueError(f"{name}={getattr(config, name)!r} is a GRPO update setting that "
+                             f"train_recap does not use (its policy update is SFT): leave it "
+                             f"at {off!r}.")
     _check_actor(actor, config)
     if demos is not None and config.tokens is not None and demo_tokens is None:
         raise ValueError(f"tokens={config.tokens!r}: the demos need their tokens "

@@ -128,8 +128,72 @@ class StepPlanner:
         self.n_init_states = int(config.train_init_states or spec.n_init_states)
         # one sub-env per group: the initial observations the selector reads (only it)
         self.env = None if config.tokens != "selector" else spec.make(
-            self.groups, tasks=config.tasks, split="train", instruction_key=instruction_key,
+            self.groups, tasks=config.tasks, split=config.train_split,
+            instruction_key=instruction_key,
             n_init_states=config.train_init_states)
+
+        #: skip_solved: (task, init) -> times passed over since it was marked solved
+        self.solved: dict[tuple[int, int], int] = {}
+
+    def _draw_starts(self, rng) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each group's (task, init state): uniform, or uniform over the unsolved ones."""
+        skip = int(getattr(self.config, "skip_solved", 0))
+        if not skip:
+            task_g = self.task_ids[torch.as_tensor(rng.integers(len(self.task_ids),
+                                                                size=self.groups))]
+            return task_g, torch.as_tensor(rng.integers(self.n_init_states, size=self.groups))
+        picks = []
+        while len(picks) < self.groups:
+            # RIPT-VLA's rule: a solved state is passed over `skip` times, then re-admitted;
+            # every pass-over counts, so the loop ends even when every state is solved
+            key = (int(self.task_ids[rng.integers(len(self.task_ids))]),
+                   int(rng.integers(self.n_init_states)))
+            if key in self.solved and self.solved[key] < skip:
+                self.solved[key] += 1
+                continue
+            self.solved.pop(key, None)
+            picks.append(key)
+        task_g, init_g = zip(*picks)
+        return torch.tensor(task_g, dtype=torch.int64), torch.tensor(init_g, dtype=torch.int64)
+
+    def record(self, task: torch.Tensor, init: torch.Tensor, success: torch.Tensor) -> int:
+        """Marks the starts whose rollouts this step all succeeded as solved (``skip_solved``).
+
+        Args:
+            task, init (torch.Tensor): int64 ``[n]``, each trajectory's task and init state.
+            success (torch.Tensor): ``[n]``, each trajectory's success.
+
+        Returns:
+            the number of starts marked solved now.
+
+        Example:
+            >>> cfg = GRPOConfig(rollouts_per_step=8, group_size=4, tasks=[0], skip_solved=3)
+            >>> p = StepPlanner(cfg)
+            >>> p.record(torch.tensor([0, 0, 0, 0]), torch.tensor([5, 5, 7, 7]),
+            ...          torch.tensor([1., 1., 1., 0.]))
+            1
+            >>> p.solved
+            {(0, 5): 0}
+        """
+        keys = torch.stack([task.reshape(-1), init.reshape(-1)], -1).tolist()
+        ok = success.reshape(-1).bool().tolist()
+        all_ok: dict[tuple[int, int], bool] = {}
+        for key, s in zip(map(tuple, keys), ok):
+            all_ok[key] = all_ok.get(key, True) and s
+        for key, solved in all_ok.items():
+            if solved:
+                self.solved[key] = 0
+            else:
+                self.solved.pop(key, None)
+        return sum(all_ok.values())
+
+    def state_dict(self) -> dict:
+        """The planner's state across steps (``skip_solved``'s marks), for checkpoints."""
+        return {"solved": [[t, i, n] for (t, i), n in sorted(self.solved.items())]}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restores :meth:`state_dict`."""
+        self.solved = {(int(t), int(i)): int(n) for t, i, n in state.get("solved", [])}
 
     def _generators(self, step: int):
         seq = np.random.SeedSequence([int(self.config.seed), int(step), PLAN_STREAM])
@@ -141,8 +205,7 @@ class StepPlanner:
         """The plan of RL step ``step`` (a pure function of the seed, the step and the
         selector's weights)."""
         rng, gen = self._generators(step)
-        task_g = self.task_ids[torch.as_tensor(rng.integers(len(self.task_ids), size=self.groups))]
-        init_g = torch.as_tensor(rng.integers(self.n_init_states, size=self.groups))
+        task_g, init_g = self._draw_starts(rng)
         out = StepDraw(task=task_g.repeat_interleave(self.G),
                        init=init_g.repeat_interleave(self.G))
         if self.config.tokens is None:

@@ -1,0 +1,179 @@
+"""RL that climbs (#31): GRPO levers from the recipe's start, under one written protocol.
+
+**The protocol, fixed before any cell ran.**
+
+* *Start*: the recipe's RL start (``recipes.prepare_rl``: K=3, 50 demos per task, the
+  12,000-step warm-up), warm-up seed = RL seed, mode ``grpo`` (the ``use_token=False``
+  baseline policy), spatial, all 10 tasks.
+* *Budget*: 512 rollouts per step (64 groups of G=8); one process per cell, one cell per
+  core (``collector="single"``), so step times compare within a run.
+* *Protocol* ``held_out`` (train on the train split, evaluate on the disjoint eval split)
+  unless a cell says ``peer`` (train and evaluate on the same 50 eval states per task).
+* *Metric*: greedy success (expected-value decoding) on all 500 eval states at steps 0,
+  20, 40 and 60 (never the best of noisy periodic evals); the per-step log keeps the
+  approximate KL, the clip fraction, the gradient norm before clipping, sampled success
+  (overall and per task), the groups kept and the learning rate.
+* *Early stop*: a cell stops at the first eval that falls 5 points below its start.
+* *Screen* (``--scale small``): each lever 20 steps on seed 0, against ``v1`` (today's
+  ``RECIPE_GRPO``, frozen as ``RECIPE_GRPO_V1``) in the same run.
+* *Confirm* (``--scale medium``): the best two screened levers (by the step-20 gain over
+  the start) for 60 steps on seeds 0, 1, 2.
+* *The rule that makes a lever the recipe's default*: in the confirmation, the lever with
+  the highest seed-mean greedy success at step 60 becomes ``RECIPE_GRPO`` if that mean
+  beats ``RECIPE_GRPO_V1``'s seed mean at the end of the medium sample-efficiency grid
+  (GRPO@512, 40 steps, the same starts and 500 states) by at least 3 points and no seed
+  ends below its own start. Otherwise ``RECIPE_GRPO`` stays ``RECIPE_GRPO_V1``.
+
+Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
+
+* ``learned_std``: the Gaussian rollouts' std learned per action dimension, bounded to
+  [0.01, 0.2] (DPPO's bounds, ResiP's state-independent log-std), starting at 0.1;
+* ``kl_adaptive``: KL control, target KL 0.02: the epochs stop at a minibatch whose KL
+  passes 1.5x the target, and the learning rate adapts within [3e-6, 3e-4] (RSL-RL);
+* ``skip_solved``: dynamic init-state sampling (RIPT-VLA): a state whose last group all
+  succeeded is passed over 3 times, so the budget goes to unsolved states;
+* ``clip_epochs``: a clip sized for the Gaussian ratio (0.05 both ways) with 8 epochs.
+
+Usage::
+
+    python benchmarks/rl_climb.py --scale small --shard 0/2 &   # the screen, 2 cores
+    python benchmarks/rl_climb.py --scale small --shard 1/2
+    python benchmarks/make_results.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_extoken.recipes import (
+    RECIPE_GRPO_V1,
+    RECIPE_START,
+    Grid,
+    add_cell_arguments,
+    benchmark_start,
+    default_out,
+    run_cells,
+    run_mode,
+)
+from torchrl_extoken.training import GRPOConfig
+
+BENCHMARK = "rl_climb"
+#: each lever's GRPOConfig fields over RECIPE_GRPO_V1
+LEVERS = {
+    "v1": {},
+    "learned_std": dict(noise_std_bounds=(0.01, 0.2)),
+    "kl_adaptive": dict(target_kl=0.02, adaptive_lr=True),
+    "skip_solved": dict(skip_solved=3),
+    "clip_epochs": dict(clip_epsilon=(0.05, 0.05), epochs=8),
+}
+#: the protocols: what RL trains on
+PROTOCOLS = {"held_out": dict(train_split="train"), "peer": dict(train_split="eval")}
+#: points of a cell's eval below its start that stop it
+STOP_DROP = 0.05
+
+SCALES = {
+    "small": dict(suite="spatial", **RECIPE_START, levers=list(LEVERS), seeds=[0],
+                  protocols=["held_out"], steps=20, eval_every=20, eval_init_states=50,
+                  budget=512),
+    # the confirmation's levers are filled in by the screen's rule (the best two by gain)
+    "medium": dict(suite="spatial", **RECIPE_START, levers=[], seeds=[0, 1, 2],
+                   protocols=["held_out"], steps=60, eval_every=20, eval_init_states=50,
+                   budget=512),
+}
+
+
+def make_grid(scale: str) -> Grid:
+    s = SCALES[scale]
+    settings = {k: v for k, v in s.items() if k not in ("levers", "seeds", "protocols")}
+    # each cell reads its lever's changes from LEVERS and records them: levers can be
+    # added without touching the settings that earlier cells were recorded with
+    settings["grpo"] = RECIPE_GRPO_V1
+    return Grid(BENCHMARK, {"protocol": s["protocols"], "lever": s["levers"], "seed": s["seeds"]},
+                settings)
+
+
+def lever_config(cell, out: str, progress) -> GRPOConfig:
+    s, p = cell.settings, cell.params
+    changes = LEVERS[p["lever"]]
+    return GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["eval_every"],
+                      rollouts_per_step=s["budget"], eval_every=s["eval_every"],
+                      eval_init_states=s["eval_init_states"], seed=cell.seed, out=out,
+                      progress=progress, collector="single",
+                      **{**s["grpo"], **PROTOCOLS[p["protocol"]], **changes})
+
+
+#: the per-step log entries a cell keeps (every train/success/<task> too)
+KEPT = ("train/success", "train/groups_kept", "losses/approx_kl", "losses/clipfrac",
+        "losses/grad_norm", "losses/ratio_first", "train/optim_steps", "charts/lr",
+        "train/noise_std", "train/starts_marked", "time/collect", "time/update", "time/eval",
+        "charts/interactions")
+
+
+def make_cell_fn(out: Path, progress):
+    starts = {}
+
+    def run(cell) -> dict:
+        s = cell.settings
+        if cell.seed not in starts:
+            starts[cell.seed] = benchmark_start(s, cell.seed, out / "shared", progress=progress)
+        start = starts[cell.seed]
+        config = lever_config(cell, str(cell.scratch), progress)
+        t0 = time.perf_counter()
+        stopped = None
+        result = policy = None
+        for end in range(s["eval_every"], s["steps"] + 1, s["eval_every"]):
+            # one segment at a time (a resume: steps may grow), so a falling lever stops
+            config = dataclasses.replace(config, steps=end)
+            result, policy, _ = run_mode("grpo", start.warmup, config)
+            first, last = result.evals[0]["success"], result.evals[-1]["success"]
+            if last <= first - STOP_DROP:
+                stopped = end
+                break
+        history = result.history
+        keys = [k for k in KEPT if any(k in h for h in history)]
+        keys += sorted({k for h in history for k in h if k.startswith("train/success/")})
+        steps_run = len(history)
+        return {
+            "curve": result.eval_curve(),
+            "initial_success": result.evals[0]["success"],
+            "final_success": result.evals[-1]["success"],
+            "final_per_task": result.evals[-1]["per_task"],
+            "initial_per_task": result.evals[0]["per_task"],
+            "stopped_at": stopped,
+            "history": {k: [h.get(k) for h in history] for k in keys},
+            "wall_time": result.wall_time,
+            "step_seconds": (result.wall_time["collect"] + result.wall_time["update"])
+                            / max(steps_run, 1),
+            "cell_seconds": time.perf_counter() - t0,
+            "lever_changes": {k: list(v) if isinstance(v, tuple) else v
+                              for k, v in LEVERS[cell.params["lever"]].items()},
+            "config": {k: v for k, v in dataclasses.asdict(config).items()
+                       if k not in ("out", "progress")},
+        }
+
+    return run
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_cell_arguments(parser)
+    parser.add_argument("--levers", default=None,
+                        help="comma-separated levers for --scale medium (the screen's best two)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    if args.levers:
+        SCALES[args.scale]["levers"] = args.levers.split(",")
+    if not SCALES[args.scale]["levers"]:
+        parser.error(f"--scale {args.scale} needs --levers (the screen's best two).")
+    out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)
+    return run_cells(make_grid(args.scale), make_cell_fn(out, args.progress), out,
+                     scale=args.scale, argv=argv, progress=args.progress, shard=args.shard)
+
+
+if __name__ == "__main__":
+    main()
