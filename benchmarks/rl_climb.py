@@ -32,7 +32,11 @@ Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
   passes 1.5x the target, and the learning rate adapts within [3e-6, 3e-4] (RSL-RL);
 * ``skip_solved``: dynamic init-state sampling (RIPT-VLA): a state whose last group all
   succeeded is passed over 3 times, so the budget goes to unsolved states;
-* ``clip_epochs``: a clip sized for the Gaussian ratio (0.05 both ways) with 8 epochs.
+* ``clip_epochs``: a clip sized for the Gaussian ratio (0.05 both ways) with 8 epochs;
+* ``mean_offset``: a zero-initialised continuous residual on the decoded action, so the
+  gradient moves the deployed action with Jacobian 1 instead of through the bins' softmax
+  (added after the diagnosis: the expected bin value's Jacobian is 0.022 per unit logit
+  at the recipe's start, 0.62x the 3,000-step start's that did climb).
 
 Usage::
 
@@ -70,6 +74,7 @@ LEVERS = {
     "kl_adaptive": dict(target_kl=0.02, adaptive_lr=True),
     "skip_solved": dict(skip_solved=3),
     "clip_epochs": dict(clip_epsilon=(0.05, 0.05), epochs=8),
+    "mean_offset": dict(mean_offset=True),
 }
 #: the protocols: what RL trains on
 PROTOCOLS = {"held_out": dict(train_split="train"), "peer": dict(train_split="eval")}

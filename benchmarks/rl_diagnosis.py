@@ -240,7 +240,8 @@ def main(argv=None) -> dict:
         d.update(command=command_line(), source_fingerprint=source_fingerprint(),
                  versions=versions())
         atomic_write_json(path, {k: v for k, v in d.items() if not k.startswith("_")})
-        atomic_write(out / "diagnosis.md", render(d) + "\n")
+        text = render(d) + "\n"
+        atomic_write(out / "diagnosis.md", lambda tmp: Path(tmp).write_text(text))
 
     if "sharpness" not in d:
         data = chunk_dataset(start.demos, actor.chunk_size)

@@ -188,3 +188,20 @@ def test_recipe_v1_is_frozen():
                                   epochs=4, minibatch_size=256, eval_decoding="mean",
                                   token_assignment="per_group", selector_every=5)
     GRPOConfig(**RECIPE_GRPO).validate()
+
+
+def test_mean_offset_starts_bit_identical_and_moves_the_deployed_action():
+    actor = _actor(decoding="mean")
+    offset = actor.with_mean_offset()
+    config = GRPOConfig(**_small(mean_offset=True, lr=0.1, epochs=4, minibatch_size=16))
+    collector, _ = make_grpo_collector(config, offset)
+    batch = next(iter(collector)).reshape(-1)
+    collector.shutdown()
+    before = actor.get_dist(batch[:4].copy()).mean
+    assert torch.equal(before, offset.get_dist(batch[:4].copy()).mean)
+    _update(offset, config)
+    assert not torch.allclose(before, offset.get_dist(batch[:4].copy()).mean)
+    with pytest.raises(ValueError, match="with_mean_offset"):
+        train_grpo(GRPOConfig(steps=1, **_small(mean_offset=True)), _actor())
+    with pytest.raises(ValueError, match="needs sampling='gaussian'"):
+        GRPOConfig(mean_offset=True, sampling="bins").validate()

@@ -82,6 +82,11 @@ class BinnedChunkDistribution(D.Distribution):
             broadcast against ``[*batch, H, action_dim]`` is a learned std
             (:meth:`~torchrl_extoken.modules.ExTokenPolicyNet.add_learned_noise`). Defaults
             to ``0.1``.
+        mean_offset (torch.Tensor, optional): ``[*batch, H, action_dim]``, a continuous
+            offset added to the decoded action (:attr:`mean`, :attr:`mode` and the
+            Gaussian's centre; :meth:`~torchrl_extoken.modules.ExTokenPolicyNet.add_mean_offset`).
+            ``sampling="bins"`` draws bin centres and cannot carry it: an offset needs
+            ``"gaussian"``.
 
     Examples:
         >>> import torch
@@ -108,6 +113,7 @@ class BinnedChunkDistribution(D.Distribution):
         decoding: str = "argmax",
         sampling: str = "bins",
         noise_std: float | torch.Tensor = 0.1,
+        mean_offset: torch.Tensor | None = None,
     ) -> None:
         self.log_prob_level = _check_choice("log_prob_level", log_prob_level, LOG_PROB_LEVELS)
         self.decoding = _check_choice("decoding", decoding, DECODINGS)
@@ -136,6 +142,10 @@ class BinnedChunkDistribution(D.Distribution):
                 f"tokenizer has num_bins={tokenizer.num_bins} but the logits have "
                 f"{n_bins} bins in their last dimension."
             )
+        if mean_offset is not None and self.sampling != "gaussian":
+            raise ValueError("mean_offset shifts the Gaussian rollouts' centre: it needs "
+                             f"sampling='gaussian', got {self.sampling!r}.")
+        self.mean_offset = mean_offset
         self.tokenizer = tokenizer
         self.temperature = float(temperature)
         self.logits = (logits / self.temperature).log_softmax(-1)
@@ -181,16 +191,21 @@ class BinnedChunkDistribution(D.Distribution):
             idx = idx.T.reshape(*sample_shape, *self.logits.shape[:-1])
             return self.decode(idx)
 
+    def _offset(self, action: torch.Tensor) -> torch.Tensor:
+        return action if self.mean_offset is None else action + self.mean_offset
+
     @property
     def mode(self) -> torch.Tensor:
-        """The most likely bin centre of every element, ``[*batch, H, action_dim]``."""
-        return self.decode(self.logits.argmax(-1))
+        """The most likely bin centre of every element (plus the mean offset, if any),
+        ``[*batch, H, action_dim]``."""
+        return self._offset(self.decode(self.logits.argmax(-1)))
 
     @property
     def mean(self) -> torch.Tensor:
-        """The expected bin centre of every element, ``[*batch, H, action_dim]``."""
+        """The expected bin centre of every element (plus the mean offset, if any),
+        ``[*batch, H, action_dim]``."""
         centres = self.decode(torch.arange(self.num_bins, device=self.logits.device))
-        return (self.logits.exp() * centres).sum(-1)
+        return self._offset((self.logits.exp() * centres).sum(-1))
 
     @property
     def deterministic_sample(self) -> torch.Tensor:

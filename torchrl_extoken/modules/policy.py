@@ -121,6 +121,8 @@ class ExTokenActor(ProbabilisticActor):
                 # the std is the network's output, read like the logits
                 in_keys["noise_std"] = keys.noise_std
                 del dist_kwargs["noise_std"]
+            if net.mean_offset:
+                in_keys["mean_offset"] = keys.mean_offset
         else:
             if temperature != 1.0:
                 raise ValueError(
@@ -252,6 +254,41 @@ class ExTokenActor(ProbabilisticActor):
         """The learned std's ``(low, high)``, or ``None`` when the std is fixed."""
         return self.net.noise_bounds
 
+    @property
+    def mean_offset(self) -> bool:
+        """Whether a continuous offset is added to the decoded action (:meth:`with_mean_offset`)."""
+        return self.net.mean_offset
+
+    def with_mean_offset(self) -> ExTokenActor:
+        """A copy of this actor with a zero-initialised continuous offset on its decoded action.
+
+        See :meth:`ExTokenPolicyNet.add_mean_offset`. The copy acts bit-identically to this
+        actor until RL trains the offset; this actor is left untouched. Needs
+        ``sampling="gaussian"`` for rollouts (bin samples cannot carry an offset).
+
+        Returns:
+            a new :class:`ExTokenActor`.
+
+        Example:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> actor = ExTokenActor(instruction="none", seed=0, sampling="gaussian",
+            ...                      decoding="mean")
+            >>> td = TensorDict({("observation", "state"): torch.zeros(2, 31)}, [2])
+            >>> a = actor.get_dist(td.clone()).mean
+            >>> bool(torch.equal(a, actor.with_mean_offset().get_dist(td.clone()).mean))
+            True
+        """
+        net = copy.deepcopy(self.net).add_mean_offset()
+        return self._rebuilt(net)
+
+    def _rebuilt(self, net: ExTokenPolicyNet) -> ExTokenActor:
+        return type(self)(net, action_key=self.action_key, temperature=self.temperature,
+                          log_prob_level=self.log_prob_level, decoding=self.decoding,
+                          sampling=self.sampling, noise_std=self.noise_std,
+                          default_interaction_type=self.default_interaction_type,
+                          return_dist_params=self.return_dist_params)
+
     def with_learned_noise(self, init: float | None = None,
                            bounds: tuple[float, float] = (0.01, 0.2)) -> ExTokenActor:
         """A copy of this actor whose Gaussian rollout std is a learned, bounded parameter.
@@ -276,11 +313,7 @@ class ExTokenActor(ProbabilisticActor):
         """
         net = copy.deepcopy(self.net).add_learned_noise(
             self.noise_std if init is None else init, bounds)
-        return type(self)(net, action_key=self.action_key, temperature=self.temperature,
-                          log_prob_level=self.log_prob_level, decoding=self.decoding,
-                          sampling=self.sampling, noise_std=self.noise_std,
-                          default_interaction_type=self.default_interaction_type,
-                          return_dist_params=self.return_dist_params)
+        return self._rebuilt(net)
 
     @property
     def net(self) -> ExTokenPolicyNet:

@@ -176,6 +176,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         loc: NestedKey = ("vla_action", "loc")
         scale: NestedKey = ("vla_action", "scale")
         noise_std: NestedKey = ("vla_action", "noise_std")
+        mean_offset: NestedKey = ("vla_action", "mean_offset")
 
     def __init__(
         self,
@@ -271,6 +272,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         self.advantage_embedding = None
         self.noise_logit = None
         self.noise_bounds: tuple[float, float] | None = None
+        self.offset_head = None
         self.fixed_advantage: int | str | None = ADVANTAGE_FROM_INPUT
         if advantage_input:
             self.add_advantage_input()
@@ -383,6 +385,44 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         self.out_keys = [k.logits] if self.action_head == "bins" else [k.loc, k.scale]
         if self.learned_noise:
             self.out_keys.append(k.noise_std)
+        if self.mean_offset:
+            self.out_keys.append(k.mean_offset)
+
+    @property
+    def mean_offset(self) -> bool:
+        """Whether a continuous offset is added to the bins' expected value (:meth:`add_mean_offset`)."""
+        return self.offset_head is not None
+
+    def add_mean_offset(self) -> ExTokenPolicyNet:
+        """Adds a continuous, zero-initialised offset to the action the bins decode, in place.
+
+        A linear head on the trunk's features writes ``("vla_action", "mean_offset")``
+        ``[*batch, H, action_dim]``, which the distribution adds to its expected bin value
+        (and to its argmax), in the Gaussian rollouts and in the greedy action alike. The
+        expected bin value moves only through the softmax, whose Jacobian
+        ``p_i (c_i - mu)`` is small where a trained head is sharp; the offset is a
+        residual with Jacobian 1 (ResiP's residual policy), so GRPO's gradient moves the
+        deployed action directly. Zero at first: the actions stay bit-identical until RL
+        trains it. Bins head only.
+
+        Returns:
+            ``self``.
+
+        Example:
+            >>> net = ExTokenPolicyNet(instruction="none").add_mean_offset()
+            >>> net.mean_offset, net.out_keys[-1]
+            (True, ('vla_action', 'mean_offset'))
+        """
+        if self.action_head != "bins":
+            raise ValueError("add_mean_offset() offsets the bins head's decoded action; this "
+                             f"network has action_head={self.action_head!r}.")
+        if self.mean_offset:
+            raise ValueError("This network already has a mean offset.")
+        self.offset_head = nn.Linear(self.d_model, self.action_dim, device=self.head.weight.device)
+        nn.init.zeros_(self.offset_head.weight)
+        nn.init.zeros_(self.offset_head.bias)
+        self._update_keys()
+        return self
 
     @property
     def learned_noise(self) -> bool:
@@ -586,7 +626,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
 
     def _features(self, feats: list[torch.Tensor], query_token: torch.Tensor | None = None,
                   advantage: torch.Tensor | None = None) -> torch.Tensor:
-        """Runs the trunk; returns ``[B, H, out_per_step]``.
+        """Runs the trunk; returns the normalised features ``[B, H, d_model]`` the heads read.
 
         ``query_token`` ``[B, d_model]`` (``token_input="queries"``) is added to every
         action query (every chunk step's feature with the MLP); with ``token_input="film"``
@@ -611,7 +651,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                 for i, layer in enumerate(self.trunk.layers):
                     x = layer(x)
                     x = x * (1 + film[:, i, 0, None]) + film[:, i, 1, None]
-            return self.head(self.out_norm(x[:, -self.chunk_size :]))
+            return self.out_norm(x[:, -self.chunk_size :])
         if film is None:
             out = self.trunk(torch.cat(feats, -1))
         else:
@@ -624,7 +664,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             out = out + query_token[:, None]
         if advantage is not None:
             out = out + advantage[:, None]
-        return self.head(self.out_norm(out))
+        return self.out_norm(out)
 
     def _mlp_hidden(self) -> list[tuple[nn.Module, nn.Module]]:
         """The MLP trunk's (linear, activation) hidden layers, before its output layer."""
@@ -637,13 +677,18 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         advantage = None
         if self.advantage_input:
             advantage = self._advantage(tensordict, batch_shape, batch_shape.numel())
-        out = self._features(feats, query_token, advantage)
+        feat = self._features(feats, query_token, advantage)
+        out = self.head(feat)
         if self.action_head == "bins":
             logits = out.reshape(*batch_shape, self.chunk_size, self.action_dim, self.num_bins)
             tensordict.set(self._tensor_keys.logits, logits)
             if self.learned_noise:
                 std = self.noise_std_value().expand(*batch_shape, self.chunk_size, self.action_dim)
                 tensordict.set(self._tensor_keys.noise_std, std)
+            if self.mean_offset:
+                offset = self.offset_head(feat).reshape(*batch_shape, self.chunk_size,
+                                                        self.action_dim)
+                tensordict.set(self._tensor_keys.mean_offset, offset)
         else:
             out = out.reshape(*batch_shape, self.chunk_size, self.action_dim, 2)
             loc, scale = self._normal_params(out.movedim(-1, -2).flatten(-2, -1))

@@ -32,7 +32,7 @@ from ..validation import check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
-           "RECIPE_GRPO", "RECIPE_GRPO_V1", "RECIPE_SELECTOR", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
+           "RECIPE_GRPO", "RECIPE_GRPO_V1", "RECIPE_SELECTOR", "FEW_SHOT_START", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
            "benchmark_start"]
 
 #: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
@@ -77,6 +77,14 @@ RECIPE_SELECTOR = dict(token_assignment="per_rollout", selector_baseline="state"
 #: 50 demos per task, K=3, the converged warm-up): those scales share one cache per seed
 RECIPE_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=RECIPE_WARMUP_STEPS)
 
+#: The paper's few-shot RL start (ExToken's warm-up): K=3 tokens per task, the SFT on 2
+#: demos per cluster only (6 per task, ``demos_used="subset"``: the demos closest to each
+#: centroid), 2,000 SFT steps at lr 3e-4, expected-value decoding at evaluation (the
+#: recipe's). Both policies (token-conditioned and baseline) train on the same 6 demos.
+#: A benchmark scale with these settings starts from ``start_path(suite, seed, "fewshot")``.
+FEW_SHOT_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=2000,
+                      demos_used="subset", per_cluster=2)
+
 
 def benchmark_start(settings: dict, seed: int, cache, *, progress=True) -> RLStart:
     """The RL start a benchmark cell of warm-up ``seed`` begins from.
@@ -97,31 +105,42 @@ def benchmark_start(settings: dict, seed: int, cache, *, progress=True) -> RLSta
     Example:
         >>> start = benchmark_start(SCALES["medium"], 0, out / "shared")  # doctest: +SKIP
     """
-    recipe = all(settings.get(k) == v for k, v in RECIPE_START.items())
-    path = start_path(settings["suite"], seed) if recipe else cache
+    subset = settings.get("demos_used", "all") == "subset"
+    preset = FEW_SHOT_START if subset else RECIPE_START
+    shared = all(settings.get(k, "all" if k == "demos_used" else None) == v
+                 for k, v in preset.items())
+    path = start_path(settings["suite"], seed, "fewshot" if subset else "recipe") if shared \
+        else cache
     return prepare_rl(settings["suite"], tasks=settings["tasks"],
                       demos_per_task=settings["demos_per_task"], K=settings.get("K", RECIPE_K),
                       warmup_steps=settings["warmup_steps"], seed=seed, path=path,
-                      progress=progress)
+                      progress=progress, demos_used=settings.get("demos_used", "all"),
+                      per_cluster=settings.get("per_cluster"))
 
 
-def start_path(suite: str, seed: int = 0, root="results") -> Path:
-    """Where the benchmarks cache the recipe's RL start of ``suite`` for warm-up ``seed``.
+def start_path(suite: str, seed: int = 0, preset: str = "recipe", root="results") -> Path:
+    """Where the benchmarks cache an RL start of ``suite`` for warm-up ``seed``.
 
     Every benchmark that starts from the recipe's default :func:`prepare_rl` (all tasks,
     50 demos per task, :data:`RECIPE_K`, :data:`RECIPE_WARMUP_STEPS`) shares this cache,
-    so a warm-up (~15 min per policy on one core) is trained once per seed.
+    so a warm-up (~15 min per policy on one core) is trained once per seed; the few-shot
+    start (:data:`FEW_SHOT_START`) has its own.
 
     Args:
         suite (str): the embedded suite.
         seed (int): the warm-up seed (demos, tokens, SFT, selector). Defaults to ``0``.
+        preset (str): ``"recipe"`` (default) or ``"fewshot"``.
         root (path): the results folder. Defaults to ``"results"``.
 
     Example:
         >>> start_path("spatial").as_posix(), start_path("spatial", 2).as_posix()
         ('results/rl_start/spatial', 'results/rl_start/spatial_seed2')
+        >>> start_path("spatial", 0, "fewshot").as_posix()
+        'results/rl_start/spatial_fewshot'
     """
-    name = suite if int(seed) == 0 else f"{suite}_seed{int(seed)}"
+    check_one_of("preset", preset, ("recipe", "fewshot"))
+    name = suite if preset == "recipe" else f"{suite}_fewshot"
+    name = name if int(seed) == 0 else f"{name}_seed{int(seed)}"
     return Path(root) / "rl_start" / name
 
 
@@ -233,6 +252,8 @@ def run_mode(
     """
     actor = mode_policy(mode, warmup)
     config = dataclasses.replace(config, **MODE_SETTINGS[mode])
+    if config.mean_offset:
+        actor = actor.with_mean_offset()  # zero at first: the same actions
     if config.noise_std_bounds is not None:
         # the learned rollout std starts at the fixed one: the first step's ratio stays 1
         actor = actor.with_learned_noise(config.noise_std, tuple(config.noise_std_bounds))
@@ -312,6 +333,8 @@ def prepare_rl(
     demo_modes: str = "sample",
     blocked_tokens: str = "none",
     selector_label_smoothing: float = 0.0,
+    demos_used: str = "all",
+    per_cluster: int | None = None,
 ) -> RLStart:
     """Demos, tokens, warm-up (both policies) and the selector, cached under ``path``.
 
@@ -356,6 +379,11 @@ def prepare_rl(
             :func:`~torchrl_extoken.envs.generate_demos`.
         blocked_tokens (str): ``"none"`` (default) or ``"fallback"`` (needs
             ``demo_modes="all"``), see :func:`~torchrl_extoken.recipes.make_warmup`.
+        demos_used (str): ``"all"`` (default: the base SFT on every demo) or
+            ``"subset"`` (the paper's few-shot SFT on ``per_cluster`` demos per token,
+            :data:`FEW_SHOT_START`); the tokens are fitted on every demo either way.
+        per_cluster (int, optional): demos per token with ``demos_used="subset"``
+            (default: the suite's, 2, or 6 for ``long``).
 
     Returns:
         an :class:`RLStart`.
@@ -393,14 +421,17 @@ def prepare_rl(
         book = TokenBook.load(book_path)
     else:
         book = make_book(demos, K, seed=seed, path=book_path)
+    check_one_of("demos_used", demos_used, ("all", "subset"))
+    # the step count is in the name: a constant-rate checkpoint resumes to more steps, and
+    # one of more steps would be reused; a few-shot SFT names its subset too
+    name = f"warmup_K{K}_{int(warmup_steps)}"
+    if demos_used == "subset":
+        name += f"_subset{per_cluster if per_cluster is not None else 'default'}"
     warmup = make_warmup(demos, book, steps=warmup_steps, seed=seed, instruction="task_id",
-                         demos_used="all", decoding="mean", progress=progress,
-                         baseline=baseline, token_policy=token_policy,
+                         demos_used=demos_used, per_cluster=per_cluster, decoding="mean",
+                         progress=progress, baseline=baseline, token_policy=token_policy,
                          blocked_tokens=blocked_tokens,
-                         # the step count is in the name: a constant-rate checkpoint
-                         # resumes to more steps, and one of more steps would be reused
-                         checkpoint_dir=None if path is None
-                         else path / f"warmup_K{K}_{int(warmup_steps)}")
+                         checkpoint_dir=None if path is None else path / name)
     selector, selector_result = make_selector(demos, book, steps=selector_warmup_steps,
                                               seed=seed,
                                               label_smoothing=selector_label_smoothing)

@@ -599,6 +599,12 @@ def _configure_actor(actor, config: GRPOConfig) -> None:
     elif learned:
         raise ValueError(f"The actor learns its rollout std (bounds {actor.noise_bounds}), but "
                          "config.noise_std_bounds is None: set it to those bounds.")
+    if bool(getattr(actor, "mean_offset", False)) != bool(config.mean_offset):
+        raise ValueError(
+            f"config.mean_offset={config.mean_offset} but the actor "
+            + ("has" if config.mean_offset is False else "has no")
+            + " mean offset: " + ("pass actor.with_mean_offset() (run_mode does this)."
+                                  if config.mean_offset else "set mean_offset=True."))
     actor.set_distribution(temperature=config.temperature,
                            log_prob_level=config.log_prob_level, sampling=config.sampling,
                            noise_std=None if learned else config.noise_std)

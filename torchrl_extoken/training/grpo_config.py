@@ -69,6 +69,11 @@ class GRPOConfig:
     action dimension kept inside the bounds (DPPO: (0.01, 0.2)); the actor must carry it
     (actor.with_learned_noise(noise_std, noise_std_bounds); run_mode does this). None:
     the std stays noise_std"""
+    mean_offset: bool = False
+    """add a continuous, zero-initialised offset to the decoded action (a residual head on
+    the policy's features, Jacobian 1), so the Gaussian rollouts' gradient moves the
+    deployed action directly instead of through the bins' softmax; the actor must carry
+    it (actor.with_mean_offset(); run_mode does this). Needs sampling="gaussian"."""
     log_prob_level: str = "element"
     """"element": one PPO ratio per action token (SimpleVLA-RL); "chunk": one per decision"""
     lr: float = 3e-5
@@ -271,6 +276,9 @@ class GRPOConfig:
             if self.sampling != "gaussian":
                 raise ValueError("noise_std_bounds learns the std of the Gaussian rollouts: it "
                                  f"needs sampling='gaussian', got {self.sampling!r}.")
+        if self.mean_offset and self.sampling != "gaussian":
+            raise ValueError("mean_offset shifts the Gaussian rollouts' centre: it needs "
+                             f"sampling='gaussian', got {self.sampling!r}.")
         if self.target_kl is not None and not self.target_kl > 0:
             raise ValueError(f"target_kl must be > 0 or None, got {self.target_kl!r}.")
         if self.adaptive_lr and self.target_kl is None:
