@@ -17,12 +17,14 @@
 * *Screen* (``--scale small``): each lever 20 steps on seed 0, against ``v1`` (today's
   ``RECIPE_GRPO``, frozen as ``RECIPE_GRPO_V1``) in the same run.
 * *Confirm* (``--scale medium``): the best two screened levers (by the step-20 gain over
-  the start) for 60 steps on seeds 0, 1, 2.
+  the start), and ``v1`` as the control, for 60 steps on seeds 0, 1, 2.
 * *The rule that makes a lever the recipe's default*: in the confirmation, the lever with
   the highest seed-mean greedy success at step 60 becomes ``RECIPE_GRPO`` if that mean
-  beats ``RECIPE_GRPO_V1``'s seed mean at the end of the medium sample-efficiency grid
-  (GRPO@512, 40 steps, the same starts and 500 states) by at least 3 points and no seed
-  ends below its own start. Otherwise ``RECIPE_GRPO`` stays ``RECIPE_GRPO_V1``.
+  beats ``v1``'s seed mean at step 60 by at least 3 points and none of its seeds ends
+  below its own start. Otherwise ``RECIPE_GRPO`` stays ``RECIPE_GRPO_V1``. (Written
+  while the screen's first cells ran, before any confirmation cell; the starts were
+  rebuilt this session, so the medium sample-efficiency grid's GRPO@512 cells, whose
+  starts differ, are not the control.)
 
 Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
 
@@ -125,7 +127,9 @@ def make_cell_fn(out: Path, progress):
     def run(cell) -> dict:
         s = cell.settings
         if cell.seed not in starts:
-            starts[cell.seed] = benchmark_start(s, cell.seed, out / "shared", progress=progress)
+            # mode grpo trains the baseline alone: the token policy is not needed here
+            starts[cell.seed] = benchmark_start(s, cell.seed, out / "shared", progress=progress,
+                                                token_policy=False)
         start = starts[cell.seed]
         config = lever_config(cell, str(cell.scratch), progress)
         t0 = time.perf_counter()

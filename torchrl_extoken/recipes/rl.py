@@ -86,7 +86,8 @@ FEW_SHOT_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=20
                       demos_used="subset", per_cluster=2)
 
 
-def benchmark_start(settings: dict, seed: int, cache, *, progress=True) -> RLStart:
+def benchmark_start(settings: dict, seed: int, cache, *, progress=True,
+                    token_policy: bool = True) -> RLStart:
     """The RL start a benchmark cell of warm-up ``seed`` begins from.
 
     Where ``settings`` are the recipe's (:data:`RECIPE_START`), the shared cache of
@@ -101,6 +102,8 @@ def benchmark_start(settings: dict, seed: int, cache, *, progress=True) -> RLSta
 
     Keyword Args:
         progress (bool or str): see :func:`prepare_rl`.
+        token_policy (bool): also warm up the token-conditioned policy. Defaults to
+            ``True``; a benchmark of mode ``grpo`` alone can skip it.
 
     Example:
         >>> start = benchmark_start(SCALES["medium"], 0, out / "shared")  # doctest: +SKIP
@@ -115,7 +118,7 @@ def benchmark_start(settings: dict, seed: int, cache, *, progress=True) -> RLSta
                       demos_per_task=settings["demos_per_task"], K=settings.get("K", RECIPE_K),
                       warmup_steps=settings["warmup_steps"], seed=seed, path=path,
                       progress=progress, demos_used=settings.get("demos_used", "all"),
-                      per_cluster=settings.get("per_cluster"))
+                      per_cluster=settings.get("per_cluster"), token_policy=token_policy)
 
 
 def start_path(suite: str, seed: int = 0, preset: str = "recipe", root="results") -> Path:
