@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import shutil
 import time
 from pathlib import Path
 
@@ -121,6 +122,22 @@ KEPT = ("train/success", "train/groups_kept", "losses/approx_kl", "losses/clipfr
         "charts/interactions")
 
 
+def _resume_from_screen(cell, out: Path) -> None:
+    """A confirmation cell starts from its screen cell's checkpoint when this machine has it.
+
+    The screen ran the same config for its first 20 steps (only ``steps`` differs, which a
+    resume may change), so continuing from it is exactly the uninterrupted run:
+    ``train_grpo`` refuses a checkpoint of other settings. Scratch folders are not
+    committed, so elsewhere the cell runs from step 0, to the same numbers.
+    """
+    own = Path(cell.scratch) / "checkpoint.pt"
+    screen = out.parent / "small" / "scratch" / cell.name / "checkpoint.pt"
+    if cell.scale == "medium" and not own.exists() and screen.exists():
+        own.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(screen, own)
+        print(f"{cell.name}: resuming from the screen's checkpoint {screen}", flush=True)
+
+
 def make_cell_fn(out: Path, progress):
     starts = {}
 
@@ -132,6 +149,7 @@ def make_cell_fn(out: Path, progress):
                                                 token_policy=False)
         start = starts[cell.seed]
         config = lever_config(cell, str(cell.scratch), progress)
+        _resume_from_screen(cell, out)
         t0 = time.perf_counter()
         stopped = None
         result = policy = None
