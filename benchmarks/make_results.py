@@ -792,6 +792,10 @@ def _climb_start(cell: dict) -> str:
     return cell["params"].get("start", "recipe")
 
 
+def _climb_suite(cell: dict) -> str:
+    return cell["params"].get("suite", cell["settings"].get("suite"))
+
+
 def _steps_to_gain(cell: dict, gain: float = 0.10):
     curve = cell["result"]["curve"]
     start = curve["success"][0]
@@ -807,10 +811,10 @@ def climb_choice(cells: list[dict]) -> tuple[str, dict]:
     Returns ``("v1", {...})`` until the confirmation is complete, or when no lever passes.
     """
     confirm = [c for c in cells if c["scale"] == "medium" and _climb_start(c) == "recipe"
-               and c["params"]["protocol"] == "held_out"]
+               and c["params"]["protocol"] == "held_out" and _climb_suite(c) == "spatial"]
     groups = _group(confirm, "lever")
     final = {k[0]: [c["result"]["curve"]["success"][-1] for c in g
-                    if c["result"]["curve"]["steps"][-1] == c["settings"]["steps"]]
+                    if c["result"]["curve"]["steps"][-1] == 60 or c["result"].get("stopped_at")]
              for k, g in groups.items()}
     complete = {k: v for k, v in final.items() if len(v) >= PRIMARY_SEEDS}
     if "v1" not in complete or len(complete) < 2:
@@ -834,7 +838,7 @@ def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
     for target, (start, suite) in CLIMB_TARGETS.items():
         chosen, _ = climb_choice(cells)
         pool = [c for c in cells if c["scale"] == "medium" and _climb_start(c) == start
-                and c["settings"]["suite"] == suite and c["params"]["lever"] == chosen
+                and _climb_suite(c) == suite and c["params"]["lever"] == chosen
                 and c["params"]["protocol"] == "held_out"]
         if len(pool) < PRIMARY_SEEDS:
             summary.append(f"{target}: not measured yet ({len(pool)} of {PRIMARY_SEEDS} seeds)")

@@ -59,6 +59,7 @@ import torch
 
 from torchrl_extoken.recipes import (
     RECIPE_GRPO_V1,
+    FEW_SHOT_START,
     RECIPE_START,
     Grid,
     add_cell_arguments,
@@ -88,25 +89,42 @@ SCALES = {
     "small": dict(suite="spatial", **RECIPE_START, levers=list(LEVERS), seeds=[0],
                   protocols=["held_out"], steps=20, eval_every=20, eval_init_states=50,
                   budget=512),
-    # the confirmation's levers are filled in by the screen's rule (the best two by gain)
-    "medium": dict(suite="spatial", **RECIPE_START, levers=[], seeds=[0, 1, 2],
-                   protocols=["held_out"], steps=60, eval_every=20, eval_init_states=50,
-                   budget=512),
+    # the confirmation's levers are filled in by the screen's rule (the best two by gain);
+    # the few-shot start (T2), the peer protocol and another suite (T3) run as cells of the
+    # same grid, chosen on the command line (--starts, --protocols, --suites, --seeds)
+    "medium": dict(suites=["spatial"], starts=["recipe"], levers=[], seeds=[0, 1, 2],
+                   protocols=["held_out"], start_settings={"recipe": RECIPE_START,
+                                                           "fewshot": FEW_SHOT_START},
+                   steps_by_start={"recipe": 60, "fewshot": 100}, eval_every=20,
+                   eval_init_states=50, budget=512),
 }
+#: the axes of each scale, outermost first (small: its cells predate the others)
+AXES = {"small": ("protocol", "lever", "seed"),
+        "medium": ("suite", "start", "protocol", "lever", "seed")}
 
 
 def make_grid(scale: str) -> Grid:
     s = SCALES[scale]
-    settings = {k: v for k, v in s.items() if k not in ("levers", "seeds", "protocols")}
+    plural = {a: a + "s" for a in AXES[scale]}
+    settings = {k: v for k, v in s.items() if k not in plural.values()}
     # each cell reads its lever's changes from LEVERS and records them: levers can be
     # added without touching the settings that earlier cells were recorded with
     settings["grpo"] = RECIPE_GRPO_V1
-    return Grid(BENCHMARK, {"protocol": s["protocols"], "lever": s["levers"], "seed": s["seeds"]},
-                settings)
+    return Grid(BENCHMARK, {a: s[plural[a]] for a in AXES[scale]}, settings)
+
+
+def cell_settings(cell) -> dict:
+    """The suite, start and steps of a cell, whichever scale it belongs to."""
+    s, p = cell.settings, cell.params
+    if "start_settings" not in s:  # the screen: the recipe's start on spatial
+        return {**s, "start": "recipe"}
+    start = p["start"]
+    return {**s, **s["start_settings"][start], "suite": p["suite"], "start": start,
+            "steps": s["steps_by_start"][start]}
 
 
 def lever_config(cell, out: str, progress) -> GRPOConfig:
-    s, p = cell.settings, cell.params
+    s, p = cell_settings(cell), cell.params
     changes = LEVERS[p["lever"]]
     return GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["eval_every"],
                       rollouts_per_step=s["budget"], eval_every=s["eval_every"],
@@ -130,9 +148,13 @@ def _resume_from_screen(cell, out: Path) -> None:
     ``train_grpo`` refuses a checkpoint of other settings. Scratch folders are not
     committed, so elsewhere the cell runs from step 0, to the same numbers.
     """
+    p = cell.params
+    if cell.scale != "medium" or (p["suite"], p["start"]) != ("spatial", "recipe"):
+        return
     own = Path(cell.scratch) / "checkpoint.pt"
-    screen = out.parent / "small" / "scratch" / cell.name / "checkpoint.pt"
-    if cell.scale == "medium" and not own.exists() and screen.exists():
+    name = f"protocol={p['protocol']}__lever={p['lever']}__seed={p['seed']}"
+    screen = out.parent / "small" / "scratch" / name / "checkpoint.pt"
+    if not own.exists() and screen.exists():
         own.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(screen, own)
         print(f"{cell.name}: resuming from the screen's checkpoint {screen}", flush=True)
@@ -142,12 +164,13 @@ def make_cell_fn(out: Path, progress):
     starts = {}
 
     def run(cell) -> dict:
-        s = cell.settings
-        if cell.seed not in starts:
+        s = cell_settings(cell)
+        key = (s["suite"], s["start"], cell.seed)
+        if key not in starts:
             # mode grpo trains the baseline alone: the token policy is not needed here
-            starts[cell.seed] = benchmark_start(s, cell.seed, out / "shared", progress=progress,
-                                                token_policy=False)
-        start = starts[cell.seed]
+            starts[key] = benchmark_start(s, cell.seed, out / "shared", progress=progress,
+                                          token_policy=False)
+        start = starts[key]
         config = lever_config(cell, str(cell.scratch), progress)
         _resume_from_screen(cell, out)
         t0 = time.perf_counter()
@@ -191,10 +214,20 @@ def main(argv=None) -> list[dict]:
     add_cell_arguments(parser)
     parser.add_argument("--levers", default=None,
                         help="comma-separated levers for --scale medium (the screen's best two)")
+    for axis in ("suites", "starts", "protocols", "seeds"):
+        parser.add_argument(f"--{axis}", default=None,
+                            help=f"comma-separated {axis} for --scale medium")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     if args.levers:
         SCALES[args.scale]["levers"] = args.levers.split(",")
+    for axis in ("suites", "starts", "protocols", "seeds"):
+        value = getattr(args, axis)
+        if value:
+            if args.scale != "medium":
+                parser.error(f"--{axis} applies to --scale medium")
+            items = value.split(",")
+            SCALES["medium"][axis] = [int(v) for v in items] if axis == "seeds" else items
     if not SCALES[args.scale]["levers"]:
         parser.error(f"--scale {args.scale} needs --levers (the screen's best two).")
     out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)

@@ -177,7 +177,7 @@ def render(d: dict) -> str:
                   "Per action element, over 4,096 demo states: the bins' spread, and the mean "
                   "norm over the logits of each log-prob's gradient (Gaussian: std 0.1 "
                   "around the expected bin value; bins: the categorical itself).", "",
-                  "| warm-up | bin std | top-bin prob | |d mu / d logits| | Gaussian grad | bins grad | Gaussian / bins |",
+                  "| warm-up | bin std | top-bin prob | norm of d mu / d logits | Gaussian grad | bins grad | Gaussian / bins |",
                   "|---|---|---|---|---|---|---|"]
         for label, s in d["sharpness"].items():
             lines.append(f"| {label} | {s['bin_std']['mean']:.4f} | {s['top_bin_prob']['mean']:.3f} | "
@@ -232,10 +232,6 @@ def main(argv=None) -> dict:
     redo = set(filter(None, args.redo.split(",")))
     for part in redo:
         d.pop(part, None)
-    start = prepare_rl(SUITE, seed=args.seed, path=start_path(SUITE, args.seed),
-                       token_policy=False, progress=args.progress)
-    actor = start.warmup.policies["baseline"]
-
     def save():
         d.update(command=command_line(), source_fingerprint=source_fingerprint(),
                  versions=versions())
@@ -243,6 +239,11 @@ def main(argv=None) -> dict:
         text = render(d) + "\n"
         atomic_write(out / "diagnosis.md", lambda tmp: Path(tmp).write_text(text))
 
+    todo = {"sharpness", "success", "stages"} | ({"capacity"} if args.capacity else set())
+    if todo - set(d):
+        start = prepare_rl(SUITE, seed=args.seed, path=start_path(SUITE, args.seed),
+                           token_policy=False, progress=args.progress)
+        actor = start.warmup.policies["baseline"]
     if "sharpness" not in d:
         data = chunk_dataset(start.demos, actor.chunk_size)
         contrast = make_warmup(start.demos, start.book, steps=args.contrast_steps, seed=args.seed,
@@ -261,7 +262,10 @@ def main(argv=None) -> dict:
         small = make_demos(SUITE, 50, seed=args.seed, tasks=stacking_tasks(), progress=False)
         d["capacity"] = capacity_part(small, args.seed, RECIPE_WARMUP_STEPS, args.progress)
         save()
-    print(render(d))
+    # the page again (its layout may be newer); the JSON keeps the provenance of its numbers
+    text = render(d) + "\n"
+    atomic_write(out / "diagnosis.md", lambda tmp: Path(tmp).write_text(text))
+    print(text)
     return d
 
 
