@@ -38,7 +38,11 @@ Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
 * ``mean_offset``: a zero-initialised continuous residual on the decoded action, so the
   gradient moves the deployed action with Jacobian 1 instead of through the bins' softmax
   (added after the diagnosis: the expected bin value's Jacobian is 0.022 per unit logit
-  at the recipe's start, 0.62x the 3,000-step start's that did climb).
+  at the recipe's start, 0.62x the 3,000-step start's that did climb);
+* ``chunk_noise``: the Gaussian noise correlated over a chunk's 8 steps (rho = 0.8): the
+  diagnosis found every failure a timeout, and white per-step noise is averaged away by
+  the position controller, so rollouts barely differ in speed or direction (added after
+  the diagnosis, before its cell ran).
 
 Usage::
 
@@ -79,6 +83,7 @@ LEVERS = {
     "skip_solved": dict(skip_solved=3),
     "clip_epochs": dict(clip_epsilon=(0.05, 0.05), epochs=8),
     "mean_offset": dict(mean_offset=True),
+    "chunk_noise": dict(noise_correlation=0.8),
 }
 #: the protocols: what RL trains on
 PROTOCOLS = {"held_out": dict(train_split="train"), "peer": dict(train_split="eval")}

@@ -205,3 +205,37 @@ def test_mean_offset_starts_bit_identical_and_moves_the_deployed_action():
         train_grpo(GRPOConfig(steps=1, **_small(mean_offset=True)), _actor())
     with pytest.raises(ValueError, match="needs sampling='gaussian'"):
         GRPOConfig(mean_offset=True, sampling="bins").validate()
+
+
+def test_chunk_correlated_noise_matches_the_joint_gaussian_and_starts_at_ratio_one():
+    from torch import distributions as D
+
+    from torchrl_extoken.modules import BinnedChunkDistribution
+
+    logits = torch.randn(3, 8, 4, 16, generator=torch.Generator().manual_seed(0))
+    dist = BinnedChunkDistribution(logits, sampling="gaussian", noise_std=0.1,
+                                   noise_correlation=0.8, log_prob_level="element")
+    action = dist.sample()
+    cov = 0.01 * (0.2 * torch.eye(8) + 0.8 * torch.ones(8, 8))
+    joint = D.MultivariateNormal(dist.mean.transpose(-1, -2), covariance_matrix=cov)
+    assert dist.log_prob(action).shape == (3, 4)
+    assert torch.allclose(dist.log_prob(action), joint.log_prob(action.transpose(-1, -2)),
+                          atol=1e-4)
+    noise = dist.sample((4000,)) - dist.mean
+    corr = torch.corrcoef(torch.stack([noise[:, 0, 0, 0], noise[:, 0, 6, 0]]))[0, 1]
+    assert abs(float(corr) - 0.8) < 0.05
+    # in the trainer's distribution: the ratio of the first minibatch is exactly 1
+    actor = _actor()
+    config = GRPOConfig(**_small(noise_correlation=0.8))
+    actor.set_distribution(noise_correlation=0.8)
+    collector, _ = make_grpo_collector(config, actor)
+    batch = next(iter(collector)).reshape(-1)
+    collector.shutdown()
+    assert batch["action_log_prob"].shape[-1] == 4
+    batch.set("advantage", torch.randn(batch.shape[0], 1))
+    out = make_grpo_loss(actor)(batch)
+    assert float(out["kl_approx"]) == 0.0 and float(out["clip_fraction"]) == 0.0
+    with pytest.raises(ValueError, match="noise_correlation must be in"):
+        GRPOConfig(noise_correlation=1.0).validate()
+    with pytest.raises(ValueError, match="needs sampling='gaussian'"):
+        GRPOConfig(noise_correlation=0.5, sampling="bins").validate()

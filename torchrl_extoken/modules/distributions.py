@@ -12,6 +12,8 @@ distributions also expose the per-element terms (for masked behaviour cloning) a
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import distributions as D
 from torchrl.data.vla import UniformActionTokenizer
@@ -87,6 +89,14 @@ class BinnedChunkDistribution(D.Distribution):
             Gaussian's centre; :meth:`~torchrl_extoken.modules.ExTokenPolicyNet.add_mean_offset`).
             ``sampling="bins"`` draws bin centres and cannot carry it: an offset needs
             ``"gaussian"``.
+        noise_correlation (float): ``rho`` in ``[0, 1)``, the correlation of the Gaussian
+            noise between the ``H`` steps of a chunk, per action dimension: covariance
+            ``sigma^2 ((1 - rho) I + rho 11^T)``. At ``rho = 0`` (default) the noise is
+            white; a larger ``rho`` explores with a whole chunk's worth of one offset (a
+            speed or a direction held for ``H`` steps) instead of jitter that the position
+            controller averages away. With ``rho > 0`` the log-prob is the joint density of
+            the ``H`` steps of each action dimension: ``[*batch, action_dim]`` at
+            ``log_prob_level="element"`` (one PPO ratio per dimension and decision).
 
     Examples:
         >>> import torch
@@ -114,6 +124,7 @@ class BinnedChunkDistribution(D.Distribution):
         sampling: str = "bins",
         noise_std: float | torch.Tensor = 0.1,
         mean_offset: torch.Tensor | None = None,
+        noise_correlation: float = 0.0,
     ) -> None:
         self.log_prob_level = _check_choice("log_prob_level", log_prob_level, LOG_PROB_LEVELS)
         self.decoding = _check_choice("decoding", decoding, DECODINGS)
@@ -142,6 +153,13 @@ class BinnedChunkDistribution(D.Distribution):
                 f"tokenizer has num_bins={tokenizer.num_bins} but the logits have "
                 f"{n_bins} bins in their last dimension."
             )
+        rho = float(noise_correlation)
+        if not 0.0 <= rho < 1.0:
+            raise ValueError(f"noise_correlation must be in [0, 1), got {noise_correlation!r}.")
+        if rho > 0 and self.sampling != "gaussian":
+            raise ValueError("noise_correlation correlates the Gaussian rollouts' noise: it "
+                             f"needs sampling='gaussian', got {self.sampling!r}.")
+        self.noise_correlation = rho
         if mean_offset is not None and self.sampling != "gaussian":
             raise ValueError("mean_offset shifts the Gaussian rollouts' centre: it needs "
                              f"sampling='gaussian', got {self.sampling!r}.")
@@ -179,10 +197,37 @@ class BinnedChunkDistribution(D.Distribution):
             return D.Normal(mean, self.noise_std.to(mean.dtype).expand_as(mean))
         return D.Normal(mean, torch.full_like(mean, self.noise_std))
 
+    def _sigma(self, like: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.noise_std, torch.Tensor):
+            return self.noise_std.to(like.dtype).expand_as(like)
+        return torch.full_like(like, self.noise_std)
+
+    def _correlated_log_prob(self, action: torch.Tensor) -> torch.Tensor:
+        # the joint density of the H steps of each action dimension, covariance
+        # a I + b 11^T with a = sigma^2 (1 - rho), b = sigma^2 rho: eigenvalues a (H - 1
+        # times) and a + b H, so the determinant and the inverse are closed-form
+        mean = self.mean
+        x = action - mean
+        var = self._sigma(mean)[..., 0, :] ** 2          # [*batch, A]: constant over H
+        h = mean.shape[-2]
+        a, b = var * (1 - self.noise_correlation), var * self.noise_correlation
+        quad = (x.pow(2).sum(-2) - b / (a + b * h) * x.sum(-2).pow(2)) / a
+        logdet = (h - 1) * a.log() + (a + b * h).log()
+        return -0.5 * (h * math.log(2 * math.pi) + logdet + quad)
+
     def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> torch.Tensor:
         """Draws chunks, shape ``[*sample_shape, *batch, H, action_dim]``: bin centres
         (``sampling="bins"``) or Normal draws around :attr:`mean` (``"gaussian"``)."""
         with torch.no_grad():
+            if self.sampling == "gaussian" and self.noise_correlation > 0:
+                mean = self.mean
+                shape = torch.Size(sample_shape) + mean.shape
+                rho = self.noise_correlation
+                own = torch.randn(shape, dtype=mean.dtype, device=mean.device)
+                shared = torch.randn(shape[:-2] + (1, shape[-1]), dtype=mean.dtype,
+                                     device=mean.device)
+                noise = math.sqrt(1 - rho) * own + math.sqrt(rho) * shared
+                return mean + self._sigma(mean) * noise
             if self.sampling == "gaussian":
                 return self._normal().sample(torch.Size(sample_shape))
             flat = self.logits.reshape(-1, self.num_bins)
@@ -217,7 +262,11 @@ class BinnedChunkDistribution(D.Distribution):
 
         With ``sampling="bins"``, actions outside ``[low, high]`` fall into the edge bins
         (the tokenizer clamps); with ``"gaussian"`` these are the Normal's log-densities.
+        Correlated noise (``noise_correlation > 0``) has no per-element terms.
         """
+        if self.noise_correlation > 0:
+            raise ValueError("Correlated Gaussian noise (noise_correlation > 0) has no "
+                             "per-element log-prob: use log_prob() (per action dimension).")
         if self.sampling == "gaussian":
             return self._normal().log_prob(action)
         bins = self.bins(action)
@@ -229,7 +278,11 @@ class BinnedChunkDistribution(D.Distribution):
 
     def log_prob(self, action: torch.Tensor) -> torch.Tensor:
         """Log-probability of ``action``: ``[*batch]`` summed over the chunk
-        (``log_prob_level="chunk"``) or ``[*batch, H, action_dim]`` (``"element"``)."""
+        (``log_prob_level="chunk"``) or ``[*batch, H, action_dim]`` (``"element"``;
+        ``[*batch, action_dim]`` with correlated noise)."""
+        if self.noise_correlation > 0:
+            per_dim = self._correlated_log_prob(action)
+            return per_dim if self.log_prob_level == "element" else per_dim.sum(-1)
         elements = self.log_prob_elements(action)
         return elements if self.log_prob_level == "element" else elements.sum((-2, -1))
 
@@ -238,6 +291,13 @@ class BinnedChunkDistribution(D.Distribution):
 
         With ``sampling="gaussian"`` it is the Normal's, which does not depend on the
         logits: an entropy bonus has no effect there."""
+        if self.noise_correlation > 0:
+            var = self._sigma(self.mean)[..., 0, :] ** 2
+            h = self.mean.shape[-2]
+            a, b = var * (1 - self.noise_correlation), var * self.noise_correlation
+            per_dim = 0.5 * (h * (1 + math.log(2 * math.pi)) + (h - 1) * a.log()
+                             + (a + b * h).log())
+            return per_dim if self.log_prob_level == "element" else per_dim.sum(-1)
         if self.sampling == "gaussian":
             elements = self._normal().entropy()
         else:

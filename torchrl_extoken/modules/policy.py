@@ -69,6 +69,9 @@ class ExTokenActor(ProbabilisticActor):
             the categoricals) or ``"gaussian"`` (a Normal of std ``noise_std`` around the
             expected bin centre, i.e. around the ``"mean"`` decoding).
         noise_std (float): std of the ``"gaussian"`` sampling. Defaults to ``0.1``.
+        noise_correlation (float): correlation of the ``"gaussian"`` noise between the
+            steps of a chunk (see
+            :class:`~torchrl_extoken.modules.BinnedChunkDistribution`). Defaults to ``0.0``.
         default_interaction_type (InteractionType): used when no exploration context is
             set. Defaults to ``InteractionType.RANDOM``.
         **net_kwargs: forwarded to :class:`ExTokenPolicyNet` when ``net`` is omitted.
@@ -100,6 +103,7 @@ class ExTokenActor(ProbabilisticActor):
         decoding: str = "argmax",
         sampling: str = "bins",
         noise_std: float = 0.1,
+        noise_correlation: float = 0.0,
         default_interaction_type: InteractionType = InteractionType.RANDOM,
         return_dist_params: bool = False,
         **net_kwargs,
@@ -116,7 +120,8 @@ class ExTokenActor(ProbabilisticActor):
             dist_cls = BinnedChunkDistribution
             dist_kwargs = {"tokenizer": net.tokenizer, "temperature": temperature,
                            "log_prob_level": log_prob_level, "decoding": decoding,
-                           "sampling": sampling, "noise_std": noise_std}
+                           "sampling": sampling, "noise_std": noise_std,
+                           "noise_correlation": float(noise_correlation)}
             if net.learned_noise:
                 # the std is the network's output, read like the logits
                 in_keys["noise_std"] = keys.noise_std
@@ -131,7 +136,7 @@ class ExTokenActor(ProbabilisticActor):
                 )
             in_keys = {"loc": keys.loc, "scale": keys.scale}
             dist_cls = ChunkTanhNormal
-            if decoding != "argmax" or sampling != "bins":
+            if decoding != "argmax" or sampling != "bins" or noise_correlation:
                 raise ValueError(
                     f"decoding and sampling apply to the 'bins' head only, got "
                     f"decoding={decoding!r}, sampling={sampling!r} with "
@@ -154,6 +159,7 @@ class ExTokenActor(ProbabilisticActor):
         self.decoding = decoding
         self.sampling = sampling
         self.noise_std = float(noise_std)
+        self.noise_correlation = float(noise_correlation)
         self.return_dist_params = bool(return_dist_params)
         self._dist_param_keys = list(in_keys.values())
         if not self.return_dist_params:
@@ -181,6 +187,7 @@ class ExTokenActor(ProbabilisticActor):
         decoding: str | None = None,
         sampling: str | None = None,
         noise_std: float | None = None,
+        noise_correlation: float | None = None,
     ) -> ExTokenActor:
         """Changes the action distribution in place; ``None`` keeps a setting.
 
@@ -193,6 +200,7 @@ class ExTokenActor(ProbabilisticActor):
             decoding (str, optional): ``"argmax"`` or ``"mean"``.
             sampling (str, optional): ``"bins"`` or ``"gaussian"`` (bins head only).
             noise_std (float, optional): std of ``"gaussian"`` sampling.
+            noise_correlation (float, optional): its correlation between chunk steps.
 
         Returns:
             ``self``.
@@ -242,6 +250,13 @@ class ExTokenActor(ProbabilisticActor):
             if binned:
                 kwargs["noise_std"] = float(noise_std)
             self.noise_std = float(noise_std)
+        if noise_correlation is not None:
+            if not 0.0 <= float(noise_correlation) < 1.0 or (not binned and noise_correlation):
+                raise ValueError(f"noise_correlation must be in [0, 1) (bins head only), got "
+                                 f"{noise_correlation!r}.")
+            if binned:
+                kwargs["noise_correlation"] = float(noise_correlation)
+            self.noise_correlation = float(noise_correlation)
         return self
 
     @property
@@ -286,6 +301,7 @@ class ExTokenActor(ProbabilisticActor):
         return type(self)(net, action_key=self.action_key, temperature=self.temperature,
                           log_prob_level=self.log_prob_level, decoding=self.decoding,
                           sampling=self.sampling, noise_std=self.noise_std,
+                          noise_correlation=self.noise_correlation,
                           default_interaction_type=self.default_interaction_type,
                           return_dist_params=self.return_dist_params)
 
@@ -405,6 +421,7 @@ class ExTokenActor(ProbabilisticActor):
         return type(self)(net, action_key=self.action_key, temperature=self.temperature,
                           log_prob_level=self.log_prob_level, decoding=self.decoding,
                           sampling=self.sampling, noise_std=self.noise_std,
+                          noise_correlation=self.noise_correlation,
                           default_interaction_type=self.default_interaction_type,
                           return_dist_params=self.return_dist_params)
 

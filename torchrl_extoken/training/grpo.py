@@ -607,7 +607,8 @@ def _configure_actor(actor, config: GRPOConfig) -> None:
                                   if config.mean_offset else "set mean_offset=True."))
     actor.set_distribution(temperature=config.temperature,
                            log_prob_level=config.log_prob_level, sampling=config.sampling,
-                           noise_std=None if learned else config.noise_std)
+                           noise_std=None if learned else config.noise_std,
+                           noise_correlation=config.noise_correlation)
 
 
 def _per_task_success(summary: dict, config: GRPOConfig) -> dict:

@@ -64,6 +64,12 @@ class GRPOConfig:
     noise_std: float = 0.1
     """std of the "gaussian" rollout distribution, in action units of the [-1, 1] box
     (with noise_std_bounds: its starting value)"""
+    noise_correlation: float = 0.0
+    """rho in [0, 1): the correlation of the "gaussian" noise between the steps of one
+    chunk, per action dimension (covariance sigma^2 ((1 - rho) I + rho 11^T)); 0: white.
+    A correlated offset is a speed or direction held for a chunk, which the position
+    controller does not average away; with rho > 0 one PPO ratio per action dimension
+    and decision (log_prob_level="element")"""
     noise_std_bounds: tuple[float, float] | None = None
     """(low, high): learn the "gaussian" rollout std, one state-independent value per
     action dimension kept inside the bounds (DPPO: (0.01, 0.2)); the actor must carry it
@@ -276,6 +282,12 @@ class GRPOConfig:
             if self.sampling != "gaussian":
                 raise ValueError("noise_std_bounds learns the std of the Gaussian rollouts: it "
                                  f"needs sampling='gaussian', got {self.sampling!r}.")
+        if not 0.0 <= float(self.noise_correlation) < 1.0:
+            raise ValueError(f"noise_correlation must be in [0, 1), got "
+                             f"{self.noise_correlation!r}.")
+        if self.noise_correlation and self.sampling != "gaussian":
+            raise ValueError("noise_correlation correlates the Gaussian rollouts' noise: it "
+                             f"needs sampling='gaussian', got {self.sampling!r}.")
         if self.mean_offset and self.sampling != "gaussian":
             raise ValueError("mean_offset shifts the Gaussian rollouts' centre: it needs "
                              f"sampling='gaussian', got {self.sampling!r}.")
