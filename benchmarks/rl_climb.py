@@ -30,8 +30,11 @@ Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
 
 * ``learned_std``: the Gaussian rollouts' std learned per action dimension, bounded to
   [0.01, 0.2] (DPPO's bounds, ResiP's state-independent log-std), starting at 0.1;
-* ``kl_adaptive``: KL control, target KL 0.02: the epochs stop at a minibatch whose KL
-  passes 1.5x the target, and the learning rate adapts within [3e-6, 3e-4] (RSL-RL);
+* ``kl_adaptive``: KL control, target KL 0.02: the epochs stop after an epoch whose mean
+  KL passes the target, and the learning rate adapts to the last epoch's KL within
+  [3e-6, 3e-4] (RSL-RL). (Its first cell ran a per-minibatch stop, which one noisy
+  estimate tripped at the second minibatch of every step, so the logged KL read 0 and the
+  rate climbed to 3e-4; that cell was discarded, the rule fixed, the cell rerun.)
 * ``skip_solved``: dynamic init-state sampling (RIPT-VLA): a state whose last group all
   succeeded is passed over 3 times, so the budget goes to unsolved states;
 * ``clip_epochs``: a clip sized for the Gaussian ratio (0.05 both ways) with 8 epochs;
@@ -139,7 +142,8 @@ def lever_config(cell, out: str, progress) -> GRPOConfig:
 
 
 #: the per-step log entries a cell keeps (every train/success/<task> too)
-KEPT = ("train/success", "train/groups_kept", "losses/approx_kl", "losses/clipfrac",
+KEPT = ("train/success", "train/groups_kept", "losses/approx_kl",
+        "losses/approx_kl_last_epoch", "losses/clipfrac",
         "losses/grad_norm", "losses/ratio_first", "train/optim_steps", "charts/lr",
         "train/noise_std", "train/starts_marked", "time/collect", "time/update", "time/eval",
         "charts/interactions")

@@ -458,7 +458,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                     row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
                     row["train/skipped"] = 0
                     if config.adaptive_lr:
-                        _adapt_lr(optim, config, row["losses/approx_kl"])
+                        # how far the whole step moved the policy: its last epoch's KL
+                        _adapt_lr(optim, config, row["losses/approx_kl_last_epoch"])
                     if getattr(actor, "learned_noise", False):
                         row["train/noise_std"] = float(actor.net.noise_std_value().detach().mean())
                 if selector_trainer is not None:
@@ -654,41 +655,46 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
     stats = {"clip": [], "kl": [], "ent": [], "ref_kl": [], "grad_norm": []}
     ratio_first = None
     steps_done = 0
-    for it in range(config.epochs * per_epoch):
-        mb = rb.sample()
-        out = loss_module(mb)
-        if config.target_kl is not None and it > 0 and \
-                float(out["kl_approx"]) > 1.5 * config.target_kl:
-            # KL control (Stable-Baselines3): the policy has moved far enough this step
+    for epoch in range(config.epochs):
+        epoch_kl = []
+        for it in range(epoch * per_epoch, (epoch + 1) * per_epoch):
+            mb = rb.sample()
+            out = loss_module(mb)
+            loss = out["loss_objective"] + out.get("loss_entropy", 0.0)
+            if kl_term is not None:
+                ref_kl = kl_term(mb)
+                loss = loss + config.kl_coef * ref_kl
+                stats["ref_kl"].append(float(ref_kl.detach()))
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"The GRPO loss is {float(loss)} at update {it}: refusing to step the "
+                    "optimiser (check the advantages and the learning rate).")
+            if it == 0:
+                with torch.no_grad():
+                    ratio_first = _mean_ratio(loss_module, mb)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            # the norm before clipping: how far the clip scales the step (inf: no clip)
+            grad_norm = torch.nn.utils.clip_grad_norm_(
+                params, math.inf if config.max_grad_norm is None else config.max_grad_norm)
+            optim.step()
+            stats["grad_norm"].append(float(grad_norm))
+            steps_done += 1
+            stats["clip"].append(float(out["clip_fraction"]))
+            stats["kl"].append(float(out["kl_approx"]))
+            stats["ent"].append(float(out["entropy"]))
+            epoch_kl.append(float(out["kl_approx"]))
+        # KL control at the epoch's end, on the epoch's mean: one minibatch's estimate of a
+        # per-element KL is too noisy to stop on (CleanRL checks after each epoch too)
+        last_epoch_kl = float(np.mean(epoch_kl))
+        if config.target_kl is not None and last_epoch_kl > config.target_kl:
             break
-        loss = out["loss_objective"] + out.get("loss_entropy", 0.0)
-        if kl_term is not None:
-            ref_kl = kl_term(mb)
-            loss = loss + config.kl_coef * ref_kl
-            stats["ref_kl"].append(float(ref_kl.detach()))
-        if not torch.isfinite(loss):
-            raise FloatingPointError(
-                f"The GRPO loss is {float(loss)} at update {it}: refusing to step the "
-                "optimiser (check the advantages and the learning rate).")
-        if it == 0:
-            with torch.no_grad():
-                ratio_first = _mean_ratio(loss_module, mb)
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        # the norm before clipping: how far the clip scales the step (inf: no clip)
-        grad_norm = torch.nn.utils.clip_grad_norm_(
-            params, math.inf if config.max_grad_norm is None else config.max_grad_norm)
-        optim.step()
-        stats["grad_norm"].append(float(grad_norm))
-        steps_done += 1
-        stats["clip"].append(float(out["clip_fraction"]))
-        stats["kl"].append(float(out["kl_approx"]))
-        stats["ent"].append(float(out["entropy"]))
     row = {"losses/clipfrac": float(np.mean(stats["clip"])),
            "losses/approx_kl": float(np.mean(stats["kl"])),
            "losses/entropy": float(np.mean(stats["ent"])),
            "losses/ratio_first": ratio_first,
            "losses/grad_norm": float(np.mean(stats["grad_norm"])),
+           "losses/approx_kl_last_epoch": last_epoch_kl,
            "train/decisions_kept": n,
            "train/optim_steps": steps_done}
     if stats["ref_kl"]:

@@ -88,11 +88,12 @@ class GRPOConfig:
     anneal_lr: bool = False
     """decay the learning rate linearly to 0 at the last step (CleanRL's anneal_lr)"""
     target_kl: float | None = None
-    """KL control: a step's epochs stop at the first minibatch whose approximate KL
-    exceeds 1.5 x target_kl (Stable-Baselines3's rule); None: every epoch runs"""
+    """KL control: a step's epochs stop after the first epoch whose mean approximate KL
+    (per action element) exceeds target_kl (CleanRL checks after each epoch; one
+    minibatch's estimate is too noisy to stop on); None: every epoch runs"""
     adaptive_lr: bool = False
-    """with target_kl: after each step the learning rate is divided by 1.5 when the step's
-    mean approximate KL exceeded 2 x target_kl and multiplied by 1.5 when it stayed under
+    """with target_kl: after each step the learning rate is divided by 1.5 when the KL of
+    the step's last epoch exceeded 2 x target_kl and multiplied by 1.5 when it stayed under
     target_kl / 2 (RSL-RL's adaptive schedule), within [lr / 10, 10 x lr]"""
     epochs: int = 4
     """PPO passes over each step's kept decisions"""
