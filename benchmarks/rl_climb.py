@@ -45,7 +45,9 @@ Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
 * ``chunk_noise``: the Gaussian noise correlated over a chunk's 8 steps (rho = 0.8): the
   diagnosis found every failure a timeout, and white per-step noise is averaged away by
   the position controller, so rollouts barely differ in speed or direction (added after
-  the diagnosis, before its cell ran).
+  the diagnosis, before its cell ran);
+* ``learned_std_fast``: ``learned_std`` with the std's own learning rate, 3e-3 (100x the
+  policy's): at 3e-5 the std stayed at 0.1002 after 20 steps (added after that cell).
 
 Usage::
 
@@ -87,6 +89,7 @@ LEVERS = {
     "clip_epochs": dict(clip_epsilon=(0.05, 0.05), epochs=8),
     "mean_offset": dict(mean_offset=True),
     "chunk_noise": dict(noise_correlation=0.8),
+    "learned_std_fast": dict(noise_std_bounds=(0.01, 0.2), noise_std_lr=3e-3),
 }
 #: the protocols: what RL trains on
 PROTOCOLS = {"held_out": dict(train_split="train"), "peer": dict(train_split="eval")}

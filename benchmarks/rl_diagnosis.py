@@ -16,7 +16,10 @@
 3. **stages**: for the stacking tasks, where the policy's episodes fail (reach, grasp,
    lift, over the target, place; ``evaluation.stages``) against the scripted expert's on
    the same eval states, with the median step each stage is first reached;
-4. **capacity** (``--capacity``): BC on the stacking tasks alone, with the recipe's 50
+4. **the few-shot start** (``--fewshot``): ``FEW_SHOT_START`` (K=3, 2 demos per cluster,
+   2,000 SFT steps) built for seed 0 and evaluated greedily under the recipe's
+   expected-value decoding and under per-bin argmax;
+5. **capacity** (``--capacity``): BC on the stacking tasks alone, with the recipe's 50
    demos per task, with 10x the demos, and with a wider and deeper net, each for the
    recipe's SFT steps: the greedy success they reach tells a policy limit from an RL
    limit.
@@ -46,7 +49,14 @@ from torchrl_extoken.envs.experts import rollout_experts
 from torchrl_extoken.evaluation import evaluate
 from torchrl_extoken.evaluation.behaviour import executed_modes
 from torchrl_extoken.evaluation.stages import carry_stages, stage_table
-from torchrl_extoken.recipes import RECIPE_WARMUP_STEPS, make_demos, make_warmup, prepare_rl, start_path
+from torchrl_extoken.recipes import (
+    FEW_SHOT_START,
+    RECIPE_WARMUP_STEPS,
+    make_demos,
+    make_warmup,
+    prepare_rl,
+    start_path,
+)
 from torchrl_extoken.recipes.reporting import command_line, source_fingerprint, versions
 from torchrl_extoken.training import chunk_dataset
 from torchrl_extoken.utils import atomic_write, atomic_write_json
@@ -168,6 +178,26 @@ def capacity_part(demos_small, seed: int, steps: int, progress) -> dict:
     return out
 
 
+def fewshot_part(seed: int, progress) -> dict:
+    """The few-shot start (FEW_SHOT_START): its greedy success under both decodings."""
+    s = FEW_SHOT_START
+    start = prepare_rl(SUITE, seed=seed, path=start_path(SUITE, seed, "fewshot"),
+                       demos_per_task=s["demos_per_task"], K=s["K"],
+                       warmup_steps=s["warmup_steps"], demos_used=s["demos_used"],
+                       per_cluster=s["per_cluster"], progress=progress)
+    out = {"settings": s, "sft_samples": int(start.warmup.data.batch_size[0]),
+           "demos_trained_on": int(len(start.warmup.subset))}
+    for name, tokens in (("baseline", None), ("extoken", "uniform")):
+        actor = start.warmup.policies[name]
+        for decoding in ("mean", "argmax"):
+            actor.set_distribution(decoding=decoding)
+            res = evaluate(actor, SUITE, tokens=tokens, split="eval", n_init_states=50,
+                           seed=0, progress=False)
+            out[f"{name}_{decoding}"] = {"success": res.mean, "per_task": res.per_task()}
+        actor.set_distribution(decoding="mean")
+    return out
+
+
 def render(d: dict) -> str:
     lines = ["# Why GRPO stalls at the recipe's start (diagnosis)", "",
              f"Written by `{d['command']}` (source {d['source_fingerprint']}); spatial, the "
@@ -205,6 +235,19 @@ def render(d: dict) -> str:
                           f"{label}: " + ", ".join(f"{k} {v:.0f}" for k, v in
                                                    r["median_first_step"].items() if v is not None)
                           for label, r in rows.items()), ""]
+    if "fewshot_start" in d:
+        f = d["fewshot_start"]
+        st = f["settings"]
+        lines += ["## The few-shot start (`FEW_SHOT_START`)", "",
+                  f"K={st['K']}, {st['per_cluster']} demos per cluster "
+                  f"({f['demos_trained_on']} demos, {f['sft_samples']:,} chunk samples), "
+                  f"{st['warmup_steps']:,} SFT steps; greedy success on the 500 eval states:",
+                  "", "| policy | expected-value decoding (the recipe's) | per-bin argmax |",
+                  "|---|---|---|",
+                  f"| baseline (mode grpo) | {f['baseline_mean']['success']:.3f} | "
+                  f"{f['baseline_argmax']['success']:.3f} |",
+                  f"| token policy, uniform token | {f['extoken_mean']['success']:.3f} | "
+                  f"{f['extoken_argmax']['success']:.3f} |", ""]
     if "capacity" in d:
         lines += ["## Can the policy represent stacking? (BC on the stacking tasks alone)", "",
                   "| BC | demos per task | parameters | SFT steps | greedy (100 eval states) |",
@@ -222,6 +265,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--contrast-steps", type=int, default=3000)
     parser.add_argument("--capacity", action="store_true")
+    parser.add_argument("--fewshot", action="store_true",
+                        help="build the few-shot start (seed 0) and evaluate it")
     parser.add_argument("--redo", default="", help="comma-separated parts to rerun")
     parser.add_argument("--progress", default="lines")
     args = parser.parse_args(argv)
@@ -239,7 +284,8 @@ def main(argv=None) -> dict:
         text = render(d) + "\n"
         atomic_write(out / "diagnosis.md", lambda tmp: Path(tmp).write_text(text))
 
-    todo = {"sharpness", "success", "stages"} | ({"capacity"} if args.capacity else set())
+    todo = {"sharpness", "success", "stages"} | ({"capacity"} if args.capacity else set()) \
+        | ({"fewshot_start"} if args.fewshot else set())
     if todo - set(d):
         start = prepare_rl(SUITE, seed=args.seed, path=start_path(SUITE, args.seed),
                            token_policy=False, progress=args.progress)
@@ -257,6 +303,9 @@ def main(argv=None) -> dict:
         results = success_part(actor, start.book, start.demos)
         d["success"] = {k: v for k, v in results.items() if not k.startswith("_")}
         d["stages"] = stages_part(results)
+        save()
+    if args.fewshot and "fewshot_start" not in d:
+        d["fewshot_start"] = fewshot_part(args.seed, args.progress)
         save()
     if args.capacity and "capacity" not in d:
         small = make_demos(SUITE, 50, seed=args.seed, tasks=stacking_tasks(), progress=False)

@@ -239,3 +239,22 @@ def test_chunk_correlated_noise_matches_the_joint_gaussian_and_starts_at_ratio_o
         GRPOConfig(noise_correlation=1.0).validate()
     with pytest.raises(ValueError, match="needs sampling='gaussian'"):
         GRPOConfig(noise_correlation=0.5, sampling="bins").validate()
+
+
+def test_the_learned_std_can_have_its_own_learning_rate():
+    from torchrl_extoken.training.grpo import make_policy_optimizer
+
+    actor = _actor().with_learned_noise()
+    config = GRPOConfig(**_small(noise_std_bounds=(0.01, 0.2), noise_std_lr=0.3, lr=1e-6,
+                                 minibatch_size=16))
+    optim = make_policy_optimizer(actor, config)
+    assert [g["lr"] for g in optim.param_groups] == [1e-6, 0.3]
+    _update(actor, config)  # _update builds its own Adam at config.lr: use the trainer's
+    rb = _buffer_with_successes(actor, config)
+    before = actor.net.noise_std_value().detach().clone()
+    params = [p for p in actor.parameters() if p.requires_grad]
+    grpo_update(rb, make_grpo_loss(actor), optim, params, config)
+    moved = (actor.net.noise_std_value().detach() - before).abs().max()
+    assert float(moved) > 1e-3
+    with pytest.raises(ValueError, match="set noise_std_bounds too"):
+        GRPOConfig(noise_std_lr=1e-3).validate()

@@ -88,7 +88,7 @@ from .watchdog import WorkerWatchdog
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
            "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
-           "grpo_update", "COLLECTORS", "ENV_STEPS_KEY", "MODES", "MODE_SETTINGS",
+           "grpo_update", "make_policy_optimizer", "COLLECTORS", "ENV_STEPS_KEY", "MODES", "MODE_SETTINGS",
            "evaluate_run", "collect_step"]
 
 #: the trainer's modes and the ``GRPOConfig.tokens`` each one sets
@@ -206,6 +206,9 @@ def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trai
     ckpt = load_checkpoint(path, restore_rng=False)
     check_same_run(path, ckpt.extra.get("config", {}), config)
     ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
+    for group in optim.param_groups:
+        # checkpoints written before the optimiser's groups recorded their base rate
+        group.setdefault("base_lr", config.lr)
     if selector_trainer is not None:
         selector_trainer.load_state_dict(ckpt.extra["selector_trainer"])
     return (ckpt.step, ckpt.extra["history"], ckpt.extra["evals"], ckpt.extra["wall"],
@@ -376,7 +379,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     _check_selector_only(config, actor)
     selector_trainer = _make_selector_trainer(config, actor, selector)
     params = [p for p in actor.parameters() if p.requires_grad]
-    optim = torch.optim.Adam(params, lr=config.lr)
+    optim = make_policy_optimizer(actor, config)
     kl_term = ReferenceKL(actor, reference=reference) if config.kl_coef > 0 else None
     loss_module = make_grpo_loss(actor, clip_epsilon=tuple(config.clip_epsilon),
                                  entropy_coef=config.entropy_coef)
@@ -419,7 +422,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 row = {"step": step + 1}
                 if config.anneal_lr:
                     for group in optim.param_groups:
-                        group["lr"] = config.lr * (1.0 - step / config.steps)
+                        group["lr"] = group.get("base_lr", config.lr) * (1.0 - step / config.steps)
                 row["charts/lr"] = optim.param_groups[0]["lr"]
                 # ---- plan (tokens, init states) in this process, then collect
                 batch = collect_step(iterator, collector, config, step, row,
@@ -707,14 +710,41 @@ _LR_FACTOR, _LR_RANGE = 1.5, 10.0
 
 
 def _adapt_lr(optim, config: GRPOConfig, kl: float) -> None:
-    """RSL-RL's adaptive schedule: the step's KL against ``config.target_kl`` sets the next lr."""
-    lr = optim.param_groups[0]["lr"]
-    if kl > 2 * config.target_kl:
-        lr = max(lr / _LR_FACTOR, config.lr / _LR_RANGE)
-    elif kl < config.target_kl / 2:
-        lr = min(lr * _LR_FACTOR, config.lr * _LR_RANGE)
+    """RSL-RL's adaptive schedule: the step's KL against ``config.target_kl`` sets the next lr
+    (every parameter group keeps its ratio to the policy's rate)."""
     for group in optim.param_groups:
+        lr, base = group["lr"], group.get("base_lr", config.lr)
+        if kl > 2 * config.target_kl:
+            lr = max(lr / _LR_FACTOR, base / _LR_RANGE)
+        elif kl < config.target_kl / 2:
+            lr = min(lr * _LR_FACTOR, base * _LR_RANGE)
         group["lr"] = lr
+
+
+def make_policy_optimizer(actor, config: GRPOConfig) -> torch.optim.Adam:
+    """The policy's Adam: ``config.lr``, and ``config.noise_std_lr`` for a learned rollout std.
+
+    Every group records its ``base_lr``, which ``anneal_lr`` and ``adaptive_lr`` scale.
+
+    Example:
+        >>> from torchrl_extoken.modules import ExTokenActor
+        >>> actor = ExTokenActor(instruction="none", sampling="gaussian").with_learned_noise()
+        >>> opt = make_policy_optimizer(actor, GRPOConfig(noise_std_bounds=(0.01, 0.2),
+        ...                                               noise_std_lr=3e-3))
+        >>> [g["lr"] for g in opt.param_groups]
+        [3e-05, 0.003]
+    """
+    params = [p for p in actor.parameters() if p.requires_grad]
+    std = getattr(getattr(actor, "net", None), "noise_logit", None)
+    if config.noise_std_lr is None or std is None:
+        groups = [{"params": params, "base_lr": config.lr}]
+    else:
+        rest = [p for p in params if p is not std]
+        groups = [{"params": rest, "base_lr": config.lr},
+                  {"params": [std], "base_lr": config.noise_std_lr}]
+    for group in groups:
+        group["lr"] = group["base_lr"]
+    return torch.optim.Adam(groups, lr=config.lr)
 
 
 def _mean_ratio(loss_module, mb) -> float:

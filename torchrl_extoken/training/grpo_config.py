@@ -70,6 +70,9 @@ class GRPOConfig:
     A correlated offset is a speed or direction held for a chunk, which the position
     controller does not average away; with rho > 0 one PPO ratio per action dimension
     and decision (log_prob_level="element")"""
+    noise_std_lr: float | None = None
+    """with noise_std_bounds: the learned std's own Adam learning rate (None: lr). At the
+    policy's lr 3e-5 the std barely moves in tens of steps (0.1002 after 20 x 512)"""
     noise_std_bounds: tuple[float, float] | None = None
     """(low, high): learn the "gaussian" rollout std, one state-independent value per
     action dimension kept inside the bounds (DPPO: (0.01, 0.2)); the actor must carry it
@@ -292,6 +295,12 @@ class GRPOConfig:
         if self.mean_offset and self.sampling != "gaussian":
             raise ValueError("mean_offset shifts the Gaussian rollouts' centre: it needs "
                              f"sampling='gaussian', got {self.sampling!r}.")
+        if self.noise_std_lr is not None:
+            if self.noise_std_bounds is None:
+                raise ValueError("noise_std_lr is the learned std's learning rate: set "
+                                 "noise_std_bounds too, or noise_std_lr=None.")
+            if not self.noise_std_lr > 0:
+                raise ValueError(f"noise_std_lr must be > 0, got {self.noise_std_lr!r}.")
         if self.target_kl is not None and not self.target_kl > 0:
             raise ValueError(f"target_kl must be > 0 or None, got {self.target_kl!r}.")
         if self.adaptive_lr and self.target_kl is None:
