@@ -47,7 +47,10 @@ Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
   the position controller, so rollouts barely differ in speed or direction (added after
   the diagnosis, before its cell ran);
 * ``learned_std_fast``: ``learned_std`` with the std's own learning rate, 3e-3 (100x the
-  policy's): at 3e-5 the std stayed at 0.1002 after 20 steps (added after that cell).
+  policy's): at 3e-5 the std stayed at 0.1002 after 20 steps (added after that cell);
+* ``gae``: a value baseline: a learned V(s) and per-decision GAE (gamma 0.99 per decision,
+  lambda 0.95) instead of the group mean, every group kept (the diagnosis: timeouts, so
+  credit for speed and for the decision that helped, not the whole episode).
 
 Usage::
 
@@ -90,6 +93,7 @@ LEVERS = {
     "mean_offset": dict(mean_offset=True),
     "chunk_noise": dict(noise_correlation=0.8),
     "learned_std_fast": dict(noise_std_bounds=(0.01, 0.2), noise_std_lr=3e-3),
+    "gae": dict(advantage="gae"),
 }
 #: the protocols: what RL trains on
 PROTOCOLS = {"held_out": dict(train_split="train"), "peer": dict(train_split="eval")}

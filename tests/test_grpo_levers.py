@@ -258,3 +258,36 @@ def test_the_learned_std_can_have_its_own_learning_rate():
     assert float(moved) > 1e-3
     with pytest.raises(ValueError, match="set noise_std_bounds too"):
         GRPOConfig(noise_std_lr=1e-3).validate()
+
+
+def test_gae_advantage_learns_a_value_keeps_every_group_and_resumes_exactly(tmp_path):
+    base = _small(advantage="gae", checkpoint_every=1, lr=1e-3)
+    full = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "a"), **base), _actor())
+    row = full.history[-1]
+    assert row["train/groups_kept"] == 2 and row["train/groups_dropped"] == 0
+    assert "value/loss" in row and math.isfinite(row["value/loss"])
+    train_grpo(GRPOConfig(steps=1, out=str(tmp_path / "b"), **base), _actor())
+    resumed = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "b"), **base), _actor())
+    assert [h["value/loss"] for h in resumed.history] == [h["value/loss"] for h in full.history]
+    with pytest.raises(ValueError, match="advantage must be 'group'"):
+        GRPOConfig(advantage="critic").validate()
+
+
+def test_gae_credits_a_success_to_its_own_trajectory():
+    from torchrl_extoken.training.value_baseline import GAEBaseline
+
+    actor = _actor()
+    config = GRPOConfig(**_small())
+    collector, _ = make_grpo_collector(config, actor)
+    batch = next(iter(collector)).reshape(-1)
+    collector.shutdown()
+    done = batch["next", "done"].reshape(-1).nonzero().squeeze(-1)
+    reward = torch.zeros_like(batch["next", "reward"])
+    reward[done[0]] = 1.0  # the first trajectory succeeds at its last decision
+    batch.set(("next", "reward"), reward)
+    out = GAEBaseline(31, 10, seed=0).advantages(batch)
+    adv = out["advantage"].reshape(-1)
+    first = adv[: int(done[0]) + 1]
+    rest = adv[int(done[0]) + 1:]
+    assert float(first.mean()) > float(rest.mean())
+    assert abs(float(adv.mean())) < 1e-5

@@ -84,6 +84,7 @@ from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult, config_record
 from .rollout_filter import RandomRolloutFilter
 from .selector import SelectorTrainer, token_records
 from .step_plan import StepPlanner
+from .value_baseline import GAEBaseline, make_decision_buffer
 from .watchdog import WorkerWatchdog
 
 __all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
@@ -191,9 +192,11 @@ def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
 
 
 def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
-                selector_trainer=None, planner=None):
+                selector_trainer=None, planner=None, baseline=None):
     extra = {"history": history, "evals": evals, "wall": wall,
              "config": config_record(config)}
+    if baseline is not None:
+        extra["value_baseline"] = baseline.state_dict()
     if selector_trainer is not None:
         extra["selector_trainer"] = selector_trainer.state_dict()
     if planner is not None:
@@ -202,8 +205,11 @@ def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
                     extra=extra)
 
 
-def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None):
+def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None,
+                     baseline=None):
     ckpt = load_checkpoint(path, restore_rng=False)
+    if baseline is not None:
+        baseline.load_state_dict(ckpt.extra["value_baseline"])
     check_same_run(path, ckpt.extra.get("config", {}), config)
     ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
     for group in optim.param_groups:
@@ -386,10 +392,11 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     out = None if config.out is None else Path(config.out)
     ckpt = None if out is None else out / "checkpoint.pt"
     history, evals, wall = [], [], {"collect": 0.0, "update": 0.0, "eval": 0.0}
+    baseline = _make_baseline(config, actor)
     start, planner_state = 0, None
     if ckpt is not None and config.resume and ckpt.exists():
         start, history, evals, wall, planner_state = _load_checkpoint(
-            ckpt, actor, optim, config, selector_trainer)
+            ckpt, actor, optim, config, selector_trainer, baseline)
     logger = _make_logger(config)
     interactions = history[-1]["charts/interactions"] if history else 0
 
@@ -406,8 +413,11 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     collector, env = make_grpo_collector(collection, actor, selector=selector, plan=plan)
     chunk, token_key = _interface(actor).chunk_size, _interface(actor).token_key
     capacity = config.rollouts_per_step * _max_decisions(config, chunk)
-    rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
-                          keep_return_bounds=config.keep_return_bounds)
+    if baseline is None:
+        rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
+                              keep_return_bounds=config.keep_return_bounds)
+    else:
+        rb = make_decision_buffer(capacity, minibatch_size=config.minibatch_size)
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
                        progress=config.progress, desc=f"GRPO {config.env.name}")
     watchdog = WorkerWatchdog(
@@ -449,6 +459,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 # ---- advantage (MCAdvantage, dynamic sampling) and update
                 t0 = time.perf_counter()
                 rb.empty()
+                if baseline is not None:
+                    batch = baseline.advantages(batch)
                 rb.extend(batch)
                 n_groups = int(summary["group"].unique().numel())
                 kept = _kept_groups(rb)
@@ -463,6 +475,10 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                     if config.adaptive_lr:
                         # how far the whole step moved the policy: its last epoch's KL
                         _adapt_lr(optim, config, row["losses/approx_kl_last_epoch"])
+                    if baseline is not None:
+                        gen = torch.Generator().manual_seed(
+                            int(np.random.SeedSequence([config.seed, step, 0x56414C]).generate_state(1)[0]))
+                        row.update(baseline.fit(batch, generator=gen))
                     if getattr(actor, "learned_noise", False):
                         row["train/noise_std"] = float(actor.net.noise_std_value().detach().mean())
                 if selector_trainer is not None:
@@ -489,7 +505,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 if ckpt is not None and ((step + 1) % config.checkpoint_every == 0
                                          or step + 1 == config.steps):
                     _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config,
-                                selector_trainer, planner)
+                                selector_trainer, planner, baseline)
     finally:
         close_collection(collector, watchdog, planner, plan)
     result = GRPOResult(history, evals, config, wall)
@@ -613,6 +629,22 @@ def _configure_actor(actor, config: GRPOConfig) -> None:
                            log_prob_level=config.log_prob_level, sampling=config.sampling,
                            noise_std=None if learned else config.noise_std,
                            noise_correlation=config.noise_correlation)
+
+
+def _make_baseline(config: GRPOConfig, actor) -> GAEBaseline | None:
+    """The learned value of ``advantage="gae"`` (None for GRPO's group advantage)."""
+    if config.advantage != "gae":
+        return None
+    iface = _interface(actor)
+    state_dim = getattr(getattr(actor, "net", None), "state_dim", None)
+    if state_dim is None:
+        from ..envs.spec import env_sizes
+
+        state_dim = env_sizes(config.env)[0]
+    return GAEBaseline(int(state_dim), config.env.num_tasks,
+                       num_tokens=iface.num_tokens if iface.use_token else 0,
+                       gamma=config.gae_gamma, lmbda=config.gae_lambda, lr=config.value_lr,
+                       minibatch_size=config.minibatch_size, seed=config.seed)
 
 
 def _per_task_success(summary: dict, config: GRPOConfig) -> dict:

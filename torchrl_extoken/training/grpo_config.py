@@ -112,6 +112,17 @@ class GRPOConfig:
     """weight of KL(pi || warm-up policy) (the peers use none)"""
     keep_return_bounds: tuple[float, float] | None = (0.1, 0.9)
     """dynamic sampling: keep groups whose mean success is inside (low, high)"""
+    advantage: str = "group"
+    """"group": GRPO's (R - mean) / std over each group, the same for every decision of a
+    trajectory; "gae": PPO's per-decision credit, a learned value V(s) and GAE over the
+    batch (training.value_baseline.GAEBaseline), every group kept, normalised over the
+    batch; keep_return_bounds then plays no part"""
+    gae_gamma: float = 0.99
+    """advantage="gae": discount per decision (a sooner success is worth more)"""
+    gae_lambda: float = 0.95
+    """advantage="gae": GAE's lambda"""
+    value_lr: float = 1e-3
+    """advantage="gae": the value's Adam learning rate (4 epochs per step)"""
     skip_solved: int = 0
     """dynamic init-state sampling (RIPT-VLA): a train init state whose last group all
     succeeded is passed over by the next skip_solved draws that land on it, then
@@ -301,6 +312,14 @@ class GRPOConfig:
                                  "noise_std_bounds too, or noise_std_lr=None.")
             if not self.noise_std_lr > 0:
                 raise ValueError(f"noise_std_lr must be > 0, got {self.noise_std_lr!r}.")
+        if self.advantage not in ("group", "gae"):
+            raise ValueError(f"advantage must be 'group' (GRPO) or 'gae' (a learned value), got "
+                             f"{self.advantage!r}.")
+        for name in ("gae_gamma", "gae_lambda"):
+            if not 0.0 < float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)!r}.")
+        if not float(self.value_lr) > 0:
+            raise ValueError(f"value_lr must be > 0, got {self.value_lr!r}.")
         if self.target_kl is not None and not self.target_kl > 0:
             raise ValueError(f"target_kl must be > 0 or None, got {self.target_kl!r}.")
         if self.adaptive_lr and self.target_kl is None:
