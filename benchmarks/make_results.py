@@ -863,9 +863,11 @@ def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
     lines += ["### The levers", "",
               "Greedy success (expected-value decoding) on all 500 spatial eval states, mean "
               "[95% t interval] over seeds; KL, clip fraction and gradient norm (before "
-              "clipping) are means over the run's steps; steps to +10 points on the seed-"
-              "mean-free per-cell curve (median over seeds; n/a: not reached). Step time: "
-              "collection and update per step, one cell per core, in the same run.", ""]
+              "clipping) are means over the run's steps; steps to +10 points: the first eval "
+              "step at which a cell's greedy success is 10 points above its start (median "
+              "over seeds; n/a: not reached). s / step: collection and update per step as "
+              "the cell measured it; cells ran beside 1-3 other jobs on 2 cores, so compare "
+              "step times with care.", ""]
     rows = []
     for scale in ("small", "medium"):
         part = [c for c in cells if c["scale"] == scale]

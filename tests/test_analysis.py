@@ -382,6 +382,27 @@ def _record_all_benchmarks(results: Path) -> None:
     for grid, fn in grids:
         run_cells(grid, fn, results / grid.benchmark / "small", argv=["x.py"], progress=False)
 
+    def rl_climb(c):
+        # v1 climbs 0.60 -> 0.63 in 60 steps, "fast" to 0.80 (+ 0.01 per seed); per step 30 s
+        top = {"v1": 0.63, "fast": 0.80}[c.params["lever"]] + 0.01 * c.seed
+        steps = [0, 20] if c.scale == "small" else [0, 20, 40, 60]
+        succ = [0.60 + (top - 0.60) * s / steps[-1] for s in steps]
+        hist = {"losses/approx_kl": [0.01] * steps[-1], "losses/clipfrac": [0.03] * steps[-1],
+                "losses/grad_norm": [7.0] * steps[-1], "train/groups_kept": [30] * steps[-1]}
+        return {"curve": {"interactions": [s * 1000 for s in steps], "steps": steps,
+                          "success": succ},
+                "initial_success": succ[0], "final_success": succ[-1], "stopped_at": None,
+                "history": hist, "step_seconds": 30.0,
+                "lever_changes": {} if c.params["lever"] == "v1" else {"lr": 1e-4}}
+
+    for scale, axes in (("small", {"protocol": ["held_out"], "lever": ["v1", "fast"],
+                                   "seed": [0]}),
+                        ("medium", {"suite": ["spatial"], "start": ["recipe"],
+                                    "protocol": ["held_out"], "lever": ["v1", "fast"],
+                                    "seed": [0, 1, 2]})):
+        run_cells(Grid("rl_climb", axes, {"budget": 512}), rl_climb,
+                  results / "rl_climb" / scale, scale=scale, argv=["x.py"], progress=False)
+
 
 def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     make_results = _make_results()
@@ -393,12 +414,19 @@ def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     first = out.read_bytes()
     pngs = {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()}
     assert sorted(pngs) == ["coverage_extoken.png", "diversity.png", "k_ablation.png",
-                            "recap.png", "sample_efficiency.png", "selector_learning.png"]
+                            "recap.png", "rl_climb.png", "sample_efficiency.png",
+                            "selector_learning.png"]
     make_results.main(argv)
     assert out.read_bytes() == first
     assert {p.name: p.read_bytes() for p in (out.parent / "plots").iterdir()} == pngs
     page = first.decode()
     assert "No results yet" not in page
+    # RL that climbs: its first line sums it up; the rule picks "fast" (0.81 vs 0.64 at 60)
+    climb = page.split("## RL that climbs (`rl_climb`)\n\n", 1)[1]
+    assert climb.startswith("**T1: greedy 0.810 (lowest seed 0.800) at step 60; T2: not "
+                            "measured yet (0 of 3 seeds); T3: not measured yet**")
+    assert "the rule chose `fast`" in page
+    assert 'RECIPE_GRPO = `{"epochs": 4, ' in page and '"lr": 0.0001' in page
     for name in pngs:
         assert f"](plots/{name})" in page
     # extoken learns twice as fast: threshold 0.5 at x=400 (grpo, budget 8) vs 200
