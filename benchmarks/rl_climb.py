@@ -50,7 +50,9 @@ Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
   policy's): at 3e-5 the std stayed at 0.1002 after 20 steps (added after that cell);
 * ``gae``: a value baseline: a learned V(s) and per-decision GAE (gamma 0.99 per decision,
   lambda 0.95) instead of the group mean, every group kept (the diagnosis: timeouts, so
-  credit for speed and for the decision that helped, not the whole episode).
+  credit for speed and for the decision that helped, not the whole episode);
+* ``lr_1e-4``, ``lr_3e-4``: ``v1`` at a larger learning rate, for the largest lr at which
+  greedy eval does not drop over 20 steps.
 
 Usage::
 
@@ -94,6 +96,9 @@ LEVERS = {
     "chunk_noise": dict(noise_correlation=0.8),
     "learned_std_fast": dict(noise_std_bounds=(0.01, 0.2), noise_std_lr=3e-3),
     "gae": dict(advantage="gae"),
+    # the step-size question: the largest lr at which greedy eval does not drop in 20 steps
+    "lr_1e-4": dict(lr=1e-4),
+    "lr_3e-4": dict(lr=3e-4),
 }
 #: the protocols: what RL trains on
 PROTOCOLS = {"held_out": dict(train_split="train"), "peer": dict(train_split="eval")}
