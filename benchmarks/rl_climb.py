@@ -130,7 +130,9 @@ def make_grid(scale: str) -> Grid:
     # each cell reads its lever's changes from LEVERS and records them: levers can be
     # added without touching the settings that earlier cells were recorded with
     settings["grpo"] = RECIPE_GRPO_V1
-    return Grid(BENCHMARK, {a: s[plural[a]] for a in AXES[scale]}, settings)
+    # seed-major: every lever's seed 0 first, so a cut run still compares levers
+    priority = (lambda p: p["seed"]) if scale == "medium" else None
+    return Grid(BENCHMARK, {a: s[plural[a]] for a in AXES[scale]}, settings, priority=priority)
 
 
 def cell_settings(cell) -> dict:
