@@ -17,7 +17,10 @@
 * *Screen* (``--scale small``): each lever 20 steps on seed 0, against ``v1`` (today's
   ``RECIPE_GRPO``, frozen as ``RECIPE_GRPO_V1``) in the same run.
 * *Confirm* (``--scale medium``): the best two screened levers (by the step-20 gain over
-  the start), and ``v1`` as the control, for 60 steps on seeds 0, 1, 2.
+  the start), and ``v1`` as the control, for 60 steps on seeds 0, 1, 2. Ties on the gain
+  are broken by the gain on the two stacking tasks (the weakest skill). (The tie-break was
+  written when ``mean_offset`` and ``skip_solved`` had tied at +0.070, before ``gae``'s
+  screen cell had finished.)
 * *The rule that makes a lever the recipe's default*: in the confirmation, the lever with
   the highest seed-mean greedy success at step 60 becomes ``RECIPE_GRPO`` if that mean
   beats ``v1``'s seed mean at step 60 by at least 3 points and none of its seeds ends
