@@ -11,7 +11,7 @@ from torchrl_extoken.tokens import TokenBook
 ROOT = Path(__file__).parents[1] / "results" / "rl_start"
 #: the cap on one committed checkpoint file (a policy and its optimiser state)
 MAX_BYTES = 5 * 2**20
-COMMITTED = sorted(p for name in ("spatial", "spatial_fewshot")
+COMMITTED = sorted(p for name in ("spatial", "spatial_fewshot", "spatial_seed1", "spatial_seed2")
                    for p in (ROOT / name).glob("**/*.pt"))
 
 
