@@ -897,6 +897,20 @@ def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
     lines += _table(["phase", "protocol", "start", "lever", "start success", "final success",
                      "steps", "steps to +10 pts", "approx KL", "clip frac", "grad norm",
                      "groups kept", "s / step", "seeds"], rows)
+    screen = [c for c in cells if c["scale"] == "small"]
+    if screen:
+        def gains(c):
+            r = c["result"]
+            a, b = r.get("initial_per_task", {}), r.get("final_per_task", {})
+            stack = [t for t in ("red_on_blue", "blue_on_red") if t in a]
+            stacking = float(np.mean([b[t] - a[t] for t in stack])) if stack else 0.0
+            return r["curve"]["success"][-1] - r["curve"]["success"][0], stacking
+        ranked = sorted(screen, key=lambda c: gains(c), reverse=True)
+        best = [c["params"]["lever"] for c in ranked if c["params"]["lever"] != "v1"][:2]
+        lines += ["", "The screen by its step-20 gain (ties broken by the stacking tasks' gain): "
+                  + ", ".join(f"`{c['params']['lever']}` {gains(c)[0]:+.3f} "
+                              f"(stacking {gains(c)[1]:+.3f})" for c in ranked)
+                  + f". Its best two, for the confirmation: {', '.join(f'`{b}`' for b in best)}."]
     lines += ["", "Levers: " + "; ".join(
         f"`{k}`: {json.dumps(c['result'].get('lever_changes', {}))}"
         for k, c in {c["params"]["lever"]: c for c in cells}.items()), ""]

@@ -392,6 +392,7 @@ def _record_all_benchmarks(results: Path) -> None:
         return {"curve": {"interactions": [s * 1000 for s in steps], "steps": steps,
                           "success": succ},
                 "initial_success": succ[0], "final_success": succ[-1], "stopped_at": None,
+                "initial_per_task": {"red_on_blue": 0.2}, "final_per_task": {"red_on_blue": top - 0.4},
                 "history": hist, "step_seconds": 30.0,
                 "lever_changes": {} if c.params["lever"] == "v1" else {"lr": 1e-4}}
 
@@ -426,6 +427,7 @@ def test_make_results_is_deterministic_and_reads_only_the_records(tmp_path):
     assert climb.startswith("**T1: greedy 0.810 (lowest seed 0.800) at step 60; T2: not "
                             "measured yet (0 of 3 seeds); T3: not measured yet**")
     assert "the rule chose `fast`" in page
+    assert "Its best two, for the confirmation: `fast`." in page
     assert 'RECIPE_GRPO = `{"epochs": 4, ' in page and '"lr": 0.0001' in page
     for name in pngs:
         assert f"](plots/{name})" in page
