@@ -54,6 +54,9 @@ Levers (GRPOConfig fields over ``RECIPE_GRPO_V1``; :data:`LEVERS`):
 * ``gae``: a value baseline: a learned V(s) and per-decision GAE (gamma 0.99 per decision,
   lambda 0.95) instead of the group mean, every group kept (the diagnosis: timeouts, so
   credit for speed and for the decision that helped, not the whole episode);
+* ``combo``: ``mean_offset``, ``skip_solved``, ``gae`` and ``kl_adaptive`` together
+  (defined after the screen, where each gained 6-7 points alone; not part of the first
+  confirmation);
 * ``lr_1e-4``, ``lr_3e-4``: ``v1`` at a larger learning rate, for the largest lr at which
   greedy eval does not drop over 20 steps.
 
@@ -99,6 +102,10 @@ LEVERS = {
     "chunk_noise": dict(noise_correlation=0.8),
     "learned_std_fast": dict(noise_std_bounds=(0.01, 0.2), noise_std_lr=3e-3),
     "gae": dict(advantage="gae"),
+    # the screen's orthogonal levers stacked (defined after the screen, not yet run): per-
+    # decision credit, the residual mean, unsolved starts and KL control together
+    "combo": dict(mean_offset=True, skip_solved=3, advantage="gae", target_kl=0.02,
+                  adaptive_lr=True),
     # the step-size question: the largest lr at which greedy eval does not drop in 20 steps
     "lr_1e-4": dict(lr=1e-4),
     "lr_3e-4": dict(lr=3e-4),
