@@ -785,7 +785,8 @@ CLIMB_RULE = (
     "`RECIPE_GRPO_V1`.")
 CLIMB_MARGIN = 0.03
 #: a cell's T-target: which start and suite it measures
-CLIMB_TARGETS = {"T1": ("recipe", "spatial"), "T2": ("fewshot", "spatial")}
+CLIMB_TARGETS = {"T1": ("recipe", "spatial"), "T2": ("fewshot", "spatial"),
+                 "T3": ("recipe", "goal")}
 
 
 def _climb_start(cell: dict) -> str:
@@ -840,8 +841,11 @@ def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
         pool = [c for c in cells if c["scale"] == "medium" and _climb_start(c) == start
                 and _climb_suite(c) == suite and c["params"]["lever"] == chosen
                 and c["params"]["protocol"] == "held_out"]
-        if len(pool) < PRIMARY_SEEDS:
-            summary.append(f"{target}: not measured yet ({len(pool)} of {PRIMARY_SEEDS} seeds)")
+        # T3 (another suite) is reported from however many seeds ran, and says so
+        needed = 1 if target == "T3" else PRIMARY_SEEDS
+        if len(pool) < needed:
+            summary.append(f"{target}: not measured yet ({len(pool)} of {needed} seeds)"
+                           if target != "T3" else "T3: not measured yet")
             continue
         ends = [c["result"]["curve"]["success"][-1] for c in pool]
         steps = pool[0]["result"]["curve"]["steps"][-1]
@@ -851,8 +855,9 @@ def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
         else:
             gains = [c["result"]["curve"]["success"][-1] - c["result"]["curve"]["success"][0]
                      for c in pool]
-            summary.append(f"{target}: {float(np.mean(gains)):+.3f}")
-    summary.append("T3: not measured yet")
+            summary.append(f"{target}: {float(np.mean(gains)):+.3f}"
+                           + (f" ({suite}, {len(pool)} seed{'s' * (len(pool) > 1)}, "
+                              f"{steps} steps)" if target == "T3" else ""))
     lines = ["**" + "; ".join(summary) + "**", ""]
     diag = ctx.results / "rl_climb" / "diagnosis" / "diagnosis.md" if ctx.results else None
     if diag is not None and diag.is_file():
