@@ -417,13 +417,7 @@ class ExTokenActor(ProbabilisticActor):
             >>> bool(torch.equal(a, recap.get_dist(td.clone()).logits))
             True
         """
-        net = copy.deepcopy(self.net).add_advantage_input()
-        return type(self)(net, action_key=self.action_key, temperature=self.temperature,
-                          log_prob_level=self.log_prob_level, decoding=self.decoding,
-                          sampling=self.sampling, noise_std=self.noise_std,
-                          noise_correlation=self.noise_correlation,
-                          default_interaction_type=self.default_interaction_type,
-                          return_dist_params=self.return_dist_params)
+        return self._rebuilt(copy.deepcopy(self.net).add_advantage_input())
 
     def check_num_tokens(self, source) -> None:
         """See :meth:`ExTokenPolicyNet.check_num_tokens`."""
