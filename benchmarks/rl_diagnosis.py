@@ -21,8 +21,9 @@
    expected-value decoding and under per-bin argmax;
 5. **capacity** (``--capacity``): BC on the stacking tasks alone, with the recipe's 50
    demos per task, with 10x the demos, and with a wider and deeper net, each for the
-   recipe's SFT steps: the greedy success they reach tells a policy limit from an RL
-   limit.
+   same SFT steps (``--capacity-steps``, default the recipe's 12,000; on two tasks, 6,000
+   already gives each task 2.5x the updates the recipe's ten-task SFT does): the greedy
+   success they reach tells a policy limit from an RL limit.
 
 Writes ``results/rl_climb/diagnosis/diagnosis.json`` and ``diagnosis.md``; parts already
 in the JSON are not rerun (``--redo`` reruns them).
@@ -265,6 +266,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--contrast-steps", type=int, default=3000)
     parser.add_argument("--capacity", action="store_true")
+    parser.add_argument("--capacity-steps", type=int, default=RECIPE_WARMUP_STEPS,
+                        help="SFT steps of each capacity variant (all three alike)")
     parser.add_argument("--fewshot", action="store_true",
                         help="build the few-shot start (seed 0) and evaluate it")
     parser.add_argument("--redo", default="", help="comma-separated parts to rerun")
@@ -309,7 +312,7 @@ def main(argv=None) -> dict:
         save()
     if args.capacity and "capacity" not in d:
         small = make_demos(SUITE, 50, seed=args.seed, tasks=stacking_tasks(), progress=False)
-        d["capacity"] = capacity_part(small, args.seed, RECIPE_WARMUP_STEPS, args.progress)
+        d["capacity"] = capacity_part(small, args.seed, args.capacity_steps, args.progress)
         save()
     # the page again (its layout may be newer); the JSON keeps the provenance of its numbers
     text = render(d) + "\n"
