@@ -464,13 +464,13 @@ def test_make_results_skips_absent_sections(tmp_path):
     (tmp_path / "plots" / "diversity.png").write_bytes(b"old")  # from records now gone
     make_results.main(["--results", str(results), "--out", str(out)])
     page = out.read_text()
-    for bench in ("sample_efficiency", "diversity", "coverage", "recap"):
+    for bench in ("rl_climb", "sample_efficiency", "diversity", "coverage", "recap"):
         assert f"No results yet: no `{bench}` cell records." in page
     assert "| 2 | 0.300 [" in page and "(n=2) | n/a |" in page  # no oracle recorded
     assert _files(tmp_path / "plots") == ["k_ablation.png"]
     # nothing at all: every section says so
     make_results.main(["--results", str(tmp_path / "none"), "--out", str(out)])
-    assert out.read_text().count("No results yet") == 6
+    assert out.read_text().count("No results yet") == 7
 
 
 def test_default_threshold_is_reached_by_the_reference_itself(tmp_path):

@@ -19,9 +19,13 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 from collections.abc import Callable, Sequence
 
 __all__ = ["WorkerWatchdog", "WorkerDiedError"]
+
+#: how long an EOF or a broken pipe waits for the dead worker to show as dead
+_REAP_GRACE_S = 2.0
 
 
 class WorkerDiedError(RuntimeError):
@@ -156,8 +160,15 @@ class WorkerWatchdog:
                           else signal.SIG_DFL)
             self._armed = False
         if exc_type is not None and self.error is None:
-            # the main thread may have met the death first (e.g. TorchRL's own check)
+            # the main thread may have met the death first (e.g. TorchRL's own check, or
+            # an EOF on the worker's pipe): a SIGKILL-ed worker closes its pipes a moment
+            # before it is reaped, so give is_alive() a little while to see it
+            deadline = time.monotonic() + _REAP_GRACE_S
             self.error = self._dead()
+            while self.error is None and time.monotonic() < deadline and \
+                    issubclass(exc_type, (EOFError, OSError)):
+                time.sleep(0.05)
+                self.error = self._dead()
         if self.error is not None and exc_type is not WorkerDiedError:
             # whatever the dead worker made the main thread raise, name the worker
             raise self.error from exc
