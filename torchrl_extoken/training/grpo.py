@@ -689,7 +689,6 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
     per_epoch = math.ceil(n / config.minibatch_size)
     stats = {"clip": [], "kl": [], "ent": [], "ref_kl": [], "grad_norm": []}
     ratio_first = None
-    steps_done = 0
     for epoch in range(config.epochs):
         epoch_kl = []
         for it in range(epoch * per_epoch, (epoch + 1) * per_epoch):
@@ -714,7 +713,6 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
                 params, math.inf if config.max_grad_norm is None else config.max_grad_norm)
             optim.step()
             stats["grad_norm"].append(float(grad_norm))
-            steps_done += 1
             stats["clip"].append(float(out["clip_fraction"]))
             stats["kl"].append(float(out["kl_approx"]))
             stats["ent"].append(float(out["entropy"]))
@@ -731,7 +729,7 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
            "losses/grad_norm": float(np.mean(stats["grad_norm"])),
            "losses/approx_kl_last_epoch": last_epoch_kl,
            "train/decisions_kept": n,
-           "train/optim_steps": steps_done}
+           "train/optim_steps": len(stats["grad_norm"])}
     if stats["ref_kl"]:
         row["losses/ref_kl"] = float(np.mean(stats["ref_kl"]))
     return row
