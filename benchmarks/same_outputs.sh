@@ -1,18 +1,30 @@
 #!/bin/bash
-# Shows that a change leaves the numbers alone: runs a tiny flagship and a fixed-seed token
-# fit and evaluation in two source trees (e.g. a worktree of the old commit and this one)
-# and prints every summary.json field that differs, timings and paths left out.
+# Shows that a change leaves the numbers alone. Runs, in each of two source trees (e.g. a
+# worktree of the old commit and this one):
+#   - a tiny flagship (demos, tokens, warm-up, GRPO in its modes, greedy eval);
+#   - a tiny RECAP example (value fit, advantage labels, SFT iterations);
+#   - a fixed-seed token fit and evaluation;
+#   - make_results.py over the committed cells (RESULTS.md and its plots);
+# and prints every summary.json field that differs (timings and paths left out), and any
+# difference in the eval lines or the generated report.
 #   git worktree add --detach /tmp/before <old-commit>
 #   benchmarks/same_outputs.sh /tmp/before . /tmp/same_outputs
+# SIDES=after reruns only the second tree against a "before" folder kept from earlier.
 set -euo pipefail
 BEFORE=$(realpath "$1"); AFTER=$(realpath "$2"); OUT=$(realpath -m "$3")
+SIDES=${SIDES:-"before after"}
 # the venv's python by its own path: resolving the link would leave the venv
 PY=${PYTHON:-$(cd "$(dirname "$0")/.." && pwd)/.venv/bin/python}
-for side in before after; do
-  tree=$([ $side = before ] && echo "$BEFORE" || echo "$AFTER"); mkdir -p "$OUT/$side"
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+for side in $SIDES; do
+  tree=$([ $side = before ] && echo "$BEFORE" || echo "$AFTER"); rm -rf "$OUT/$side"; mkdir -p "$OUT/$side"
   (cd "$tree" && PYTHONPATH="$tree" "$PY" examples/libero_like_grpo.py --demos-per-task 6 \
      --warmup-steps 60 --eval-init-states 2 --rl-steps 2 --budget 16 \
      --selector-warmup-steps 20 --out "$OUT/$side/run" --no-progress > "$OUT/$side/stdout.txt" 2>&1)
+  (cd "$tree" && PYTHONPATH="$tree" "$PY" examples/recap_extoken.py --tasks 0 --demos-per-task 4 \
+     --warmup-steps 40 --iterations 2 --budget 16 --sft-steps 8 --eval-init-states 2 \
+     --start "$OUT/$side/recap_start" --out "$OUT/$side/recap" --no-progress \
+     > "$OUT/$side/recap_stdout.txt" 2>&1)
   (cd "$tree" && PYTHONPATH="$tree" "$PY" - > "$OUT/$side/eval.txt" <<'PY'
 from torchrl_extoken.envs import generate_demos
 from torchrl_extoken.evaluation import evaluate
@@ -27,13 +39,17 @@ for tokens in ("uniform", 1):
     print(tokens, r.mean, r.success.tolist())
 PY
 )
+  # the report over the committed cells, written outside the tree
+  rm -rf "$OUT/$side/report"; mkdir -p "$OUT/$side/report"
+  (cd "$tree" && PYTHONPATH="$tree" "$PY" benchmarks/make_results.py --out "$OUT/$side/report/RESULTS.md" \
+     > "$OUT/$side/report_stdout.txt" 2>&1) || echo "make_results failed in $side: see $OUT/$side/report_stdout.txt"
 done
 diff "$OUT/before/eval.txt" "$OUT/after/eval.txt" && echo "token fit and evaluation: identical"
+diff -r "$OUT/before/report" "$OUT/after/report" && echo "make_results report: identical"
 "$PY" - "$OUT" <<'PY'
 import json, sys
 out = sys.argv[1]
-a, b = (json.load(open(f"{out}/{s}/run/summary.json")) for s in ("before", "after"))
-SKIP = ("time", "wall", "seconds", "out")
+SKIP = ("time", "wall", "seconds", "out", "fingerprint", "command", "start")
 def walk(x, y, path=""):
     if isinstance(x, dict) and isinstance(y, dict):
         for k in sorted(set(x) | set(y)):
@@ -48,6 +64,8 @@ def walk(x, y, path=""):
             walk(u, v, f"{path}[{i}]")
     elif x != y:
         print(f"{path}: {x!r} -> {y!r}")
-walk(a, b)
-print("flagship summary.json compared (timings and paths left out)")
+for name in ("run", "recap"):
+    a, b = (json.load(open(f"{out}/{s}/{name}/summary.json")) for s in ("before", "after"))
+    walk(a, b, name)
+    print(f"{name} summary.json compared (timings, paths and fingerprints left out)")
 PY
