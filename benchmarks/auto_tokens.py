@@ -33,8 +33,8 @@ import time
 import numpy as np
 import torch
 
-from torchrl_extoken.envs.demos import generate_demos
-from torchrl_extoken.envs.suites import HELD_OUT_SUITES, SUITES
+from torchrl_extoken.envs import generate_demos
+from torchrl_extoken.envs.suite.suites import HELD_OUT_SUITES, SUITES
 from torchrl_extoken.recipes import command_line, source_fingerprint, versions, write_results
 from torchrl_extoken.tokens import AUTO, StatePathEncoder, nmi_against_modes
 

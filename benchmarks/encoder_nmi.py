@@ -39,8 +39,8 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_extoken.envs.demos import generate_demos
-from torchrl_extoken.envs.suites import SUITES
+from torchrl_extoken.envs import generate_demos
+from torchrl_extoken.envs.suite.suites import SUITES
 from torchrl_extoken.recipes import command_line, source_fingerprint, versions, write_results
 from torchrl_extoken.tokens import RESAMPLINGS, StatePathEncoder, nmi_against_modes
 from torchrl_extoken.tokens.paths import resample_at

@@ -31,13 +31,13 @@ import torch
 import torchrl
 
 from torchrl_extoken.envs import get_suite, init_states
-from torchrl_extoken.envs.layout import apply_layout
-from torchrl_extoken.envs.scene import (
+from torchrl_extoken.envs.suite.layout import apply_layout
+from torchrl_extoken.envs.suite.scene import (
     SceneConfig,
     SceneIndex,
     build_model,
 )
-from torchrl_extoken.envs.sim import set_control
+from torchrl_extoken.envs.suite.sim import set_control
 from torchrl_extoken.recipes import make_env, versions, write_results
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from torchrl_extoken.envs import SUITES, get_suite, init_states
-from torchrl_extoken.envs.experts import rollout_experts
+from torchrl_extoken.envs.suite.experts import rollout_experts
 from torchrl_extoken.recipes import versions, write_results
 
 

@@ -39,7 +39,7 @@ import torch
 from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_extoken.envs.libero import RealLiberoEnv
+from torchrl_extoken.envs.adapters.libero import RealLiberoEnv
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.recipes import versions, write_results
 from torchrl_extoken.transforms import ExplorationTokenTransform, make_chunked_env

@@ -33,7 +33,7 @@ import warnings
 import numpy as np
 import torch
 
-from torchrl_extoken.envs.metaworld import (
+from torchrl_extoken.envs.adapters.metaworld import (
     MAX_PATH_LENGTH,
     make_metaworld_env,
     metaworld_task_env,

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from torchrl_extoken.envs import get_suite, init_states
-from torchrl_extoken.envs.experts import rollout_experts
+from torchrl_extoken.envs.suite.experts import rollout_experts
 from torchrl_extoken.evaluation import evaluate
 from torchrl_extoken.evaluation.behaviour import executed_modes
 from torchrl_extoken.evaluation.stages import carry_stages, stage_table

@@ -51,7 +51,7 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_extoken.analysis import mean_ci
-from torchrl_extoken.envs.suites import SUITES, get_suite
+from torchrl_extoken.envs.suite.suites import SUITES, get_suite
 from torchrl_extoken.evaluation import (
     SUCCESS_METRIC,
     evaluate,

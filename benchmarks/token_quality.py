@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from torchrl_extoken.envs.demos import generate_demos
-from torchrl_extoken.envs.suites import SUITES
+from torchrl_extoken.envs import generate_demos
+from torchrl_extoken.envs.suite.suites import SUITES
 from torchrl_extoken.recipes import source_fingerprint, versions, write_results
 from torchrl_extoken.tokens import StatePathEncoder, cluster_quality, fit_tokens, plot_embeddings
 

@@ -54,7 +54,7 @@ import torch  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from torchrl_extoken.envs import get_suite  # noqa: E402
-from torchrl_extoken.envs.suites import SUITES  # noqa: E402
+from torchrl_extoken.envs.suite.suites import SUITES  # noqa: E402
 from torchrl_extoken.evaluation import (  # noqa: E402
     SUCCESS_METRIC,
     evaluate,

@@ -40,7 +40,7 @@ import torch  # noqa: E402
 
 from torchrl_extoken.analysis import paired_bootstrap, success_ci  # noqa: E402
 from torchrl_extoken.envs import metaworld_demos, metaworld_env_spec  # noqa: E402
-from torchrl_extoken.envs.metaworld import metaworld_task_env  # noqa: E402
+from torchrl_extoken.envs.adapters.metaworld import metaworld_task_env  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import (  # noqa: E402
     RECIPE_SELECTOR,

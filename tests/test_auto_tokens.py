@@ -16,7 +16,7 @@ from sklearn.cluster import KMeans
 from tensordict import TensorDict
 
 from torchrl_extoken.envs import HELD_OUT_SUITES, SUITES, generate_demos, get_suite
-from torchrl_extoken.envs.tasks import ApproachPushTask
+from torchrl_extoken.envs.suite.tasks import ApproachPushTask
 from torchrl_extoken.tokens import (
     AUTO,
     DEFAULT_N_SE,

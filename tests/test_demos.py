@@ -8,8 +8,9 @@ import torch
 from tensordict.memmap import MemoryMappedTensor
 
 from torchrl_extoken.envs import generate_demos, get_suite, load_demos
-from torchrl_extoken.envs.demos import FORMAT_VERSION, DemoDataset, format_success_table, main
-from torchrl_extoken.envs.suites import init_states
+from torchrl_extoken.envs.dataset import FORMAT_VERSION, DemoDataset
+from torchrl_extoken.envs.suite.demos import format_success_table, main
+from torchrl_extoken.envs.suite.suites import init_states
 
 
 @pytest.fixture(scope="module")

@@ -96,7 +96,7 @@ def test_forced_init_state_is_reproduced():
     lay = init_states("spatial", 2, "eval")[0][9]
     # the object's start position in the observation is the layout's
     task = get_task("spatial", 2)
-    from torchrl_extoken.envs.layout import layout_object, state_object
+    from torchrl_extoken.envs.suite.layout import layout_object, state_object
 
     obj = state_object(td["observation", "state"].numpy(), task.obj)[0]
     np.testing.assert_allclose(obj[:2], layout_object(lay, task.obj)[:2], atol=1e-6)

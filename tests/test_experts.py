@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from torchrl_extoken.envs import SUITES, generate_demos, get_suite, get_task, init_states
-from torchrl_extoken.envs.experts import ScriptedExpert, rollout_experts
+from torchrl_extoken.envs.suite.experts import ScriptedExpert, rollout_experts
 from torchrl_extoken.tokens.paths import resample, to_task_frame
 
 PER_MODE = 4

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from torchrl_extoken.envs import generate_demos
-from torchrl_extoken.envs.experts import rollout_experts
-from torchrl_extoken.envs.suites import get_suite, init_states
+from torchrl_extoken.envs.suite.experts import rollout_experts
+from torchrl_extoken.envs.suite.suites import get_suite, init_states
 from torchrl_extoken.evaluation import (
     EvalResult,
     TokenSweep,

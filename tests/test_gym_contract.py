@@ -18,7 +18,7 @@ from gymnasium.envs.classic_control.continuous_mountain_car import Continuous_Mo
 from torchrl.envs import TransformedEnv
 
 from torchrl_extoken.envs import GRPOEnvContractError, check_grpo_env
-from torchrl_extoken.envs.gym_contract import GymGRPOEnv
+from torchrl_extoken.envs.adapters.gym import GymGRPOEnv
 
 CAR = functools.partial(gym.make, "MountainCarContinuous-v0")
 # a second task with the same spaces: the goal also needs some speed

@@ -17,7 +17,7 @@ from torchrl_extoken.envs import check_grpo_env, load_demos
 @pytest.fixture(scope="module")
 def mw():
     pytest.importorskip("metaworld")
-    import torchrl_extoken.envs.metaworld as module
+    import torchrl_extoken.envs.adapters.metaworld as module
 
     return module
 
@@ -71,7 +71,7 @@ def test_raw_metaworld_ignores_the_seed_and_is_rejected(mw):
     import metaworld.env_dict
 
     from torchrl_extoken.envs import GRPOEnvContractError
-    from torchrl_extoken.envs.gym_contract import GymGRPOEnv
+    from torchrl_extoken.envs.adapters.gym import GymGRPOEnv
 
     raw = metaworld.env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["push-v3-goal-observable"]
     env = GymGRPOEnv(raw, 4, group_repeats=2, max_steps=20)
@@ -138,11 +138,11 @@ def test_the_module_imports_without_metaworld_and_names_the_extra(monkeypatch):
     for name in [m for m in sys.modules if m == "metaworld" or m.startswith("metaworld.")]:
         monkeypatch.delitem(sys.modules, name)
     monkeypatch.setitem(sys.modules, "metaworld", None)
-    monkeypatch.delitem(sys.modules, "torchrl_extoken.envs.metaworld", raising=False)
-    import torchrl_extoken.envs as envs  # the re-import below rebinds envs.metaworld
+    monkeypatch.delitem(sys.modules, "torchrl_extoken.envs.adapters.metaworld", raising=False)
+    import torchrl_extoken.envs.adapters as adapters  # the re-import below rebinds adapters.metaworld
 
-    monkeypatch.setattr(envs, "metaworld", getattr(envs, "metaworld", None), raising=False)
-    module = importlib.import_module("torchrl_extoken.envs.metaworld")
+    monkeypatch.setattr(adapters, "metaworld", getattr(adapters, "metaworld", None), raising=False)
+    module = importlib.import_module("torchrl_extoken.envs.adapters.metaworld")
     with pytest.raises(ImportError, match=r'pip install -e "\.\[metaworld\]"'):
         module.make_metaworld_env(["push-v3"])
     with pytest.raises(ImportError, match=r'pip install -e "\.\[metaworld\]"'):

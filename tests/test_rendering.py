@@ -9,7 +9,7 @@ import pytest
 
 from torchrl_extoken.envs import rendering
 from torchrl_extoken.envs.rendering import RenderingUnavailableError, offscreen_backend
-from torchrl_extoken.envs.sim import BatchedSim
+from torchrl_extoken.envs.suite.sim import BatchedSim
 
 _GL_MODULES = ("mujoco.osmesa", "mujoco.egl", "OpenGL")
 

@@ -17,7 +17,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_extoken.envs.demos import generate_demos
+from torchrl_extoken.envs import generate_demos
 from torchrl_extoken.tokens import (
     ALL_TASKS,
     FORMAT_VERSION,

@@ -247,7 +247,7 @@ def test_videomae_runs_on_clips(tmp_path):
 def rendered(tmp_path_factory):
     """Demos with 64x64 frames, rendered in this process: the GL backend is chosen when the
     first renderer is made, so it need not be set before mujoco is imported."""
-    from torchrl_extoken.envs.demos import generate_demos
+    from torchrl_extoken.envs import generate_demos
 
     path = tmp_path_factory.mktemp("rendered") / "spatial"
     return generate_demos("spatial", demos_per_task=4, seed=0, tasks=[0], render=True,

@@ -1,20 +1,30 @@
-"""The embedded LIBERO-like MuJoCo suite (scene, tasks, batched TorchRL env, experts, demos),
-the GRPO env contract, and the foreign envs that meet it: any gymnasium env
-(:class:`GymGRPOEnv`), Meta-World (extra ``[metaworld]``) and real LIBERO scenes
-(:class:`RealLiberoEnv`, extra ``[libero]``). Neither extra is imported here: their
-packages load when an env is built."""
+"""Envs by audience: what every env shares, the embedded suite, and the adapters.
 
-from .batched_env import LiberoLikeEnv
+* this folder: what every env meets or uses: the GRPO env contract and its checker
+  (:func:`check_grpo_env`), the spec the pipeline builds envs from (:class:`GRPOEnvSpec`),
+  the starts of the sub-envs (:mod:`.starts`), the base of the batched simulator envs
+  (:mod:`.base`), the demo dataset (:class:`DemoDataset`) and demos from the user's data
+  (:mod:`.user_demos`);
+* :mod:`.suite`: the embedded LIBERO-like MuJoCo suite (scene, tasks, :class:`LiberoLikeEnv`,
+  experts, demo generation, gymnasium registration);
+* :mod:`.adapters`: foreign envs that meet the contract: any gymnasium env
+  (:class:`GymGRPOEnv`), Meta-World (extra ``[metaworld]``) and real LIBERO scenes
+  (:class:`RealLiberoEnv`, extra ``[libero]``). Neither extra is imported here: their
+  packages load when an env is built. No adapter imports the suite.
+"""
+
+from .adapters.gym import GymGRPOEnv, TaskSwitchingGymEnv
+from .adapters.libero import RealLiberoEnv, libero_available
+from .adapters.metaworld import make_metaworld_env, metaworld_demos, metaworld_env_spec
 from .contract import GRPOEnvContractError, check_grpo_env
-from .demos import DemoDataset, generate_demos, load_demos
-from .experts import ScriptedExpert
-from .gym_contract import GymGRPOEnv, TaskSwitchingGymEnv
-from .layout import LAYOUT_DIM, STATE_DIM
-from .libero import RealLiberoEnv, libero_available
-from .metaworld import make_metaworld_env, metaworld_demos, metaworld_env_spec
-from .sim import ACTION_DIM, BatchedSim
-from .spec import GRPOEnvSpec, env_sizes, env_spec, suite_env_spec
-from .suites import HELD_OUT_SUITES, SPLITS, SUITES, Suite, get_suite, get_task, init_states
+from .dataset import DemoDataset, load_demos
+from .spec import SPLITS, GRPOEnvSpec, env_sizes, env_spec, register_env_names
+from .suite.demos import generate_demos
+from .suite.env import LiberoLikeEnv, suite_env_spec
+from .suite.experts import ScriptedExpert
+from .suite.layout import LAYOUT_DIM, STATE_DIM
+from .suite.sim import ACTION_DIM, BatchedSim
+from .suite.suites import HELD_OUT_SUITES, SUITES, Suite, get_suite, get_task, init_states
 
 __all__ = [
     "check_grpo_env",
@@ -48,7 +58,9 @@ __all__ = [
     "env_sizes",
 ]
 
-from .gym_env import LiberoLikeGymEnv, gym_id, register_envs  # noqa: E402
+from .suite.gym_registry import LiberoLikeGymEnv, gym_id, register_envs  # noqa: E402
 
+# the embedded suites' names stand for their specs in every pipeline argument
+register_env_names(SUITES + HELD_OUT_SUITES, suite_env_spec)
 register_envs()
 __all__ += ["LiberoLikeGymEnv", "gym_id", "register_envs"]

@@ -5,9 +5,10 @@ themselves: they ask a spec for one, ``spec.make(num_envs, split=..., group_repe
 A spec is a picklable env factory plus the few facts the pipeline reads without building
 an env: the task names, the episode length, the init states per task and split.
 
-* ``"spatial"`` (any embedded suite name) stands for :func:`suite_env_spec` of it, which
-  builds :class:`~.batched_env.LiberoLikeEnv` exactly as the pipeline always did;
-* :func:`~.metaworld.metaworld_env_spec` is Meta-World's;
+* a registered name (:func:`register_env_names`; the embedded suites register theirs,
+  ``"spatial"`` and the others, for :func:`~torchrl_extoken.envs.suite_env_spec`) stands
+  for the spec its builder returns;
+* :func:`~torchrl_extoken.envs.metaworld_env_spec` is Meta-World's;
 * any other env that meets the GRPO env contract (docs/CONTRACTS.md) gets one from
   :class:`GRPOEnvSpec` and a factory of the keyword signature below.
 
@@ -18,13 +19,20 @@ The factory must be picklable (a module-level function, a class instance or a
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
 
 from torchrl.envs import EnvBase
 
-from .suites import N_INIT_STATES, SPLITS, Suite, get_suite
+from ..validation import check_one_of
 
-__all__ = ["GRPOEnvSpec", "env_spec", "suite_env_spec", "env_sizes", "FACTORY_KEYWORDS"]
+__all__ = ["GRPOEnvSpec", "env_spec", "env_sizes", "register_env_names", "FACTORY_KEYWORDS",
+           "N_INIT_STATES", "SPLITS"]
+
+#: the splits of init states: ``"train"`` (the default) and the disjoint ``"eval"``
+SPLITS = ("train", "eval")
+#: init states per task and split, as LIBERO ships them
+N_INIT_STATES = 50
 
 #: the keywords a spec's factory is called with (``None``: the env's default)
 FACTORY_KEYWORDS = ("tasks", "split", "n_init_states", "init_state_mode", "group_repeats",
@@ -50,11 +58,12 @@ class GRPOEnvSpec:
             for policies that read one; ``None``: the env writes none (use
             ``instruction="task_id"``).
         selects_tasks (bool): the env draws its starts from ``tasks`` only. When ``False``
-            (a :class:`~.gym_contract.GymGRPOEnv` always holds every task), the trainer
+            (a :class:`~torchrl_extoken.envs.GymGRPOEnv` always holds every task), the trainer
             plans every start itself, in every mode. Defaults to ``False``.
         warmup_per_cluster (int): the warm-up's demos per token (the paper's 2).
-        suite (Suite, optional): the embedded suite this spec builds (its state layout
-            enables path recording and task frames at evaluation).
+        suite (Suite, optional): the embedded suite this spec builds
+            (:class:`~torchrl_extoken.envs.Suite`; its state layout enables path recording
+            and task frames at evaluation).
 
     Example:
         >>> spec = env_spec("spatial")
@@ -72,7 +81,7 @@ class GRPOEnvSpec:
     instructions: tuple[str, ...] | None = None
     selects_tasks: bool = False
     warmup_per_cluster: int = 2
-    suite: Suite | None = None
+    suite: Any = None
 
     def __post_init__(self):
         if not callable(self.factory):
@@ -179,46 +188,41 @@ class GRPOEnvSpec:
                             max_steps=max_steps)
 
 
-@dataclasses.dataclass(frozen=True)
-class _SuiteFactory:
-    """Builds :class:`~.batched_env.LiberoLikeEnv` of one embedded suite (picklable)."""
-
-    suite: str
-
-    def __call__(self, num_envs, *, tasks=None, split="train", n_init_states=None,
-                 init_state_mode="random", group_repeats=None, group_id_offset=0,
-                 instruction_key=None, max_steps=None):
-        from .batched_env import LiberoLikeEnv
-
-        # only what the caller set: the env's own defaults stay the env's
-        kwargs = {} if n_init_states is None else {"n_init_states": int(n_init_states)}
-        return LiberoLikeEnv(self.suite, num_envs=num_envs, tasks=tasks, split=split,
-                             init_state_mode=init_state_mode, group_repeats=group_repeats,
-                             group_id_offset=group_id_offset, instruction_key=instruction_key,
-                             max_steps=max_steps, **kwargs)
+#: the spec builder of each name :func:`env_spec` accepts, in registration order
+_NAMED_BUILDERS: dict[str, Callable[[str], GRPOEnvSpec]] = {}
 
 
-def suite_env_spec(suite: str) -> GRPOEnvSpec:
-    """The spec of an embedded suite (``"spatial"``, ``"object"``, ``"goal"``, ``"long"``,
-    ``"held_out"``).
+def register_env_names(names: Iterable[str], build: Callable[[str], GRPOEnvSpec]) -> None:
+    """Lets :func:`env_spec` (and every pipeline argument) name a spec by a string.
+
+    ``torchrl_extoken.envs`` registers the embedded suites' names at import, with
+    :func:`~torchrl_extoken.envs.suite_env_spec` as their builder.
+
+    Args:
+        names (iterable of str): the names.
+        build (callable): ``build(name) -> GRPOEnvSpec``.
 
     Example:
-        >>> suite_env_spec("long").warmup_per_cluster
-        6
+        >>> from torchrl_extoken.envs import suite_env_spec
+        >>> register_env_names(["spatial"], suite_env_spec)  # already done at import
+        >>> env_spec("spatial").name
+        'spatial'
     """
-    s = get_suite(suite)  # raises on an unknown suite
-    return GRPOEnvSpec(s.name, _SuiteFactory(s.name), tuple(s.task_names), s.max_steps,
-                       n_init_states=N_INIT_STATES, instructions=tuple(s.instructions),
-                       selects_tasks=True, warmup_per_cluster=s.warmup_per_cluster, suite=s)
+    if not callable(build):
+        raise TypeError(f"build must be callable, got {type(build).__name__}.")
+    for name in names:
+        _NAMED_BUILDERS[str(name)] = build
 
 
 def env_spec(env: str | GRPOEnvSpec) -> GRPOEnvSpec:
     """The spec a pipeline argument stands for: a suite name or a :class:`GRPOEnvSpec`.
 
     Args:
-        env (str or GRPOEnvSpec): the shortcut (an embedded suite's name) or a spec.
+        env (str or GRPOEnvSpec): a registered name (:func:`register_env_names`, e.g. an
+            embedded suite's) or a spec.
 
     Raises:
+        ValueError: for an unknown name, listing the registered ones.
         TypeError: for anything else, naming what was given.
 
     Example:
@@ -228,7 +232,8 @@ def env_spec(env: str | GRPOEnvSpec) -> GRPOEnvSpec:
     if isinstance(env, GRPOEnvSpec):
         return env
     if isinstance(env, str):
-        return suite_env_spec(env)
+        check_one_of("suite", env, tuple(_NAMED_BUILDERS))
+        return _NAMED_BUILDERS[env](env)
     raise TypeError(f"Expected an embedded suite name (e.g. 'spatial') or a GRPOEnvSpec, got "
                     f"{type(env).__name__} {env!r}.")
 

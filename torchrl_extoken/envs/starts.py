@@ -25,13 +25,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
-from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite
+from tensordict import NonTensorData, NonTensorStack, TensorDictBase
 
 from ..validation import check_int, check_integer, check_one_of
 
 __all__ = ["StartDrawer", "InstructionCache", "check_grouping", "reset_env_ids",
-           "done_spec", "sim_observation", "set_step_outcome", "INIT_STATE_MODES"]
+           "INIT_STATE_MODES"]
 
 #: the ways a reset chooses (task, init state) when it is not forced
 INIT_STATE_MODES = ("random", "cycle")
@@ -81,86 +80,6 @@ def reset_env_ids(tensordict: TensorDictBase | None, num_envs: int) -> np.ndarra
     if mask is None:
         return np.arange(num_envs)
     return np.flatnonzero(mask.reshape(num_envs, -1).any(-1).cpu().numpy())
-
-
-def done_spec(num_envs: int, device=None) -> Composite:
-    """The contract envs' done spec: ``done``, ``terminated``, ``truncated``, bool ``[N, 1]``.
-
-    Example:
-        >>> sorted(done_spec(2).keys())
-        ['done', 'terminated', 'truncated']
-    """
-    n = int(num_envs)
-    return Composite(
-        done=Categorical(2, shape=(n, 1), dtype=torch.bool, device=device),
-        terminated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=device),
-        truncated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=device),
-        shape=(n,),
-    )
-
-
-def sim_observation(starts: StartDrawer, states: np.ndarray, success: np.ndarray,
-                    diverged: np.ndarray, *, image=None, device=None,
-                    instruction_key=None, instructions=None) -> TensorDict:
-    """The reset or step output of a simulator-backed contract env, before the step's reward.
-
-    Every entry is a ``torch.tensor`` copy: the arrays are updated in place by the next step
-    or reset, and outputs sharing their memory would rewrite already-collected steps.
-
-    Args:
-        starts (StartDrawer): the env's starts (their ``task_id`` / ``init_id`` /
-            ``group_id`` entries).
-        states (np.ndarray): ``[N, S]`` state vectors.
-        success, diverged (np.ndarray): bool ``[N]`` flags.
-
-    Keyword Args:
-        image (array, optional): ``[N, 3, H, W]`` uint8 images.
-        device: the output device.
-        instruction_key (NestedKey, optional): where the instruction goes.
-        instructions (callable, optional): ``instructions(task_ids) -> entry``.
-
-    Example:
-        >>> starts = StartDrawer(2, np.array([0]), 3)
-        >>> _ = starts.draw(np.arange(2))
-        >>> td = sim_observation(starts, np.zeros((2, 4)), np.zeros(2, bool), np.zeros(2, bool))
-        >>> td["observation", "state"].shape, td["success"].shape
-        (torch.Size([2, 4]), torch.Size([2, 1]))
-    """
-    obs = {"state": torch.tensor(states, dtype=torch.float32, device=device)}
-    if image is not None:
-        obs["image"] = torch.tensor(image, device=device)
-    out = TensorDict(
-        {
-            "observation": obs,
-            **starts.entries(device),
-            "success": torch.tensor(success, device=device).unsqueeze(-1),
-            "diverged": torch.tensor(diverged, device=device).unsqueeze(-1),
-        },
-        batch_size=[len(states)],
-        device=device,
-    )
-    if instruction_key is not None:
-        out.set(instruction_key, instructions(starts.task))
-    return out
-
-
-def set_step_outcome(out: TensorDict, reward: np.ndarray, success: np.ndarray,
-                     truncated: np.ndarray) -> TensorDict:
-    """Adds ``reward`` (float32) and ``terminated`` (= success), ``truncated``, ``done``
-    (bool), each ``[N, 1]`` and a copy, to a step output; returns it.
-
-    Example:
-        >>> out = set_step_outcome(TensorDict({}, [2]), np.ones(2), np.array([True, False]),
-        ...                        np.array([False, True]))
-        >>> out["done"].flatten().tolist()
-        [True, True]
-    """
-    dev = out.device
-    out.set("reward", torch.tensor(reward, dtype=torch.float32, device=dev).unsqueeze(-1))
-    out.set("terminated", torch.tensor(success, device=dev).unsqueeze(-1))
-    out.set("truncated", torch.tensor(truncated, device=dev).unsqueeze(-1))
-    out.set("done", torch.tensor(success | truncated, device=dev).unsqueeze(-1))
-    return out
 
 
 class StartDrawer:

@@ -27,7 +27,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..progress import progress_bar
-from .demos import FORMAT_VERSION, DemoDataset
+from .dataset import FORMAT_VERSION, DemoDataset
 
 __all__ = ["StateLayout", "demos_from_trajectories", "collect_demos", "ScriptedPolicy"]
 

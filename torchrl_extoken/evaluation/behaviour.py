@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..envs.suites import get_suite, init_states
+from ..envs.suite.suites import get_suite, init_states
 from ..tokens import TokenBook, book_encoder, cluster_modes
 from ..validation import check_one_of, num_tokens_of, policy_interface
 from .results import NO_TOKEN, EvalResult, TokenSweep

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from ..envs.demos import demo_steps
-from ..envs.layout import STATE_DIM
+from ..envs.suite.demos import demo_steps
+from ..envs.suite.layout import STATE_DIM
 from ..tokens.paths import resample, to_task_frame
 from ..validation import check_index, check_integer
 

@@ -25,9 +25,9 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from ..envs.layout import STATE_DIM
-from ..envs.spec import GRPOEnvSpec, env_spec
-from ..envs.suites import SPLITS, init_states
+from ..envs.spec import SPLITS, GRPOEnvSpec, env_spec
+from ..envs.suite.layout import STATE_DIM
+from ..envs.suite.suites import init_states
 from ..progress import progress_bar
 from ..transforms import ExplorationTokenTransform, make_chunked_env
 from ..validation import (

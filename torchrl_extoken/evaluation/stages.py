@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..envs.layout import state_fixture, state_object
-from ..envs.tasks import RouteTask, object_half_height
+from ..envs.suite.layout import state_fixture, state_object
+from ..envs.suite.tasks import RouteTask, object_half_height
 
 __all__ = ["CARRY_STAGES", "CarryStages", "carry_stages", "stage_table"]
 

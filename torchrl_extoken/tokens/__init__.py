@@ -9,7 +9,7 @@ The pipeline (the data flow is in docs/ARCHITECTURE.md)::
 feature weighting from its demos (:mod:`~torchrl_extoken.tokens.auto`).
 
 Example:
-    >>> from torchrl_extoken.envs.demos import generate_demos
+    >>> from torchrl_extoken.envs import generate_demos
     >>> from torchrl_extoken.tokens import StatePathEncoder, fit_tokens, warmup_subset
     >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
     >>> book = fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)

@@ -91,7 +91,7 @@ def run(argv: list[str] | None = None) -> dict:
         ['mean', 'per_task']
     """
     args = build_parser().parse_args(argv)
-    from ..envs.demos import generate_demos, load_demos
+    from ..envs import generate_demos, load_demos
 
     if args.demos:
         ds = load_demos(args.demos)

@@ -91,7 +91,7 @@ class TokenBook:
             ``None`` for a book fitted with a fixed ``K`` and the encoder's own features.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0, 1], progress=False)
         >>> book = fit_tokens(ds, K=3, seed=0)
         >>> book.tasks, book.num_tokens(0), book.labels.shape
@@ -151,7 +151,7 @@ class TokenBook:
             num_tokens: width of the mask (default ``K``).
 
         Example:
-            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.envs import generate_demos
             >>> book = fit_tokens(generate_demos("spatial", 4, tasks=[0], progress=False), K=3)
             >>> book.token_mask().tolist()
             [[True, True, True]]
@@ -211,7 +211,7 @@ class TokenBook:
             ValueError: for an unknown task id, a wrong dimension, or NaN values.
 
         Example:
-            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.envs import generate_demos
             >>> book = fit_tokens(generate_demos("spatial", 6, tasks=[0], progress=False), K=2)
             >>> bool((book.assign(book.embeddings, book.task_ids) == book.labels).all())
             True
@@ -262,7 +262,7 @@ class TokenBook:
 
         Example:
             >>> import tempfile
-            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.envs import generate_demos
             >>> book = fit_tokens(generate_demos("spatial", 4, tasks=[0], progress=False), K=2)
             >>> p = book.save(tempfile.mkdtemp() + "/book.pt")
             >>> TokenBook.load(p) == book
@@ -292,7 +292,7 @@ class TokenBook:
 
         Example:
             >>> import tempfile
-            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.envs import generate_demos
             >>> ds = generate_demos("spatial", 4, tasks=[0], progress=False)
             >>> p = fit_tokens(ds, StatePathEncoder(), K=2).save(tempfile.mkdtemp() + "/b.pt")
             >>> enc = StatePathEncoder()
@@ -418,7 +418,7 @@ def book_encoder(book: TokenBook, encoder: TrajectoryEncoder | None = None) -> T
             encoder whose configuration differs from the book's.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> ds = generate_demos("spatial", demos_per_task=4, tasks=[0], progress=False)
         >>> book = fit_tokens(ds, K=2)
         >>> bool((book.assign(book_encoder(book)(ds.td), 0) == book.labels).all())

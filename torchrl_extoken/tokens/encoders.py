@@ -190,7 +190,7 @@ class StatePathEncoder(_NormalizedEncoder):
         origin_key, yaw_key: the task frame entries.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0], progress=False)
         >>> enc = StatePathEncoder(num_points=16).fit(ds.td)
         >>> enc(ds.td).shape, enc.embedding_dim
@@ -324,7 +324,7 @@ class StatePathEncoder(_NormalizedEncoder):
         """Raw (un-normalised) descriptors ``[N, F]`` (float64), blocks in ``features`` order.
 
         Example:
-            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.envs import generate_demos
             >>> ds = generate_demos("spatial", demos_per_task=1, tasks=[0], progress=False)
             >>> StatePathEncoder(num_points=8).descriptors(ds.td).shape
             torch.Size([1, 128])
@@ -438,7 +438,7 @@ class StatePathEncoder(_NormalizedEncoder):
             ValueError: with ``pca_dim`` set.
 
         Example:
-            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.envs import generate_demos
             >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0], progress=False)
             >>> groups = StatePathEncoder(num_points=8).fit(ds.td).feature_groups()
             >>> {name: cols.numel() for name, cols in groups.items()}
@@ -481,7 +481,7 @@ class StatePathEncoder(_NormalizedEncoder):
                 or an encoder with ``pca_dim``.
 
         Example:
-            >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.envs import generate_demos
             >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0], progress=False)
             >>> enc = StatePathEncoder(num_points=8).fit(ds.td)
             >>> emb = enc.set_task_feature_weights(0, {"gripper": 0.0, "objects": 0.0})(ds.td)

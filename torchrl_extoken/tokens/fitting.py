@@ -169,7 +169,7 @@ def fit_tokens(
             infinite embeddings, or embeddings constant over all demos.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
         >>> book = fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)
         >>> book == fit_tokens(ds, StatePathEncoder(frame="task"), K=3, seed=0)

@@ -95,7 +95,7 @@ def cluster_quality(book: TokenBook, modes, *, mode_key="mode", fitted_only: boo
         Means are unweighted over tasks.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> from torchrl_extoken.tokens import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=8, tasks=[0], progress=False)
         >>> q = cluster_quality(fit_tokens(ds, K=3), ds)
@@ -142,7 +142,7 @@ def cluster_modes(book: TokenBook, modes, *, mode_key="mode", fitted_only: bool 
         token's demos (ties: the lowest mode id; ``-1`` for a token without demos).
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> from torchrl_extoken.tokens import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=9, tasks=[0], progress=False)
         >>> sorted(cluster_modes(fit_tokens(ds, K=3), ds)[0].tolist())
@@ -201,7 +201,7 @@ def nmi_against_modes(
         :func:`cluster_quality` report and the fitted book.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> ds = generate_demos("spatial", demos_per_task=9, tasks=[0], progress=False)
         >>> out = nmi_against_modes(ds, {"K=2": {"K": 2}, "K=3": {"K": 3}})
         >>> list(out), out["K=3"]["book"].num_tokens(0), 0 <= out["K=2"]["nmi"] <= 1
@@ -277,7 +277,7 @@ def plot_embeddings(
 
     Example:
         >>> import tempfile
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> from torchrl_extoken.tokens import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
         >>> plot_embeddings(fit_tokens(ds, K=2), ds, tempfile.mkdtemp() + "/p.png").suffix

@@ -32,7 +32,7 @@ def default_warmup_per_cluster(suite: str | None) -> int:
     """
     if suite is None:
         return DEFAULT_WARMUP_PER_CLUSTER
-    from ..envs.suites import SUITES, get_suite
+    from ..envs.suite.suites import SUITES, get_suite
 
     if suite not in SUITES:
         return DEFAULT_WARMUP_PER_CLUSTER
@@ -76,7 +76,7 @@ def warmup_subset(
         is given.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> from torchrl_extoken.tokens import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=8, tasks=[0], progress=False)
         >>> sub = warmup_subset(fit_tokens(ds, K=2, seed=0), dataset=ds)
@@ -181,7 +181,7 @@ def fallback_relabels(
         ValueError: for a dataset not generated with ``modes="all"``.
 
     Example:
-        >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.envs import generate_demos
         >>> from torchrl_extoken.tokens import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=12, tasks=[0], modes="all",
         ...                     progress=False)

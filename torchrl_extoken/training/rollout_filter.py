@@ -34,9 +34,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..analysis.diversity import farthest_point_subset, random_subset
-from ..envs.demos import demo_steps
-from ..envs.layout import STATE_DIM
-from ..envs.suites import N_INIT_STATES, get_suite, init_states
+from ..envs.spec import N_INIT_STATES
+from ..envs.suite.demos import demo_steps
+from ..envs.suite.layout import STATE_DIM
+from ..envs.suite.suites import get_suite, init_states
 from ..tokens.book import TokenBook, book_encoder
 from ..validation import check_int
 

@@ -313,7 +313,7 @@ def warmup(
         a :class:`WarmupResult`.
 
     Examples:
-        >>> from torchrl_extoken.envs.demos import generate_demos  # doctest: +SKIP
+        >>> from torchrl_extoken.envs import generate_demos  # doctest: +SKIP
         >>> from torchrl_extoken.modules import ExTokenActor  # doctest: +SKIP
         >>> demos = generate_demos("spatial", demos_per_task=6, progress=False)  # doctest: +SKIP
         >>> data = chunk_dataset(demos, 8, tokens=labels)  # doctest: +SKIP

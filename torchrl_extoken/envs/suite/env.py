@@ -1,40 +1,32 @@
-"""A natively batched TorchRL environment over the embedded LIBERO-like suite.
+"""The embedded LIBERO-like suite as a natively batched TorchRL env, and its spec.
 
 One :class:`LiberoLikeEnv` steps ``num_envs`` MuJoCo simulations in one process, so
 TorchRL's per-step overhead (about 0.25 ms) is paid once per batch rather than once per
 simulation. Wrap it in :class:`~torchrl.envs.ParallelEnv` to use more cores.
+:func:`suite_env_spec` is the :class:`~..spec.GRPOEnvSpec` that builds it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
 
-from ..validation import check_one_of
+from ...validation import check_one_of
+from ..base import BatchedContractEnv
+from ..spec import N_INIT_STATES, SPLITS, GRPOEnvSpec
+from ..starts import INIT_STATE_MODES, check_grouping
 from .layout import STATE_DIM
 from .scene import SceneConfig
-from .sim import ACTION_DIM, BatchedSim
-from .starts import (
-    INIT_STATE_MODES,
-    InstructionCache,
-    StartDrawer,
-    check_grouping,
-    done_spec,
-    reset_env_ids,
-    set_step_outcome,
-    sim_observation,
-)
-from .suites import N_INIT_STATES, SPLITS, get_suite, init_states
+from .sim import BatchedSim
+from .suites import get_suite, init_states
 
-__all__ = ["LiberoLikeEnv"]
+__all__ = ["LiberoLikeEnv", "suite_env_spec"]
 
 
-class LiberoLikeEnv(EnvBase):
+class LiberoLikeEnv(BatchedContractEnv):
     """The embedded LIBERO-like suite as a batched TorchRL environment (``batch_size=[N]``).
 
     Observations follow TorchRL's VLA schema (``torchrl.data.vla``) and
@@ -104,7 +96,7 @@ class LiberoLikeEnv(EnvBase):
         torch.Size([4, 1])
     """
 
-    batch_locked = True
+    action_names = ("dx", "dy", "dz", "gripper")
 
     def __init__(
         self,
@@ -152,121 +144,28 @@ class LiberoLikeEnv(EnvBase):
             int(t): init_states(suite, int(t), split, self.n_init_states)[0]
             for t in self.task_ids
         }
-        # the start of every sub-env: (task, init state, group), its draws and its targets
-        self._starts = StartDrawer(
-            n, self.task_ids, self.n_init_states, init_state_mode=init_state_mode,
-            group_repeats=group_repeats, group_id_offset=self.group_id_offset,
+        self._init_starts(
+            self.task_ids, self.n_init_states, self.suite.instructions,
+            init_state_mode=init_state_mode, group_repeats=group_repeats,
             init_text=f"an init-state id in [0, {self.n_init_states}) ({split!r} split)")
-        self._instructions = InstructionCache(self.suite.instructions, n, self.device)
         self.sim = BatchedSim(n, scene_config)
-        self._elapsed = np.zeros(n, dtype=np.int64)
-        self._terminated = np.zeros(n, dtype=bool)
-        self._truncated = np.zeros(n, dtype=bool)
-        self._diverged = np.zeros(n, dtype=bool)
         self._states = np.zeros((n, STATE_DIM))
-        self._make_specs()
+        self._set_specs(state_dim=STATE_DIM, num_tasks=len(self.suite.tasks),
+                        num_init_states=self.n_init_states,
+                        instruction_example=self.suite.instructions[0],
+                        image_size=self.sim.config.image_size)
 
-    # ------------------------------------------------------------------ specs
-    def _make_specs(self) -> None:
-        n, dev = self.num_envs, self.device
-        observation = Composite(
-            state=Unbounded(shape=(n, STATE_DIM), dtype=torch.float32, device=dev),
-            shape=(n,),
-        )
-        if self.from_pixels:
-            size = self.sim.config.image_size
-            observation["image"] = Bounded(
-                low=0, high=255, shape=(n, 3, size, size), dtype=torch.uint8, device=dev
-            )
-        self.observation_spec = Composite(
-            observation=observation,
-            task_id=Categorical(len(self.suite.tasks), shape=(n, 1), dtype=torch.int64, device=dev),
-            init_id=Categorical(self.n_init_states, shape=(n, 1), dtype=torch.int64, device=dev),
-            group_id=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
-            success=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            diverged=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            shape=(n,),
-        )
-        if self.instruction_key is not None:
-            self.observation_spec[self.instruction_key] = NonTensor(
-                shape=(n,), example_data=self.suite.instructions[0], device=dev
-            )
-        self.action_spec = Bounded(
-            low=-1.0, high=1.0, shape=(n, ACTION_DIM), dtype=torch.float32, device=dev
-        )
-        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(n, 1), dtype=torch.float32, device=dev)
-        self.done_spec = done_spec(n, dev)
-
-    # ------------------------------------------------------------------ seeding
-    def _set_seed(self, seed: int | None) -> None:
-        self._starts.set_seed(0 if seed is None else int(seed))
-
-    # ------------------------------------------------------------------ reset / step
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        env_ids = reset_env_ids(tensordict, self.num_envs)
+    # ------------------------------------------------------------------ simulation
+    def _start_episodes(self, env_ids):
         starts = self._starts
-        starts.draw(env_ids, tensordict)  # targets and reset entries, groups, draws
         self.sim.reset(env_ids, [self._layouts[int(starts.task[i])][starts.init[i]]
                                  for i in env_ids])
-        self._elapsed[env_ids] = 0
-        self._terminated[env_ids] = False
-        self._truncated[env_ids] = False
-        self._diverged[env_ids] = False
         self._states = self.sim.states()
         false = np.zeros(self.num_envs, dtype=bool)
-        out = self._observation(false, false)
-        out.update(self.full_done_spec.zero())
-        return out
+        return false, false
 
-    def set_reset_targets(self, task_ids=None, init_ids=None) -> None:
-        """Forces the (task, init state) of every sub-env at the next reset only.
-
-        The same as passing ``reset_task_id`` / ``reset_init_id`` to :meth:`reset`, but it
-        also works through wrappers: TorchRL's ``TransformedEnv`` forwards only reset and
-        state keys to the base env's reset and would drop those entries, while it
-        forwards unknown attributes, so ``transformed_env.set_reset_targets(...)`` reaches
-        this env.
-
-        Args:
-            task_ids: ``[N]`` task ids of this env (``-1``: choose as usual), or ``None``.
-            init_ids: ``[N]`` init-state ids in ``[0, n_init_states)`` (``-1``: choose as
-                usual), or ``None``.
-
-        Raises:
-            ValueError: for a wrong shape, a task id that is not one of this env's tasks, an
-                init-state id out of range, or a negative id other than ``-1``.
-
-        Example:
-            >>> env = LiberoLikeEnv("spatial", num_envs=2)
-            >>> env.set_reset_targets([3, 3], [7, 8])
-            >>> env.reset()["init_id"].squeeze(-1).tolist()
-            [7, 8]
-        """
-        self._starts.set_targets(task_ids, init_ids)
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if action.shape != (self.num_envs, ACTION_DIM):
-            raise ValueError(
-                f"Expected an action of shape {(self.num_envs, ACTION_DIM)} "
-                f"([num_envs, 4]: dx, dy, dz, gripper), got {tuple(action.shape)}."
-            )
-        action = action.detach().to("cpu", torch.float64).numpy()
-        if not np.isfinite(action).all():
-            bad = np.argwhere(~np.isfinite(action))[0]
-            raise ValueError(
-                f"Non-finite action {action[tuple(bad)]} at sub-env {bad[0]}, dim {bad[1]}; "
-                "actions must be finite values in [-1, 1]."
-            )
-        # TorchRL's partial-step mask (e.g. MultiAction after a done inside a chunk):
-        # batch-locked envs must honour it themselves. Masked sub-envs are frozen: not
-        # simulated, no reward, and they keep reporting the end they reached.
-        active = tensordict.get("_step", None)
-        if active is not None:
-            active = active.reshape(self.num_envs, -1).any(-1).cpu().numpy()
-        else:
-            active = np.ones(self.num_envs, dtype=bool)
-        states, diverged = self.sim.step(np.clip(action, -1.0, 1.0), active)
+    def _advance(self, action, active):
+        states, diverged = self.sim.step(action, active)
         self._states = states
         self._elapsed[active] += 1
         success = np.zeros(self.num_envs, dtype=bool)
@@ -280,15 +179,10 @@ class LiberoLikeEnv(EnvBase):
         success = np.where(active, success, self._terminated)
         truncated = np.where(active, truncated, self._truncated)
         diverged = np.where(active, diverged, self._diverged)
-        self._terminated, self._truncated, self._diverged = success, truncated, diverged
-        return set_step_outcome(self._observation(success, diverged), reward, success,
-                                truncated)
+        return reward, success, truncated, diverged
 
-    def _observation(self, success: np.ndarray, diverged: np.ndarray) -> TensorDict:
-        return sim_observation(self._starts, self._states, success, diverged,
-                               image=self.sim.render() if self.from_pixels else None,
-                               device=self.device, instruction_key=self.instruction_key,
-                               instructions=self._instructions)
+    def _images(self):
+        return self.sim.render()
 
     def close(self, *, raise_if_closed: bool = True):
         self.sim.close()
@@ -300,3 +194,37 @@ class LiberoLikeEnv(EnvBase):
             f"split={self.split!r}, group_repeats={self.group_repeats}, "
             f"max_steps={self.max_steps})"
         )
+
+
+@dataclasses.dataclass(frozen=True)
+class _SuiteFactory:
+    """Builds :class:`LiberoLikeEnv` of one embedded suite (picklable)."""
+
+    suite: str
+
+    def __call__(self, num_envs, *, tasks=None, split="train", n_init_states=None,
+                 init_state_mode="random", group_repeats=None, group_id_offset=0,
+                 instruction_key=None, max_steps=None):
+        # only what the caller set: the env's own defaults stay the env's
+        kwargs = {} if n_init_states is None else {"n_init_states": int(n_init_states)}
+        return LiberoLikeEnv(self.suite, num_envs=num_envs, tasks=tasks, split=split,
+                             init_state_mode=init_state_mode, group_repeats=group_repeats,
+                             group_id_offset=group_id_offset, instruction_key=instruction_key,
+                             max_steps=max_steps, **kwargs)
+
+
+def suite_env_spec(suite: str) -> GRPOEnvSpec:
+    """The spec of an embedded suite (``"spatial"``, ``"object"``, ``"goal"``, ``"long"``,
+    ``"held_out"``).
+
+    Args:
+        suite (str): the suite's name.
+
+    Example:
+        >>> suite_env_spec("long").warmup_per_cluster
+        6
+    """
+    s = get_suite(suite)  # raises on an unknown suite
+    return GRPOEnvSpec(s.name, _SuiteFactory(s.name), tuple(s.task_names), s.max_steps,
+                       n_init_states=N_INIT_STATES, instructions=tuple(s.instructions),
+                       selects_tasks=True, warmup_per_cluster=s.warmup_per_cluster, suite=s)

@@ -42,10 +42,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ..validation import check_one_of
-from .demos import DemoDataset
-from .gym_contract import GymGRPOEnv
-from .user_demos import StateLayout, collect_demos
+from ...validation import check_one_of
+from ..dataset import DemoDataset
+from ..user_demos import StateLayout, collect_demos
+from .gym import GymGRPOEnv
 
 __all__ = [
     "make_metaworld_env",
@@ -312,7 +312,7 @@ def metaworld_env_spec(tasks: str | Sequence[str] = DEFAULT_TASKS, *,
         >>> spec.make(2, group_repeats=2).batch_size  # doctest: +SKIP
         torch.Size([2])
     """
-    from .spec import GRPOEnvSpec
+    from ..spec import GRPOEnvSpec
 
     names = resolve_metaworld_tasks(tasks)
     if not 1 <= int(max_steps) <= MAX_PATH_LENGTH:

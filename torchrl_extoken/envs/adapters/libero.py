@@ -46,11 +46,10 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
 
-from ..validation import check_int, check_one_of
+from ...validation import check_int, check_one_of
+from ..base import BatchedContractEnv
+from ..starts import INIT_STATE_MODES, check_grouping
 from .libero_scenes import (
     DEFAULT_MAX_STEPS,
     DEFAULT_PROPRIO_KEYS,
@@ -66,16 +65,6 @@ from .libero_scenes import (
     resolve_task,
 )
 from .libero_scenes import import_libero as _import_libero
-from .starts import (
-    INIT_STATE_MODES,
-    InstructionCache,
-    StartDrawer,
-    check_grouping,
-    done_spec,
-    reset_env_ids,
-    set_step_outcome,
-    sim_observation,
-)
 
 __all__ = [
     "RealLiberoEnv",
@@ -89,7 +78,7 @@ __all__ = [
 ]
 
 
-class RealLiberoEnv(EnvBase):
+class RealLiberoEnv(BatchedContractEnv):
     """Real LIBERO tasks as a batched TorchRL env (``batch_size=[N]``) for GRPO and evaluation.
 
     Each of the ``N`` sub-envs is a LIBERO simulation (``libero.libero.envs.ControlEnv``:
@@ -208,7 +197,7 @@ class RealLiberoEnv(EnvBase):
         torch.bool
     """
 
-    batch_locked = True
+    action_names = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 
     def __init__(
         self,
@@ -278,19 +267,12 @@ class RealLiberoEnv(EnvBase):
         self.n_init_states = {t: len(s) for t, s in self._init_states.items()}
         self._object_pad = max(self.object_dims.values()) if self.object_state else 0
         self._robot_dim = None  # known once a simulation is built
-        # the start of every sub-env: (task, init state, group), its draws and its targets
-        self._starts = StartDrawer(
-            n, self.task_ids, self.n_init_states, init_state_mode=init_state_mode,
-            group_repeats=group_repeats, group_id_offset=self.group_id_offset)
-        self._instructions = InstructionCache(self.instructions, n, self.device)
+        self._init_starts(self.task_ids, self.n_init_states, self.instructions,
+                          init_state_mode=init_state_mode, group_repeats=group_repeats)
 
         self._sims: list = [None] * n              # the simulation each sub-env runs
         self._sim_task = np.full(n, -1, dtype=np.int64)
         self._idle: OrderedDict = OrderedDict()   # id(sim) -> (task, sim), oldest first
-        self._elapsed = np.zeros(n, dtype=np.int64)
-        self._terminated = np.zeros(n, dtype=bool)
-        self._truncated = np.zeros(n, dtype=bool)
-        self._diverged = np.zeros(n, dtype=bool)
         self._success = np.zeros(n, dtype=bool)
         self._make_specs()
 
@@ -301,7 +283,7 @@ class RealLiberoEnv(EnvBase):
         return self._state_dim
 
     def _make_specs(self) -> None:
-        n, dev = self.num_envs, self.device
+        n = self.num_envs
         # the robot part's length: from one simulation (built once, kept for the first
         # reset), since the state keys are robosuite observation names
         task = int(self.task_ids[0])
@@ -320,35 +302,13 @@ class RealLiberoEnv(EnvBase):
                              f"the env has {len(low)} dims (env_kwargs={self._env_kwargs}).")
         self._state_dim = self._robot_dim + self._object_pad
         self._states = np.zeros((n, self._state_dim), dtype=np.float32)
-        observation = Composite(
-            state=Unbounded(shape=(n, self._state_dim), dtype=torch.float32, device=dev),
-            shape=(n,),
-        )
         if self.from_pixels:
             size = self.image_size
-            self._images = np.zeros((n, 3, size, size), dtype=np.uint8)
-            observation["image"] = Bounded(
-                low=0, high=255, shape=(n, 3, size, size), dtype=torch.uint8, device=dev
-            )
-        self.observation_spec = Composite(
-            observation=observation,
-            task_id=Categorical(self.n_suite_tasks, shape=(n, 1), dtype=torch.int64, device=dev),
-            init_id=Categorical(max(self.n_init_states.values()), shape=(n, 1),
-                                dtype=torch.int64, device=dev),
-            group_id=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
-            success=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            diverged=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
-            shape=(n,),
-        )
-        if self.instruction_key is not None:
-            self.observation_spec[self.instruction_key] = NonTensor(
-                shape=(n,), example_data=self.instructions[int(self.task_ids[0])], device=dev
-            )
-        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(n, LIBERO_ACTION_DIM),
-                                   dtype=torch.float32, device=dev)
-        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(n, 1), dtype=torch.float32,
-                                   device=dev)
-        self.done_spec = done_spec(n, dev)
+            self._images_buffer = np.zeros((n, 3, size, size), dtype=np.uint8)
+        self._set_specs(state_dim=self._state_dim, num_tasks=self.n_suite_tasks,
+                        num_init_states=max(self.n_init_states.values()),
+                        instruction_example=self.instructions[int(self.task_ids[0])],
+                        image_size=self.image_size)
 
     # ------------------------------------------------------------------ simulations
     def _build(self, task: int):
@@ -451,73 +411,17 @@ class RealLiberoEnv(EnvBase):
             row[self._robot_dim + len(objects):] = 0.0
         if self.from_pixels:
             image = obs[f"{self.camera}_image"][::-1, ::-1]
-            self._images[i] = np.ascontiguousarray(image.transpose(2, 0, 1))
+            self._images_buffer[i] = np.ascontiguousarray(image.transpose(2, 0, 1))
         return bool(np.isfinite(row).all())
 
-    # ------------------------------------------------------------------ seeding / draws
-    def _set_seed(self, seed: int | None) -> None:
-        self._starts.set_seed(0 if seed is None else int(seed))
-
-    def set_reset_targets(self, task_ids=None, init_ids=None) -> None:
-        """Forces the (task, init state) of every sub-env at the next reset only.
-
-        Works through wrappers (a ``TransformedEnv`` forwards the attribute), unlike
-        ``"reset_task_id"`` / ``"reset_init_id"`` reset entries, which it drops.
-
-        Args:
-            task_ids: ``[N]`` task ids of the suite, each one of this env's ``tasks``
-                (``-1``: choose as usual), or ``None``.
-            init_ids: ``[N]`` init-state ids, each in ``[0, n_init_states[task])``
-                (``-1``: choose as usual), or ``None``.
-
-        Raises:
-            ValueError: a wrong shape, a task id not among this env's tasks, an init id
-                out of range (for the forced task, or for every task when the task is
-                not forced), or a negative id other than ``-1``.
-
-        Example:
-            >>> env = RealLiberoEnv("libero_spatial", 2, tasks=[0])  # doctest: +SKIP
-            >>> env.set_reset_targets([0, 0], [7, 8])  # doctest: +SKIP
-            >>> env.reset()["init_id"].squeeze(-1).tolist()  # doctest: +SKIP
-            [7, 8]
-        """
-        self._starts.set_targets(task_ids, init_ids)
-
     # ------------------------------------------------------------------ reset / step
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        env_ids = reset_env_ids(tensordict, self.num_envs)
+    def _start_episodes(self, env_ids):
         starts = self._starts
-        starts.draw(env_ids, tensordict)  # targets and reset entries, groups, draws
         for i in env_ids:
             self._start(int(i), int(starts.task[i]), int(starts.init[i]))
-        self._elapsed[env_ids] = 0
-        self._terminated[env_ids] = False
-        self._truncated[env_ids] = False
-        self._diverged[env_ids] = False
-        out = self._observation(self._success.copy(), self._diverged.copy())
-        out.update(self.full_done_spec.zero())
-        return out
+        return self._success.copy(), self._diverged.copy()
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if action.shape != (self.num_envs, LIBERO_ACTION_DIM):
-            raise ValueError(
-                f"Expected an action of shape {(self.num_envs, LIBERO_ACTION_DIM)} ([num_envs, "
-                f"7]: dx, dy, dz, droll, dpitch, dyaw, gripper), got {tuple(action.shape)}."
-            )
-        action = action.detach().to("cpu", torch.float64).numpy()
-        if not np.isfinite(action).all():
-            bad = np.argwhere(~np.isfinite(action))[0]
-            raise ValueError(
-                f"Non-finite action {action[tuple(bad)]} at sub-env {bad[0]}, dim {bad[1]}; "
-                "actions must be finite values in [-1, 1]."
-            )
-        action = np.clip(action, -1.0, 1.0)
-        active = tensordict.get("_step", None)
-        if active is not None:
-            active = active.reshape(self.num_envs, -1).any(-1).cpu().numpy()
-        else:
-            active = np.ones(self.num_envs, dtype=bool)
+    def _advance(self, action, active):
         success = self._terminated.copy()
         truncated = self._truncated.copy()
         diverged = self._diverged.copy()
@@ -531,16 +435,11 @@ class RealLiberoEnv(EnvBase):
             success[i] = bool(goal) and finite
             truncated[i] = (self._elapsed[i] >= self.max_steps or not finite) and not success[i]
             reward[i] = success[i]
-        self._terminated, self._truncated, self._diverged = success, truncated, diverged
         self._success = success.copy()
-        return set_step_outcome(self._observation(success, diverged), reward, success,
-                                truncated)
+        return reward, success, truncated, diverged
 
-    def _observation(self, success: np.ndarray, diverged: np.ndarray) -> TensorDict:
-        return sim_observation(self._starts, self._states, success, diverged,
-                               image=self._images if self.from_pixels else None,
-                               device=self.device, instruction_key=self.instruction_key,
-                               instructions=self._instructions)
+    def _images(self):
+        return self._images_buffer
 
     def close(self, *, raise_if_closed: bool = True):
         # also reached from __del__ after a failed __init__

@@ -52,8 +52,9 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, GymWrapper, ParallelEnv, SerialEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from ..validation import check_integer, check_one_of
-from .starts import INIT_STATE_MODES, StartDrawer, check_grouping, done_spec
+from ...validation import check_integer, check_one_of
+from ..base import done_spec
+from ..starts import INIT_STATE_MODES, StartDrawer, check_grouping
 
 __all__ = ["GymGRPOEnv", "TaskSwitchingGymEnv", "SuccessFn"]
 

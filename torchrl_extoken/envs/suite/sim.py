@@ -11,8 +11,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from ..rendering import make_renderer
 from .layout import EE_OFFSET, apply_layout, read_states
-from .rendering import make_renderer
 from .scene import (
     FINGER_MAX_OPEN,
     WORKSPACE_HIGH,

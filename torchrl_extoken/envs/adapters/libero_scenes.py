@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..validation import check_integer
+from ...validation import check_integer
 
 __all__ = [
     "libero_available",
@@ -114,7 +114,7 @@ def import_libero(available: bool | None = None):
         # robosuite binds its GL context class at import, from MUJOCO_GL, and sets
         # MUJOCO_GL=egl when it is unset; let it use the backend this package's own
         # renderer would pick, and leave the variable as it was
-        from .rendering import RenderingUnavailableError, offscreen_backend
+        from ..rendering import RenderingUnavailableError, offscreen_backend
 
         try:
             backend = offscreen_backend()

@@ -1,141 +1,32 @@
-"""Demonstration datasets from the scripted multimodal experts.
+"""Demo generation: the embedded suite's scripted multimodal experts write a :class:`~..dataset.DemoDataset`.
 
-A dataset is a memory-mapped TensorDict on disk plus a ``meta.json`` (layout in
-docs/CONTRACTS.md), loaded lazily. Each demo keeps its expert's mode label as ground
-truth, which is what token quality (NMI, purity) is measured against.
+Each demo keeps its expert's mode label as ground truth, which is what token quality
+(NMI, purity) is measured against.
 
 Command line::
 
-    python -m torchrl_extoken.envs.demos --suite spatial --demos-per-task 50 --out data/demos/spatial
+    python -m torchrl_extoken.envs.suite.demos --suite spatial --demos-per-task 50 --out data/demos/spatial
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import shutil
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
-from ..progress import progress_bar
+from ...progress import progress_bar
+from ..dataset import FORMAT_VERSION, DemoDataset
 from .experts import rollout_experts
 from .layout import STATE_DIM, state_object
 from .scene import OBJECTS
 from .sim import ACTION_DIM
 from .suites import get_suite, init_states
 
-__all__ = ["DemoDataset", "demo_steps", "generate_demos", "load_demos", "main", "FORMAT_VERSION"]
-
-FORMAT_VERSION = 1
-
-
-class DemoDataset:
-    """Expert demonstrations of one suite.
-
-    Args:
-        td: the demo TensorDict, batch ``[D]`` (see docs/CONTRACTS.md).
-        meta: dataset metadata (suite, task names, instructions, mode names, ...).
-        path: where it lives on disk, if it was saved.
-
-    Example:
-        >>> ds = generate_demos("spatial", demos_per_task=2, tasks=[0, 1], progress=False)
-        >>> len(ds), ds.instruction(0)
-        (4, 'pick up the red cube and place it on the plate')
-    """
-
-    def __init__(self, td: TensorDict, meta: dict, path: str | os.PathLike | None = None):
-        self.td = td
-        self.meta = meta
-        self.path = None if path is None else Path(path)
-
-    def __len__(self) -> int:
-        return int(self.td.batch_size[0])
-
-    @property
-    def suite(self) -> str:
-        return self.meta["suite"]
-
-    def instruction(self, i: int) -> str:
-        """The language instruction of demo ``i``."""
-        return self.meta["instructions"][int(self.td["task_id"][i])]
-
-    #: the ``"mode"`` of a demo whose behaviour mode nobody labelled (e.g. Meta-World's)
-    UNKNOWN_MODE = -1
-
-    def mode_name(self, i: int) -> str:
-        """The expert mode name of demo ``i``; ``"unknown"`` for ``mode == -1``.
-
-        Example:
-            >>> from torchrl_extoken.envs import generate_demos
-            >>> generate_demos("spatial", 1, tasks=[0], progress=False).mode_name(0) in (
-            ...     "left", "right", "over")
-            True
-        """
-        mode = int(self.td["mode"][i])
-        if mode == self.UNKNOWN_MODE:
-            return "unknown"
-        return self.meta["mode_names"][int(self.td["task_id"][i])][mode]
-
-    def task_indices(self, task_id: int) -> torch.Tensor:
-        """Indices of the demos of one task."""
-        return torch.nonzero(self.td["task_id"] == int(task_id)).squeeze(-1)
-
-    def save(self, path: str | os.PathLike) -> DemoDataset:
-        """Writes the dataset to ``path`` atomically (temp folder, then rename).
-
-        Returns the dataset re-opened from disk (memory-mapped).
-        """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
-            self.td.memmap(tmp / "td", copy_existing=True)
-            with open(tmp / "meta.json", "w") as f:
-                json.dump(self.meta, f, indent=1)
-            if path.exists():
-                shutil.rmtree(path)
-            os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return load_demos(path)
-
-
-def load_demos(path: str | os.PathLike) -> DemoDataset:
-    """Opens a dataset written by :func:`generate_demos` (memory-mapped, lazy).
-
-    Args:
-        path: the dataset folder.
-
-    Raises:
-        FileNotFoundError: if ``path`` holds no dataset.
-        ValueError: if the dataset was written by an incompatible format version.
-
-    Example:
-        >>> import tempfile
-        >>> ds = generate_demos("goal", demos_per_task=1, progress=False,
-        ...                     path=tempfile.mkdtemp() + "/goal")
-        >>> load_demos(ds.path).meta["suite"]
-        'goal'
-    """
-    path = Path(path)
-    meta_file = path / "meta.json"
-    if not meta_file.is_file() or not (path / "td").is_dir():
-        raise FileNotFoundError(f"No demo dataset at {str(path)!r} (expected meta.json and td/).")
-    with open(meta_file) as f:
-        meta = json.load(f)
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"Demo dataset at {str(path)!r} has format_version {meta.get('format_version')!r}; "
-            f"this library reads version {FORMAT_VERSION}. Regenerate it."
-        )
-    return DemoDataset(TensorDict.load_memmap(path / "td"), meta, path)
+__all__ = ["demo_steps", "generate_demos", "main", "format_success_table"]
 
 
 def demo_steps(states: torch.Tensor, length: torch.Tensor) -> TensorDict:

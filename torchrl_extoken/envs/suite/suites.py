@@ -26,15 +26,11 @@ from functools import cache
 
 import numpy as np
 
-from ..validation import check_one_of
+from ...validation import check_one_of
+from ..spec import N_INIT_STATES, SPLITS
 from .tasks import ApproachPushTask, ChainTask, PushPickTask, RouteTask, TaskFamily, WhichTask
 
-__all__ = ["Suite", "SUITES", "HELD_OUT_SUITES", "get_suite", "get_task", "init_states", "SPLITS",
-           "N_INIT_STATES"]
-
-SPLITS = ("train", "eval")
-#: init states per task and split (LIBERO uses 50 per task for evaluation)
-N_INIT_STATES = 50
+__all__ = ["Suite", "SUITES", "HELD_OUT_SUITES", "get_suite", "get_task", "init_states"]
 
 
 @dataclasses.dataclass(frozen=True)
