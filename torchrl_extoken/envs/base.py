@@ -22,7 +22,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from .starts import InstructionCache, StartDrawer, reset_env_ids
+from ..validation import check_int, check_one_of
+from .starts import INIT_STATE_MODES, InstructionCache, StartDrawer, check_grouping, reset_env_ids
 
 __all__ = ["BatchedContractEnv", "done_spec", "sim_observation", "set_step_outcome"]
 
@@ -118,8 +119,8 @@ def set_step_outcome(out: TensorDict, reward: np.ndarray, success: np.ndarray,
 class BatchedContractEnv(EnvBase):
     """Base of a batched contract env that steps ``N`` simulations in this process.
 
-    A subclass calls :meth:`_init_starts` in its ``__init__`` and :meth:`_set_specs` once
-    it knows its state size, sets :attr:`action_names`, and implements
+    A subclass calls this ``__init__`` first, then :meth:`_init_starts` and, once it
+    knows its state size, :meth:`_set_specs`; it sets :attr:`action_names` and implements
     :meth:`_start_episodes` (restore the drawn starts), :meth:`_advance` (one step of the
     active simulations) and :meth:`_images` (when ``from_pixels``). It keeps
     ``self._states`` (``[N, S]``) current. The base does the rest: drawing the starts at a
@@ -128,8 +129,15 @@ class BatchedContractEnv(EnvBase):
     they reached) and writing the outputs.
 
     Args:
+        num_envs (int): N, the simulations stepped together.
+
+    Keyword Args:
+        init_state_mode (str): ``"random"`` or ``"cycle"`` (see :class:`~.starts.StartDrawer`).
+        group_repeats (int, optional): G, rollouts per GRPO group (must divide N).
+        group_id_offset (int): added to every ``group_id``.
+        from_pixels (bool): also render ``("observation", "image")``.
+        instruction_key (NestedKey, optional): where the instruction goes; ``None``: none.
         device: the output device (the simulations run on the CPU).
-        batch_size: ``torch.Size([N])``.
 
     Example:
         >>> from torchrl_extoken.envs import LiberoLikeEnv
@@ -142,16 +150,28 @@ class BatchedContractEnv(EnvBase):
     #: the name of each action dim, for the message of a wrongly shaped action
     action_names: tuple[str, ...] = ()
 
+    def __init__(self, num_envs: int, *, init_state_mode: str, group_repeats: int | None,
+                 group_id_offset: int, from_pixels: bool, instruction_key, device=None):
+        n = check_int("num_envs", num_envs)
+        check_one_of("init_state_mode", init_state_mode, INIT_STATE_MODES)
+        group_repeats = check_grouping(n, group_repeats)
+        super().__init__(device=device, batch_size=torch.Size([n]))
+        self.num_envs = n
+        self.init_state_mode = init_state_mode
+        self.group_repeats = group_repeats
+        self.group_id_offset = int(group_id_offset)
+        self.from_pixels = bool(from_pixels)
+        self.instruction_key = instruction_key
+
     # ------------------------------------------------------------------ construction
     def _init_starts(self, task_ids: Sequence[int], n_init_states: int | Mapping[int, int],
-                     texts, *, init_state_mode: str, group_repeats: int | None,
-                     init_text: str | None = None) -> None:
+                     texts, *, init_text: str | None = None) -> None:
         """Builds the start drawer, the instruction cache and the per-sub-env flags."""
         n = self.num_envs
         # the start of every sub-env: (task, init state, group), its draws and its targets
         self._starts = StartDrawer(
-            n, task_ids, n_init_states, init_state_mode=init_state_mode,
-            group_repeats=group_repeats, group_id_offset=self.group_id_offset,
+            n, task_ids, n_init_states, init_state_mode=self.init_state_mode,
+            group_repeats=self.group_repeats, group_id_offset=self.group_id_offset,
             init_text=init_text)
         self._instructions = InstructionCache(texts, n, self.device)
         self._elapsed = np.zeros(n, dtype=np.int64)
@@ -208,6 +228,14 @@ class BatchedContractEnv(EnvBase):
     def _images(self) -> np.ndarray:
         """The ``[N, 3, H, W]`` uint8 images of the current states (``from_pixels`` only)."""
         raise NotImplementedError
+
+    def _repr_fields(self) -> dict:
+        """The ``name: value`` pairs :func:`repr` shows."""
+        return {"num_envs": self.num_envs}
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in self._repr_fields().items())
+        return f"{type(self).__name__}({fields})"
 
     # ------------------------------------------------------------------ seeding / targets
     def _set_seed(self, seed: int | None) -> None:

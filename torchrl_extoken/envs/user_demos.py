@@ -143,7 +143,7 @@ def demos_from_trajectories(
     meta: Mapping | None = None,
     path: str | os.PathLike | None = None,
 ) -> DemoDataset:
-    """A :class:`~.demos.DemoDataset` of the user's own trajectories.
+    """A :class:`~.dataset.DemoDataset` of the user's own trajectories.
 
     Args:
         trajectories: one dict (or TensorDict) per trajectory:
@@ -166,7 +166,7 @@ def demos_from_trajectories(
         path (path, optional): written there atomically, and returned memory-mapped.
 
     Returns:
-        a :class:`~.demos.DemoDataset` in the documented layout.
+        a :class:`~.dataset.DemoDataset` in the documented layout.
 
     Raises:
         ValueError: naming the trajectory and the entry that is missing, of the wrong
@@ -317,12 +317,12 @@ def collect_demos(
         progress (bool or str): a bar over the tasks.
 
     Returns:
-        a :class:`~.demos.DemoDataset` (``mode = -1``: a scripted policy's mode is unknown).
+        a :class:`~.dataset.DemoDataset` (``mode = -1``: a scripted policy's mode is unknown).
 
     Example:
         >>> import functools
         >>> from torchrl_extoken.envs import env_spec
-        >>> from torchrl_extoken.envs.experts import ScriptedExpert
+        >>> from torchrl_extoken.envs.suite.experts import ScriptedExpert
         >>> layout = StateLayout(ee=slice(0, 3), gripper=slice(3, 4),
         ...                      objects=[slice(4, 7), slice(7, 10), slice(10, 13), slice(13, 16)])
         >>> hold = lambda obs, task: [0.0, 0.0, 0.0, -1.0]

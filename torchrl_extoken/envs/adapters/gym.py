@@ -268,7 +268,7 @@ class GymGRPOEnv(EnvBase):
     seeded RNG) or ``"cycle"`` (every (task, init) pair in order), unless
     :meth:`set_reset_targets` forces them for the next reset (``-1``: choose as usual), or
     ``"reset_task_id"`` / ``"reset_init_id"`` entries (int64 ``[N, 1]``) of the tensordict
-    given to the bare env's :meth:`reset` do (the shared :class:`~.starts.StartDrawer`).
+    given to the bare env's :meth:`reset` do (the shared :class:`~..starts.StartDrawer`).
     With ``group_repeats=G``, consecutive blocks of ``G`` sub-envs are GRPO groups: the
     ``k``-th episode of every member of a block starts from the same (task, init state),
     hence the same seed, and carries the same ``group_id``.

@@ -13,7 +13,7 @@ without it (nothing of LIBERO or robosuite is imported before an env is built), 
 building an env without it raises an ``ImportError`` that names the command. What talks
 to the package (its guarded import, suites, tasks, init states and the seeded scene
 reset) is in :mod:`.libero_scenes`; the choice of each reset's (task, init state, group),
-shared with the other GRPO envs, in :mod:`.starts`.
+shared with the other GRPO envs, in :mod:`..starts`.
 
 **Why not TorchRL's** :class:`~torchrl.envs.LiberoEnv`? Its schema is the one followed
 here (the state keys, the settle steps, the 180-degree image flip, ``group_repeats``), but
@@ -47,9 +47,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ...validation import check_int, check_one_of
+from ...validation import check_int
 from ..base import BatchedContractEnv
-from ..starts import INIT_STATE_MODES, check_grouping
 from .libero_scenes import (
     DEFAULT_MAX_STEPS,
     DEFAULT_PROPRIO_KEYS,
@@ -221,14 +220,13 @@ class RealLiberoEnv(BatchedContractEnv):
         env_kwargs: dict | None = None,
         device: torch.device | str | None = None,
     ):
-        n = check_int("num_envs", num_envs)
-        check_one_of("init_state_mode", init_state_mode, INIT_STATE_MODES)
-        group_repeats = check_grouping(n, group_repeats)
+        super().__init__(num_envs, init_state_mode=init_state_mode, group_repeats=group_repeats,
+                         group_id_offset=group_id_offset, from_pixels=from_pixels,
+                         instruction_key=instruction_key, device=device)
+        n = self.num_envs
         # this module's libero_available, which the tests replace to hide the extra
         benchmark, bddl_utils, control_env = _import_libero(libero_available())
         self._control_env = control_env
-        super().__init__(device=device, batch_size=torch.Size([n]))
-        self.num_envs = n
         self.suite_name = str(suite)
         self._suite = load_suite(benchmark, self.suite_name)
         self.n_suite_tasks = int(self._suite.n_tasks)
@@ -241,15 +239,10 @@ class RealLiberoEnv(BatchedContractEnv):
                 f"tasks is empty: give at least one task id or name of {self.suite_name!r} "
                 f"(or None for all {self.n_suite_tasks} tasks)."
             )
-        self.init_state_mode = init_state_mode
-        self.group_repeats = group_repeats
-        self.group_id_offset = int(group_id_offset)
         self.proprio_keys = tuple(proprio_keys)
         self.object_state = bool(object_state)
-        self.from_pixels = bool(from_pixels)
         self.camera = str(camera)
         self.image_size = check_int("image_size", image_size)
-        self.instruction_key = instruction_key
         self.settle_steps = check_int("settle_steps", settle_steps, low=0)
         self.layout_seed = int(layout_seed)
         self.max_steps = check_int("max_steps", max_steps if max_steps is not None
@@ -267,8 +260,7 @@ class RealLiberoEnv(BatchedContractEnv):
         self.n_init_states = {t: len(s) for t, s in self._init_states.items()}
         self._object_pad = max(self.object_dims.values()) if self.object_state else 0
         self._robot_dim = None  # known once a simulation is built
-        self._init_starts(self.task_ids, self.n_init_states, self.instructions,
-                          init_state_mode=init_state_mode, group_repeats=group_repeats)
+        self._init_starts(self.task_ids, self.n_init_states, self.instructions)
 
         self._sims: list = [None] * n              # the simulation each sub-env runs
         self._sim_task = np.full(n, -1, dtype=np.int64)
@@ -453,9 +445,7 @@ class RealLiberoEnv(BatchedContractEnv):
             sim.close()
         super().close(raise_if_closed=raise_if_closed)
 
-    def __repr__(self) -> str:
-        return (
-            f"{type(self).__name__}(suite={self.suite_name!r}, num_envs={self.num_envs}, "
-            f"tasks={self.task_ids.tolist()}, group_repeats={self.group_repeats}, "
-            f"state_dim={self._state_dim}, max_steps={self.max_steps})"
-        )
+    def _repr_fields(self) -> dict:
+        return {"suite": self.suite_name, "num_envs": self.num_envs,
+                "tasks": self.task_ids.tolist(), "group_repeats": self.group_repeats,
+                "state_dim": self._state_dim, "max_steps": self.max_steps}

@@ -6,11 +6,11 @@ Meta-World; building an env or demos without it raises an ``ImportError`` naming
 extra.
 
 * :func:`make_metaworld_env`: Meta-World tasks (default ``reach-v3``, ``push-v3``,
-  ``pick-place-v3``; or ``"MT10"``) as a :class:`~.gym_contract.GymGRPOEnv`, with seeded
+  ``pick-place-v3``; or ``"MT10"``) as a :class:`~.gym.GymGRPOEnv`, with seeded
   init states (below). ``check_grpo_env`` passes on it.
 * :func:`metaworld_demos`: Meta-World's own scripted policies (``metaworld.policies``)
   run through that env, with Gaussian action noise, as a
-  :class:`~.demos.DemoDataset` in the project's demo layout.
+  :class:`~..dataset.DemoDataset` in the project's demo layout.
 
 **Init states.** Each task env is Meta-World's *goal-observable* variant (the MT
 benchmarks' observation: the goal position is in ``obs[36:39]``, which the scripted
@@ -164,7 +164,7 @@ def metaworld_task_env(task: str, *, render_mode: str | None = None) -> gym.Env:
     """One Meta-World task as a gymnasium env with seeded resets (:class:`SeededMetaWorldEnv`).
 
     Module-level (hence picklable through ``functools.partial``), so it serves as a
-    :class:`~.gym_contract.GymGRPOEnv` factory, also with ``parallel=True``.
+    :class:`~.gym.GymGRPOEnv` factory, also with ``parallel=True``.
 
     Args:
         task: a Meta-World v3 task name, e.g. ``"push-v3"``.
@@ -289,7 +289,7 @@ class _MetaWorldFactory:
 def metaworld_env_spec(tasks: str | Sequence[str] = DEFAULT_TASKS, *,
                        max_steps: int = MAX_PATH_LENGTH, n_init_states: int = 50,
                        reward: str = "success"):
-    """Meta-World as the pipeline's env: a :class:`~.spec.GRPOEnvSpec` of
+    """Meta-World as the pipeline's env: a :class:`~..spec.GRPOEnvSpec` of
     :func:`make_metaworld_env`.
 
     Pass it wherever the pipeline takes a suite name (``GRPOConfig(suite=spec)``,
@@ -406,7 +406,7 @@ METAWORLD_LAYOUT = StateLayout(ee=_EE, gripper=_GRIPPER, objects=(_OBJECT,), goa
 
 
 class MetaWorldExperts:
-    """Meta-World's scripted policy of each task, as a :data:`~.user_demos.ScriptedPolicy`.
+    """Meta-World's scripted policy of each task, as a :data:`~..user_demos.ScriptedPolicy`.
 
     Args:
         tasks (sequence of str): the task of each task id.

@@ -92,7 +92,7 @@ def generate_demos(
         tasks: task ids or names to include (default: all).
         noise: expert action noise (std).
         render: also store 64x64 ``("observation", "image")`` frames (needs
-            an offscreen GL backend, EGL or OSMesa, see :mod:`.rendering`; about 12 kB
+            an offscreen GL backend, EGL or OSMesa, see :mod:`..rendering`; about 12 kB
             per step).
         progress: a bar at a terminal, log lines elsewhere (``"lines"``: always, ``False``: none).
         modes: ``"sample"`` (one random feasible mode per init state) or ``"all"``

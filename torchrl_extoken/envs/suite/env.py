@@ -17,7 +17,6 @@ import torch
 from ...validation import check_one_of
 from ..base import BatchedContractEnv
 from ..spec import N_INIT_STATES, SPLITS, GRPOEnvSpec
-from ..starts import INIT_STATE_MODES, check_grouping
 from .layout import STATE_DIM
 from .scene import SceneConfig
 from .sim import BatchedSim
@@ -103,8 +102,8 @@ class LiberoLikeEnv(BatchedContractEnv):
         suite: str = "spatial",
         num_envs: int = 1,
         *,
-        tasks: Sequence[int | str] | None = None,
         split: str = "train",
+        tasks: Sequence[int | str] | None = None,
         init_state_mode: str = "random",
         n_init_states: int = N_INIT_STATES,
         group_repeats: int | None = None,
@@ -116,20 +115,12 @@ class LiberoLikeEnv(BatchedContractEnv):
         device: torch.device | str | None = None,
     ):
         self.suite = get_suite(suite)  # raises on an unknown suite
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
         check_one_of("split", split, SPLITS)
-        check_one_of("init_state_mode", init_state_mode, INIT_STATE_MODES)
-        n = int(num_envs)
-        group_repeats = check_grouping(n, group_repeats)
-        super().__init__(device=device, batch_size=torch.Size([n]))
-        self.num_envs = n
+        super().__init__(num_envs, init_state_mode=init_state_mode, group_repeats=group_repeats,
+                         group_id_offset=group_id_offset, from_pixels=from_pixels,
+                         instruction_key=instruction_key, device=device)
+        n = self.num_envs
         self.split = split
-        self.init_state_mode = init_state_mode
-        self.group_repeats = group_repeats
-        self.group_id_offset = int(group_id_offset)
-        self.from_pixels = bool(from_pixels)
-        self.instruction_key = instruction_key
         self.max_steps = int(max_steps) if max_steps is not None else self.suite.max_steps
         if tasks is None:
             tasks = range(len(self.suite.tasks))
@@ -146,7 +137,6 @@ class LiberoLikeEnv(BatchedContractEnv):
         }
         self._init_starts(
             self.task_ids, self.n_init_states, self.suite.instructions,
-            init_state_mode=init_state_mode, group_repeats=group_repeats,
             init_text=f"an init-state id in [0, {self.n_init_states}) ({split!r} split)")
         self.sim = BatchedSim(n, scene_config)
         self._states = np.zeros((n, STATE_DIM))
@@ -188,12 +178,9 @@ class LiberoLikeEnv(BatchedContractEnv):
         self.sim.close()
         super().close(raise_if_closed=raise_if_closed)
 
-    def __repr__(self) -> str:
-        return (
-            f"{type(self).__name__}(suite={self.suite.name!r}, num_envs={self.num_envs}, "
-            f"split={self.split!r}, group_repeats={self.group_repeats}, "
-            f"max_steps={self.max_steps})"
-        )
+    def _repr_fields(self) -> dict:
+        return {"suite": self.suite.name, "num_envs": self.num_envs, "split": self.split,
+                "group_repeats": self.group_repeats, "max_steps": self.max_steps}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -88,7 +88,7 @@ def register_plan(family: type[TaskFamily]) -> Callable[[Planner], Planner]:
     Subclasses of ``family`` use it too, unless they register their own.
 
     Args:
-        family (type): a :class:`~torchrl_extoken.envs.tasks.TaskFamily` subclass.
+        family (type): a :class:`~torchrl_extoken.envs.suite.tasks.TaskFamily` subclass.
 
     Example:
         >>> class Wave(RouteTask):
@@ -122,7 +122,7 @@ def plan(task: TaskFamily, mode: str, layout: np.ndarray) -> list[Segment]:
         TypeError: for a task family without a registered planner.
 
     Example:
-        >>> from torchrl_extoken.envs.suites import get_task, init_states
+        >>> from torchrl_extoken.envs.suite.suites import get_task, init_states
         >>> task = get_task("spatial", 0)
         >>> segments = plan(task, "over", init_states("spatial", 0)[0][0])
         >>> segments[-1].grip
@@ -318,7 +318,7 @@ class ScriptedExpert:
         rng: random generator for the noise (seed it for reproducible demos).
 
     Example:
-        >>> from torchrl_extoken.envs.suites import get_task
+        >>> from torchrl_extoken.envs.suite.suites import get_task
         >>> task = get_task("spatial", 0)
         >>> lay, var = task.sample_layout(np.random.default_rng(0))
         >>> mode = task.modes[int(np.flatnonzero(task.feasible_modes(lay, var))[0])]

@@ -128,7 +128,7 @@ def apply_layout(
         layout: one init-state vector.
 
     Example:
-        >>> from torchrl_extoken.envs.scene import build_model
+        >>> from torchrl_extoken.envs.suite.scene import build_model
         >>> m = build_model(); d = mujoco.MjData(m); apply_layout(m, d, SceneIndex(m), empty_layout())
     """
     mujoco.mj_resetData(model, data)
@@ -155,7 +155,7 @@ def read_states(datas, index: SceneIndex, out: np.ndarray | None = None) -> np.n
         out: optional preallocated output.
 
     Example:
-        >>> from torchrl_extoken.envs.scene import build_model
+        >>> from torchrl_extoken.envs.suite.scene import build_model
         >>> m = build_model(); d = mujoco.MjData(m); i = SceneIndex(m)
         >>> apply_layout(m, d, i, empty_layout()); read_states([d], i).shape
         (1, 31)

@@ -1,6 +1,6 @@
 """N MuJoCo simulations of the tabletop scene, stepped together in one process.
 
-This is the numpy core under :class:`~.batched_env.LiberoLikeEnv`. Keeping it free of
+This is the numpy core under :class:`~.env.LiberoLikeEnv`. Keeping it free of
 torch makes it usable from the scripted experts and the gymnasium wrapper, and keeps
 the per-step Python work to a minimum (one ``mj_step(nstep=frame_skip)`` call and a few
 array copies per simulation).
@@ -50,7 +50,7 @@ def set_control(data: mujoco.MjData, ee_site: int, action: np.ndarray) -> None:
         action: ``(dx, dy, dz, gripper)`` in ``[-1, 1]``.
 
     Example:
-        >>> from torchrl_extoken.envs.layout import empty_layout
+        >>> from torchrl_extoken.envs.suite.layout import empty_layout
         >>> sim = BatchedSim(1); sim.reset([0], [empty_layout()])
         >>> set_control(sim.datas[0], sim.index.ee_site, np.array([0.0, 0.0, 0.0, 1.0]))
         >>> float(sim.datas[0].ctrl[3])
@@ -71,7 +71,7 @@ class BatchedSim:
         config: physics settings.
 
     Example:
-        >>> from torchrl_extoken.envs.layout import empty_layout
+        >>> from torchrl_extoken.envs.suite.layout import empty_layout
         >>> sim = BatchedSim(2)
         >>> sim.reset([0, 1], [empty_layout(), empty_layout()])
         >>> states, diverged = sim.step(np.zeros((2, 4)))
@@ -133,9 +133,9 @@ class BatchedSim:
     def render(self, ids=None) -> np.ndarray:
         """Offscreen RGB frames ``[len(ids), 3, H, W]`` uint8 from the ``agentview`` camera.
 
-        The first call picks the GL backend (:func:`~.rendering.make_renderer`: the
+        The first call picks the GL backend (:func:`~..rendering.make_renderer`: the
         user's ``MUJOCO_GL``, else EGL or OSMesa, whichever works) and raises
-        :class:`~.rendering.RenderingUnavailableError` when there is none.
+        :class:`~..rendering.RenderingUnavailableError` when there is none.
         """
         if self._renderer is None:
             size = self.config.image_size

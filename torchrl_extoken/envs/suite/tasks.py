@@ -32,7 +32,7 @@ metric of the suite: the predicate holds at some step, and the episode terminate
 there, so "success at the end" and "success at any time" are the same number.
 
 How an expert completes each mode (its waypoint plan) lives with the experts, in
-:mod:`torchrl_extoken.envs.experts`.
+:mod:`torchrl_extoken.envs.suite.experts`.
 """
 
 from __future__ import annotations
@@ -91,9 +91,10 @@ def object_half_height(obj: str) -> float:
 class TaskFamily:
     """Base class of a task family. A task is one family instance with fixed arguments.
 
-    Subclasses define the modes, an init-state sampler, feasibility of each mode per
-    init state, the success predicate and the task frame. The expert's plan per mode is
-    registered next to the experts (:func:`torchrl_extoken.envs.experts.register_plan`).
+    Subclasses define the modes (:attr:`mode_docs`, one line per mode, in order; :attr:`modes`
+    is their names), an init-state sampler, feasibility of each mode per init state (or a
+    :attr:`feasible_by_variant` table), the success predicate and the task frame. The expert's plan per mode is
+    registered next to the experts (:func:`torchrl_extoken.envs.suite.experts.register_plan`).
 
     Args:
         name: the task's registry name (unique within its suite).
@@ -105,9 +106,19 @@ class TaskFamily:
         ('left', 'right', 'over')
     """
 
+    #: the behaviour modes, in order: the keys of :attr:`mode_docs`
     modes: tuple[str, ...] = ()
+    #: ``{mode: what the expert does}``, one entry per mode, in order
     mode_docs: dict[str, str] = {}
     variants: tuple[str, ...] = ()
+    #: ``{variant: one bool per mode}``: which modes are feasible, for families where the
+    #: variant alone decides it
+    feasible_by_variant: dict[str, tuple[bool, ...]] = {}
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "mode_docs" in cls.__dict__:
+            cls.modes = tuple(cls.mode_docs)
 
     def __init__(self, name: str, instruction: str):
         self.name = name
@@ -119,8 +130,13 @@ class TaskFamily:
         raise NotImplementedError
 
     def feasible_modes(self, layout: np.ndarray, variant: int) -> np.ndarray:
-        """Boolean ``[len(modes)]``: which modes the expert can complete from this state."""
-        raise NotImplementedError
+        """Boolean ``[len(modes)]``: which modes the expert can complete from this state.
+
+        Reads :attr:`feasible_by_variant` unless a subclass computes it.
+        """
+        if not self.feasible_by_variant:
+            raise NotImplementedError(f"{type(self).__name__} defines no feasible_modes.")
+        return np.array(self.feasible_by_variant[self.variants[variant]])
 
     # -- evaluation ----------------------------------------------------------------
     def success(self, states: np.ndarray) -> np.ndarray:
@@ -185,7 +201,7 @@ def target_xy(layout: np.ndarray, onto: str) -> np.ndarray:
         onto (str): ``"plate"``, ``"zone"`` or an object name.
 
     Example:
-        >>> from torchrl_extoken.envs.layout import empty_layout
+        >>> from torchrl_extoken.envs.suite.layout import empty_layout
         >>> target_xy(empty_layout(), "plate").shape
         (2,)
     """
@@ -197,6 +213,13 @@ def target_xy(layout: np.ndarray, onto: str) -> np.ndarray:
 def _yaw_between(a_xy, b_xy) -> float:
     d = np.asarray(b_xy) - np.asarray(a_xy)
     return float(np.arctan2(d[1], d[0]))
+
+
+def _frame_toward(layout: np.ndarray, obj: str, onto: str) -> tuple[np.ndarray, float]:
+    """The task frame at ``obj``'s start, x axis toward the target ``onto``."""
+    start = layout_object(layout, obj)[:2]
+    goal = target_xy(layout, onto)
+    return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
 
 
 def _place_objects(
@@ -241,7 +264,6 @@ class RouteTask(TaskFamily):
         True
     """
 
-    modes = ("left", "right", "over")
     mode_docs = {
         "left": "carry low around the wall's +y end",
         "right": "carry low around the wall's -y end",
@@ -256,7 +278,7 @@ class RouteTask(TaskFamily):
         "left_or_over": (-0.12, False),
         "right_or_over": (0.12, False),
     }
-    _feasible = {
+    feasible_by_variant = {
         "left_only": (True, False, False),
         "right_only": (False, True, False),
         "over_only": (False, False, True),
@@ -294,9 +316,6 @@ class RouteTask(TaskFamily):
             )
         return lay, variant
 
-    def feasible_modes(self, layout, variant):
-        return np.array(self._feasible[self.variants[variant]])
-
     def success(self, states):
         if self.onto == "plate":
             return _on_plate(states, self.obj)
@@ -305,9 +324,7 @@ class RouteTask(TaskFamily):
         return _on_top(states, self.obj, self.onto)
 
     def frame(self, layout):
-        start = layout_object(layout, self.obj)[:2]
-        goal = target_xy(layout, self.onto)
-        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+        return _frame_toward(layout, self.obj, self.onto)
 
 
 # ---------------------------------------------------------------------------------
@@ -331,14 +348,13 @@ class PushPickTask(TaskFamily):
         ('push', 'drag', 'pick')
     """
 
-    modes = ("push", "drag", "pick")
     mode_docs = {
         "push": "closed gripper behind the object, slide it along the table",
         "drag": "grasp it and slide it along the table without lifting",
         "pick": "grasp it, carry it high, put it down in the zone",
     }
     variants = ("bump", "bridge", "open")
-    _feasible = {
+    feasible_by_variant = {
         "bump": (False, False, True),
         "bridge": (True, True, False),
         "open": (True, True, True),
@@ -369,16 +385,11 @@ class PushPickTask(TaskFamily):
             )
         return lay, variant
 
-    def feasible_modes(self, layout, variant):
-        return np.array(self._feasible[self.variants[variant]])
-
     def success(self, states):
         return _in_zone(states, self.obj)
 
     def frame(self, layout):
-        start = layout_object(layout, self.obj)[:2]
-        goal = layout_fixture(layout, "zone")[:2]
-        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+        return _frame_toward(layout, self.obj, "zone")
 
 
 # ---------------------------------------------------------------------------------
@@ -404,7 +415,6 @@ class WhichTask(TaskFamily):
         ('use_red', 'use_blue', 'use_green')
     """
 
-    modes = ("use_red", "use_blue", "use_green")
     mode_docs = {f"use_{c.split('_')[0]}": f"carry the {c.replace('_', ' ')}" for c in CUBES}
     variants = ("open", "blocked")
     _slots_x = (-0.22, -0.11, 0.0)
@@ -474,7 +484,6 @@ class ChainTask(TaskFamily):
         ('a_then_b', 'b_then_a', 'a_then_push_b')
     """
 
-    modes = ("a_then_b", "b_then_a", "a_then_push_b")
     mode_docs = {
         "a_then_b": "carry A to the plate, then carry B to the zone",
         "b_then_a": "carry B to the zone, then carry A to the plate",
@@ -511,9 +520,7 @@ class ChainTask(TaskFamily):
         return _on_plate(states, self.obj_a) & _in_zone(states, self.obj_b)
 
     def frame(self, layout):
-        start = layout_object(layout, self.obj_a)[:2]
-        goal = layout_fixture(layout, "plate")[:2]
-        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+        return _frame_toward(layout, self.obj_a, "plate")
 
 
 # ---------------------------------------------------------------------------------
@@ -531,7 +538,7 @@ class ApproachPushTask(TaskFamily):
     push and sweep round behind it low). The push length varies widely (``0.2`` to
     ``0.4`` m), variance of every object path that is no mode either: equal feature
     weights let the objects drown the end-effector's mode signal. It is the task of
-    :data:`~torchrl_extoken.envs.suites.HELD_OUT_SUITES`'s ``held_out`` suite, for
+    :data:`~torchrl_extoken.envs.suite.suites.HELD_OUT_SUITES`'s ``held_out`` suite, for
     testing token fitting on a task nobody tuned the encoder for. Every mode is
     feasible from every init state (one variant, ``open``).
 
@@ -548,7 +555,6 @@ class ApproachPushTask(TaskFamily):
         (('over', 'left', 'right'), True)
     """
 
-    modes = ("over", "left", "right")
     mode_docs = {
         "over": "hop over the object, drop in behind it, push",
         "left": "descend on the push's +y side, sweep round behind the object low, push",
@@ -581,6 +587,4 @@ class ApproachPushTask(TaskFamily):
         return _in_zone(states, self.obj)
 
     def frame(self, layout):
-        start = layout_object(layout, self.obj)[:2]
-        goal = layout_fixture(layout, "zone")[:2]
-        return np.array([start[0], start[1], 0.0]), _yaw_between(start, goal)
+        return _frame_toward(layout, self.obj, "zone")
