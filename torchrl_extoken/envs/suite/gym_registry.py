@@ -10,9 +10,10 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from ..spec import N_INIT_STATES
 from .layout import STATE_DIM
 from .sim import ACTION_DIM, BatchedSim
-from .suites import N_INIT_STATES, SUITES, get_suite, init_states
+from .suites import SUITES, get_suite, init_states
 
 __all__ = ["LiberoLikeGymEnv", "register_envs", "gym_id"]
 
