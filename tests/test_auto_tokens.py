@@ -35,7 +35,7 @@ from torchrl_extoken.tokens import (
 )
 from torchrl_extoken.tokens import book as book_module
 from torchrl_extoken.tokens import fitting as fitting_module
-from torchrl_extoken.tokens.fitting import _task_seed
+from torchrl_extoken.tokens.fitting import task_seed
 
 torch.set_num_threads(1)
 
@@ -73,7 +73,7 @@ def test_fixed_k_book_is_plain_kmeans_with_the_documented_seed(spatial):
     assert torch.equal(book.embeddings, emb.float())
     for t in book.tasks:
         rows = (spatial.td["task_id"] == t).numpy()
-        km = KMeans(n_clusters=3, n_init=10, random_state=_task_seed(0, t)).fit(emb[rows].numpy())
+        km = KMeans(n_clusters=3, n_init=10, random_state=task_seed(0, t)).fit(emb[rows].numpy())
         centres = torch.as_tensor(km.cluster_centers_, dtype=torch.float64)
         # the book orders tokens by cluster size: the same centres, as a set
         assert sorted(map(tuple, book.centroids[t].tolist())) == sorted(map(tuple, centres.tolist()))
@@ -82,10 +82,11 @@ def test_fixed_k_book_is_plain_kmeans_with_the_documented_seed(spatial):
     assert all("task_weight" not in s for s in book.encoder_state["normalizer"]["stats"])
 
 
-def test_fit_tokens_lives_in_fitting_and_is_re_exported():
+def test_fit_tokens_lives_in_fitting_and_the_book_does_not_import_it():
     import torchrl_extoken.tokens as tokens
 
-    assert fitting_module.fit_tokens is book_module.fit_tokens is tokens.fit_tokens
+    assert fitting_module.fit_tokens is tokens.fit_tokens
+    assert not hasattr(book_module, "fit_tokens")  # fitting imports the book, not back
     assert fitting_module.fit_tokens.__module__ == "torchrl_extoken.tokens.fitting"
 
 

@@ -43,7 +43,7 @@ from torchrl_extoken.tokens import (
     warmup_subset,
 )
 from torchrl_extoken.tokens.__main__ import main, run
-from torchrl_extoken.tokens.book import _compact
+from torchrl_extoken.tokens.fitting import _compact
 
 torch.set_num_threads(1)
 
@@ -220,7 +220,7 @@ def test_state_encoder_bad_arguments(kwargs, match):
 
 def test_state_encoder_bad_inputs(spatial):
     td = _td(spatial, 24)  # tasks 0 and 1
-    with pytest.raises(KeyError, match="no end-effector entry .*steps.*ee"):
+    with pytest.raises(KeyError, match=r"expected the end-effector entry at key .*steps.*ee"):
         StatePathEncoder(ee_key=("steps", "ee")).fit(td)
     bad = td.clone()
     bad["steps", "ee_pos"][3, 5] = float("nan")

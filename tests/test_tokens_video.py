@@ -142,7 +142,7 @@ def test_bad_inputs():
         enc(td)
     with pytest.raises(NotFittedError):
         _ = enc.embedding_dim
-    with pytest.raises(KeyError, match="no image entry"):
+    with pytest.raises(KeyError, match="expected the image entry"):
         VideoEncoder(_cnn(), image_key=("steps", "pixels")).fit(td)
     flat = td.clone()
     flat["steps", "observation", "image"] = torch.zeros(4, 10, 16, 16, dtype=torch.uint8)

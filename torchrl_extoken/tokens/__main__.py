@@ -23,8 +23,8 @@ import sys
 from pathlib import Path
 
 from .auto import AUTO
-from .book import fit_tokens
 from .encoders import FRAMES, StatePathEncoder
+from .fitting import fit_tokens
 from .quality import cluster_quality, format_quality_table, plot_embeddings
 
 __all__ = ["main", "run", "build_parser"]

@@ -98,6 +98,8 @@ import torch
 from sklearn.cluster import KMeans
 from sklearn.metrics import silhouette_samples, silhouette_score
 
+from .book import TokenWarning
+
 __all__ = [
     "AUTO",
     "DEFAULT_K_MAX",
@@ -376,8 +378,6 @@ def choose_tokens(
         >>> choose_tokens(x, K="auto", K_max=5, groups=None, seed=0).k
         3
     """
-    from .book import TokenWarning  # the book imports this module
-
     x = torch.as_tensor(x, dtype=torch.float64).numpy()
     n = x.shape[0]
     n_distinct = np.unique(x, axis=0).shape[0]

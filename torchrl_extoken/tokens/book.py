@@ -3,8 +3,7 @@
 A token is a cluster of one task's demos: token ``k`` of task ``t`` means "behave like
 the demos of cluster ``k`` of task ``t``". The book is built by
 :func:`~torchrl_extoken.tokens.fitting.fit_tokens` (per-task K-means; its fallbacks and
-``K="auto"`` / ``features="auto"`` are documented there, and it is re-exported here so
-``from torchrl_extoken.tokens.book import fit_tokens`` keeps working).
+``K="auto"`` / ``features="auto"`` are documented there).
 
 A task may have fewer than ``K`` tokens: :meth:`TokenBook.num_tokens` says how many,
 token ids of a task are always ``0 .. num_tokens - 1``, ordered by cluster size (token
@@ -27,7 +26,7 @@ from ..utils import atomic_write, load_torch_file
 from .encoders import StatePathEncoder, TrajectoryEncoder
 from .normalize import ALL_TASKS
 
-__all__ = ["TokenBook", "TokenWarning", "fit_tokens", "FORMAT_VERSION"]
+__all__ = ["TokenBook", "TokenWarning", "book_encoder", "canonical_config", "FORMAT_VERSION"]
 
 #: version of the file format written by :meth:`TokenBook.save`
 FORMAT_VERSION = 1
@@ -38,7 +37,19 @@ class TokenWarning(UserWarning):
     """A documented fallback in token fitting (adaptive K, duplicates, empty clusters)."""
 
 
-def _json_normal(config: dict) -> dict:
+def canonical_config(config: dict) -> dict:
+    """An encoder's ``config`` as the JSON data a :class:`TokenBook` stores and compares.
+
+    Keys are sorted and tuples become lists, so a config compares equal to itself after
+    a save and a load.
+
+    Raises:
+        TypeError: for a config that is not JSON-serialisable.
+
+    Example:
+        >>> canonical_config({"b": (1, 2), "a": "x"})
+        {'a': 'x', 'b': [1, 2]}
+    """
     try:
         return json.loads(json.dumps(config, sort_keys=True))
     except TypeError as err:
@@ -92,6 +103,7 @@ class TokenBook:
 
     Example:
         >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.tokens.fitting import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0, 1], progress=False)
         >>> book = fit_tokens(ds, K=3, seed=0)
         >>> book.tasks, book.num_tokens(0), book.labels.shape
@@ -152,6 +164,7 @@ class TokenBook:
 
         Example:
             >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.tokens.fitting import fit_tokens
             >>> book = fit_tokens(generate_demos("spatial", 4, tasks=[0], progress=False), K=3)
             >>> book.token_mask().tolist()
             [[True, True, True]]
@@ -212,6 +225,7 @@ class TokenBook:
 
         Example:
             >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.tokens.fitting import fit_tokens
             >>> book = fit_tokens(generate_demos("spatial", 6, tasks=[0], progress=False), K=2)
             >>> bool((book.assign(book.embeddings, book.task_ids) == book.labels).all())
             True
@@ -263,6 +277,7 @@ class TokenBook:
         Example:
             >>> import tempfile
             >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.tokens.fitting import fit_tokens
             >>> book = fit_tokens(generate_demos("spatial", 4, tasks=[0], progress=False), K=2)
             >>> p = book.save(tempfile.mkdtemp() + "/book.pt")
             >>> TokenBook.load(p) == book
@@ -293,6 +308,7 @@ class TokenBook:
         Example:
             >>> import tempfile
             >>> from torchrl_extoken.envs.demos import generate_demos
+            >>> from torchrl_extoken.tokens.fitting import fit_tokens
             >>> ds = generate_demos("spatial", 4, tasks=[0], progress=False)
             >>> p = fit_tokens(ds, StatePathEncoder(), K=2).save(tempfile.mkdtemp() + "/b.pt")
             >>> enc = StatePathEncoder()
@@ -368,7 +384,7 @@ class TokenBook:
             encoder: the encoder to check.
             restore: first load the book's fitted normalisation into the encoder.
         """
-        ours, theirs = self.encoder_config, _json_normal(encoder.config)
+        ours, theirs = self.encoder_config, canonical_config(encoder.config)
         if ours != theirs:
             diff = "; ".join(_config_diff(ours, theirs))
             raise ValueError(
@@ -419,6 +435,7 @@ def book_encoder(book: TokenBook, encoder: TrajectoryEncoder | None = None) -> T
 
     Example:
         >>> from torchrl_extoken.envs.demos import generate_demos
+        >>> from torchrl_extoken.tokens.fitting import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=4, tasks=[0], progress=False)
         >>> book = fit_tokens(ds, K=2)
         >>> bool((book.assign(book_encoder(book)(ds.td), 0) == book.labels).all())
@@ -433,8 +450,3 @@ def book_encoder(book: TokenBook, encoder: TrajectoryEncoder | None = None) -> T
         encoder = StatePathEncoder.from_config(book.encoder_config)
     book.check_encoder(encoder, restore=True)
     return encoder
-
-
-# fit_tokens lives in .fitting (which imports this module); re-exported for existing imports
-# (``from torchrl_extoken.tokens.book import fit_tokens``), and for the examples above
-from .fitting import _compact, _task_seed, fit_tokens  # noqa: E402, F401

@@ -19,6 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..validation import require_entry
 from .normalize import TaskNormalizer
 from .paths import (
     arc_length_times,
@@ -35,6 +36,8 @@ __all__ = [
     "PrecomputedEncoder",
     "NotFittedError",
     "check_encoder_type",
+    "trajectory_entry",
+    "NormalizedEncoder",
     "FRAMES",
     "RESAMPLINGS",
     "STATE_FEATURES",
@@ -112,18 +115,37 @@ class TrajectoryEncoder(Protocol):
     def load_fit_state(self, state: dict) -> TrajectoryEncoder: ...
 
 
-def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
-    value = td.get(key, None)
-    if value is None:
-        raise KeyError(
-            f"The trajectories have no {what} entry {key!r} (keys: "
-            f"{', '.join(sorted(map(str, td.keys(True, True)))[:20])}); pass the right key."
-        )
-    return value
+def trajectory_entry(td: TensorDictBase, key: NestedKey, what: str, *,
+                     owner: str = "The trajectory encoder") -> torch.Tensor:
+    """``td[key]`` of a batch of trajectories, or a :class:`MissingKeyError` naming it.
+
+    Args:
+        td (TensorDictBase): the trajectories.
+        key (NestedKey): the entry.
+        what (str): what the entry holds, for the message ("end-effector").
+
+    Keyword Args:
+        owner (str): who reads it, for the message.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> trajectory_entry(TensorDict({"task_id": torch.zeros(2)}, [2]), "task_id", "task id")
+        tensor([0., 0.])
+    """
+    return require_entry(td, key, f"the {what} entry", owner=owner, source="the trajectory batch",
+                         hint="Pass the right key.")
 
 
-class _NormalizedEncoder:
-    """Shared by encoders whose output goes through a fitted :class:`TaskNormalizer`."""
+class NormalizedEncoder:
+    """Base of the encoders whose output goes through a fitted :class:`TaskNormalizer`.
+
+    A subclass sets ``self._normalizer`` when it is fitted; until then
+    :attr:`embedding_dim` raises :class:`NotFittedError`.
+
+    Example:
+        >>> NormalizedEncoder in StatePathEncoder.__mro__
+        True
+    """
 
     _normalizer: TaskNormalizer | None = None
 
@@ -137,7 +159,7 @@ class _NormalizedEncoder:
         return self._normalizer.out_dim
 
 
-class StatePathEncoder(_NormalizedEncoder):
+class StatePathEncoder(NormalizedEncoder):
     """The fast default encoder: a spatio-temporal descriptor of the state trajectory.
 
     Per trajectory, the valid steps (``mask``) are resampled to ``num_points`` points,
@@ -329,17 +351,17 @@ class StatePathEncoder(_NormalizedEncoder):
             >>> StatePathEncoder(num_points=8).descriptors(ds.td).shape
             torch.Size([1, 128])
         """
-        last = last_valid_index(_get(td, self.mask_key, "mask"))
+        last = last_valid_index(trajectory_entry(td, self.mask_key, "mask"))
         times = self._times(td, last)
         blocks = []
         if "ee" in self.features:
-            ee = resample_at(_get(td, self.ee_key, "end-effector"), times)
+            ee = resample_at(trajectory_entry(td, self.ee_key, "end-effector"), times)
             if self.frame == "task":
-                ee = to_task_frame(ee, _get(td, self.origin_key, "frame origin"),
-                                   _get(td, self.yaw_key, "frame yaw"))
+                ee = to_task_frame(ee, trajectory_entry(td, self.origin_key, "frame origin"),
+                                   trajectory_entry(td, self.yaw_key, "frame yaw"))
             blocks.append(ee.flatten(1))
         if "gripper" in self.features:
-            grip = resample_at(_get(td, self.gripper_key, "gripper"), times)
+            grip = resample_at(trajectory_entry(td, self.gripper_key, "gripper"), times)
             blocks.append(grip.flatten(1))
         if "objects" in self.features:
             obj = self._objects(td)
@@ -347,7 +369,7 @@ class StatePathEncoder(_NormalizedEncoder):
             if self.frame == "task":
                 # displacement from each object's own start: where an object stands is
                 # layout, how it moved is behaviour
-                obj = rotate_to_task_frame(obj - obj[:, :1], _get(td, self.yaw_key, "frame yaw"))
+                obj = rotate_to_task_frame(obj - obj[:, :1], trajectory_entry(td, self.yaw_key, "frame yaw"))
             blocks.append(obj.flatten(1))
         x = torch.cat(blocks, dim=1)
         if not torch.isfinite(x).all():
@@ -364,11 +386,11 @@ class StatePathEncoder(_NormalizedEncoder):
             return time_grid(last, self.num_points)
         # the end-effector path sets the arc length (rotations and translations of the
         # task frame preserve it, so world and task frames give the same times)
-        ee = torch.as_tensor(_get(td, self.ee_key, "end-effector"))
+        ee = torch.as_tensor(trajectory_entry(td, self.ee_key, "end-effector"))
         return arc_length_times(ee, last, self.num_points)
 
     def _objects(self, td: TensorDictBase) -> torch.Tensor:
-        obj = _get(td, self.object_key, "object position")
+        obj = trajectory_entry(td, self.object_key, "object position")
         if obj.ndim != 4 or obj.shape[-1] != 3:
             raise ValueError(
                 f"Expected object paths of shape [N, T, n_objects, 3], got {tuple(obj.shape)}."
@@ -379,7 +401,7 @@ class StatePathEncoder(_NormalizedEncoder):
         return int(self._objects(td).shape[-2]) if "objects" in self.features else None
 
     def _task_ids(self, td: TensorDictBase) -> torch.Tensor:
-        return _get(td, self.task_key, "task id").reshape(-1).long()
+        return trajectory_entry(td, self.task_key, "task id").reshape(-1).long()
 
     def fit_transform(self, td: TensorDictBase) -> torch.Tensor:
         """Fits the per-task normalisation (and PCA) on ``td`` and returns its embeddings."""
@@ -578,7 +600,7 @@ class PrecomputedEncoder:
         return self._dim
 
     def _read(self, td: TensorDictBase) -> torch.Tensor:
-        x = _get(td, self.key, "embedding")
+        x = trajectory_entry(td, self.key, "embedding")
         if x.ndim != 2:
             raise ValueError(f"Expected embeddings of shape [N, D] at {self.key!r}, got {tuple(x.shape)}.")
         return x.float()

@@ -37,16 +37,27 @@ from tensordict.utils import NestedKey
 
 from ..validation import check_int
 from .auto import AUTO, DEFAULT_K_MAX, DEFAULT_N_REFERENCE, choose_tokens
-from .book import TokenBook, TokenWarning, _json_normal
-from .encoders import StatePathEncoder, TrajectoryEncoder, _get, check_encoder_type
+from .book import TokenBook, TokenWarning, canonical_config
+from .encoders import StatePathEncoder, TrajectoryEncoder, check_encoder_type, trajectory_entry
 from .normalize import ALL_TASKS
 
-__all__ = ["fit_tokens"]
+__all__ = ["fit_tokens", "task_seed"]
 
 
-def _task_seed(seed: int, task: int) -> int:
-    # independent, reproducible streams per task: one task's clusters do not shift when
-    # another task is added to the dataset
+def task_seed(seed: int, task: int) -> int:
+    """The K-means seed of one task of a fit seeded with ``seed``.
+
+    Each task gets an independent, reproducible stream, so one task's clusters do not
+    shift when another task is added to the dataset.
+
+    Args:
+        seed (int): the fit's seed.
+        task (int): the task id (``-1`` for a fit shared by every task).
+
+    Example:
+        >>> task_seed(0, 1) == task_seed(0, 1) != task_seed(0, 2)
+        True
+    """
     return int(np.random.SeedSequence([int(seed), int(task) + 1]).generate_state(1)[0])
 
 
@@ -93,6 +104,109 @@ def _compact(centers: torch.Tensor, x: torch.Tensor, what: str = "clusters") -> 
     return centers[order]
 
 
+def _demo_data(dataset) -> tuple[TensorDictBase, dict]:
+    """The demo TensorDict ``[D]`` and the meta dict of a dataset (or of a TensorDict)."""
+    if isinstance(dataset, TensorDictBase):
+        td, meta = dataset, {}
+    elif hasattr(dataset, "td"):
+        td, meta = dataset.td, dict(getattr(dataset, "meta", None) or {})
+    else:
+        raise TypeError(
+            f"dataset must be a DemoDataset (with .td) or a TensorDict, got {type(dataset).__name__}."
+        )
+    if len(td.batch_size) != 1 or td.batch_size[0] == 0:
+        raise ValueError(f"Expected a non-empty demo TensorDict with batch [D], got {td.batch_size}.")
+    return td, meta
+
+
+def _check_token_counts(K, K_max, n_reference) -> tuple[int | str, int | None, int]:
+    """``K``, ``K_max`` and ``n_reference`` checked (``K_max`` defaulted for ``K="auto"``)."""
+    if isinstance(K, str):
+        if K != AUTO:
+            raise ValueError(f"K must be an integer >= 1 or {AUTO!r}, got {K!r}.")
+        K_max = check_int("K_max", DEFAULT_K_MAX if K_max is None else K_max, low=2)
+    else:
+        K = check_int("K", K)
+        if K_max is not None:
+            raise ValueError(f"K_max={K_max!r} is only used with K={AUTO!r}; got K={K}.")
+    return K, K_max, check_int("n_reference", n_reference)
+
+
+def _check_features(features, encoder, per_task: bool) -> None:
+    """Raises unless ``encoder`` can embed with the ``features`` choice."""
+    if features not in (None, AUTO):
+        raise ValueError(f"features must be None (the encoder's own) or {AUTO!r}, got {features!r}.")
+    check_encoder_type(encoder)
+    if features != AUTO:
+        return
+    missing = [m for m in ("feature_groups", "set_task_feature_weights") if not hasattr(encoder, m)]
+    if missing:
+        raise ValueError(
+            f"features={AUTO!r} weights the encoder's feature blocks per task, but "
+            f"{type(encoder).__name__} has no {missing}: use StatePathEncoder (or features=None)."
+        )
+    if not per_task or not getattr(encoder, "per_task", True):
+        raise ValueError(f"features={AUTO!r} chooses feature weights per task: it needs "
+                         "per_task=True (for fit_tokens and for the encoder).")
+    if getattr(encoder, "pca_dim", None) is not None:
+        raise ValueError(f"features={AUTO!r} needs an encoder without PCA (got pca_dim="
+                         f"{encoder.pca_dim}): principal components mix the feature blocks.")
+
+
+def _fit_rows(td: TensorDictBase, tasks, task_key: NestedKey, success_key: NestedKey,
+              success_only: bool):
+    """The fitted tasks, their demos' rows and task ids, and which rows K-means fits on."""
+    all_tasks = trajectory_entry(td, task_key, "task id", owner="fit_tokens").reshape(-1).long()
+    present = sorted(set(all_tasks.tolist()))
+    if tasks is None:
+        tasks = present
+    else:
+        tasks = sorted({int(t) for t in tasks})
+        unknown = [t for t in tasks if t not in present]
+        if unknown:
+            raise ValueError(f"Unknown task id(s) {unknown}: the dataset has tasks {present}.")
+    rows = torch.nonzero(torch.isin(all_tasks, torch.tensor(tasks))).flatten()
+    task_ids = all_tasks[rows]
+    if success_only and success_key in td.keys(True):
+        success = trajectory_entry(td, success_key, "success", owner="fit_tokens")
+        fitted = success.reshape(-1).bool()[rows]
+    else:
+        fitted = torch.ones(rows.numel(), dtype=torch.bool)
+    for t in tasks:
+        if not fitted[task_ids == t].any():
+            raise ValueError(
+                f"Task {t} has no successful demos to fit tokens on; expected at least one "
+                "(or pass success_only=False)."
+            )
+    return tasks, rows, task_ids, fitted
+
+
+def _embed(encoder, sub: TensorDictBase, rows: torch.Tensor, fitted: torch.Tensor) -> torch.Tensor:
+    """Fits ``encoder`` on the ``fitted`` demos of ``sub``, then embeds every demo ``[M, D]``."""
+    fit_td = sub[fitted]
+    if hasattr(encoder, "fit_transform"):
+        fit_emb = encoder.fit_transform(fit_td)
+    else:
+        fit_emb = encoder.fit(fit_td)(fit_td)
+    fit_emb = torch.as_tensor(fit_emb).float()
+    if fit_emb.ndim != 2 or fit_emb.shape[0] != int(fitted.sum()):
+        raise ValueError(
+            f"The encoder returned embeddings of shape {tuple(fit_emb.shape)}; expected "
+            f"[{int(fitted.sum())}, D]."
+        )
+    emb = torch.empty(rows.numel(), fit_emb.shape[1])
+    emb[fitted] = fit_emb
+    if (~fitted).any():
+        emb[~fitted] = torch.as_tensor(encoder(sub[~fitted])).float()
+    bad = ~torch.isfinite(emb).all(1)
+    if bad.any():
+        raise ValueError(
+            f"The encoder produced NaN or infinite embeddings for demos "
+            f"{rows[bad][:10].tolist()} (of {int(bad.sum())}); expected finite values."
+        )
+    return emb
+
+
 def fit_tokens(
     dataset,
     encoder: TrajectoryEncoder | None = None,
@@ -130,7 +244,7 @@ def fit_tokens(
     chosen feature weights are fitted state of the encoder
     (:meth:`~.encoders.StatePathEncoder.set_task_feature_weights`), saved with the book,
     so ``book.assign(encoder(td), task)`` embeds new trajectories the same way. An integer
-    ``K`` with ``features=None`` (the defaults) fits exactly as before.
+    ``K`` with ``features=None`` (the defaults) clusters the encoder's own embedding.
 
     Args:
         dataset: a :class:`~torchrl_extoken.envs.demos.DemoDataset` (or any object
@@ -178,87 +292,13 @@ def fit_tokens(
         >>> 2 <= auto.num_tokens(0) <= 4, auto.selection["tasks"]["0"]["k"] == auto.num_tokens(0)
         (True, True)
     """
-    if isinstance(dataset, TensorDictBase):
-        td, meta = dataset, {}
-    elif hasattr(dataset, "td"):
-        td, meta = dataset.td, dict(getattr(dataset, "meta", None) or {})
-    else:
-        raise TypeError(
-            f"dataset must be a DemoDataset (with .td) or a TensorDict, got {type(dataset).__name__}."
-        )
-    auto_k = isinstance(K, str)
-    if auto_k and K != AUTO:
-        raise ValueError(f"K must be an integer >= 1 or {AUTO!r}, got {K!r}.")
-    if not auto_k:
-        K = check_int("K", K)
-        if K_max is not None:
-            raise ValueError(f"K_max={K_max!r} is only used with K={AUTO!r}; got K={K}.")
-    else:
-        K_max = check_int("K_max", DEFAULT_K_MAX if K_max is None else K_max, low=2)
-    if features not in (None, AUTO):
-        raise ValueError(f"features must be None (the encoder's own) or {AUTO!r}, got {features!r}.")
-    n_reference = check_int("n_reference", n_reference)
+    td, meta = _demo_data(dataset)
+    K, K_max, n_reference = _check_token_counts(K, K_max, n_reference)
     encoder = StatePathEncoder() if encoder is None else encoder
-    check_encoder_type(encoder)
-    if features == AUTO:
-        missing = [m for m in ("feature_groups", "set_task_feature_weights") if not hasattr(encoder, m)]
-        if missing:
-            raise ValueError(
-                f"features={AUTO!r} weights the encoder's feature blocks per task, but "
-                f"{type(encoder).__name__} has no {missing}: use StatePathEncoder (or features=None)."
-            )
-        if not per_task or not getattr(encoder, "per_task", True):
-            raise ValueError(f"features={AUTO!r} chooses feature weights per task: it needs "
-                             "per_task=True (for fit_tokens and for the encoder).")
-        if getattr(encoder, "pca_dim", None) is not None:
-            raise ValueError(f"features={AUTO!r} needs an encoder without PCA (got pca_dim="
-                             f"{encoder.pca_dim}): principal components mix the feature blocks.")
-    if len(td.batch_size) != 1 or td.batch_size[0] == 0:
-        raise ValueError(f"Expected a non-empty demo TensorDict with batch [D], got {td.batch_size}.")
-    all_tasks = _get(td, task_key, "task id").reshape(-1).long()
-    present = sorted(set(all_tasks.tolist()))
-    if tasks is None:
-        tasks = present
-    else:
-        tasks = sorted({int(t) for t in tasks})
-        unknown = [t for t in tasks if t not in present]
-        if unknown:
-            raise ValueError(f"Unknown task id(s) {unknown}: the dataset has tasks {present}.")
-    rows = torch.nonzero(torch.isin(all_tasks, torch.tensor(tasks))).flatten()
-    task_ids = all_tasks[rows]
-    if success_only and success_key in td.keys(True):
-        fitted = _get(td, success_key, "success").reshape(-1).bool()[rows]
-    else:
-        fitted = torch.ones(rows.numel(), dtype=torch.bool)
-    for t in tasks:
-        if not fitted[task_ids == t].any():
-            raise ValueError(
-                f"Task {t} has no successful demos to fit tokens on; expected at least one "
-                "(or pass success_only=False)."
-            )
-
+    _check_features(features, encoder, per_task)
+    tasks, rows, task_ids, fitted = _fit_rows(td, tasks, task_key, success_key, success_only)
     sub = td[rows]
-    fit_td = sub[fitted]
-    if hasattr(encoder, "fit_transform"):
-        fit_emb = encoder.fit_transform(fit_td)
-    else:
-        fit_emb = encoder.fit(fit_td)(fit_td)
-    fit_emb = torch.as_tensor(fit_emb).float()
-    if fit_emb.ndim != 2 or fit_emb.shape[0] != int(fitted.sum()):
-        raise ValueError(
-            f"The encoder returned embeddings of shape {tuple(fit_emb.shape)}; expected "
-            f"[{int(fitted.sum())}, D]."
-        )
-    emb = torch.empty(rows.numel(), fit_emb.shape[1])
-    emb[fitted] = fit_emb
-    if (~fitted).any():
-        emb[~fitted] = torch.as_tensor(encoder(sub[~fitted])).float()
-    bad = ~torch.isfinite(emb).all(1)
-    if bad.any():
-        raise ValueError(
-            f"The encoder produced NaN or infinite embeddings for demos "
-            f"{rows[bad][:10].tolist()} (of {int(bad.sum())}); expected finite values."
-        )
+    emb = _embed(encoder, sub, rows, fitted)
 
     x = emb.double()
     groups = tasks if per_task else [ALL_TASKS]
@@ -276,12 +316,13 @@ def fit_tokens(
         return "all tasks" if g == ALL_TASKS else (
             f"task {g}" + (f" ({names[g]})" if names and g < len(names) else ""))
 
+    auto_k = K == AUTO
     k_of = {g: K for g in groups}
     selection = None
     if auto_k or features == AUTO:
         feature_groups = encoder.feature_groups() if features == AUTO else None
         choices = {g: choose_tokens(x[fit_rows[g]], K=K, K_max=K_max or 0, groups=feature_groups,
-                                    seed=_task_seed(seed, g), n_init=n_init,
+                                    seed=task_seed(seed, g), n_init=n_init,
                                     n_reference=n_reference, what=what(g))
                    for g in groups}
         k_of = {g: c.k for g, c in choices.items()}
@@ -298,7 +339,7 @@ def fit_tokens(
         }
     centroids = {}
     for g in groups:
-        centroids[int(g)] = _cluster(x[fit_rows[g]], k_of[g], _task_seed(seed, g), n_init, what(g))
+        centroids[int(g)] = _cluster(x[fit_rows[g]], k_of[g], task_seed(seed, g), n_init, what(g))
 
     book = TokenBook(
         K=max(k_of.values()) if auto_k else K,
@@ -308,7 +349,7 @@ def fit_tokens(
         demo_index=rows.clone(),
         embeddings=emb,
         fitted=fitted.clone(),
-        encoder_config=_json_normal(encoder.config),
+        encoder_config=canonical_config(encoder.config),
         encoder_state=encoder.fit_state() if hasattr(encoder, "fit_state") else None,
         seed=int(seed),
         per_task=bool(per_task),

@@ -27,7 +27,7 @@ from sklearn.decomposition import PCA
 from sklearn.metrics import normalized_mutual_info_score
 
 from .book import TokenBook
-from .encoders import StatePathEncoder, _get
+from .encoders import StatePathEncoder, trajectory_entry
 from .fitting import fit_tokens
 
 __all__ = [
@@ -67,7 +67,7 @@ def _true_modes(book: TokenBook, modes, mode_key) -> torch.Tensor:
     if hasattr(modes, "td"):
         modes = modes.td
     if hasattr(modes, "get") and not isinstance(modes, torch.Tensor):
-        modes = _get(modes, mode_key, "ground-truth mode")
+        modes = trajectory_entry(modes, mode_key, "ground-truth mode", owner="cluster_quality")
     modes = torch.as_tensor(modes).reshape(-1).long()
     if int(book.demo_index.max()) >= modes.numel():
         raise ValueError(

@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from .encoders import NotFittedError, _get, _NormalizedEncoder
+from .encoders import NormalizedEncoder, NotFittedError, trajectory_entry
 from .normalize import TaskNormalizer
 from .paths import last_valid_index
 
@@ -73,7 +73,7 @@ def _pool_features(out) -> torch.Tensor:
     raise ValueError(f"Model features must be 2-, 3- or 4-D, got shape {tuple(out.shape)}.")
 
 
-class VideoEncoder(_NormalizedEncoder):
+class VideoEncoder(NormalizedEncoder):
     """Embeds pixel trajectories: a vision model per frame, then temporal pooling.
 
     Per trajectory, ``num_frames`` frames are taken at evenly spaced times over the
@@ -288,12 +288,12 @@ class VideoEncoder(_NormalizedEncoder):
 
     def _frames(self, td: TensorDictBase) -> torch.Tensor:
         """Sampled frames ``[N, num_frames * clip_len, 3, H, W]`` uint8."""
-        images = _get(td, self.image_key, "image")
+        images = trajectory_entry(td, self.image_key, "image")
         if images.ndim != 5 or images.shape[2] not in (1, 3):
             raise ValueError(
                 f"Expected images of shape [N, T, 3, H, W] at {self.image_key!r}, got {tuple(images.shape)}."
             )
-        last = last_valid_index(_get(td, self.mask_key, "mask"))
+        last = last_valid_index(trajectory_entry(td, self.mask_key, "mask"))
         n_samples = self.num_frames * self.clip_len
         t = torch.linspace(0.0, 1.0, n_samples, dtype=torch.float64)[None] * last[:, None]
         idx = t.round().long()
@@ -368,7 +368,7 @@ class VideoEncoder(_NormalizedEncoder):
         return x
 
     def _task_ids(self, td: TensorDictBase) -> torch.Tensor:
-        return _get(td, self.task_key, "task id").reshape(-1).long()
+        return trajectory_entry(td, self.task_key, "task id").reshape(-1).long()
 
     def fit_transform(self, td: TensorDictBase) -> torch.Tensor:
         """Fits the per-task normalisation and returns the embeddings (one model pass)."""
