@@ -12,6 +12,7 @@ here for existing code.
 from ..transforms.chunking import ChunkedAction, make_chunked_env
 from ..validation import MissingKeyError, num_tokens_of
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal, TemperedCategorical
+from .observation import ObservationEncoder
 from .policy import ExTokenActor
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 from .policy_net import ExTokenPolicyNet
@@ -28,6 +29,7 @@ __all__ = [
     "instruction_strings",
     "make_chunked_env",
     "MissingKeyError",
+    "ObservationEncoder",
     "num_tokens_of",
     "TemperedCategorical",
     "TokenSelector",

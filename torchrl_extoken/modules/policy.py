@@ -17,6 +17,7 @@ from tensordict.utils import NestedKey
 from torchrl.modules import ProbabilisticActor
 
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal
+from .net_attribute import NetAttribute
 from .policy_net import ExTokenPolicyNet
 
 __all__ = ["ExTokenActor"]
@@ -336,25 +337,18 @@ class ExTokenActor(ProbabilisticActor):
         """The wrapped :class:`ExTokenPolicyNet`."""
         return self.module[0]
 
-    @property
-    def num_tokens(self) -> int:
-        """``K``, the number of exploration tokens (``0`` for the baseline)."""
-        return self.net.num_tokens
-
-    @property
-    def use_token(self) -> bool:
-        """Whether the policy reads an exploration token."""
-        return self.net.use_token
-
-    @property
-    def chunk_size(self) -> int:
-        """``H``, the number of env steps per decision."""
-        return self.net.chunk_size
-
-    @property
-    def token_key(self) -> NestedKey:
-        """Where the policy reads its exploration token."""
-        return self.net.tensor_keys.exploration_token
+    num_tokens = NetAttribute("num_tokens",
+                              "``K``, the number of exploration tokens (``0`` for the baseline).")
+    use_token = NetAttribute("use_token", "Whether the policy reads an exploration token.")
+    chunk_size = NetAttribute("chunk_size", "``H``, the number of env steps per decision.")
+    token_key = NetAttribute("tensor_keys.exploration_token",
+                             "Where the policy reads its exploration token.")
+    advantage_input = NetAttribute("advantage_input", "Whether the policy reads RECAP's advantage "
+                                   "indicator (see :class:`ExTokenPolicyNet`).")
+    advantage_key = NetAttribute("tensor_keys.advantage",
+                                 "Where the policy reads the advantage indicator (when it reads one).")
+    fixed_advantage = NetAttribute("fixed_advantage", "The indicator fixed by :meth:`set_advantage` "
+                                   '(``"input"``: read from the input).')
 
     @property
     def instruction_key(self) -> NestedKey | None:
@@ -365,21 +359,6 @@ class ExTokenActor(ProbabilisticActor):
     def task_table_size(self) -> int | None:
         """Task ids the policy can look up (``instruction="task_id"``), else ``None``."""
         return self.net.num_tasks if self.net.instruction == "task_id" else None
-
-    @property
-    def advantage_input(self) -> bool:
-        """Whether the policy reads RECAP's advantage indicator (see :class:`ExTokenPolicyNet`)."""
-        return self.net.advantage_input
-
-    @property
-    def advantage_key(self) -> NestedKey:
-        """Where the policy reads the advantage indicator (when it reads one)."""
-        return self.net.tensor_keys.advantage
-
-    @property
-    def fixed_advantage(self):
-        """The indicator fixed by :meth:`set_advantage` (``"input"``: read from the input)."""
-        return self.net.fixed_advantage
 
     def set_advantage(self, advantage) -> ExTokenActor:
         """Fixes the advantage indicator: ``1`` at deployment, ``None`` for unconditioned,

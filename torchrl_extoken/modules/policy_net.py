@@ -11,7 +11,6 @@ sequence (or of the concatenation) is absent, nothing else changes.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -24,8 +23,11 @@ from torch import nn
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 
-from ..validation import check_finite, check_index, num_tokens_of, require_entry
-from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
+from ..validation import num_tokens_of, require_entry
+from .advantage_input import ADVANTAGE_FROM_INPUT, ADVANTAGE_KEY, AdvantageInput
+from .observation import InstructionMode, ObservationEncoder, check_instruction_mode, index_entry
+from .policy_inputs import HashedInstructionEmbedding, ImageEncoder
+from .seeding import seeded_init
 
 __all__ = ["ExTokenPolicyNet"]
 
@@ -33,34 +35,16 @@ ActionHead = Literal["bins", "continuous"]
 Trunk = Literal["transformer", "mlp"]
 TokenInput = Literal["slot", "queries", "film"]
 TOKEN_INPUTS = ("slot", "queries", "film")
-InstructionMode = Literal["hash", "task_id", "none"]
 
 TOKEN_KEY: NestedKey = "exploration_token"
 TASK_ID_KEY: NestedKey = "task_id"
-#: where an advantage-conditioned policy reads its indicator I (RECAP): int64 [*batch, 1],
-#: 1 (advantage above the threshold), 0 (below) or -1 (dropped: unconditioned)
-ADVANTAGE_KEY: NestedKey = "advantage_indicator"
-#: :meth:`ExTokenPolicyNet.set_advantage` value that reads the indicator from the input
-ADVANTAGE_FROM_INPUT = "input"
 
 
 def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
     return require_entry(td, key, what, owner="ExTokenPolicyNet", hint=hint)
 
 
-def _index_entry(value: torch.Tensor, key: NestedKey, n: int, what: str, batch_shape) -> torch.Tensor:
-    """An id entry ``[*batch, 1]`` (or ``[*batch]``) checked to lie in ``[0, n)``, as ``[*batch]``."""
-    if value.shape == batch_shape + (1,):
-        value = value.squeeze(-1)
-    elif value.shape != batch_shape:
-        raise ValueError(
-            f"{what} at key {key!r} must have shape [*batch, 1] = {list(batch_shape) + [1]}, "
-            f"got {list(value.shape)}."
-        )
-    return check_index(value, n, what=f"{what} at key {key!r}")
-
-
-class ExTokenPolicyNet(TensorDictModuleBase):
+class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase):
     """A small VLA-like network conditioned on an exploration token.
 
     Inputs, each optional except the state:
@@ -162,6 +146,8 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         torch.Size([2, 8, 4, 256])
     """
 
+    observation_role = "policy"
+
     @dataclass
     class _AcceptedKeys:
         """Configurable tensordict keys of :class:`ExTokenPolicyNet`."""
@@ -219,10 +205,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             raise ValueError(f"trunk must be 'transformer' or 'mlp', got {trunk!r}.")
         if token_input not in TOKEN_INPUTS:
             raise ValueError(f"token_input must be one of {TOKEN_INPUTS}, got {token_input!r}.")
-        if instruction not in ("hash", "task_id", "none"):
-            raise ValueError(
-                f"instruction must be 'hash', 'task_id' or 'none', got {instruction!r}."
-            )
+        check_instruction_mode(instruction, num_tasks)
         if num_tokens < 0:
             raise ValueError(f"num_tokens must be >= 0, got {num_tokens}.")
         if use_token is None:
@@ -231,11 +214,6 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             raise ValueError(
                 "use_token=True needs num_tokens >= 1 (the number K of exploration tokens); "
                 "got num_tokens=0. Use use_token=False for the unconditioned baseline."
-            )
-        if instruction == "task_id" and (num_tasks is None or num_tasks < 1):
-            raise ValueError(
-                f"instruction='task_id' needs num_tasks >= 1 (the size of the task table), got "
-                f"num_tasks={num_tasks!r}."
             )
         for name, value in (("state_dim", state_dim), ("action_dim", action_dim),
                             ("chunk_size", chunk_size), ("num_bins", num_bins),
@@ -264,10 +242,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
             loc=loc_key, scale=scale_key,
         )
 
-        rng = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
-        with rng:
-            if seed is not None:
-                torch.manual_seed(seed)
+        with seeded_init(seed):
             self._build(num_layers=num_layers, num_heads=num_heads, text_buckets=text_buckets)
         self.advantage_embedding = None
         self.noise_logit = None
@@ -370,13 +345,7 @@ class ExTokenPolicyNet(TensorDictModuleBase):
 
     def _update_keys(self) -> None:
         k = self._tensor_keys
-        in_keys = [k.state]
-        if self.image_encoder is not None:
-            in_keys.append(k.image)
-        if self.instruction == "hash":
-            in_keys.append(k.instruction)
-        elif self.instruction == "task_id":
-            in_keys.append(k.task_id)
+        in_keys = self.observation_in_keys(state=True)
         if self.use_token:
             in_keys.append(k.exploration_token)
         if self.advantage_input:
@@ -477,87 +446,6 @@ class ExTokenPolicyNet(TensorDictModuleBase):
         low, high = self.noise_bounds
         return low + (high - low) * torch.sigmoid(self.noise_logit)
 
-    @property
-    def advantage_input(self) -> bool:
-        """Whether the network reads the RECAP advantage indicator."""
-        return self.advantage_embedding is not None
-
-    def add_advantage_input(self) -> ExTokenPolicyNet:
-        """Adds the advantage-indicator input in place, with a zero embedding table.
-
-        The network's outputs stay bit-identical until the table is trained (an added
-        zero changes no float). Call it before wrapping the network in an actor, or use
-        :meth:`~torchrl_extoken.modules.ExTokenActor.with_advantage_input`.
-
-        Returns:
-            ``self``.
-
-        Example:
-            >>> net = ExTokenPolicyNet(instruction="none").add_advantage_input()
-            >>> net.advantage_input, net.in_keys[-1]
-            (True, 'advantage_indicator')
-        """
-        if self.advantage_input:
-            raise ValueError("This network already reads the advantage indicator.")
-        device = self.head.weight.device
-        # rows: dropped (-1), I = 0, I = 1
-        self.advantage_embedding = nn.Embedding(3, self.d_model, device=device)
-        nn.init.zeros_(self.advantage_embedding.weight)
-        self._update_keys()
-        return self
-
-    def set_advantage(self, advantage: int | str | None) -> ExTokenPolicyNet:
-        """Fixes the indicator for every input, or reads it from the input again.
-
-        Args:
-            advantage: ``1`` (condition on a positive advantage: RECAP's deployment and
-                collection), ``0``, ``None`` (unconditioned: the dropped indicator), or
-                ``"input"`` (default state: read ``"advantage_indicator"`` from the
-                tensordict, as RECAP's SFT does).
-
-        Returns:
-            ``self``.
-
-        Example:
-            >>> net = ExTokenPolicyNet(instruction="none", advantage_input=True)
-            >>> net.set_advantage(1).fixed_advantage
-            1
-        """
-        if not self.advantage_input:
-            raise ValueError(
-                f"set_advantage({advantage!r}) conditions on the advantage indicator, but this "
-                "policy was built without one (advantage_input=False): build it with "
-                "advantage_input=True, or take actor.with_advantage_input().")
-        if advantage not in (0, 1, None, ADVANTAGE_FROM_INPUT) or isinstance(advantage, bool):
-            raise ValueError(f"advantage must be 1, 0, None (unconditioned) or "
-                             f"{ADVANTAGE_FROM_INPUT!r} (read from the input), got {advantage!r}.")
-        self.fixed_advantage = advantage
-        return self
-
-    def _advantage(self, td: TensorDictBase, batch_shape, n: int) -> torch.Tensor:
-        """The indicator's embedding ``[n, d_model]`` (rows: dropped, ``I=0``, ``I=1``)."""
-        fixed = self.fixed_advantage
-        device = self.advantage_embedding.weight.device
-        if fixed != ADVANTAGE_FROM_INPUT:
-            row = 0 if fixed is None else int(fixed) + 1
-            index = torch.full((n,), row, dtype=torch.long, device=device)
-        else:
-            key = self._tensor_keys.advantage
-            value = _get(td, key, "the advantage indicator",
-                         "Fix it with set_advantage(1) (deployment) or None (unconditioned).")
-            if value.shape == batch_shape + (1,):
-                value = value.squeeze(-1)
-            if value.shape != batch_shape:
-                raise ValueError(f"The advantage indicator at key {key!r} must have shape "
-                                 f"[*batch, 1] = {list(batch_shape) + [1]}, got "
-                                 f"{list(value.shape)}.")
-            bad = value[(value < -1) | (value > 1)]
-            if bad.numel():
-                raise ValueError(f"The advantage indicator at key {key!r} must be 1, 0 or -1 "
-                                 f"(dropped), got {sorted(set(bad.tolist()))[:5]}.")
-            index = value.reshape(n).long().to(device) + 1
-        return self.advantage_embedding(index)
-
     def check_num_tokens(self, source) -> None:
         """Raises if ``source`` (an int or a TokenBook-like object) has another ``K``.
 
@@ -583,38 +471,20 @@ class ExTokenPolicyNet(TensorDictModuleBase):
                     ) -> tuple[list[torch.Tensor], torch.Size, torch.Tensor | None]:
         """The input embeddings ``[B, d]`` each, the batch shape, and the query token embedding."""
         k = self._tensor_keys
-        state = _get(td, k.state, "the state")
-        if state.shape[-1:] != (self.state_dim,):
-            raise ValueError(
-                f"The state at key {k.state!r} must have shape [*batch, {self.state_dim}], "
-                f"got {list(state.shape)}."
-            )
-        # a NaN would otherwise surface only in torch.multinomial, with no key to go by
-        check_finite(state, f"The state at key {k.state!r}")
+        state = self.read_state(td)
         batch_shape = state.shape[:-1]
         n = batch_shape.numel()
         query_token = None
-        feats = [self.state_encoder(state.reshape(n, self.state_dim).float())]
-        if self.image_encoder is not None:
-            image = _get(td, k.image, "the camera image",
-                         "Build the env with pixels, or the policy with image_shape=None.")
-            check_finite(image, f"The camera image at key {k.image!r}", event_dims=3)
-            feats.append(self.image_encoder(image.reshape(n, *image.shape[len(batch_shape):])))
-        if self.instruction == "hash":
-            value = _get(td, k.instruction, "the language instruction",
-                         "Or build the policy with instruction='task_id' or 'none'.")
-            feats.append(self.text_embedding(instruction_strings(value, n)))
-        elif self.instruction == "task_id":
-            task = _get(td, k.task_id, "the task id")
-            task = _index_entry(task, k.task_id, self.num_tasks, "The task id", batch_shape)
-            feats.append(self.task_embedding(task.reshape(n)))
+        feats = self.observation_features(
+            td, batch_shape, state,
+            image_hint="Build the env with pixels, or the policy with image_shape=None.")
         if self.use_token:
             token = _get(
                 td, k.exploration_token, "the exploration token",
                 "Wrap the env in an exploration-token transform, or build the policy with "
                 "use_token=False for the baseline.",
             )
-            token = _index_entry(
+            token = index_entry(
                 token, k.exploration_token, self.num_tokens, "The exploration token", batch_shape
             )
             feats.append(self.token_embedding(token.reshape(n)))

@@ -13,9 +13,7 @@ of the GRPO groups (:class:`~torchrl_extoken.objectives.TokenReinforceLoss`).
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -25,33 +23,22 @@ from torch import nn
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 from torchrl.modules import ProbabilisticActor
 
-from ..validation import (
-    allowed_tokens,
-    check_finite,
-    check_fraction,
-    check_int,
-    check_token_mask,
-    num_tokens_of,
-    require_entry,
-)
+from ..validation import allowed_tokens, check_fraction, check_int, check_token_mask, num_tokens_of
 from .distributions import TemperedCategorical
-from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
-from .policy_net import _index_entry
+from .net_attribute import NetAttribute
+from .observation import InstructionMode, ObservationEncoder, check_instruction_mode
+from .policy_inputs import HashedInstructionEmbedding, ImageEncoder
+from .seeding import seeded_init
 
 __all__ = ["TokenSelectorNet", "TokenSelector", "DEFAULT_SELECTOR_TEMPERATURE"]
 
-InstructionMode = Literal["hash", "task_id", "none"]
 
 #: ExToken samples its selector at temperature 2: a warm-started selector stays
 #: exploratory while REINFORCE sharpens it
 DEFAULT_SELECTOR_TEMPERATURE = 2.0
 
 
-def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
-    return require_entry(td, key, what, owner="TokenSelectorNet", hint=hint)
-
-
-class TokenSelectorNet(TensorDictModuleBase):
+class TokenSelectorNet(ObservationEncoder, TensorDictModuleBase):
     """An MLP from the initial observation and the instruction to ``K`` token logits.
 
     Inputs, each optional except that at least one must be read:
@@ -114,6 +101,8 @@ class TokenSelectorNet(TensorDictModuleBase):
         [0.0, 0.0, -inf, -inf]
     """
 
+    observation_role = "selector"
+
     @dataclass
     class _AcceptedKeys:
         """Configurable tensordict keys of :class:`TokenSelectorNet`."""
@@ -151,15 +140,7 @@ class TokenSelectorNet(TensorDictModuleBase):
         # a None buffer is left out of the state_dict: unmasked selectors save as before
         self.register_buffer("token_mask", None if token_mask is None
                              else check_token_mask(token_mask, self.num_tokens).clone())
-        if instruction not in ("hash", "task_id", "none"):
-            raise ValueError(
-                f"instruction must be 'hash', 'task_id' or 'none', got {instruction!r}."
-            )
-        if instruction == "task_id" and (num_tasks is None or num_tasks < 1):
-            raise ValueError(
-                f"instruction='task_id' needs num_tasks >= 1 (the size of the task table), got "
-                f"num_tasks={num_tasks!r}."
-            )
+        check_instruction_mode(instruction, num_tasks)
         if image_shape is not None and image_encoder is not None:
             raise ValueError("Pass image_shape (the built-in CNN) or image_encoder, not both.")
         if image_encoder is not None and image_features is None:
@@ -182,10 +163,7 @@ class TokenSelectorNet(TensorDictModuleBase):
             state=state_key, image=image_key, instruction=instruction_key,
             task_id=task_id_key, logits=logits_key,
         )
-        rng = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
-        with rng:
-            if seed is not None:
-                torch.manual_seed(seed)
+        with seeded_init(seed):
             d = self.hidden_dim
             width = 0
             self.state_encoder = None
@@ -236,15 +214,7 @@ class TokenSelectorNet(TensorDictModuleBase):
 
     def _update_keys(self) -> None:
         k = self._tensor_keys
-        in_keys = []
-        if self.use_state:
-            in_keys.append(k.state)
-        if self.image_encoder is not None:
-            in_keys.append(k.image)
-        if self.instruction == "hash":
-            in_keys.append(k.instruction)
-        elif self.instruction == "task_id":
-            in_keys.append(k.task_id)
+        in_keys = self.observation_in_keys(state=self.use_state)
         if self.token_mask is not None and k.task_id not in in_keys:
             in_keys.append(k.task_id)
         self.in_keys = in_keys
@@ -255,32 +225,12 @@ class TokenSelectorNet(TensorDictModuleBase):
         k = self._tensor_keys
         batch_shape = tensordict.batch_size
         n = batch_shape.numel()
-        feats = []
-        if self.use_state:
-            state = _get(tensordict, k.state, "the state")
-            if tuple(state.shape) != (*batch_shape, self.state_dim):
-                raise ValueError(
-                    f"The state at key {k.state!r} must have shape [*batch, {self.state_dim}] "
-                    f"= {[*batch_shape, self.state_dim]}, got {list(state.shape)}."
-                )
-            check_finite(state, f"The state at key {k.state!r}")
-            feats.append(self.state_encoder(state.reshape(n, self.state_dim).float()))
-        if self.image_encoder is not None:
-            image = _get(tensordict, k.image, "the camera image")
-            check_finite(image, f"The camera image at key {k.image!r}", event_dims=3)
-            feats.append(self.image_encoder(image.reshape(n, *image.shape[len(batch_shape):])))
-        if self.instruction == "hash":
-            value = _get(tensordict, k.instruction, "the language instruction",
-                         "Or build the selector with instruction='task_id' or 'none'.")
-            feats.append(self.text_embedding(instruction_strings(value, n)))
-        elif self.instruction == "task_id":
-            task = _get(tensordict, k.task_id, "the task id")
-            task = _index_entry(task, k.task_id, self.num_tasks, "The task id", batch_shape)
-            feats.append(self.task_embedding(task.reshape(n)))
+        state = self.read_state(tensordict, batch_shape) if self.use_state else None
+        feats = self.observation_features(tensordict, batch_shape, state)
         logits = self.head(self.trunk(torch.cat(feats, -1)))
         if self.token_mask is not None:
-            task = _index_entry(_get(tensordict, k.task_id, "the task id (for token_mask)"),
-                                k.task_id, self.token_mask.shape[0], "The task id", batch_shape)
+            task = self.read_task(tensordict, batch_shape, self.token_mask.shape[0],
+                                  "the task id (for token_mask)")
             allowed = allowed_tokens(self.token_mask, task.reshape(n),
                                      what=f"The task ids at key {k.task_id!r}")
             logits = logits.masked_fill(~allowed, float("-inf"))
@@ -386,15 +336,8 @@ class TokenSelector(ProbabilisticActor):
         """The wrapped :class:`TokenSelectorNet`."""
         return self.module[0]
 
-    @property
-    def num_tokens(self) -> int:
-        """``K``, the number of exploration tokens."""
-        return self.net.num_tokens
-
-    @property
-    def logits_key(self) -> NestedKey:
-        """Where the network writes the logits."""
-        return self.net.tensor_keys.logits
+    num_tokens = NetAttribute("num_tokens", "``K``, the number of exploration tokens.")
+    logits_key = NetAttribute("tensor_keys.logits", "Where the network writes the logits.")
 
     @property
     def temperature(self) -> float:

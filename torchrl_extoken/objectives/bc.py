@@ -9,15 +9,15 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY
-from torchrl.objectives.common import LossModule
 
 from ..modules.distributions import BinnedChunkDistribution
 from ..validation import MissingKeyError
+from .keyed_loss import KeyedLoss
 
 __all__ = ["TokenBCLoss"]
 
 
-class TokenBCLoss(LossModule):
+class TokenBCLoss(KeyedLoss):
     """Negative log-likelihood of demonstrated action chunks under a chunk policy.
 
     The actor (an :class:`~torchrl_extoken.modules.ExTokenActor`, or any probabilistic
@@ -101,30 +101,15 @@ class TokenBCLoss(LossModule):
                 f"TokenBCLoss needs a probabilistic actor with get_dist(), got "
                 f"{type(actor_network).__name__}."
             )
-        self._in_keys = None
         self.mask_padding = bool(mask_padding)
         self.target_margin = float(target_margin)
         self.convert_to_functional(actor_network, "actor_network")
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    def set_keys(self, **kwargs) -> None:
-        super().set_keys(**kwargs)
-        self._in_keys = None
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        if self._in_keys is None:
-            keys = [self.tensor_keys.action, *self.actor_network.in_keys]
-            if self.mask_padding:
-                keys.append(self.tensor_keys.action_is_pad)
-            self._in_keys = list(dict.fromkeys(keys))
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
+    def _in_key_list(self) -> list[NestedKey]:
+        keys = [self.tensor_keys.action, *self.actor_network.in_keys]
+        if self.mask_padding:
+            keys.append(self.tensor_keys.action_is_pad)
+        return keys
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -14,9 +14,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives.common import LossModule
 
 from ..validation import check_finite, check_fraction, check_index, num_tokens_of, require_entry
+from .keyed_loss import KeyedLoss
 
 __all__ = ["TokenReinforceLoss", "BASELINES"]
 
@@ -24,7 +24,7 @@ __all__ = ["TokenReinforceLoss", "BASELINES"]
 BASELINES = ("task", "state")
 
 
-class TokenReinforceLoss(LossModule):
+class TokenReinforceLoss(KeyedLoss):
     """REINFORCE on selector records: ``-(reward - baseline[task]) * log pi(token | s0)``.
 
     **Records.** A TensorDict with batch ``[R]``, one row per (GRPO group, token):
@@ -179,30 +179,15 @@ class TokenReinforceLoss(LossModule):
         size = 1 if self.num_tasks is None else self.num_tasks
         self.register_buffer("baseline", torch.zeros(size))
         self.register_buffer("baseline_initialised", torch.zeros(size, dtype=torch.bool))
-        self._in_keys = None
         self.convert_to_functional(selector, "actor_network")
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    def set_keys(self, **kwargs) -> None:
-        super().set_keys(**kwargs)
-        self._in_keys = None
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        if self._in_keys is None:
-            keys = [self.tensor_keys.token, self.tensor_keys.reward, *self.actor_network.in_keys]
-            if self.num_tasks is not None:
-                keys.append(self.tensor_keys.task_id)
-            if self.baseline_kind == "state":
-                keys += [self.tensor_keys.group, self.tensor_keys.group_size]
-            self._in_keys = list(dict.fromkeys(keys))
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
+    def _in_key_list(self) -> list[NestedKey]:
+        keys = [self.tensor_keys.token, self.tensor_keys.reward, *self.actor_network.in_keys]
+        if self.num_tasks is not None:
+            keys.append(self.tensor_keys.task_id)
+        if self.baseline_kind == "state":
+            keys += [self.tensor_keys.group, self.tensor_keys.group_size]
+        return keys
 
     # ------------------------------------------------------------------ validation
     def _entry(self, td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
@@ -317,8 +302,3 @@ class TokenReinforceLoss(LossModule):
         g = count[inverse]
         scale = torch.where(g > 1, g / (g - 1).clamp_min(1.0), torch.zeros_like(g))
         return (total / count)[inverse], scale
-
-    def reset_baseline(self) -> None:
-        """Forgets the running baseline (every task starts over at its next batch)."""
-        self.baseline.zero_()
-        self.baseline_initialised.zero_()
