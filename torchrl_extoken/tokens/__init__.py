@@ -17,6 +17,7 @@ Example:
     torch.Size([3])
 """
 
+from . import paths
 from .auto import (
     AUTO,
     DEFAULT_K_MAX,
@@ -27,27 +28,10 @@ from .auto import (
     silhouette_gain,
 )
 from .book import FORMAT_VERSION, TokenBook, TokenWarning, book_encoder
-from .encoders import (
-    FRAMES,
-    RESAMPLINGS,
-    STATE_FEATURES,
-    NotFittedError,
-    PrecomputedEncoder,
-    StatePathEncoder,
-    TrajectoryEncoder,
-    check_encoder_type,
-)
+from .encoders import NotFittedError, PrecomputedEncoder, TrajectoryEncoder, check_encoder_type
 from .fitting import fit_tokens
 from .normalize import ALL_TASKS, TaskNormalizer
-from .paths import (
-    arc_length_times,
-    last_valid_index,
-    resample,
-    resample_at,
-    rotate_to_task_frame,
-    time_grid,
-    to_task_frame,
-)
+from .paths import *  # noqa: F403 (the whole path geometry: paths.__all__)
 from .quality import (
     cluster_modes,
     cluster_quality,
@@ -56,6 +40,7 @@ from .quality import (
     plot_embeddings,
     purity_score,
 )
+from .state_path import FRAMES, RESAMPLINGS, STATE_FEATURES, StatePathEncoder
 from .subset import (
     DEFAULT_WARMUP_PER_CLUSTER,
     default_warmup_per_cluster,
@@ -93,13 +78,7 @@ __all__ = [
     "format_quality_table",
     "plot_embeddings",
     "module_fingerprint",
-    "last_valid_index",
-    "resample",
-    "resample_at",
-    "arc_length_times",
-    "time_grid",
-    "to_task_frame",
-    "rotate_to_task_frame",
+    *paths.__all__,
     "FRAMES",
     "RESAMPLINGS",
     "STATE_FEATURES",

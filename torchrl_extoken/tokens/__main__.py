@@ -3,14 +3,14 @@
 Examples::
 
     # demos generated on the fly (in memory), task-frame encoder, K=6
-    python -m torchrl_extoken.tokens --suite spatial --demos-per-task 50 --out results/tokens/spatial.pt
+    python -m torchrl_extoken.tokens --suite spatial --demos-per-task 50 --out tokens/spatial.pt
 
     # demos on disk (python -m torchrl_extoken.envs.demos ...), world frame, K=3
     python -m torchrl_extoken.tokens --demos data/demos/object --frame world -K 3 \\
-        --out results/tokens/object_world_k3.pt --json results/tokens/object_world_k3.json
+        --out tokens/object_world_k3.pt --json tokens/object_world_k3.json
 
     # K and feature weighting chosen per task (torchrl_extoken.tokens.auto)
-    python -m torchrl_extoken.tokens --suite object -K auto --features auto --out results/tokens/object_auto.pt
+    python -m torchrl_extoken.tokens --suite object -K auto --features auto --out tokens/object_auto.pt
 
 It prints the per-task quality table (NMI and purity against the experts' modes).
 """
@@ -23,9 +23,9 @@ import sys
 from pathlib import Path
 
 from .auto import AUTO
-from .encoders import FRAMES, StatePathEncoder
 from .fitting import fit_tokens
 from .quality import cluster_quality, format_quality_table, plot_embeddings
+from .state_path import FRAMES, StatePathEncoder
 
 __all__ = ["main", "run", "build_parser"]
 

@@ -2,7 +2,7 @@
 
 ``fit_tokens(..., K="auto", features="auto")`` uses these functions: a task nobody tuned
 the encoder for gets its own ``K`` and its own weighting of the encoder's feature blocks
-(``ee``, ``gripper``, ``objects`` of :class:`~.encoders.StatePathEncoder`), chosen from
+(``ee``, ``gripper``, ``objects`` of :class:`~.state_path.StatePathEncoder`), chosen from
 its demos alone. True modes are never read.
 
 **The criterion: silhouette.** A clustering of ``n`` embeddings into ``k`` clusters
@@ -21,7 +21,7 @@ the same size and the same principal-component variances as the task's embedding
 
 **Parsimony: a larger k must beat the noise.** A mean silhouette over ``n`` demos has a
 standard error ``se(k)``: the standard deviation of the demos' silhouettes over
-``sqrt(n)`` (about 0.03 at 30 demos; 0.003 to 0.06 on the suite below). In the manner
+``sqrt(n)``. In the manner
 of Tibshirani's gap-statistic rule ("the smallest ``k`` with
 ``gap(k) >= gap(k + 1) - s(k + 1)``"), a space uses
 the smallest ``k`` whose silhouette the next ``k`` does not beat by more than ``n_se``
@@ -46,44 +46,17 @@ standard errors: ``silhouette(k) >= silhouette(k + 1) - n_se * se(k + 1)``
    single varying block), the parsimonious ``k`` in the encoder's own space (one space:
    no reference needed).
 
-**Why this rule.** On the embedded suite (``benchmarks/auto_tokens.py``, 30 demos per
-task, seed 0; every task of spatial, object, goal and long has 3 modes, and ``K=3``
-scores NMI 1.000 on each) the previous rule (features by the largest gain at *any* k,
-then K by the largest silhouette) chose K = 4-6 on 8 of the 36 tasks (NMI 0.933,
-0.932, 0.948 on spatial, object, goal), for two reasons:
-
-* with the gripper block balanced, gripper columns that are constant but for a few
-  demos (per-task standardisation makes those few values large) split off
-  clusters of 2-3 demos; silhouette and gain then keep creeping up to ``K_max``
-  without a peak, and "the best gain at any k" credited that space with its k = 6
-  score;
-* where k = 3 and k = 4-5 score within noise (silhouette 0.65 against 0.66), the
-  argmax took the larger.
-
-Parsimony removes the second directly, and, with every space scored at its own
-``k_c``, the first: a space whose silhouette only creeps up stops at its first peak
-(k = 3 there), where other spaces gain more. Tried on the same
-numbers and dropped: Tibshirani's gap statistic itself (log within-cluster dispersion
-against Gaussian or uniform reference clouds, its 1-SE rule; 12 to 22 of the 37 tasks
-wrong, mostly K = 2), a fixed tolerance on the silhouette (0.02, 0.05) or on the gain
-(5 to 8 wrong), parsimony against the best k instead of the next one (Breiman's 1-SE
-form; 1 to 5 wrong), a reference that permutes each principal component (keeping the
-marginals; 6 to 19 wrong). ``n_se`` from 2 to 4 picks K = 3 on all 36 tasks for
-demo seeds 0, 1 and 2 (1.5 fails 1 to 2 tasks per seed); 3 is the middle, and gives the
-held-out push task NMI 1.000, 0.803, 1.000 on those seeds (the target is 0.6); the
-sweep replayed the benchmark's K-means fits, and ``--seed 1`` / ``--seed 2`` runs of
-the benchmark itself confirm ``n_se = 3``.
-Known limit: like the gap rule, it stops at the first plateau, so clusters whose
-silhouette rises slowly through k = 2, 3, 4 before peaking at 5 (5 blobs on a line)
-get a small k.
+**Why this rule.** Scoring every space at the ``k`` it would use keeps a space whose
+silhouette only creeps up with ``k`` (a nearly constant block, standardised per task,
+splitting off clusters of two or three demos) from being credited with its largest-``k``
+score; parsimony keeps noise-level silhouette differences from picking a larger ``k``.
+Like the gap rule, it stops at the first plateau, so clusters whose silhouette rises
+slowly through k = 2, 3, 4 before peaking at 5 (5 blobs on a line) get a small k.
 
 A task with fewer than 3 fitted demos (or fewer than 3 distinct embeddings) has no
 silhouette to compare: it gets ``k = min(2, n_distinct)`` tokens and a
 :class:`~.book.TokenWarning`. Every K-means and every reference cloud is seeded from
 ``(seed, task)``: same seed, same demos, same choice.
-
-Measured on the embedded suite (``benchmarks/auto_tokens.py``,
-``results/auto_tokens.md``).
 """
 
 from __future__ import annotations
@@ -189,7 +162,7 @@ def feature_candidates(x, groups: dict) -> list[FeatureCandidate]:
     Args:
         x: the task's embeddings ``[n, D]`` (the encoder's output).
         groups (dict): block name to its column indices in ``x``, in the encoder's order
-            (:meth:`~.encoders.StatePathEncoder.feature_groups`).
+            (:meth:`~.state_path.StatePathEncoder.feature_groups`).
 
     Returns:
         the candidates; the one of every varying block with the encoder's weights is the

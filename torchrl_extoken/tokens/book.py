@@ -23,8 +23,9 @@ from typing import Any
 import torch
 
 from ..utils import atomic_write, load_torch_file
-from .encoders import StatePathEncoder, TrajectoryEncoder
+from .encoders import TrajectoryEncoder
 from .normalize import ALL_TASKS
+from .state_path import StatePathEncoder
 
 __all__ = ["TokenBook", "TokenWarning", "book_encoder", "canonical_config", "FORMAT_VERSION"]
 
@@ -242,7 +243,7 @@ class TokenBook:
         """The book as plain Python and tensors (what :meth:`save` writes).
 
         ``"selection"`` is present only for books fitted with ``K="auto"`` or
-        ``features="auto"``, so a fixed-K book's state is what it always was.
+        ``features="auto"``; a fixed-K book's state has no such entry.
         """
         state = {
             "kind": _KIND,
@@ -420,8 +421,8 @@ def book_encoder(book: TokenBook, encoder: TrajectoryEncoder | None = None) -> T
     is meaningful.
 
     Without ``encoder``, a :class:`StatePathEncoder` is rebuilt from the book's own
-    ``encoder_config`` (:meth:`StatePathEncoder.from_config`: a book fitted before the
-    ``resample`` option keeps its time resampling). Either way the encoder is checked
+    ``encoder_config`` (:meth:`StatePathEncoder.from_config`: a config without ``resample`` is
+    time resampling). Either way the encoder is checked
     against the book and gets the book's fitted normalisation.
 
     Args:

@@ -38,8 +38,9 @@ from tensordict.utils import NestedKey
 from ..validation import check_int
 from .auto import AUTO, DEFAULT_K_MAX, DEFAULT_N_REFERENCE, choose_tokens
 from .book import TokenBook, TokenWarning, canonical_config
-from .encoders import StatePathEncoder, TrajectoryEncoder, check_encoder_type, trajectory_entry
+from .encoders import TrajectoryEncoder, check_encoder_type, trajectory_entry
 from .normalize import ALL_TASKS
+from .state_path import StatePathEncoder
 
 __all__ = ["fit_tokens", "task_seed"]
 
@@ -242,7 +243,7 @@ def fit_tokens(
     :class:`~torchrl_extoken.training.StepPlanner`,
     :class:`~torchrl_extoken.modules.TokenSelector`), and ``selection`` the scores. The
     chosen feature weights are fitted state of the encoder
-    (:meth:`~.encoders.StatePathEncoder.set_task_feature_weights`), saved with the book,
+    (:meth:`~.state_path.StatePathEncoder.set_task_feature_weights`), saved with the book,
     so ``book.assign(encoder(td), task)`` embeds new trajectories the same way. An integer
     ``K`` with ``features=None`` (the defaults) clusters the encoder's own embedding.
 

@@ -27,8 +27,9 @@ from sklearn.decomposition import PCA
 from sklearn.metrics import normalized_mutual_info_score
 
 from .book import TokenBook
-from .encoders import StatePathEncoder, trajectory_entry
+from .encoders import trajectory_entry
 from .fitting import fit_tokens
+from .state_path import StatePathEncoder
 
 __all__ = [
     "purity_score",
@@ -77,6 +78,16 @@ def _true_modes(book: TokenBook, modes, mode_key) -> torch.Tensor:
     return modes[book.demo_index]
 
 
+def _task_rows(book: TokenBook, modes, mode_key, fitted_only: bool):
+    """Yields ``(task, rows [M] bool, true modes [M])`` for every task of the book."""
+    true = _true_modes(book, modes, mode_key)
+    for t in book.tasks:
+        rows = book.task_ids == t
+        if fitted_only:
+            rows &= book.fitted
+        yield t, rows, true
+
+
 def cluster_quality(book: TokenBook, modes, *, mode_key="mode", fitted_only: bool = True) -> dict:
     """Purity and NMI of a book's clusters against the true modes, per task and averaged.
 
@@ -102,12 +113,8 @@ def cluster_quality(book: TokenBook, modes, *, mode_key="mode", fitted_only: boo
         >>> sorted(q["mean"])
         ['nmi', 'purity']
     """
-    true = _true_modes(book, modes, mode_key)
     per_task = {}
-    for t in book.tasks:
-        rows = book.task_ids == t
-        if fitted_only:
-            rows &= book.fitted
+    for t, rows, true in _task_rows(book, modes, mode_key, fitted_only):
         y, c = true[rows].numpy(), book.labels[rows].numpy()
         name = book.task_names[t] if book.task_names and t < len(book.task_names) else str(t)
         per_task[int(t)] = {
@@ -130,12 +137,11 @@ def cluster_modes(book: TokenBook, modes, *, mode_key="mode", fitted_only: bool 
 
     Args:
         book: the fitted :class:`~.book.TokenBook`.
-        modes: the demo dataset the book was fitted on (its ``mode_key`` entry is
-            read), or the true mode of every dataset row, ``[D]``.
+        modes: the fitted demos' dataset or their true modes, as for :func:`cluster_quality`.
 
     Keyword Args:
-        mode_key: the ground-truth entry of the dataset.
-        fitted_only: count only the demos K-means was fitted on.
+        mode_key, fitted_only: as for :func:`cluster_quality` (``fitted_only`` counts
+            only the demos K-means was fitted on).
 
     Returns:
         ``{task id: int64 [num_tokens(task)]}``: the most frequent true mode among each
@@ -148,12 +154,8 @@ def cluster_modes(book: TokenBook, modes, *, mode_key="mode", fitted_only: bool 
         >>> sorted(cluster_modes(fit_tokens(ds, K=3), ds)[0].tolist())
         [0, 1, 2]
     """
-    true = _true_modes(book, modes, mode_key)
     out = {}
-    for t in book.tasks:
-        rows = book.task_ids == t
-        if fitted_only:
-            rows &= book.fitted
+    for t, rows, true in _task_rows(book, modes, mode_key, fitted_only):
         majority = torch.full((book.num_tokens(t),), -1, dtype=torch.int64)
         for k in range(book.num_tokens(t)):
             members = true[rows & (book.labels == k)]
@@ -185,7 +187,7 @@ def nmi_against_modes(
             TensorDict).
         methods (mapping): method name to ``fit_tokens`` keyword arguments. An
             ``"encoder"`` entry (an unfitted encoder) is deep-copied for the fit (default
-            :class:`~.encoders.StatePathEncoder`); a ``"seed"`` entry overrides ``seed``.
+            :class:`~.state_path.StatePathEncoder`); a ``"seed"`` entry overrides ``seed``.
 
     Keyword Args:
         seed (int): ``fit_tokens``' seed.
