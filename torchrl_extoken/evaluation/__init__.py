@@ -1,10 +1,12 @@
 """Evaluation on the fixed init states of a suite, with or without exploration tokens.
 
-Three concepts, one module each:
+One concept per module:
 
 * :mod:`~torchrl_extoken.evaluation.rollout`: :func:`evaluate` (every (task, init state)
   pair of a split once, in batched envs) and :func:`evaluate_tokens` (every fixed token);
   a periodic evaluation during RL needs only this;
+* :mod:`~torchrl_extoken.evaluation.token_plan`: which token each episode gets
+  (:func:`uniform_tokens`, a fixed table, a selector);
 * :mod:`~torchrl_extoken.evaluation.results`: :class:`EvalResult` and :class:`TokenSweep`
   (the argmax-mode token per task, the best-of-K oracle), and :data:`SUCCESS_METRIC`;
 * :mod:`~torchrl_extoken.evaluation.behaviour`: :func:`token_distinctness`, whether tokens
@@ -31,7 +33,8 @@ from .behaviour import (
     token_following,
 )
 from .results import NO_TOKEN, SUCCESS_METRIC, EvalResult, TokenSweep, token_table
-from .rollout import evaluate, evaluate_tokens, uniform_tokens
+from .rollout import evaluate, evaluate_tokens
+from .token_plan import uniform_tokens
 
 __all__ = [
     "EvalResult",

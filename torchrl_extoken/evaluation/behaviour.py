@@ -416,11 +416,11 @@ def token_following(
 
     Example:
         >>> from torchrl_extoken.envs import generate_demos
-        >>> from torchrl_extoken.evaluation import evaluate_tokens
-        >>> from torchrl_extoken.modules import ExTokenActor
         >>> from torchrl_extoken.tokens import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
         >>> book = fit_tokens(ds, K=2, seed=0)
+        >>> from torchrl_extoken.evaluation import evaluate_tokens
+        >>> from torchrl_extoken.modules import ExTokenActor
         >>> actor = ExTokenActor(num_tokens=2, instruction="none", chunk_size=8, seed=0)
         >>> sweep = evaluate_tokens(actor, "spatial", 2, tasks=[0], n_init_states=2,
         ...                         max_steps=16, record_paths=True, progress=False)

@@ -39,75 +39,13 @@ from ..validation import (
     num_tokens_of,
     policy_interface,
 )
-from .results import NO_TOKEN, EvalResult, TokenSweep, token_table
+from .results import NO_TOKEN, EvalResult, TokenSweep
+from .token_plan import TokenPlan, TokenTable, plan_tokens
 
-__all__ = ["evaluate", "evaluate_tokens", "uniform_tokens"]
-
-
-def uniform_tokens(K: int, n_tasks: int, n_init_states: int, seed: int = 0, *,
-                   allowed: torch.Tensor | None = None) -> torch.Tensor:
-    """The uniform random tokens :func:`evaluate` uses for ``tokens="uniform"``.
-
-    One draw per (task row, init state), from a generator seeded with ``seed``, so the
-    tokens do not depend on how episodes are batched. Pass the result to
-    :meth:`~torchrl_extoken.evaluation.TokenSweep.select` to read the uniform-token episodes from a sweep.
-
-    Args:
-        K (int): number of tokens.
-        n_tasks (int): task rows.
-        n_init_states (int): init states per task.
-        seed (int): the evaluation seed. Defaults to ``0``.
-
-    Keyword Args:
-        allowed (torch.Tensor, optional): bool ``[n_tasks, K]``, the tokens of each task
-            row (a per-task token mask's rows): a row draws among its own tokens only.
-
-    Returns:
-        int64 ``[n_tasks, n_init_states]`` in ``[0, K)``.
-
-    Example:
-        >>> uniform_tokens(6, 2, 3, seed=0).shape
-        torch.Size([2, 3])
-        >>> allowed = torch.tensor([[True, False, False], [True, True, True]])
-        >>> uniform_tokens(3, 2, 4, allowed=allowed)[0].tolist()
-        [0, 0, 0, 0]
-    """
-    K = check_int("K", num_tokens_of(K))
-    n_tasks, n_init = check_int("n_tasks", n_tasks), check_int("n_init_states", n_init_states)
-    gen = torch.Generator().manual_seed(int(seed))
-    if allowed is None:
-        return torch.randint(K, (n_tasks, n_init), generator=gen)
-    allowed = check_token_mask(allowed, K, what="allowed")
-    if allowed.shape[0] != n_tasks or not bool(allowed.any(-1).all()):
-        raise ValueError(f"allowed must hold one row per task ({n_tasks}) with at least one "
-                         f"token each, got {allowed.int().tolist()}.")
-    return torch.multinomial(allowed.float(), n_init, replacement=True, generator=gen)
+__all__ = ["evaluate", "evaluate_tokens"]
 
 
 # ----------------------------------------------------------------------------- env pieces
-class _TokenTable(TensorDictModuleBase):
-    """A token selector that looks an episode's token up by ``(task_id, init_id)``.
-
-    It plugs a precomputed token table into :class:`ExplorationTokenTransform`'s selector
-    interface, so evaluation assigns tokens through the same transform RL uses.
-    """
-
-    def __init__(self, table: torch.Tensor, log_prob: float, token_key, log_prob_key):
-        super().__init__()
-        self.in_keys = ["task_id", "init_id"]
-        self.out_keys = [token_key, log_prob_key]
-        self.table = table  # [n_suite_tasks, n_init], -1 where a task is not evaluated
-        self.log_prob = float(log_prob)
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        task = td.get("task_id").reshape(-1)
-        init = td.get("init_id").reshape(-1)
-        tok = self.table[task, init]
-        td.set(self.out_keys[0], tok.reshape(-1, 1))
-        td.set(self.out_keys[1], torch.full((tok.numel(), 1), self.log_prob))
-        return td
-
-
 class _EpisodeRecorder(Transform):
     """Counts executed env steps (and optionally keeps the states) of every sub-env.
 
@@ -140,16 +78,6 @@ class _EpisodeRecorder(Transform):
             # masked sub-envs are frozen by the env, so their state simply repeats
             self.log["states"].append(next_tensordict.get(("observation", "state")).clone())
         return next_tensordict
-
-
-@dataclass
-class _TokenPlan:
-    """How the episodes get their tokens: a table per (task row, init), or none."""
-
-    table: torch.Tensor | None  # int64 [n_tasks, n_init]; None for a policy without tokens
-    source: str  # EvalResult.token_source
-    log_prob: float
-    selector: TensorDictModuleBase | None = None  # chooses the token from the reset obs
 
 
 @dataclass
@@ -211,52 +139,8 @@ def _check_policy(actor, s: GRPOEnvSpec, task_ids: list[int]) -> PolicyInterface
     return policy
 
 
-def _token_plan(tokens, policy: PolicyInterface, n_tasks: int, n_init: int, seed: int,
-                allowed: torch.Tensor | None = None) -> _TokenPlan:
-    """Validates ``tokens`` against the policy (and the tasks' token mask rows,
-    ``allowed``), before any env is built."""
-    k = policy.num_tokens
-    if tokens is None:
-        if policy.use_token:
-            raise ValueError(
-                f"The policy is token-conditioned (K={k}) but tokens=None: pass tokens="
-                "'uniform', a token id, or a token tensor (tokens=None is for the "
-                "use_token=False baseline)."
-            )
-        return _TokenPlan(None, "none", 0.0)
-    if not policy.use_token:
-        raise ValueError(
-            f"The policy takes no exploration token (use_token=False) but tokens={tokens!r} "
-            "was given: pass tokens=None for the baseline."
-        )
-    if isinstance(tokens, TensorDictModuleBase):
-        # a token selector: called on each reset observation, under evaluate()'s
-        # exploration type (DETERMINISTIC: its argmax token)
-        return _TokenPlan(None, "selector", 0.0, selector=tokens)
-    if isinstance(tokens, str):
-        if tokens != "uniform":
-            raise ValueError(f"Unknown tokens {tokens!r}; expected None, 'uniform', an int or "
-                             "a LongTensor.")
-        if allowed is not None:
-            # a uniform draw among each task's own tokens: its log-prob varies per task,
-            # and the plan's single log-prob is the mean (evaluation reads none of it)
-            table = uniform_tokens(k, n_tasks, n_init, seed, allowed=allowed)
-            return _TokenPlan(table, "uniform", float(-allowed.sum(-1).float().log().mean()))
-        return _TokenPlan(uniform_tokens(k, n_tasks, n_init, seed), "uniform", -math.log(k))
-    table = token_table(tokens, k, n_tasks, n_init)
-    if allowed is not None:
-        bad = ~allowed.gather(1, table)
-        if bool(bad.any()):
-            r, i = (int(v) for v in torch.nonzero(bad)[0])
-            raise ValueError(f"Token {int(table[r, i])} of task row {r} (init state {i}) is "
-                             f"masked: that task has tokens "
-                             f"{torch.nonzero(allowed[r]).flatten().tolist()} only.")
-    source = {0: "fixed", 1: "per_task"}.get(torch.as_tensor(tokens).ndim, "per_episode")
-    return _TokenPlan(table, source, 0.0)
-
-
 def _make_env(s: GRPOEnvSpec, task_ids, split, n_init, n_envs, max_steps,
-              policy: PolicyInterface, plan: _TokenPlan, seed: int, record_paths: bool):
+              policy: PolicyInterface, plan: TokenPlan, seed: int, record_paths: bool):
     """The chunked, token-assigning eval env and the recorder inside it."""
     base = s.make(n_envs, tasks=task_ids, split=split, init_state_mode="cycle",
                   n_init_states=n_init, instruction_key=policy.instruction_key,
@@ -272,7 +156,7 @@ def _make_env(s: GRPOEnvSpec, task_ids, split, n_init, n_envs, max_steps,
         full[torch.tensor(task_ids)] = plan.table
         env.append_transform(ExplorationTokenTransform(
             policy.num_tokens, source="selector", seed=seed, token_key=policy.token_key,
-            selector=_TokenTable(full, plan.log_prob, policy.token_key,
+            selector=TokenTable(full, plan.log_prob, policy.token_key,
                                  "exploration_token_log_prob"),
         ))
     env.set_seed(int(seed))
@@ -474,7 +358,7 @@ def evaluate(
     if token_mask is not None and policy.use_token:
         mask = check_token_mask(token_mask, policy.num_tokens)
         allowed = allowed_tokens(mask, torch.tensor(task_ids), what="The evaluated task ids")
-    plan = _token_plan(tokens, policy, len(task_ids), n_init, seed, allowed)
+    plan = plan_tokens(tokens, policy, len(task_ids), n_init, seed, allowed)
 
     # every (task, init) pair once, in balanced batches; sub-env j of batch b runs pair
     # b * n_envs + j
