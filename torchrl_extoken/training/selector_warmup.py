@@ -203,9 +203,9 @@ def warmup_selector(
         weight_decay (float): AdamW weight decay. Defaults to ``0.0``.
         label_smoothing (float): in ``[0, 1)``: the target puts ``1 - eps`` on the demo's
             token and spreads ``eps`` evenly over all ``K`` (over the tokens of the demo's
-            task, for a selector built with a ``token_mask``). A cross-entropy warm-up to
-            one-hot labels leaves a selector too sure of itself for REINFORCE to try other
-            tokens (sampling entropy 0.1-0.4 nats of ln 3); smoothing keeps it exploring.
+            task, for a selector built with a ``token_mask``). One-hot targets make a
+            selector too sure of itself for REINFORCE to try other tokens; smoothing keeps
+            it exploring.
             Defaults to ``0.0``.
         token_key (NestedKey): the selector's token key. Defaults to
             ``"exploration_token"``.

@@ -202,9 +202,8 @@ def lr_at(step: int, steps: int, lr: float, schedule: str = "constant",
     """The warm-up's learning rate at ``step`` (0-based) of ``steps``.
 
     ``"cosine"`` decays from ``lr`` at step 0 towards zero at ``steps`` along a half
-    cosine. On this suite's warm-up it did worse than a constant rate (6,000 steps on
-    object: ``results/token_following/k3_object_recipe_6k_cosine.md``): the warm-up is
-    still far from converged there, so it is not the default.
+    cosine. It is not the default: a warm-up still far from converged gains from a rate
+    that stays up.
 
     Args:
         step (int): the optimisation step.
@@ -239,6 +238,64 @@ def _batch_indices(step: int, n: int, batch_size: int, seed: int) -> torch.Tenso
     gen = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
     perm = torch.randperm(n, generator=gen)
     return perm[pos * batch_size : (pos + 1) * batch_size]
+
+
+def _check_tokens(policy, data: TensorDictBase) -> None:
+    """Raises unless a token-conditioned policy's samples hold valid tokens."""
+    if not (isinstance(policy, TokenPolicy) and policy.use_token):
+        return
+    key = policy.token_key
+    if data.get(key, None) is None:
+        raise MissingKeyError(
+            f"The policy is token-conditioned (num_tokens={policy.num_tokens}) but the "
+            f"samples have no {key!r} entry: pass tokens= to chunk_dataset, or train the "
+            "use_token=False baseline."
+        )
+    check_index(data.get(key), policy.num_tokens, what=f"The samples' tokens at {key!r}",
+                hint=" (the policy's num_tokens)")
+
+
+def _resume(checkpoint, run: dict, policy: nn.Module, optim) -> tuple[int, list[dict]]:
+    """Restores a warm-up checkpoint of the same run; returns ``(step, history)``."""
+    ckpt = load_checkpoint(checkpoint, restore_rng=False)
+    # a checkpoint without the schedule entries trained at a constant rate
+    constant = {"lr_schedule": "constant", "schedule_steps": None, "lr_floor": 0.0}
+    saved = {k: ckpt.extra.get(k, constant.get(k)) for k in run}
+    if saved != run:
+        diff = [k for k in run if saved[k] != run[k]]
+        raise ValueError(
+            f"The checkpoint at {str(checkpoint)!r} was made with seed={saved['seed']}, "
+            f"batch_size={saved['batch_size']}, {saved['num_samples']} samples, "
+            f"lr_schedule={saved['lr_schedule']!r} (schedule_steps={saved['schedule_steps']}); "
+            f"this call has seed={run['seed']}, batch_size={run['batch_size']}, "
+            f"{run['num_samples']} samples, lr_schedule={run['lr_schedule']!r} "
+            f"(schedule_steps={run['schedule_steps']}). "
+            f"Resuming would change {', '.join(diff)}: pass the same arguments, or "
+            "resume=False to start over."
+        )
+    ckpt.restore(modules={"policy": policy}, optimizers={"optimizer": optim})
+    return ckpt.step, list(ckpt.extra["history"])
+
+
+class _BestWeights:
+    """The held-out loss of each validation, and the weights with the lowest one."""
+
+    def __init__(self, policy: nn.Module, loss_fn, val_data, patience: int | None) -> None:
+        self.policy, self.loss_fn, self.val_data, self.patience = policy, loss_fn, val_data, patience
+        self.loss, self.step, self.state, self.bad = math.inf, None, None, 0
+        self.history: list[dict] = []
+
+    def validate(self, step: int) -> bool:
+        """Measures the held-out loss; True when early stopping says stop."""
+        with torch.no_grad():
+            loss = float(self.loss_fn(self.val_data.clone())["loss_bc"])
+        self.history.append({"step": step, "val_loss_bc": loss})
+        if loss < self.loss:
+            self.loss, self.step, self.bad = loss, step, 0
+            self.state = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+        else:
+            self.bad += 1
+        return self.patience is not None and self.bad >= self.patience
 
 
 def warmup(
@@ -325,16 +382,7 @@ def warmup(
     check_one_of("lr_schedule", lr_schedule, LR_SCHEDULES)
     if data.batch_dims != 1 or data.batch_size[0] == 0:
         raise ValueError(f"data must be a non-empty TensorDict with batch [M], got {data.batch_size}.")
-    if isinstance(policy, TokenPolicy) and policy.use_token:
-        key = policy.token_key
-        if data.get(key, None) is None:
-            raise MissingKeyError(
-                f"The policy is token-conditioned (num_tokens={policy.num_tokens}) but the "
-                f"samples have no {key!r} entry: pass tokens= to chunk_dataset, or train the "
-                "use_token=False baseline."
-            )
-        check_index(data.get(key), policy.num_tokens, what=f"The samples' tokens at {key!r}",
-                    hint=" (the policy's num_tokens)")
+    _check_tokens(policy, data)
     if patience is not None and val_data is None:
         raise ValueError(f"patience={patience} needs val_data (held-out samples) to stop on.")
     if val_data is not None:
@@ -354,42 +402,13 @@ def warmup(
            "schedule_steps": None if lr_schedule == "constant" else steps,
            "lr_floor": float(lr_floor)}
     if checkpoint is not None and resume and Path(checkpoint).exists():
-        ckpt = load_checkpoint(checkpoint, restore_rng=False)
-        # checkpoints written before the schedule option trained at a constant rate
-        older = {"lr_schedule": "constant", "schedule_steps": None, "lr_floor": 0.0}
-        saved = {k: ckpt.extra.get(k, older.get(k)) for k in run}
-        if saved != run:
-            diff = [k for k in run if saved[k] != run[k]]
-            raise ValueError(
-                f"The checkpoint at {str(checkpoint)!r} was made with seed={saved['seed']}, "
-                f"batch_size={saved['batch_size']}, {saved['num_samples']} samples, "
-                f"lr_schedule={saved['lr_schedule']!r} (schedule_steps={saved['schedule_steps']}); "
-                f"this call has seed={seed}, batch_size={batch_size}, {n} samples, "
-                f"lr_schedule={lr_schedule!r} (schedule_steps={run['schedule_steps']}). "
-                f"Resuming would change {', '.join(diff)}: pass the same arguments, or "
-                "resume=False to start over."
-            )
-        ckpt.restore(modules={"policy": policy}, optimizers={"optimizer": optim})
-        start, history = ckpt.step, list(ckpt.extra["history"])
+        start, history = _resume(checkpoint, run, policy, optim)
 
     def _save(step: int) -> None:
         save_checkpoint(checkpoint, step=step, modules={"policy": policy},
                         optimizers={"optimizer": optim}, extra={**run, "history": history})
 
-    best = {"loss": math.inf, "step": None, "state": None, "bad": 0}
-    val_history: list[dict] = []
-
-    def _validate(step: int) -> bool:
-        """Measures the held-out loss; True when early stopping says stop."""
-        with torch.no_grad():
-            loss = float(loss_fn(val_data.clone())["loss_bc"])
-        val_history.append({"step": step, "val_loss_bc": loss})
-        if loss < best["loss"]:
-            best.update(loss=loss, step=step, bad=0,
-                        state={k: v.detach().clone() for k, v in policy.state_dict().items()})
-        else:
-            best["bad"] += 1
-        return patience is not None and best["bad"] >= patience
+    best = _BestWeights(policy, loss_fn, val_data, patience)
 
     stopped = False
     policy.train()
@@ -413,17 +432,17 @@ def warmup(
                 raise FloatingPointError(f"loss_bc became {record['loss_bc']} at step {step}.")
         if checkpoint is not None and (step + 1) % checkpoint_every == 0:
             _save(step + 1)
-        if val_data is not None and (step + 1) % val_every == 0 and _validate(step + 1):
+        if val_data is not None and (step + 1) % val_every == 0 and best.validate(step + 1):
             stopped = True
             break
     bar.close()
     done = step + 1 if stopped else max(steps, start)
     if val_data is not None:
-        if not val_history or val_history[-1]["step"] != done:
-            _validate(done)
-        policy.load_state_dict(best["state"])
+        if not best.history or best.history[-1]["step"] != done:
+            best.validate(done)
+        policy.load_state_dict(best.state)
     policy.eval()
     if checkpoint is not None and steps > start:
         _save(steps)
-    return WarmupResult(steps=done, history=history, val_history=val_history,
-                        best_step=best["step"], stopped_early=stopped)
+    return WarmupResult(steps=done, history=history, val_history=best.history,
+                        best_step=best.step, stopped_early=stopped)
