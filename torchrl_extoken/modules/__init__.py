@@ -4,13 +4,12 @@ token selector, HF hooks.
 ``hf`` (the ``transformers`` hook) and ``hf_vision`` (a vision tower for the selector) are
 not imported here: import ``torchrl_extoken.modules.hf`` / ``.hf_vision`` explicitly;
 they need ``transformers`` only for the objects passed to them (or, for
-``HFVisionEncoder.from_pretrained``, when called). The chunking transform lives in :mod:`torchrl_extoken.transforms` with the
-other TorchRL transforms; ``ChunkedAction`` and ``make_chunked_env`` stay importable from
-here for existing code.
+``HFVisionEncoder.from_pretrained``, when called). The chunking transform lives in
+:mod:`torchrl_extoken.transforms` with the other TorchRL transforms; ``ChunkedAction`` and
+``make_chunked_env`` are also public here (docs/ARCHITECTURE.md names them).
 """
 
 from ..transforms.chunking import ChunkedAction, make_chunked_env
-from ..validation import MissingKeyError, num_tokens_of
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal, TemperedCategorical
 from .observation import ObservationEncoder
 from .policy import ExTokenActor
@@ -28,9 +27,7 @@ __all__ = [
     "ImageEncoder",
     "instruction_strings",
     "make_chunked_env",
-    "MissingKeyError",
     "ObservationEncoder",
-    "num_tokens_of",
     "TemperedCategorical",
     "TokenSelector",
     "TokenSelectorNet",

@@ -228,20 +228,17 @@ class ExTokenActor(ProbabilisticActor):
                     f"log_prob_level must be 'chunk' or 'element', got {log_prob_level!r}.")
             kwargs["log_prob_level"] = log_prob_level
             self.log_prob_level = log_prob_level
-        if decoding is not None:
-            if decoding not in ("argmax", "mean") or (not binned and decoding != "argmax"):
-                raise ValueError(f"decoding must be 'argmax' or 'mean' (bins head only), got "
-                                 f"{decoding!r}.")
+        for name, value, choices in (("decoding", decoding, ("argmax", "mean")),
+                                     ("sampling", sampling, ("bins", "gaussian"))):
+            if value is None:
+                continue
+            # the continuous head has the first choice only
+            if value not in choices or (not binned and value != choices[0]):
+                raise ValueError(f"{name} must be {choices[0]!r} or {choices[1]!r} (bins head "
+                                 f"only), got {value!r}.")
             if binned:
-                kwargs["decoding"] = decoding
-            self.decoding = decoding
-        if sampling is not None:
-            if sampling not in ("bins", "gaussian") or (not binned and sampling != "bins"):
-                raise ValueError(f"sampling must be 'bins' or 'gaussian' (bins head only), got "
-                                 f"{sampling!r}.")
-            if binned:
-                kwargs["sampling"] = sampling
-            self.sampling = sampling
+                kwargs[name] = value
+            setattr(self, name, value)
         if noise_std is not None:
             if self.learned_noise:
                 raise ValueError(f"noise_std={noise_std} fixes the rollout std, but this actor "

@@ -137,7 +137,7 @@ class TokenSelectorNet(ObservationEncoder, TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.num_tokens = check_int("num_tokens", num_tokens_of(num_tokens))
-        # a None buffer is left out of the state_dict: unmasked selectors save as before
+        # a None buffer is left out of the state_dict: an unmasked selector saves no mask
         self.register_buffer("token_mask", None if token_mask is None
                              else check_token_mask(token_mask, self.num_tokens).clone())
         check_instruction_mode(instruction, num_tasks)
