@@ -23,7 +23,7 @@ from torch import nn
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 
-from ..validation import num_tokens_of, require_entry
+from ..validation import num_tokens_of
 from .advantage_input import ADVANTAGE_FROM_INPUT, ADVANTAGE_KEY, AdvantageInput
 from .observation import InstructionMode, ObservationEncoder, check_instruction_mode, index_entry
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder
@@ -38,10 +38,6 @@ TOKEN_INPUTS = ("slot", "queries", "film")
 
 TOKEN_KEY: NestedKey = "exploration_token"
 TASK_ID_KEY: NestedKey = "task_id"
-
-
-def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = ""):
-    return require_entry(td, key, what, owner="ExTokenPolicyNet", hint=hint)
 
 
 class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase):
@@ -479,7 +475,7 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
             td, batch_shape, state,
             image_hint="Build the env with pixels, or the policy with image_shape=None.")
         if self.use_token:
-            token = _get(
+            token = self._observation_entry(
                 td, k.exploration_token, "the exploration token",
                 "Wrap the env in an exploration-token transform, or build the policy with "
                 "use_token=False for the baseline.",
