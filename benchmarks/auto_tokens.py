@@ -1,7 +1,7 @@
 """Tokens that fit a task on their own: ``K="auto"`` and ``features="auto"`` against a fixed K=3.
 
 For every suite (the four of ``SUITES`` and the ``held_out`` one, whose push task moves
-every object the same way in every mode, :class:`~torchrl_extoken.envs.tasks.ApproachPushTask`),
+every object the same way in every mode, :class:`~torchrl_extoken.envs.suite.tasks.ApproachPushTask`),
 demos are generated (``--demos-per-task`` per task, ``--seed``) and tokens are fitted per
 task with the default :class:`~torchrl_extoken.tokens.StatePathEncoder` four ways:
 

@@ -4,12 +4,12 @@ Needs the ``[metaworld]`` extra (``pip install -e ".[metaworld]"``). With random
 in ``[-1, 1]^4``, each of ``--rounds`` interleaved rounds times:
 
 1. ``bare_one``: ``steps * N`` bare ``env.step`` calls on one gym push-v3 env (Meta-World's
-   goal-observable class behind :class:`~torchrl_extoken.envs.metaworld.SeededMetaWorldEnv`,
+   goal-observable class behind :class:`~torchrl_extoken.envs.adapters.metaworld.SeededMetaWorldEnv`,
    reset when it reaches Meta-World's 500-step cap);
 2. ``bare_n``: the same number of calls spread over ``N`` such envs in turn (the work of
    the batched env without TorchRL);
 3. ``contract``: ``steps`` batched steps (``step_and_maybe_reset``) of
-   :func:`~torchrl_extoken.envs.metaworld.make_metaworld_env` with ``N`` sub-envs (a
+   :func:`~torchrl_extoken.envs.adapters.metaworld.make_metaworld_env` with ``N`` sub-envs (a
    TorchRL ``SerialEnv`` of ``GymWrapper`` envs, one process).
 
 Rates are env-steps/s (sub-env steps), medians over the rounds; interleaving keeps a

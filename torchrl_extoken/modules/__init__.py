@@ -4,14 +4,14 @@ token selector, HF hooks.
 ``hf`` (the ``transformers`` hook) and ``hf_vision`` (a vision tower for the selector) are
 not imported here: import ``torchrl_extoken.modules.hf`` / ``.hf_vision`` explicitly;
 they need ``transformers`` only for the objects passed to them (or, for
-``HFVisionEncoder.from_pretrained``, when called). The chunking transform lives in :mod:`torchrl_extoken.transforms` with the
-other TorchRL transforms; ``ChunkedAction`` and ``make_chunked_env`` stay importable from
-here for existing code.
+``HFVisionEncoder.from_pretrained``, when called). The chunking transform lives in
+:mod:`torchrl_extoken.transforms` with the other TorchRL transforms; ``ChunkedAction`` and
+``make_chunked_env`` are also public here (docs/ARCHITECTURE.md names them).
 """
 
 from ..transforms.chunking import ChunkedAction, make_chunked_env
-from ..validation import MissingKeyError, num_tokens_of
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal, TemperedCategorical
+from .observation import ObservationEncoder
 from .policy import ExTokenActor
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder, instruction_strings
 from .policy_net import ExTokenPolicyNet
@@ -27,8 +27,7 @@ __all__ = [
     "ImageEncoder",
     "instruction_strings",
     "make_chunked_env",
-    "MissingKeyError",
-    "num_tokens_of",
+    "ObservationEncoder",
     "TemperedCategorical",
     "TokenSelector",
     "TokenSelectorNet",

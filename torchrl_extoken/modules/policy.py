@@ -17,6 +17,7 @@ from tensordict.utils import NestedKey
 from torchrl.modules import ProbabilisticActor
 
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal
+from .net_attribute import NetAttribute
 from .policy_net import ExTokenPolicyNet
 
 __all__ = ["ExTokenActor"]
@@ -227,20 +228,17 @@ class ExTokenActor(ProbabilisticActor):
                     f"log_prob_level must be 'chunk' or 'element', got {log_prob_level!r}.")
             kwargs["log_prob_level"] = log_prob_level
             self.log_prob_level = log_prob_level
-        if decoding is not None:
-            if decoding not in ("argmax", "mean") or (not binned and decoding != "argmax"):
-                raise ValueError(f"decoding must be 'argmax' or 'mean' (bins head only), got "
-                                 f"{decoding!r}.")
+        for name, value, choices in (("decoding", decoding, ("argmax", "mean")),
+                                     ("sampling", sampling, ("bins", "gaussian"))):
+            if value is None:
+                continue
+            # the continuous head has the first choice only
+            if value not in choices or (not binned and value != choices[0]):
+                raise ValueError(f"{name} must be {choices[0]!r} or {choices[1]!r} (bins head "
+                                 f"only), got {value!r}.")
             if binned:
-                kwargs["decoding"] = decoding
-            self.decoding = decoding
-        if sampling is not None:
-            if sampling not in ("bins", "gaussian") or (not binned and sampling != "bins"):
-                raise ValueError(f"sampling must be 'bins' or 'gaussian' (bins head only), got "
-                                 f"{sampling!r}.")
-            if binned:
-                kwargs["sampling"] = sampling
-            self.sampling = sampling
+                kwargs[name] = value
+            setattr(self, name, value)
         if noise_std is not None:
             if self.learned_noise:
                 raise ValueError(f"noise_std={noise_std} fixes the rollout std, but this actor "
@@ -336,25 +334,18 @@ class ExTokenActor(ProbabilisticActor):
         """The wrapped :class:`ExTokenPolicyNet`."""
         return self.module[0]
 
-    @property
-    def num_tokens(self) -> int:
-        """``K``, the number of exploration tokens (``0`` for the baseline)."""
-        return self.net.num_tokens
-
-    @property
-    def use_token(self) -> bool:
-        """Whether the policy reads an exploration token."""
-        return self.net.use_token
-
-    @property
-    def chunk_size(self) -> int:
-        """``H``, the number of env steps per decision."""
-        return self.net.chunk_size
-
-    @property
-    def token_key(self) -> NestedKey:
-        """Where the policy reads its exploration token."""
-        return self.net.tensor_keys.exploration_token
+    num_tokens = NetAttribute("num_tokens",
+                              "``K``, the number of exploration tokens (``0`` for the baseline).")
+    use_token = NetAttribute("use_token", "Whether the policy reads an exploration token.")
+    chunk_size = NetAttribute("chunk_size", "``H``, the number of env steps per decision.")
+    token_key = NetAttribute("tensor_keys.exploration_token",
+                             "Where the policy reads its exploration token.")
+    advantage_input = NetAttribute("advantage_input", "Whether the policy reads RECAP's advantage "
+                                   "indicator (see :class:`ExTokenPolicyNet`).")
+    advantage_key = NetAttribute("tensor_keys.advantage",
+                                 "Where the policy reads the advantage indicator (when it reads one).")
+    fixed_advantage = NetAttribute("fixed_advantage", "The indicator fixed by :meth:`set_advantage` "
+                                   '(``"input"``: read from the input).')
 
     @property
     def instruction_key(self) -> NestedKey | None:
@@ -365,21 +356,6 @@ class ExTokenActor(ProbabilisticActor):
     def task_table_size(self) -> int | None:
         """Task ids the policy can look up (``instruction="task_id"``), else ``None``."""
         return self.net.num_tasks if self.net.instruction == "task_id" else None
-
-    @property
-    def advantage_input(self) -> bool:
-        """Whether the policy reads RECAP's advantage indicator (see :class:`ExTokenPolicyNet`)."""
-        return self.net.advantage_input
-
-    @property
-    def advantage_key(self) -> NestedKey:
-        """Where the policy reads the advantage indicator (when it reads one)."""
-        return self.net.tensor_keys.advantage
-
-    @property
-    def fixed_advantage(self):
-        """The indicator fixed by :meth:`set_advantage` (``"input"``: read from the input)."""
-        return self.net.fixed_advantage
 
     def set_advantage(self, advantage) -> ExTokenActor:
         """Fixes the advantage indicator: ``1`` at deployment, ``None`` for unconditioned,

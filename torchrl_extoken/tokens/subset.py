@@ -166,7 +166,7 @@ def fallback_relabels(
 
     Args:
         book (TokenBook): the tokens.
-        dataset: the :class:`~torchrl_extoken.envs.demos.DemoDataset` the book was fitted
+        dataset: the :class:`~torchrl_extoken.envs.dataset.DemoDataset` the book was fitted
             on, generated with ``modes="all"``.
 
     Keyword Args:

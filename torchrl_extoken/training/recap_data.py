@@ -87,7 +87,7 @@ def demo_rows(demos, chunk_size: int, *, tokens=None, gamma: float, episode_offs
     """The dataset rows of a demo set: its successful demos, one row per decision.
 
     Args:
-        demos: a :class:`~torchrl_extoken.envs.demos.DemoDataset` (or its TensorDict).
+        demos: a :class:`~torchrl_extoken.envs.dataset.DemoDataset` (or its TensorDict).
         chunk_size (int): ``H``.
 
     Keyword Args:

@@ -147,7 +147,7 @@ def collected_trajectories(batch: TensorDictBase, suite: str, rows: dict | None 
 
     Returns:
         a TensorDict, batch ``[n]``: ``task_id``, ``init_id``, ``group_id``, ``length``,
-        ``frame_origin``, ``frame_yaw`` and ``steps`` (:func:`~torchrl_extoken.envs.demos.demo_steps`).
+        ``frame_origin``, ``frame_yaw`` and ``steps`` (:func:`~torchrl_extoken.envs.suite.demos.demo_steps`).
 
     Example:
         >>> td = collected_trajectories(batch, "spatial")  # doctest: +SKIP
