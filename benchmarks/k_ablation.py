@@ -15,7 +15,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import torch
@@ -25,12 +24,10 @@ from torchrl_extoken.recipes import (
     RECIPE_GRPO,
     RECIPE_WARMUP_STEPS,
     Grid,
-    add_cell_arguments,
-    default_out,
     prepare_rl,
-    run_cells,
     run_mode,
 )
+from torchrl_extoken.recipes.cells import grid_main
 from torchrl_extoken.training import GRPOConfig
 
 BENCHMARK = "k_ablation"
@@ -97,13 +94,8 @@ def make_cell_fn(out: Path, progress: bool):
 
 
 def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_cell_arguments(parser)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)
-    return run_cells(make_grid(args.scale), make_cell_fn(out, args.progress), out,
-                     scale=args.scale, argv=argv, progress=args.progress, shard=args.shard)
+    return grid_main(BENCHMARK, lambda args: make_grid(args.scale), make_cell_fn, argv,
+                     description=__doc__.split("\n\n")[0])
 
 
 if __name__ == "__main__":

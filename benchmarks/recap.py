@@ -48,23 +48,18 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 from pathlib import Path
-
-import torch
 
 from torchrl_extoken.recipes import (
     RECIPE_GRPO,
     RECIPE_K,
     RECIPE_START,
     Grid,
-    add_cell_arguments,
     benchmark_start,
-    default_out,
-    run_cells,
 )
+from torchrl_extoken.recipes.cells import grid_main
 from torchrl_extoken.training import (
     GRPOConfig,
     evaluate_run,
@@ -166,14 +161,8 @@ def make_cell_fn(out, progress: bool):
 
 
 def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_cell_arguments(parser)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)
-    grid = make_grid(args.scale)
-    return run_cells(grid, make_cell_fn(out, args.progress), out, scale=args.scale,
-                     argv=argv, progress=args.progress, shard=args.shard)
+    return grid_main(BENCHMARK, lambda args: make_grid(args.scale), make_cell_fn, argv,
+                     description=__doc__.split("\n\n")[0])
 
 
 if __name__ == "__main__":

@@ -69,25 +69,20 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import shutil
 import time
 from pathlib import Path
 
-import torch
-
 from torchrl_extoken.recipes import (
-    RECIPE_GRPO_V1,
     FEW_SHOT_START,
+    RECIPE_GRPO_V1,
     RECIPE_START,
     Grid,
-    add_cell_arguments,
     benchmark_start,
-    default_out,
-    run_cells,
     run_mode,
 )
+from torchrl_extoken.recipes.cells import grid_main
 from torchrl_extoken.training import GRPOConfig
 
 BENCHMARK = "rl_climb"
@@ -243,15 +238,21 @@ def make_cell_fn(out: Path, progress):
 
 
 def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_cell_arguments(parser)
+    return grid_main(BENCHMARK, lambda args: make_grid(args.scale), make_cell_fn, argv,
+                     description=__doc__.split("\n\n")[0], add_arguments=_add_arguments,
+                     before_cells=_set_axes)
+
+
+def _add_arguments(parser) -> None:
     parser.add_argument("--levers", default=None,
                         help="comma-separated levers for --scale medium (the screen's best two)")
     for axis in ("suites", "starts", "protocols", "seeds"):
         parser.add_argument(f"--{axis}", default=None,
                             help=f"comma-separated {axis} for --scale medium")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
+
+
+def _set_axes(args, parser) -> None:
+    """Narrows the scales' axes to the ones the command line names."""
     if args.levers:
         SCALES[args.scale]["levers"] = args.levers.split(",")
     for axis in ("suites", "starts", "protocols", "seeds"):
@@ -263,9 +264,6 @@ def main(argv=None) -> list[dict]:
             SCALES["medium"][axis] = [int(v) for v in items] if axis == "seeds" else items
     if not SCALES[args.scale]["levers"]:
         parser.error(f"--scale {args.scale} needs --levers (the screen's best two).")
-    out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)
-    return run_cells(make_grid(args.scale), make_cell_fn(out, args.progress), out,
-                     scale=args.scale, argv=argv, progress=args.progress, shard=args.shard)
 
 
 if __name__ == "__main__":

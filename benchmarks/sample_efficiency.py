@@ -58,22 +58,18 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from pathlib import Path
-
-import torch
 
 from torchrl_extoken.recipes import (
     RECIPE_GRPO,
     RECIPE_START,
     Grid,
-    add_cell_arguments,
     benchmark_start,
     default_out,
-    run_cells,
     run_mode,
 )
+from torchrl_extoken.recipes.cells import grid_main
 from torchrl_extoken.training import MODE_SETTINGS, GRPOConfig, evaluate_run
 
 BENCHMARK = "sample_efficiency"
@@ -223,19 +219,19 @@ def prepare(scale: str, shard=None, progress: bool = False) -> None:
 
 
 def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_cell_arguments(parser)
-    parser.add_argument("--prepare", action="store_true",
-                        help="only build the warm-up of every seed the cells start from")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    if args.prepare:
-        prepare(args.scale, args.shard, args.progress)
-        return []
-    out = Path(default_out(BENCHMARK, args.scale) if args.out is None else args.out)
-    grid = make_grid(args.scale)
-    return run_cells(grid, make_cell_fn(out, args.progress), out, scale=args.scale,
-                     argv=argv, progress=args.progress, shard=args.shard)
+    def add_arguments(parser):
+        parser.add_argument("--prepare", action="store_true",
+                            help="only build the warm-up of every seed the cells start from")
+
+    def before_cells(args, parser):
+        if args.prepare:
+            prepare(args.scale, args.shard, args.progress)
+            return []
+        return None
+
+    return grid_main(BENCHMARK, lambda args: make_grid(args.scale), make_cell_fn, argv,
+                     description=__doc__.split("\n\n")[0], add_arguments=add_arguments,
+                     before_cells=before_cells)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import json
@@ -59,13 +58,11 @@ from torchrl_extoken.recipes import (
     RECIPE_GRPO,
     RECIPE_SELECTOR,
     Grid,
-    add_cell_arguments,
-    default_out,
     make_selector,
     prepare_rl,
-    run_cells,
     start_path,
 )
+from torchrl_extoken.recipes.cells import cell_out, grid_main
 from torchrl_extoken.training import GRPOConfig, train_grpo
 from torchrl_extoken.utils import atomic_write_json
 
@@ -330,8 +327,16 @@ def run_following(out: Path, scale: str = "small", progress: bool = False,
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_cell_arguments(parser)
+    return grid_main(
+        BENCHMARK,
+        lambda args: make_grid(args.scale, None if args.variants is None else args.variants.split(","),
+                               None if args.seeds is None else args.seeds.split(",")),
+        lambda out, progress: make_cell_fn(progress), argv,
+        description=__doc__.split("\n\n")[0], add_arguments=_add_arguments,
+        before_cells=_other_modes)
+
+
+def _add_arguments(parser) -> None:
     parser.add_argument("--reference", action="store_true",
                         help="measure the frozen policy's per-token success table only")
     parser.add_argument("--variants", default=None,
@@ -340,19 +345,18 @@ def main(argv=None):
                         help="comma-separated RL seeds (default: the scale's, 0,1,2)")
     parser.add_argument("--following", action="store_true",
                         help="token following before and after extoken RL, per assignment")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    scale = "small" if args.scale not in SCALES else args.scale
-    out = Path(default_out(BENCHMARK, scale) if args.out is None else args.out)
+
+
+def _other_modes(args, parser):
+    """Runs ``--reference`` or ``--following`` instead of the cells; a scale this benchmark
+    does not define runs as ``small``."""
+    if args.scale not in SCALES:
+        args.scale = "small"
     if args.reference:
-        return run_reference(out, scale, args.progress)
+        return run_reference(cell_out(BENCHMARK, args), args.scale, args.progress)
     if args.following:
-        return run_following(out, scale, args.progress)
-    variants = None if args.variants is None else args.variants.split(",")
-    seeds = None if args.seeds is None else args.seeds.split(",")
-    return run_cells(make_grid(scale, variants, seeds), make_cell_fn(args.progress), out,
-                     scale=scale,
-                     argv=argv, progress=args.progress, shard=args.shard)
+        return run_following(cell_out(BENCHMARK, args), args.scale, args.progress)
+    return None
 
 
 if __name__ == "__main__":

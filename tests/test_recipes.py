@@ -181,3 +181,39 @@ def test_prepare_rl_cache_refuses_other_demo_settings(tmp_path):
     plain = fallback.warmup.data.batch_size[0]
     n_demo_steps = int(fallback.demos.td["length"][fallback.demos.td["success"]].sum())
     assert plain > n_demo_steps  # the relabelled copies come on top of every demo step
+
+
+def test_grid_main_parses_runs_and_resumes_the_cells(tmp_path):
+    from torchrl_extoken.recipes.cells import Grid, grid_main
+
+    calls = []
+
+    def make_cell_fn(out, progress):
+        assert out == tmp_path and progress == "lines"
+        return lambda cell: calls.append(cell.name) or {"x": cell.seed * 2}
+
+    def add_arguments(parser):
+        parser.add_argument("--seeds", type=int, default=2)
+
+    def make_grid(args):
+        return Grid("demo", {"seed": list(range(args.seeds))})
+
+    argv = ["--out", str(tmp_path), "--no-progress", "--seeds", "3"]
+    records = grid_main("demo", make_grid, make_cell_fn, argv, add_arguments=add_arguments,
+                        threads=None)
+    assert [r["result"]["x"] for r in records] == [0, 2, 4]
+    assert calls == ["seed=0", "seed=1", "seed=2"]
+    assert records[0]["provenance"]["command"].endswith(" ".join(argv))
+    # a rerun skips the finished cells; a shard runs only its own
+    again = grid_main("demo", make_grid, make_cell_fn, argv + ["--shard", "1/2"],
+                      add_arguments=add_arguments, threads=None)
+    assert calls == ["seed=0", "seed=1", "seed=2"] and len(again) == 3
+    # before_cells may answer instead of the cells, or stop with a usage error
+    assert grid_main("demo", make_grid, make_cell_fn, argv, add_arguments=add_arguments,
+                     before_cells=lambda args, parser: {"prepared": args.seeds},
+                     threads=None) == {"prepared": 3}
+    with pytest.raises(SystemExit):
+        grid_main("demo", make_grid, make_cell_fn, argv, add_arguments=add_arguments,
+                  before_cells=lambda args, parser: parser.error("no"), threads=None)
+    with pytest.raises(SystemExit):
+        grid_main("demo", make_grid, make_cell_fn, ["--scale", "huge"], threads=None)

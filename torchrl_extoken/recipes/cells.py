@@ -64,7 +64,8 @@ from ..validation import check_one_of
 from .reporting import command_line, source_fingerprint, to_jsonable, versions
 
 __all__ = ["SCALES", "CELL_SCHEMA", "CELL_VERSION", "Grid", "Cell", "run_cells", "parse_shard",
-           "load_cells", "machine_info", "add_cell_arguments", "default_out"]
+           "load_cells", "machine_info", "add_cell_arguments", "default_out", "cell_out",
+           "grid_main"]
 
 #: the grid sizes every grid benchmark offers, smallest first
 SCALES = ("small", "medium", "paper")
@@ -424,3 +425,82 @@ def add_cell_arguments(parser: argparse.ArgumentParser, *, default_scale: str = 
     parser.add_argument("--shard", type=_shard_argument, default=None, metavar="I/N",
                         help="run only the cells with grid index I modulo N (run N processes "
                              "with I = 0..N-1 to use N cores)")
+
+
+def cell_out(benchmark: str, args: argparse.Namespace) -> Path:
+    """The output folder the parsed options name: ``--out``, else :func:`default_out`.
+
+    Args:
+        benchmark (str): the benchmark's name, the first part of the default folder.
+        args (argparse.Namespace): options parsed with :func:`add_cell_arguments`.
+
+    Example:
+        >>> p = argparse.ArgumentParser()
+        >>> add_cell_arguments(p)
+        >>> str(cell_out("coverage", p.parse_args(["--scale", "medium"])))
+        'results/coverage/medium'
+    """
+    return Path(default_out(benchmark, args.scale) if args.out is None else args.out)
+
+
+def grid_main(
+    benchmark: str,
+    make_grid: Callable[[argparse.Namespace], Grid],
+    make_cell_fn: Callable[[Path, bool | str], Callable[[Cell], Mapping]],
+    argv: list[str] | None = None,
+    *,
+    description: str | None = None,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    before_cells: Callable[[argparse.Namespace, argparse.ArgumentParser], object] | None = None,
+    threads: int | None = 1,
+):
+    """The command line of a grid benchmark: parse the options, build the grid, run its cells.
+
+    Parses :func:`add_cell_arguments`'s options (and the benchmark's own), then runs
+    :func:`run_cells` over ``make_grid(args)`` into :func:`cell_out`, so every grid
+    benchmark's ``main`` reads the same and records the same command.
+
+    Args:
+        benchmark (str): the benchmark's name (the default output folder's first part).
+        make_grid (callable): ``make_grid(args) -> Grid`` from the parsed options.
+        make_cell_fn (callable): ``make_cell_fn(out, progress) -> fn``, the cell function
+            :func:`run_cells` calls.
+        argv (list of str, optional): the command line; default ``sys.argv[1:]``.
+
+    Keyword Args:
+        description (str, optional): the ``--help`` text.
+        add_arguments (callable, optional): ``add_arguments(parser)`` adds the benchmark's
+            own options.
+        before_cells (callable, optional): ``before_cells(args, parser)``, called after
+            parsing: it may adjust ``args`` or call ``parser.error``; a value other than
+            None is returned at once, instead of running the cells (e.g. a ``--prepare``
+            mode).
+        threads (int, optional): ``torch.set_num_threads`` before anything runs (one per
+            process: a grid shards over cores instead). ``None`` leaves it. Defaults to 1.
+
+    Returns:
+        the records :func:`run_cells` returns, or what ``before_cells`` returned.
+
+    Example:
+        >>> import tempfile
+        >>> out = tempfile.mkdtemp()
+        >>> records = grid_main("demo", lambda args: Grid("demo", {"seed": [0, 1]}),
+        ...                     lambda out, progress: (lambda cell: {"x": 2 * cell.seed}),
+        ...                     ["--out", out, "--no-progress"], threads=None)
+        >>> [r["result"]["x"] for r in records]
+        [0, 2]
+    """
+    parser = argparse.ArgumentParser(description=description)
+    add_cell_arguments(parser)
+    if add_arguments is not None:
+        add_arguments(parser)
+    args = parser.parse_args(argv)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    if before_cells is not None:
+        early = before_cells(args, parser)
+        if early is not None:
+            return early
+    out = cell_out(benchmark, args)
+    return run_cells(make_grid(args), make_cell_fn(out, args.progress), out, scale=args.scale,
+                     argv=argv, progress=args.progress, shard=args.shard)
