@@ -164,6 +164,7 @@ def _token_demos(n_per_token: int = 8, t_max: int = 10) -> tuple[TensorDict, tor
     return demos, tokens
 
 
+@pytest.mark.slow
 def test_token_conditioning_is_learned_and_the_baseline_cannot():
     demos, tokens = _token_demos()
     data = chunk_dataset(demos, 4, tokens=tokens)  # one sample set for both policies
@@ -183,6 +184,7 @@ def test_token_conditioning_is_learned_and_the_baseline_cannot():
     assert final(r_tok) < final(r_base) - 0.15
 
 
+@pytest.mark.slow
 def test_early_stopping_keeps_the_best_held_out_weights():
     demos, tokens = _token_demos()
     data = chunk_dataset(demos, 4, tokens=tokens)
@@ -211,6 +213,7 @@ def real_demos():
     return generate_demos("spatial", demos_per_task=6, seed=0, progress=False)
 
 
+@pytest.mark.slow
 def test_warmup_on_real_demos_decreases_the_loss(real_demos, tmp_path):
     ds = real_demos
     tokens = ds.td["mode"]  # ground-truth expert modes stand in for a TokenBook's labels

@@ -44,6 +44,7 @@ def test_specs_grouped_without_strings():
     assert "language_instruction" not in env.observation_spec.keys()
 
 
+@pytest.mark.slow
 def test_specs_in_parallel_env():
     make = functools.partial(LiberoLikeEnv, "spatial", num_envs=3, max_steps=15)
     penv = ParallelEnv(2, make)

@@ -171,6 +171,7 @@ def test_the_policy_takes_its_sizes_from_the_env(warm):
     assert (actor.net.state_dim, actor.net.action_dim, actor.net.num_tasks) == (7, 3, 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["grpo", "extoken"])
 def test_grpo_and_extoken_train_and_evaluate_on_it(warm, mode, tmp_path):
     book, run, selector = warm
@@ -196,6 +197,7 @@ def test_grpo_and_extoken_train_and_evaluate_on_it(warm, mode, tmp_path):
         assert sweep.success.shape == (2, 1, 3)
 
 
+@pytest.mark.slow
 def test_prepare_rl_takes_the_users_demos(demos):
     start = prepare_rl(SPEC, demos=demos, K=2, warmup_steps=3, selector_warmup_steps=2,
                        progress=False)

@@ -230,6 +230,7 @@ def test_bad_input_errors():
         make_grpo_loss(_actor(), advantage_key="adv")(batch)
 
 
+@pytest.mark.slow
 def test_multisync_collector_with_two_workers_gives_whole_groups():
     actor = _actor()
     cfg = GRPOConfig(rollouts_per_step=16, group_size=G, tasks=[0, 1], collector="multisync",
@@ -348,6 +349,7 @@ def test_extoken_mode_bad_input():
                    selector=_biased_selector(K=4, token=0))
 
 
+@pytest.mark.slow
 def test_multisync_batches_are_reproducible_in_the_trainers_order():
     # the trainer builds its iterator once, then reseeds before every step; the workers'
     # trajectories then arrive in a varying order, which canonical_order fixes

@@ -1,7 +1,8 @@
 """benchmarks/k_ablation.py end to end at a tiny scale."""
 
+import pytest
 
-
+pytestmark = pytest.mark.slow  # a benchmark cell: prepare_rl, warm-up and GRPO
 
 
 def test_k_ablation_cells_hold_success_and_an_oracle_bound(tmp_path, load_benchmark):

@@ -143,6 +143,7 @@ def test_with_advantage_input_starts_bit_identical_and_switches():
     assert recap.in_keys[-1] == "advantage_indicator"
 
 
+@pytest.mark.slow
 def test_the_policy_acts_differently_under_i1_and_i0_after_training_on_data_where_they_differ():
     # the same states, two actions: +0.5 where I = 1, -0.5 where I = 0; a 30% dropped share
     torch.manual_seed(0)
@@ -245,6 +246,7 @@ _CUT_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_resume_mid_iteration_equals_an_uninterrupted_run(start, tmp_path):
     whole, actor = _run(start, tmp_path / "whole", sft_steps=80)
     # a real cut: the run is killed once iteration 2's SFT has checkpointed itself
@@ -310,6 +312,7 @@ def test_bad_input_is_named(start):
         train_recap(_config(), recap, start.selector, demos=start.demos)
 
 
+@pytest.mark.slow
 def test_multisync_workers_act_at_i1_with_the_weights_of_the_last_sft(start):
     # RECAP changes the weights between collections (SFT) and fixes I = 1 in every
     # worker's copy; a stale copy, or one reading no indicator, would log other log-probs

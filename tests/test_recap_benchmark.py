@@ -2,6 +2,11 @@
 
 import json
 
+import pytest
+
+pytestmark = pytest.mark.slow  # benchmark cells: prepare_rl, warm-up, RECAP and GRPO
+
+
 TINY = dict(suite="spatial", tasks=[0], budget=8, iterations=2, seeds=[0], eval_every=1,
             eval_init_states=1, final_eval_init_states=2, demos_per_task=4, warmup_steps=5,
             K=2, recap={"sft_steps": 4, "value_steps": 4, "sft_batch_size": 32})

@@ -2,10 +2,13 @@
 
 import json
 
+import pytest
+
 TINY = dict(suite="spatial", tasks=[0], budgets=[8, 16], steps=2, seeds=[0, 1], eval_every=1,
             eval_init_states=1, demos_per_task=4, warmup_steps=5)
 
 
+@pytest.mark.slow
 def test_sample_efficiency_cells_respect_budgets_and_resume(tmp_path, load_benchmark):
     bench = load_benchmark("sample_efficiency")
     from torchrl_extoken.recipes import load_cells, run_cells
@@ -57,6 +60,7 @@ def test_medium_grid_runs_the_design_change_only_at_256_right_after_the_primary_
     assert mode == "extoken" and changes == {"token_assignment": "per_rollout"}
 
 
+@pytest.mark.slow
 def test_design_change_cell_trains_with_per_rollout_tokens_and_a_paired_final_eval(
         tmp_path, load_benchmark):
     bench = load_benchmark("sample_efficiency")

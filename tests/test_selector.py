@@ -140,6 +140,7 @@ def test_hf_vision_tower_from_a_local_folder(tmp_path):
 
 
 # ----------------------------------------------------------------------------- warm-up
+@pytest.mark.slow
 def test_warmup_label_accuracy_beats_chance_on_real_demos():
     demos = make_demos("spatial", 12, tasks=[0, 1], progress=False, seed=0)
     book = make_book(demos, K=3, seed=0)

@@ -2,6 +2,10 @@
 
 import json
 
+import pytest
+
+pytestmark = pytest.mark.slow  # the benchmark end to end: demos, warm-ups, evaluations
+
 
 def test_selector_eval_tiny(tmp_path, load_benchmark):
     bench = load_benchmark("selector_eval")

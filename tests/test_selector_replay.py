@@ -1,5 +1,6 @@
 """benchmarks/selector_replay.py: the selector's REINFORCE replayed on a known bandit."""
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -32,6 +33,7 @@ def test_held_out_reachable_scores_the_choice_on_the_other_half(load_benchmark):
     assert bench.held_out_reachable(torch.ones(4, 1, 2)).item() == 1.0
 
 
+@pytest.mark.slow
 def test_reinforce_replay_and_the_full_information_fit_learn_a_state_dependent_token(
         load_benchmark):
     bench = load_benchmark("selector_replay")

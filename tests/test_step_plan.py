@@ -135,6 +135,7 @@ def _collect_planned(collector_kind, selector, step=0):
     return draw, batch
 
 
+@pytest.mark.slow
 def test_multisync_extoken_records_equal_the_one_process_path():
     selector = _selector()
     draws, records = {}, {}

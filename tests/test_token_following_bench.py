@@ -3,6 +3,10 @@
 import json
 import math
 
+import pytest
+
+pytestmark = pytest.mark.slow  # the benchmark end to end: demos, warm-ups, evaluations
+
 
 def test_token_following_tiny_and_merge(tmp_path, load_benchmark):
     bench = load_benchmark("token_following")

@@ -122,6 +122,7 @@ def test_same_seed_same_tokens():
     assert not torch.equal(tokens(3), tokens(4))
 
 
+@pytest.mark.slow
 def test_specs_with_transform_outside_and_inside_parallel_env():
     make = functools.partial(LiberoLikeEnv, "spatial", num_envs=2, max_steps=8,
                              group_repeats=2, instruction_key=None)
