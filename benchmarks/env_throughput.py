@@ -87,7 +87,8 @@ def main(argv=None) -> dict:
     rows = {}
     rows["raw mj_step loop"] = raw_loop(args.seconds)
     # "strings": the default env, which also emits the language_instruction strings;
-    # "ids": instruction_key=None, the instruction left to the task id (docs/FINDINGS.md)
+    # "ids": instruction_key=None, the instruction left to the task id (docs/GUIDE.md,
+    # "Design notes")
     configs = {"strings": {}, "ids": {"instruction_key": None}}
     for tag, kwargs in configs.items():
         for n in (1, 16, 64, 256):

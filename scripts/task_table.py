@@ -1,4 +1,4 @@
-"""Prints the Markdown tables (docs/FINDINGS.md) of task families and of every suite task.
+"""Prints the Markdown tables (docs/GUIDE.md) of task families and of every suite task.
 
     python scripts/task_table.py
 """

@@ -36,10 +36,12 @@ __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
            "benchmark_start"]
 
 #: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
-#: modes, and K=6 splits each in two, which costs skill (token_following k3_check)
+#: modes, and K=6 splits each in two, which costs skill (docs/FINDINGS.md, "K=3: one
+#: token per mode")
 RECIPE_K = 3
 #: SFT steps of the recipe's warm-up, token policy and baseline alike: at 12,000 steps
-#: tokens are followed >= 0.79 on every suite (results/token_following/k3_12k_check.md)
+#: tokens are followed >= 0.79 on every suite (docs/FINDINGS.md, "K=3 with a 12,000-step
+#: warm-up")
 RECIPE_WARMUP_STEPS = 12000
 
 #: The GRPO settings of the grids recorded before "RL that climbs" (#31), frozen so that
@@ -361,7 +363,7 @@ def prepare_rl(
         tasks (list of int, optional): task ids (default: every task of the suite).
         demos_per_task (int): expert demos per task. Defaults to ``50``.
         K (int): tokens per task. Defaults to :data:`RECIPE_K` (``3``: one token per
-            behaviour mode of this suite, results/token_following/k3_12k_check.md).
+            behaviour mode of this suite: docs/FINDINGS.md, "K=3: one token per mode").
         warmup_steps (int): SFT steps per policy. Defaults to
             :data:`RECIPE_WARMUP_STEPS` (``12000``: converged; 3,000 and 6,000 left
             tokens less followed and the baseline weaker).

@@ -82,8 +82,8 @@ silhouette to compare: it gets ``k = min(2, n_distinct)`` tokens and a
 :class:`~.book.TokenWarning`. Every K-means and every reference cloud is seeded from
 ``(seed, task)``: same seed, same demos, same choice.
 
-Measured on the embedded suite (``benchmarks/auto_tokens.py``,
-``results/auto_tokens.md``).
+Measured on the embedded suite (``benchmarks/auto_tokens.py``; docs/FINDINGS.md, "Tokens that
+fit a new task (#20)").
 """
 
 from __future__ import annotations

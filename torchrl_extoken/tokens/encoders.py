@@ -164,7 +164,7 @@ class StatePathEncoder(_NormalizedEncoder):
     them evenly spaced in time (the encoder's behaviour before the option existed): the
     timing of grasps, releases and pauses is part of the descriptor, and two demos of
     one route driven at different speeds differ. The default was chosen by
-    ``benchmarks/encoder_nmi.py`` (``results/encoder_nmi/encoder_nmi.md``): NMI against
+    ``benchmarks/encoder_nmi.py`` (docs/FINDINGS.md, "Where every figure comes from"): NMI against
     the experts' modes is higher with arc length on every suite at K=6 (equal at K=3),
     and stays there when the demos are re-timed, where time resampling loses up to 0.3.
 

@@ -193,7 +193,7 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
     if kind == "parallel":
         planned = _planned(config)
         # a planned step is applied in the workers; a draw at reset stays on the outer env,
-        # in this process, where the selector lives (docs/FINDINGS.md)
+        # in this process, where the selector lives (docs/GUIDE.md, "GRPO: `train_grpo`")
         fns = grpo_env_factories(config, actor, tokens=planned, plan=plan)
         # use_buffers=False: TorchRL's shared-buffer mode spin-polls, which costs a core
         env = ParallelEnv(len(fns), fns, use_buffers=False)

@@ -203,7 +203,7 @@ def lr_at(step: int, steps: int, lr: float, schedule: str = "constant",
 
     ``"cosine"`` decays from ``lr`` at step 0 towards zero at ``steps`` along a half
     cosine. On this suite's warm-up it did worse than a constant rate (6,000 steps on
-    object: ``results/token_following/k3_object_recipe_6k_cosine.md``): the warm-up is
+    object: docs/FINDINGS.md, "K=3 with a 12,000-step warm-up"): the warm-up is
     still far from converged there, so it is not the default.
 
     Args:
