@@ -119,7 +119,7 @@ def load_demos(path: str | os.PathLike) -> DemoDataset:
 
     Example:
         >>> import tempfile
-        >>> ds = generate_demos("goal", demos_per_task=1, progress=False,
+        >>> ds = generate_demos("goal", demos_per_task=1, tasks=[0], progress=False,
         ...                     path=tempfile.mkdtemp() + "/goal")
         >>> load_demos(ds.path).meta["suite"]
         'goal'
@@ -211,7 +211,7 @@ def generate_demos(
         The :class:`DemoDataset`.
 
     Example:
-        >>> ds = generate_demos("object", demos_per_task=3, progress=False)
+        >>> ds = generate_demos("object", demos_per_task=3, tasks=[0], progress=False)
         >>> bool(ds.td["success"].all())
         True
         >>> ds = generate_demos("spatial", demos_per_task=4, tasks=[0], modes="all", progress=False)
@@ -316,7 +316,7 @@ def format_success_table(ds: DemoDataset) -> str:
     """Expert success per task and mode of a dataset, as a Markdown table.
 
     Example:
-        >>> print(format_success_table(generate_demos("spatial", 2, progress=False)))  # doctest: +ELLIPSIS
+        >>> print(format_success_table(generate_demos("spatial", 2, tasks=[0], progress=False)))  # doctest: +ELLIPSIS
         | task | ...
     """
     rows = ["| task | mode | demos | success | mean length |", "|---|---|---|---|---|"]
