@@ -166,6 +166,7 @@ TINY = dict(suite="spatial", tasks=[0], demos_per_task=6, K=2, warmup_steps=5,
             coverage_init_states=2, coverage_seeds=2)
 
 
+@pytest.mark.slow
 def test_diversity_benchmark_end_to_end_tiny(tmp_path):
     bench = _load("diversity")
     methods = ["extoken", "2B", "diverse_B"]

@@ -8,6 +8,8 @@ from torchrl_extoken.envs.experts import ScriptedExpert, rollout_experts
 from torchrl_extoken.tokens.paths import resample, to_task_frame
 
 PER_MODE = 4
+#: each test simulates a whole suite: spatial in the fast lane, every suite in the full run
+SUITE_PARAMS = [s if s == "spatial" else pytest.param(s, marks=pytest.mark.slow) for s in SUITES]
 
 
 def _pairs(suite, task_id, feasible=True, per_mode=PER_MODE, split="train"):
@@ -22,7 +24,7 @@ def _pairs(suite, task_id, feasible=True, per_mode=PER_MODE, split="train"):
     return np.array(inits), np.array(modes)
 
 
-@pytest.mark.parametrize("suite", SUITES)
+@pytest.mark.parametrize("suite", SUITE_PARAMS)
 def test_expert_succeeds_on_every_feasible_mode(suite):
     for task_id, task in enumerate(get_suite(suite).tasks):
         for split in ("train", "eval"):
@@ -34,7 +36,7 @@ def test_expert_succeeds_on_every_feasible_mode(suite):
             assert rate >= 0.95, f"{suite}/{task.name} [{split}]: expert success {rate:.2f}"
 
 
-@pytest.mark.parametrize("suite", SUITES)
+@pytest.mark.parametrize("suite", SUITE_PARAMS)
 def test_infeasible_modes_fail(suite):
     """The layout decides which modes work: that is what the selector has to learn."""
     for task_id, task in enumerate(get_suite(suite).tasks):
@@ -52,7 +54,7 @@ def _task_frame_paths(ds, points=32):
     return to_task_frame(paths, td["frame_origin"], td["frame_yaw"]).numpy()
 
 
-@pytest.mark.parametrize("suite", SUITES)
+@pytest.mark.parametrize("suite", SUITE_PARAMS)
 def test_modes_really_differ(suite):
     ds = generate_demos(suite, demos_per_task=15, seed=0, progress=False)
     paths = _task_frame_paths(ds).reshape(len(ds), -1)

@@ -141,6 +141,7 @@ def _metrics(history):
             for row in history]
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly_and_same_seed_same_metrics(tmp_path):
     base = dict(collector="single", rollouts_per_step=8, group_size=G, tasks=[0],
                 eval_init_states=1,

@@ -74,6 +74,7 @@ def test_learned_std_moves_and_stays_in_bounds():
     assert bool(((std > 0.01) & (std < 0.2)).all())
 
 
+@pytest.mark.slow
 def test_learned_std_resumes_exactly(tmp_path):
     base = _small(noise_std_bounds=(0.01, 0.2), lr=3e-2, checkpoint_every=1)
     actor = _actor().with_learned_noise(0.1, (0.01, 0.2))
@@ -150,6 +151,7 @@ def test_skip_solved_off_keeps_the_draws_of_before():
     assert torch.equal(a.init, b.init) and torch.equal(a.task, b.task)
 
 
+@pytest.mark.slow
 def test_skip_solved_runs_in_the_trainer_and_resumes_exactly(tmp_path):
     base = _small(skip_solved=3, checkpoint_every=1, train_init_states=2)
     full = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "a"), **base), _actor())
@@ -260,6 +262,7 @@ def test_the_learned_std_can_have_its_own_learning_rate():
         GRPOConfig(noise_std_lr=1e-3).validate()
 
 
+@pytest.mark.slow
 def test_gae_advantage_learns_a_value_keeps_every_group_and_resumes_exactly(tmp_path):
     base = _small(advantage="gae", checkpoint_every=1, lr=1e-3)
     full = train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "a"), **base), _actor())

@@ -65,6 +65,7 @@ def _run(start, out=None, **kw):
 
 
 # ---------------------------------------------------------------- the value
+@pytest.mark.slow
 def test_the_value_fits_a_known_success_to_go():
     # success-to-go 0.9 ** (steps to the end), the steps written into the state; task 1
     # always fails, so its value is 0 whatever the state says
@@ -219,6 +220,7 @@ def test_the_dataset_saves_atomically_and_reloads_equal(tmp_path, start):
         RecapDataset(10).add(rows)
 
 
+@pytest.mark.slow
 def test_the_dataset_survives_a_cut_between_iterations(start, tmp_path):
     first, _ = _run(start, tmp_path, steps=1)
     saved = first.dataset.data()
