@@ -21,6 +21,7 @@ from .context import (
     verdict_word,
 )
 
+#: the RECAP comparison, fixed before its cells ran (also in benchmarks/recap.py)
 RECAP_RULE = (
     "**The comparison's rule, fixed before the cells ran.** Primary: final success of "
     "`recap_tokens` and of `recap` against `grpo` after the same number of collected "

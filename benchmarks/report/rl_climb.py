@@ -14,6 +14,7 @@ from torchrl_extoken.recipes import RECIPE_GRPO_V1
 
 from .context import NA, PRIMARY_SEEDS, Context, fmt, group_cells, md_table, rate
 
+#: the rule of benchmarks/rl_climb.py, fixed before its confirmation cells ran
 CLIMB_RULE = (
     "**The rule, fixed before the confirmation cells ran** (benchmarks/rl_climb.py): the "
     "screen runs each lever for 20 steps x 512 on seed 0 beside `v1` (`RECIPE_GRPO_V1`); "

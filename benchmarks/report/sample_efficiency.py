@@ -32,6 +32,7 @@ from .context import (
     verdict_word,
 )
 
+#: the medium grid's verdict, fixed before its cells ran (also in
 #: benchmarks/sample_efficiency.py's docstring); rendered whatever the records say
 PRE_REGISTERED = [
     "**The verdict's rule, fixed before the medium grid ran.** Primary: final success of "
