@@ -110,7 +110,7 @@ def load_demos(path: str | os.PathLike) -> DemoDataset:
     Example:
         >>> import tempfile
         >>> from torchrl_extoken.envs import generate_demos
-        >>> ds = generate_demos("goal", demos_per_task=1, progress=False,
+        >>> ds = generate_demos("goal", demos_per_task=1, tasks=[0], progress=False,
         ...                     path=tempfile.mkdtemp() + "/goal")
         >>> load_demos(ds.path).meta["suite"]
         'goal'

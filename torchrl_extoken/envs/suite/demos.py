@@ -102,7 +102,7 @@ def generate_demos(
         The :class:`DemoDataset`.
 
     Example:
-        >>> ds = generate_demos("object", demos_per_task=3, progress=False)
+        >>> ds = generate_demos("object", demos_per_task=3, tasks=[0], progress=False)
         >>> bool(ds.td["success"].all())
         True
         >>> ds = generate_demos("spatial", demos_per_task=4, tasks=[0], modes="all", progress=False)
@@ -207,7 +207,7 @@ def format_success_table(ds: DemoDataset) -> str:
     """Expert success per task and mode of a dataset, as a Markdown table.
 
     Example:
-        >>> print(format_success_table(generate_demos("spatial", 2, progress=False)))  # doctest: +ELLIPSIS
+        >>> print(format_success_table(generate_demos("spatial", 2, tasks=[0], progress=False)))  # doctest: +ELLIPSIS
         | task | ...
     """
     rows = ["| task | mode | demos | success | mean length |", "|---|---|---|---|---|"]
