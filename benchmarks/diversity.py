@@ -73,6 +73,7 @@ from torchrl_extoken.analysis import (
 from torchrl_extoken.envs import load_demos
 from torchrl_extoken.evaluation import evaluate
 from torchrl_extoken.recipes import (
+    MODES,
     RECIPE_K,
     RECIPE_WARMUP_STEPS,
     Grid,
@@ -86,7 +87,7 @@ from torchrl_extoken.recipes import (
     run_cells,
 )
 from torchrl_extoken.tokens import TokenBook, cluster_modes
-from torchrl_extoken.training import MODES, GRPOConfig, train_grpo
+from torchrl_extoken.training import GRPOConfig, train_grpo
 from torchrl_extoken.training.rollout_filter import DiverseRolloutFilter, book_encoder
 from torchrl_extoken.utils import atomic_write_json
 

@@ -48,13 +48,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_extoken.modules import ExTokenActor, TokenSelector
 from torchrl_extoken.objectives.grpo import make_grpo_buffer, make_grpo_loss
 from torchrl_extoken.training import SelectorTrainer, StepPlanner, token_records
-from torchrl_extoken.training.grpo import (
-    GRPOConfig,
-    grpo_update,
-    make_grpo_collector,
-    make_grpo_env,
-    trajectory_summary,
-)
+from torchrl_extoken.training.grpo import GRPOConfig, grpo_update
+from torchrl_extoken.training.grpo_collection import make_grpo_collector, trajectory_summary
+from torchrl_extoken.training.grpo_envs import make_grpo_env
 from torchrl_extoken.transforms import ResetPlan
 from torchrl_extoken.utils import atomic_write, atomic_write_json
 

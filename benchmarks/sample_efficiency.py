@@ -65,6 +65,7 @@ from pathlib import Path
 import torch
 
 from torchrl_extoken.recipes import (
+    MODE_SETTINGS,
     RECIPE_GRPO,
     RECIPE_START,
     Grid,
@@ -74,7 +75,7 @@ from torchrl_extoken.recipes import (
     run_cells,
     run_mode,
 )
-from torchrl_extoken.training import MODE_SETTINGS, GRPOConfig, evaluate_run
+from torchrl_extoken.training import GRPOConfig, evaluate_run
 
 BENCHMARK = "sample_efficiency"
 METHODS = ["grpo", "uniform", "extoken"]

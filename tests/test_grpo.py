@@ -351,7 +351,7 @@ def test_extoken_mode_bad_input():
 def test_multisync_batches_are_reproducible_in_the_trainers_order():
     # the trainer builds its iterator once, then reseeds before every step; the workers'
     # trajectories then arrive in a varying order, which canonical_order fixes
-    from torchrl_extoken.training.grpo_collection import _seed_step, canonical_order
+    from torchrl_extoken.training.grpo_collection import canonical_order, seed_step
 
     def collect():
         cfg = GRPOConfig(rollouts_per_step=16, group_size=G, tasks=[0, 1],
@@ -360,7 +360,7 @@ def test_multisync_batches_are_reproducible_in_the_trainers_order():
         try:
             iterator, batches = iter(collector), []
             for step in range(2):
-                _seed_step(collector, cfg, step)
+                seed_step(collector, cfg, step)
                 with set_exploration_type(ExplorationType.RANDOM):
                     batches.append(canonical_order(next(iterator).reshape(-1)))
         finally:

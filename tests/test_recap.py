@@ -315,9 +315,9 @@ def test_multisync_workers_act_at_i1_with_the_weights_of_the_last_sft(start):
     # worker's copy; a stale copy, or one reading no indicator, would log other log-probs
     config = _config(tokens=None, collector="multisync", num_workers=2, rollouts_per_step=16)
     actor = start.warmup.policies["baseline"].with_advantage_input()
-    from torchrl_extoken.training.grpo import _configure_actor, collect_step
+    from torchrl_extoken.training.run_common import collect_step, configure_actor
 
-    _configure_actor(actor, config)
+    configure_actor(actor, config)
     actor.set_advantage(1)
     collector, _ = make_grpo_collector(config, actor)
     try:

@@ -240,7 +240,7 @@ def test_grpo_config_token_mask_reaches_the_planner_and_the_training_env():
     """``GRPOConfig.token_mask`` is what ``train_grpo`` hands its planner and its envs."""
     from torchrl_extoken.modules import ExTokenActor
     from torchrl_extoken.training import train_grpo
-    from torchrl_extoken.training.grpo_collection import make_grpo_env
+    from torchrl_extoken.training.grpo_envs import make_grpo_env
 
     mask = [[True, False, False]] + [[True, True, True]] * 9  # spatial: task 0 has token 0
     cfg = GRPOConfig(rollouts_per_step=32, group_size=4, tasks=[0, 1], tokens="uniform",

@@ -4,6 +4,8 @@
   :func:`make_actor`, :func:`make_env`, :func:`make_warmup`, :func:`argmax_mode_tokens`;
 * :mod:`~torchrl_extoken.recipes.rl`: :func:`make_selector` (the token selector's
   warm-up) and :func:`run_mode` (one GRPO run per trainer mode, on copies);
+* :mod:`~torchrl_extoken.recipes.presets`: the recipe's settings (:data:`RECIPE_GRPO`,
+  :data:`RECIPE_SELECTOR`, the modes' :data:`MODE_SETTINGS`, ...);
 * :mod:`~torchrl_extoken.recipes.reporting`: :func:`versions`,
   :func:`source_fingerprint`, :func:`command_line`, :func:`write_results`;
 * :mod:`~torchrl_extoken.recipes.cells`: benchmark grids run cell by cell, one JSON
@@ -33,15 +35,19 @@ from .factories import (
     make_env,
     make_warmup,
 )
-from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
-from .rl import (
+from .presets import (
+    FEW_SHOT_START,
+    MODE_SETTINGS,
+    MODES,
     RECIPE_GRPO,
     RECIPE_GRPO_V1,
-    FEW_SHOT_START,
     RECIPE_K,
     RECIPE_SELECTOR,
     RECIPE_START,
     RECIPE_WARMUP_STEPS,
+)
+from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
+from .rl import (
     RLStart,
     benchmark_start,
     make_selector,
@@ -52,39 +58,17 @@ from .rl import (
 )
 
 __all__ = [
-    "make_demos",
-    "make_book",
-    "make_actor",
-    "make_env",
-    "make_warmup",
-    "WarmupRun",
-    "argmax_mode_tokens",
-    "make_selector",
-    "mode_policy",
-    "run_mode",
-    "prepare_rl",
-    "RLStart",
-    "RECIPE_GRPO",
-    "RECIPE_GRPO_V1",
-    "FEW_SHOT_START",
-    "RECIPE_K",
-    "RECIPE_SELECTOR",
-    "RECIPE_START",
-    "benchmark_start",
-    "RECIPE_WARMUP_STEPS",
+    # factories
+    "make_demos", "make_book", "make_actor", "make_env", "make_warmup", "WarmupRun",
+    "argmax_mode_tokens", "WORKER_GROUP_OFFSET",
+    # RL starts and runs
+    "make_selector", "mode_policy", "run_mode", "prepare_rl", "RLStart", "benchmark_start",
     "start_path",
-    "WORKER_GROUP_OFFSET",
-    "versions",
-    "source_fingerprint",
-    "command_line",
-    "to_jsonable",
-    "write_results",
-    "Grid",
-    "Cell",
-    "run_cells",
-    "load_cells",
-    "add_cell_arguments",
-    "parse_shard",
-    "default_out",
-    "SCALES",
+    # presets
+    "MODES", "MODE_SETTINGS", "RECIPE_GRPO", "RECIPE_GRPO_V1", "RECIPE_SELECTOR", "RECIPE_K",
+    "RECIPE_WARMUP_STEPS", "RECIPE_START", "FEW_SHOT_START",
+    # reporting and benchmark cells
+    "versions", "source_fingerprint", "command_line", "to_jsonable", "write_results",
+    "Grid", "Cell", "run_cells", "load_cells", "add_cell_arguments", "parse_shard",
+    "default_out", "SCALES",
 ]

@@ -1,6 +1,6 @@
 """RL recipes: the token selector's warm-up and one GRPO run per trainer mode.
 
-The three modes of :data:`~torchrl_extoken.training.MODES` share one code path,
+The three modes of :data:`~torchrl_extoken.recipes.presets.MODES` share one code path,
 :func:`~torchrl_extoken.training.train_grpo`; they differ only in the policy they start
 from and in where each group's token comes from:
 
@@ -24,67 +24,22 @@ import torch
 from ..envs.spec import GRPOEnvSpec, env_spec
 from ..modules import TokenSelector
 from ..tokens import TokenBook
-from ..training import MODES, GRPOConfig, GRPOResult, train_grpo
-from ..training.grpo import MODE_SETTINGS
+from ..training import GRPOConfig, GRPOResult, train_grpo
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..utils import atomic_write_json
 from ..validation import check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
+from .presets import (
+    FEW_SHOT_START,
+    MODE_SETTINGS,
+    MODES,
+    RECIPE_K,
+    RECIPE_START,
+    RECIPE_WARMUP_STEPS,
+)
 
-__all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart",
-           "RECIPE_GRPO", "RECIPE_GRPO_V1", "RECIPE_SELECTOR", "FEW_SHOT_START", "RECIPE_K", "RECIPE_WARMUP_STEPS", "RECIPE_START", "start_path",
+__all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart", "start_path",
            "benchmark_start"]
-
-#: tokens per task of the recipe: every task of the embedded suite has 3 behaviour
-#: modes, and K=6 splits each in two, which costs skill (token_following k3_check)
-RECIPE_K = 3
-#: SFT steps of the recipe's warm-up, token policy and baseline alike: at 12,000 steps
-#: tokens are followed >= 0.79 on every suite (results/token_following/k3_12k_check.md)
-RECIPE_WARMUP_STEPS = 12000
-
-#: The GRPO settings of the grids recorded before "RL that climbs" (#31), frozen so that
-#: their cells still resume (sample_efficiency, recap, k_ablation, selector_learning):
-#: G = 8, Gaussian rollouts of std 0.1 around the expected bin value at lr 3e-5, 4 epochs
-#: of 256-decision minibatches, greedy evaluation with the expected value, one token per
-#: group, and the selector updated every 5 steps.
-RECIPE_GRPO_V1 = dict(group_size=8, sampling="gaussian", noise_std=0.1, lr=3e-5, epochs=4,
-                      minibatch_size=256, eval_decoding="mean", token_assignment="per_group",
-                      selector_every=5)
-
-#: The GRPO settings the recipe's benchmarks share (every mode alike). Pass as
-#: ``GRPOConfig(**RECIPE_GRPO, ...)``. benchmarks/rl_climb.py decides, by the rule written
-#: in its docstring, whether a lever replaces these; until then they are RECIPE_GRPO_V1.
-RECIPE_GRPO = dict(RECIPE_GRPO_V1)
-
-#: The token selector's training in the recipe, on top of RECIPE_GRPO (which keeps the
-#: paper's one token per group, for the grids recorded with it): one token per *rollout*,
-#: so a group's G rollouts compare tokens at the same initial state, the same-state
-#: (leave-one-out) baseline, sampling at temperature 1, an entropy bonus of 0.05 in the
-#: REINFORCE loss, and 5 Adam steps at lr 3e-4 per update (every 5 RL steps). GRPOConfig's
-#: defaults are the paper's: one token per group, the per-task baseline, T=2, no bonus, one
-#: step at 3e-3. Chosen by benchmarks/selector_learning.py (variant
-#: ``rollout_state_t1_ep5_entropy``; benchmarks/RESULTS.md, "Selector learning"): of the
-#: variants measured with 5 seeds it closes the most of the gap to the best token per
-#: layout, and no seed ends below its start. Pass as
-#: ``GRPOConfig(**{**RECIPE_GRPO, **RECIPE_SELECTOR}, ...)``. The grids recorded before it
-#: (sample_efficiency, recap, k_ablation) ran the paper's schedule.
-RECIPE_SELECTOR = dict(token_assignment="per_rollout", selector_baseline="state",
-                       selector_temperature=1.0, selector_entropy_coef=0.05, selector_lr=3e-4,
-                       selector_epochs=5)
-
-
-#: a benchmark scale's start settings that make it the recipe's own RL start (every task,
-#: 50 demos per task, K=3, the converged warm-up): those scales share one cache per seed
-RECIPE_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=RECIPE_WARMUP_STEPS)
-
-#: The paper's few-shot RL start (ExToken's warm-up): K=3 tokens per task, the SFT on 2
-#: demos per cluster only (6 per task, ``demos_used="subset"``: the demos closest to each
-#: centroid), 2,000 SFT steps at lr 3e-4, expected-value decoding at evaluation (the
-#: recipe's). Both policies (token-conditioned and baseline) train on the same 6 demos.
-#: A benchmark scale with these settings starts from ``start_path(suite, seed, "fewshot")``.
-FEW_SHOT_START = dict(tasks=None, demos_per_task=50, K=RECIPE_K, warmup_steps=2000,
-                      demos_used="subset", per_cluster=2)
-
 
 def benchmark_start(settings: dict, seed: int, cache, *, progress=True,
                     token_policy: bool = True) -> RLStart:

@@ -20,8 +20,8 @@ from ..evaluation import (
     token_distinctness,
     uniform_tokens,
 )
-from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, evaluate_run, train_grpo
-from .grpo_config import config_record
+from .grpo import train_grpo
+from .grpo_config import GRPOConfig, GRPOResult, config_record
 from .recap import (
     RecapConfig,
     RecapResult,
@@ -32,6 +32,7 @@ from .recap import (
     train_recap,
 )
 from .recap_data import RecapDataset, demo_rows, rollout_rows, success_to_go
+from .run_common import evaluate_run
 from .selector import SelectorTrainer, token_records
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .step_plan import StepDraw, StepPlanner
@@ -54,8 +55,6 @@ __all__ = [
     "rollout_rows",
     "success_to_go",
     "evaluate_run",
-    "MODES",
-    "MODE_SETTINGS",
     "StepPlanner",
     "StepDraw",
     "WarmupResult",

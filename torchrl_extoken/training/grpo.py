@@ -51,252 +51,45 @@ draws its own token.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from ..checkpoint import load_checkpoint, save_checkpoint
-from ..evaluation.rollout import evaluate, evaluate_tokens
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
 from ..progress import progress_bar
-from ..transforms import ResetPlan
 from ..utils import atomic_write_json
-from .grpo_collection import (
-    ENV_STEPS_KEY,
-    GRPOEnvFactory,
-    GRPOTrainingEnv,
-    _interface,
-    _max_decisions,
-    _planned,
-    _seed_step,
-    canonical_order,
-    grpo_env_factories,
-    make_grpo_collector,
-    make_grpo_env,
-    trajectory_summary,
-)
-from .grpo_config import COLLECTORS, GRPOConfig, GRPOResult, config_record
+from .grpo_collection import make_grpo_collector, trajectory_summary
+from .grpo_config import GRPOConfig, GRPOResult
+from .grpo_envs import as_policy_interface, max_decisions
 from .rollout_filter import RandomRolloutFilter
-from .selector import SelectorTrainer, token_records
-from .step_plan import StepPlanner
+from .run_common import (
+    close_collection,
+    collect_step,
+    configure_actor,
+    evaluate_run,
+    evaluation_due,
+    first_evaluation,
+    load_run_checkpoint,
+    log_row,
+    make_logger,
+    make_planner,
+    make_selector_trainer,
+    make_watchdog,
+    save_run_checkpoint,
+    selector_step,
+)
 from .value_baseline import GAEBaseline, make_decision_buffer
-from .watchdog import WorkerWatchdog
 
-__all__ = ["GRPOConfig", "GRPOResult", "train_grpo", "make_grpo_env", "make_grpo_collector",
-           "GRPOTrainingEnv", "grpo_env_factories", "GRPOEnvFactory", "trajectory_summary",
-           "grpo_update", "make_policy_optimizer", "COLLECTORS", "ENV_STEPS_KEY", "MODES", "MODE_SETTINGS",
-           "evaluate_run", "collect_step"]
-
-#: the trainer's modes and the ``GRPOConfig.tokens`` each one sets
-MODES = {"grpo": None, "uniform": "uniform", "extoken": "selector", "selector_only": "selector"}
-#: every ``GRPOConfig`` field each mode sets (``selector_only``: ExToken's tokens with
-#: GRPO's policy update switched off, so only the selector learns)
-MODE_SETTINGS = {"grpo": {"tokens": None, "update_policy": True},
-                 "uniform": {"tokens": "uniform", "update_policy": True},
-                 "extoken": {"tokens": "selector", "update_policy": True},
-                 "selector_only": {"tokens": "selector", "update_policy": False}}
-
-
-def _make_logger(config: GRPOConfig, exp_name: str = "grpo"):
-    if config.out is None:
-        return None
-    from torchrl.record.loggers import CSVLogger, TensorboardLogger
-
-    cls = CSVLogger if config.logger == "csv" else TensorboardLogger
-    return cls(exp_name=exp_name, log_dir=str(Path(config.out) / "logs"))
-
-
-def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
-                 n_init_states: int | None = None, episodes: bool = False,
-                 oracle: bool | None = None) -> dict:
-    """The evaluation :func:`train_grpo` runs: greedy, on the eval init states, per mode.
-
-    The policy decodes with ``config.eval_decoding``; the token comes from the mode
-    (``config.tokens``): none, a uniform draw per episode, or the selector's argmax.
-    With ``oracle`` (default ``config.eval_oracle``) every fixed token is evaluated too,
-    on the same init states, and the row gains ``"token_success"`` (per token),
-    ``"oracle"`` (best-of-K per init state: an upper bound, chosen after the outcome)
-    and, with the selector, ``"selector_regret"`` (``oracle - success``).
-
-    Args:
-        actor: the policy (an :class:`~torchrl_extoken.modules.ExTokenActor` or HF policy).
-        config (GRPOConfig): the run's settings (suite, tasks, tokens, seed, decoding).
-
-    Keyword Args:
-        selector (TokenSelector, optional): required with ``config.tokens="selector"``.
-        step (int): the RL step the row is labelled with. Defaults to ``0``.
-        n_init_states (int, optional): eval init states per task (default
-            ``config.eval_init_states``; the first ones of the eval split, so a periodic
-            eval's states are a subset of a larger final one's).
-        episodes (bool): also return each episode's success and token
-            (``"episodes"``, ``[n_tasks, n_init]`` lists) for paired comparisons.
-        oracle (bool, optional): sweep every token as above.
-
-    Returns:
-        a dict: ``step``, ``success``, ``per_task``, ``tokens`` (with the selector),
-        and what the options add.
-
-    Example:
-        >>> row = evaluate_run(actor, config, n_init_states=50, episodes=True)  # doctest: +SKIP
-        >>> len(row["episodes"]["success"][0])  # doctest: +SKIP
-        50
-    """
-    n = config.eval_init_states if n_init_states is None else int(n_init_states)
-    oracle = config.eval_oracle if oracle is None else bool(oracle)
-    if oracle and config.tokens is None:
-        raise ValueError("oracle=True sweeps the exploration tokens: it needs a token-"
-                         "conditioned run (config.tokens 'uniform' or 'selector'), got None.")
-    previous = actor.decoding
-    actor.set_distribution(decoding=config.eval_decoding)
-    try:
-        res = _run_eval(actor, config, n, selector)
-        sweep = None
-        if oracle:
-            sweep = evaluate_tokens(actor, config.suite, split="eval", n_init_states=n,
-                                    tasks=config.tasks, seed=config.seed, deterministic=True,
-                                    progress=False, token_mask=_mask(config))
-    finally:
-        actor.set_distribution(decoding=previous)
-    row = {"step": step, "success": res.mean, "per_task": res.per_task()}
-    if config.tokens == "selector":
-        # the selector's argmax token per eval episode: what it learned to choose
-        row["tokens"] = res.tokens.tolist()
-    if episodes:
-        row["episodes"] = {"success": res.success.int().tolist(), "tokens": res.tokens.tolist()}
-        if sweep is not None:
-            row["episodes"]["token_success"] = sweep.success.int().tolist()  # [K, tasks, init]
-    if sweep is not None:
-        row["token_success"] = sweep.success.float().mean((1, 2)).tolist()
-        row["oracle"] = sweep.oracle().mean
-        if config.tokens == "selector":
-            row["selector_regret"] = row["oracle"] - row["success"]
-    return row
-
-
-def _mask(config: GRPOConfig):
-    return None if config.token_mask is None else torch.tensor(config.token_mask)
-
-
-def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
-    tokens = selector if config.tokens == "selector" else config.tokens
-    # the uniform draw picks among each task's own tokens; a selector masks its own logits
-    mask = _mask(config) if config.tokens == "uniform" else None
-    return evaluate(actor, config.suite, tokens=tokens, split="eval",
-                    n_init_states=n_init_states, tasks=config.tasks,
-                    seed=config.seed, deterministic=True, progress=False, token_mask=mask)
-
-
-def _checkpoint(path: Path, actor, optim, step, history, evals, wall, config,
-                selector_trainer=None, planner=None, baseline=None):
-    extra = {"history": history, "evals": evals, "wall": wall,
-             "config": config_record(config)}
-    if baseline is not None:
-        extra["value_baseline"] = baseline.state_dict()
-    if selector_trainer is not None:
-        extra["selector_trainer"] = selector_trainer.state_dict()
-    if planner is not None:
-        extra["planner"] = planner.state_dict()
-    save_checkpoint(path, step=step, modules={"policy": actor}, optimizers={"optimizer": optim},
-                    extra=extra)
-
-
-def _load_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None,
-                     baseline=None):
-    ckpt = load_checkpoint(path, restore_rng=False)
-    if baseline is not None:
-        baseline.load_state_dict(ckpt.extra["value_baseline"])
-    check_same_run(path, ckpt.extra.get("config", {}), config)
-    ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
-    for group in optim.param_groups:
-        # checkpoints written before the optimiser's groups recorded their base rate
-        group.setdefault("base_lr", config.lr)
-    if selector_trainer is not None:
-        selector_trainer.load_state_dict(ckpt.extra["selector_trainer"])
-    return (ckpt.step, ckpt.extra["history"], ckpt.extra["evals"], ckpt.extra["wall"],
-            ckpt.extra.get("planner"))
-
-
-def check_same_run(path, saved: dict, config: GRPOConfig) -> None:
-    """Refuses to resume from a checkpoint whose run had other settings.
-
-    Only a run's length and bookkeeping (``steps``, ``out``, ``resume``, ``progress``,
-    ``checkpoint_every``, ``logger``) may change; a field added after the checkpoint
-    was written ran at its default value then.
-
-    Args:
-        path: the checkpoint (for the message).
-        saved (dict): the :func:`config_record` the checkpoint holds.
-        config (GRPOConfig): this run's config (or a subclass's, e.g. ``RecapConfig``).
-
-    Example:
-        >>> check_same_run("ckpt.pt", config_record(GRPOConfig(seed=1)), GRPOConfig(seed=2))
-        Traceback (most recent call last):
-        ...
-        ValueError: 'ckpt.pt' was saved by a run with other settings (['seed']); resume with the same config, or use another out directory.
-    """
-    free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger"}
-    now = config_record(config)
-    defaults = config_record(type(config)())
-    changed = sorted(k for k in now if k not in free and saved.get(k, defaults[k]) != now[k])
-    if changed:
-        raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "
-                         "resume with the same config, or use another out directory.")
-
-
-def _make_selector_trainer(config: GRPOConfig, actor, selector):
-    if config.tokens != "selector":
-        if selector is not None:
-            raise ValueError(f"A selector was given but tokens={config.tokens!r}: set "
-                             "tokens='selector' (mode extoken) to train it.")
-        return None
-    if selector is None:
-        raise ValueError("tokens='selector' (mode extoken) needs selector= (a TokenSelector).")
-    selector.check_num_tokens(_interface(actor).num_tokens)
-    selector.set_temperature(config.selector_temperature)
-    selector.set_epsilon(config.selector_epsilon)
-    return SelectorTrainer(selector, update_every=config.selector_every, lr=config.selector_lr,
-                           epochs=config.selector_epochs,
-                           num_tasks=config.env.num_tasks,
-                           baseline_decay=config.selector_baseline_decay,
-                           entropy_coef=config.selector_entropy_coef,
-                           baseline=config.selector_baseline,
-                           num_tokens=_interface(actor).num_tokens)
-
-
-def _make_planner(config: GRPOConfig, actor, selector):
-    """The step planner and its shared reset plan (``token_draw="planned"`` with tokens)."""
-    if not _planned(config):
-        return None, None
-    iface = _interface(actor)
-    instruction_key = None
-    if selector is not None:
-        key = selector.net.tensor_keys.instruction
-        instruction_key = key if key in selector.in_keys else None
-    planner = StepPlanner(config, num_tokens=iface.num_tokens, selector=selector,
-                          instruction_key=instruction_key, token_mask=config.token_mask)
-    # shared memory: the multi-process collectors' workers read their rows of it
-    return planner, ResetPlan(config.rollouts_per_step, share=True)
-
+__all__ = ["train_grpo", "grpo_update", "make_policy_optimizer"]
 
 def _check_selector_only(config: GRPOConfig, actor) -> None:
-    if not config.update_policy and not _interface(actor).use_token:
+    if not config.update_policy and not as_policy_interface(actor).use_token:
         raise ValueError("selector_only (update_policy=False) trains the token selector on a "
                          "token-conditioned policy's rollouts, but this policy takes no token "
                          "(use_token=False): pass the token policy of the warm-up.")
-
-
-def _selector_step(trainer, batch, step: int, token_key) -> dict:
-    """Adds this step's (group, token, mean success) records; updates when due."""
-    keys = list(dict.fromkeys([*trainer.selector.in_keys, "task_id"]))
-    trainer.add_records(token_records(batch, in_keys=keys, token_key=token_key))
-    metrics = trainer.step(step)
-    return {} if metrics is None else {f"selector/{k}": v for k, v in metrics.items()
-                                       if k != "rl_step"}
 
 
 def _rollout_filter(config: GRPOConfig, rollout_filter):
@@ -319,15 +112,6 @@ def _rollout_filter(config: GRPOConfig, rollout_filter):
         raise ValueError(f"The rollout filter given is {name!r} but config.rollout_filter is "
                          f"{config.rollout_filter!r}: they must agree (the config is the record).")
     return rollout_filter
-
-
-def _collection_config(config: GRPOConfig) -> GRPOConfig:
-    # the collector sees groups of C candidates: same init states, C/G times the rollouts
-    if config.candidates_per_group is None:
-        return config
-    c = int(config.candidates_per_group)
-    return dataclasses.replace(config, group_size=c, rollouts_per_step=config.groups_per_step * c,
-                               candidates_per_group=None, rollout_filter=None)
 
 
 def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
@@ -381,9 +165,9 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     """
     config.validate()
     rollout_filter = _rollout_filter(config, rollout_filter)
-    _configure_actor(actor, config)
+    configure_actor(actor, config)
     _check_selector_only(config, actor)
-    selector_trainer = _make_selector_trainer(config, actor, selector)
+    selector_trainer = make_selector_trainer(config, actor, selector)
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = make_policy_optimizer(actor, config)
     kl_term = ReferenceKL(actor, reference=reference) if config.kl_coef > 0 else None
@@ -395,24 +179,19 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     baseline = _make_baseline(config, actor)
     start, planner_state = 0, None
     if ckpt is not None and config.resume and ckpt.exists():
-        start, history, evals, wall, planner_state = _load_checkpoint(
+        start, history, evals, wall, planner_state = load_run_checkpoint(
             ckpt, actor, optim, config, selector_trainer, baseline)
-    logger = _make_logger(config)
+    logger = make_logger(config)
     interactions = history[-1]["charts/interactions"] if history else 0
+    first_evaluation(actor, config, selector=selector, evals=evals, wall=wall, logger=logger)
 
-    if not evals:
-        t0 = time.perf_counter()
-        evals.append({**evaluate_run(actor, config, selector=selector, step=0), "interactions": 0})
-        wall["eval"] += time.perf_counter() - t0
-        _log(logger, {"eval/success": evals[-1]["success"]}, 0)
-
-    collection = _collection_config(config)
-    planner, plan = _make_planner(collection, actor, selector)
+    collection = config.collection_config()
+    planner, plan = make_planner(collection, actor, selector)
     if planner is not None and planner_state is not None:
         planner.load_state_dict(planner_state)
     collector, env = make_grpo_collector(collection, actor, selector=selector, plan=plan)
-    chunk, token_key = _interface(actor).chunk_size, _interface(actor).token_key
-    capacity = config.rollouts_per_step * _max_decisions(config, chunk)
+    iface = as_policy_interface(actor)
+    capacity = config.rollouts_per_step * max_decisions(config, iface.chunk_size)
     if baseline is None:
         rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
                               keep_return_bounds=config.keep_return_bounds)
@@ -420,11 +199,10 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
         rb = make_decision_buffer(capacity, minibatch_size=config.minibatch_size)
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
                        progress=config.progress, desc=f"GRPO {config.env.name}")
-    watchdog = WorkerWatchdog(
-        _worker_processes(collector, env), what=f"{config.resolved_collector} worker",
-        hint=("Rerun with the same config: it resumes from the last checkpoint in "
-              f"{str(out)!r} (every {config.checkpoint_every} steps)." if out is not None
-              else "Set out= to checkpoint, so that a rerun can resume."))
+    watchdog = make_watchdog(collector, env, config, hint=(
+        "Rerun with the same config: it resumes from the last checkpoint in "
+        f"{str(out)!r} (every {config.checkpoint_every} steps)." if out is not None
+        else "Set out= to checkpoint, so that a rerun can resume."))
     try:
         with watchdog:
             iterator = iter(collector)
@@ -448,14 +226,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 row["charts/env_decisions"] = int(batch.numel())
                 row["charts/interactions"] = int(interactions)
                 if rollout_filter is not None:
-                    # candidates cost interactions; only the kept ones enter the advantages
-                    batch = rollout_filter(batch, config.group_size)
-                    kept_summary = trajectory_summary(batch)
-                    _, per_group = kept_summary["group"].unique(return_counts=True)
-                    if (per_group != config.group_size).any():
-                        raise ValueError(f"The rollout filter must keep group_size={config.group_size} "
-                                         f"whole trajectories per group, kept {per_group.tolist()}.")
-                    row["train/success_kept"] = float(kept_summary["success"].mean())
+                    batch = _filter_candidates(rollout_filter, batch, config, row)
                 # ---- advantage (MCAdvantage, dynamic sampling) and update
                 t0 = time.perf_counter()
                 rb.empty()
@@ -472,40 +243,23 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 else:
                     row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
                     row["train/skipped"] = 0
-                    if config.adaptive_lr:
-                        # how far the whole step moved the policy: its last epoch's KL
-                        _adapt_lr(optim, config, row["losses/approx_kl_last_epoch"])
-                    if baseline is not None:
-                        gen = torch.Generator().manual_seed(
-                            int(np.random.SeedSequence([config.seed, step, 0x56414C]).generate_state(1)[0]))
-                        row.update(baseline.fit(batch, generator=gen))
-                    if getattr(actor, "learned_noise", False):
-                        row["train/noise_std"] = float(actor.net.noise_std_value().detach().mean())
+                    row.update(_after_update(actor, optim, config, row, baseline, batch, step))
                 if selector_trainer is not None:
-                    row.update(_selector_step(selector_trainer, batch, step, token_key))
+                    row.update(selector_step(selector_trainer, batch, step, iface.token_key))
                 row["time/update"] = time.perf_counter() - t0
-                # ---- evaluate
-                if (config.eval_every and (step + 1) % config.eval_every == 0) or \
-                        step + 1 == config.steps:
-                    t0 = time.perf_counter()
-                    evals.append({**evaluate_run(actor, config, selector=selector, step=step + 1),
-                                  "interactions": int(interactions)})
-                    row["time/eval"] = time.perf_counter() - t0
-                    row["eval/success"] = evals[-1]["success"]
-                    for key in ("oracle", "selector_regret"):
-                        if key in evals[-1]:
-                            row[f"eval/{key}"] = evals[-1][key]
+                if evaluation_due(config, step + 1):
+                    _evaluate_step(actor, config, selector, step + 1, interactions, evals, row)
                 for k in ("collect", "update", "eval"):
                     wall[k] += row.get(f"time/{k}", 0.0)
                 history.append(row)
-                _log(logger, row, step + 1)
+                log_row(logger, row, step + 1)
                 bar.set_postfix(success=f"{row['train/success']:.2f}",
                                 kept=f"{kept}/{n_groups}",
                                 eval=f"{evals[-1]['success']:.2f}")
                 if ckpt is not None and ((step + 1) % config.checkpoint_every == 0
                                          or step + 1 == config.steps):
-                    _checkpoint(ckpt, actor, optim, step + 1, history, evals, wall, config,
-                                selector_trainer, planner, baseline)
+                    save_run_checkpoint(ckpt, actor, optim, step + 1, history, evals, wall,
+                                        config, selector_trainer, planner, baseline)
     finally:
         close_collection(collector, watchdog, planner, plan)
     result = GRPOResult(history, evals, config, wall)
@@ -514,128 +268,52 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     return result
 
 
-def collect_step(iterator, collector, config: GRPOConfig, step: int, row: dict, *,
-                 planner: StepPlanner | None = None, plan: ResetPlan | None = None):
-    """One step's collection: the plan drawn and written, the seeds set, ``B`` episodes.
-
-    Shared by :func:`train_grpo` and :func:`~torchrl_extoken.training.train_recap`: the
-    step's (task, init state, token) plan is drawn in this process (when planned), every
-    RNG is reseeded from ``(config.seed, step)``, and the batch is put in a canonical
-    order, so a step's data is a pure function of the weights, the seed and the step.
-
-    Args:
-        iterator: ``iter(collector)``.
-        collector: from :func:`~torchrl_extoken.training.make_grpo_collector`.
-        config (GRPOConfig): the run.
-        step (int): the RL step (or RECAP iteration), 0-based.
-        row (dict): the step's log row; ``time/collect`` (and ``train/token_entropy``
-            when planned) are written into it.
-
-    Keyword Args:
-        planner (StepPlanner, optional), plan (ResetPlan, optional): the step planner and
-            its shared reset plan (``token_draw="planned"`` with tokens).
-
-    Returns:
-        the flat batch of decisions.
-
-    Example:
-        >>> batch = collect_step(iterator, collector, config, 0, row)  # doctest: +SKIP
-    """
-    if planner is not None:
-        draw = planner.draw(step)
-        plan.write(task=draw.task, init=draw.init, token=draw.token, log_prob=draw.log_prob)
-        row["train/token_entropy"] = draw.entropy
-    _seed_step(collector, config, step)
-    t0 = time.perf_counter()
-    with set_exploration_type(ExplorationType.RANDOM):
-        batch = next(iterator)
-    row["time/collect"] = time.perf_counter() - t0
-    batch = batch.reshape(-1)
-    if config.resolved_collector in ("multisync", "ray"):
-        batch = canonical_order(batch)  # workers' arrival order varies
+def _filter_candidates(rollout_filter, batch, config: GRPOConfig, row: dict):
+    """Keeps ``group_size`` of each group's candidates; only the kept enter the advantages
+    (all of them cost interactions)."""
+    batch = rollout_filter(batch, config.group_size)
+    kept_summary = trajectory_summary(batch)
+    _, per_group = kept_summary["group"].unique(return_counts=True)
+    if (per_group != config.group_size).any():
+        raise ValueError(f"The rollout filter must keep group_size={config.group_size} "
+                         f"whole trajectories per group, kept {per_group.tolist()}.")
+    row["train/success_kept"] = float(kept_summary["success"].mean())
     return batch
 
 
-def close_collection(collector, watchdog: WorkerWatchdog, planner: StepPlanner | None = None,
-                     plan: ResetPlan | None = None) -> None:
-    """Shuts the collector down (boundedly after a worker died) and frees the step plan.
-
-    Example:
-        >>> close_collection(collector, watchdog, planner, plan)  # doctest: +SKIP
-    """
-    _shutdown(collector, watchdog)
-    if planner is not None:
-        planner.close()
-        plan.close()
-
-
-def _worker_processes(collector, env):
-    """The worker processes of the collection, read lazily (none for one process)."""
-    def processes():
-        procs = getattr(collector, "procs", None)
-        if procs is None and env is not None:
-            procs = getattr(env, "_workers", None)
-        return list(procs or ())
-    return processes
+def _after_update(actor, optim, config: GRPOConfig, row: dict, baseline, batch,
+                  step: int) -> dict:
+    """What follows a policy update: the adaptive rate, the value fit, the learned std."""
+    out = {}
+    if config.adaptive_lr:
+        # how far the whole step moved the policy: its last epoch's KL
+        _adapt_lr(optim, config, row["losses/approx_kl_last_epoch"])
+    if baseline is not None:
+        gen = torch.Generator().manual_seed(
+            int(np.random.SeedSequence([config.seed, step, 0x56414C]).generate_state(1)[0]))
+        out.update(baseline.fit(batch, generator=gen))
+    if getattr(actor, "learned_noise", False):
+        out["train/noise_std"] = float(actor.net.noise_std_value().detach().mean())
+    return out
 
 
-def _shutdown(collector, watchdog: WorkerWatchdog) -> None:
-    if watchdog.error is None:
-        collector.shutdown()
-        return
-    # a worker died: the others were killed; a graceful shutdown would wait on their
-    # pipes, so only give it a bounded try
-    try:
-        collector.shutdown(timeout=5.0)
-    except Exception:  # noqa: BLE001 - the WorkerDiedError being raised says what happened
-        pass
-    # TorchRL's weight-sync schemes otherwise shut down in __del__ at interpreter exit,
-    # where putting "stop" on their queues starts a feeder thread and hangs the exit
-    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
-        try:
-            scheme.shutdown()
-        except Exception:  # noqa: BLE001
-            pass
-        for name in ("_weight_init_queues", "_instruction_queues", "_ack_queues"):
-            for queue in (getattr(scheme, name, None) or {}).values():
-                queue.cancel_join_thread()
-
-
-def _configure_actor(actor, config: GRPOConfig) -> None:
-    # one distribution for collection and for the loss: the ratio starts at exactly 1
-    if not hasattr(actor, "set_distribution"):
-        raise TypeError(f"train_grpo needs an ExTokenActor-like actor with set_distribution(); "
-                        f"got {type(actor).__name__}.")
-    learned = bool(getattr(actor, "learned_noise", False))
-    if config.noise_std_bounds is not None:
-        bounds = tuple(float(b) for b in config.noise_std_bounds)
-        if not learned or tuple(actor.noise_bounds) != bounds:
-            raise ValueError(
-                f"noise_std_bounds={bounds} learns the rollout std, but the actor "
-                + ("learns it within " + str(tuple(actor.noise_bounds)) if learned
-                   else "has a fixed one")
-                + f": pass actor.with_learned_noise({config.noise_std}, {bounds}) (run_mode "
-                "does this).")
-    elif learned:
-        raise ValueError(f"The actor learns its rollout std (bounds {actor.noise_bounds}), but "
-                         "config.noise_std_bounds is None: set it to those bounds.")
-    if bool(getattr(actor, "mean_offset", False)) != bool(config.mean_offset):
-        raise ValueError(
-            f"config.mean_offset={config.mean_offset} but the actor "
-            + ("has" if config.mean_offset is False else "has no")
-            + " mean offset: " + ("pass actor.with_mean_offset() (run_mode does this)."
-                                  if config.mean_offset else "set mean_offset=True."))
-    actor.set_distribution(temperature=config.temperature,
-                           log_prob_level=config.log_prob_level, sampling=config.sampling,
-                           noise_std=None if learned else config.noise_std,
-                           noise_correlation=config.noise_correlation)
+def _evaluate_step(actor, config: GRPOConfig, selector, done: int, interactions: int,
+                   evals: list, row: dict) -> None:
+    t0 = time.perf_counter()
+    evals.append({**evaluate_run(actor, config, selector=selector, step=done),
+                  "interactions": int(interactions)})
+    row["time/eval"] = time.perf_counter() - t0
+    row["eval/success"] = evals[-1]["success"]
+    for key in ("oracle", "selector_regret"):
+        if key in evals[-1]:
+            row[f"eval/{key}"] = evals[-1][key]
 
 
 def _make_baseline(config: GRPOConfig, actor) -> GAEBaseline | None:
     """The learned value of ``advantage="gae"`` (None for GRPO's group advantage)."""
     if config.advantage != "gae":
         return None
-    iface = _interface(actor)
+    iface = as_policy_interface(actor)
     state_dim = getattr(getattr(actor, "net", None), "state_dim", None)
     if state_dim is None:
         from ..envs.spec import env_sizes
@@ -783,12 +461,3 @@ def _mean_ratio(loss_module, mb) -> float:
     dist = actor.get_dist(mb.copy())
     lp = dist.log_prob(mb.get(loss_module.tensor_keys.action))
     return float((lp - mb.get(key)).exp().mean())
-
-
-def _log(logger, row: dict, step: int) -> None:
-    if logger is None:
-        return
-    for k, v in row.items():
-        if k != "step" and isinstance(v, int | float) and v is not None:
-            logger.log_scalar(k, float(v), step=step)
-

@@ -244,6 +244,22 @@ class GRPOConfig:
         """Initial states per step, ``rollouts_per_step // group_size``."""
         return self.rollouts_per_step // self.group_size
 
+    def collection_config(self) -> GRPOConfig:
+        """The config the collector sees: with ``candidates_per_group = C``, groups of ``C``
+        candidates (the same init states, ``C / G`` times the rollouts) and no filter.
+
+        Example:
+            >>> cfg = GRPOConfig(rollouts_per_step=16, group_size=4, candidates_per_group=8,
+            ...                  rollout_filter="random").collection_config()
+            >>> cfg.group_size, cfg.rollouts_per_step
+            (8, 32)
+        """
+        if self.candidates_per_group is None:
+            return self
+        c = int(self.candidates_per_group)
+        return dataclasses.replace(self, group_size=c, rollouts_per_step=self.groups_per_step * c,
+                                   candidates_per_group=None, rollout_filter=None)
+
     def validate(self) -> GRPOConfig:
         """Raises a ``ValueError`` naming the first bad setting; returns ``self``."""
         if int(self.group_size) < 2:

@@ -2,7 +2,7 @@
 
 ``GRPOConfig(collector="ray")`` runs one remote TorchRL
 :class:`~torchrl.collectors.Collector` per worker (a Ray actor), each stepping the same
-:class:`~torchrl_extoken.training.grpo_collection.GRPOEnvFactory` env that
+:class:`~torchrl_extoken.training.grpo_envs.GRPOEnvFactory` env that
 ``multisync`` workers step, so every worker holds whole GRPO groups. Point the same run
 at a cluster with ``GRPOConfig(ray_address="ray://head:10001")`` (or call
 ``ray.init(address=...)`` yourself first); without either, a local instance with
@@ -44,6 +44,7 @@ from torchrl.collectors import Collector
 
 from ..transforms import PlannedResets, ResetPlan
 from .grpo_config import GRPOConfig
+from .grpo_envs import env_transforms, grpo_env_factories
 from .watchdog import WorkerDiedError
 
 __all__ = ["GRPORayCollector", "make_ray_collector", "init_ray"]
@@ -85,9 +86,7 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
 
 def _write_worker_plan(collector: Collector, task, init, token, log_prob) -> int:
     """Runs in a Ray worker: writes its rows into its env's :class:`PlannedResets` plan."""
-    from .grpo_collection import _transforms
-
-    for t in _transforms(collector.env):
+    for t in env_transforms(collector.env):
         if isinstance(t, PlannedResets):
             t.plan.write(task=task, init=init, token=token, log_prob=log_prob)
             return t.plan.version
@@ -117,7 +116,7 @@ class GRPORayCollector:
 
     Args:
         ray_collector (RayCollector): built with ``sync=True`` over
-            :class:`~torchrl_extoken.training.grpo_collection.GRPOEnvFactory` envs.
+            :class:`~torchrl_extoken.training.grpo_envs.GRPOEnvFactory` envs.
         policy (nn.Module): the trainer's policy, whose weights every collection uses.
 
     Keyword Args:
@@ -244,8 +243,6 @@ def make_ray_collector(config: GRPOConfig, actor, *, plan: ResetPlan | None = No
     """
     from torchrl.collectors.distributed import RayCollector
 
-    from .grpo_collection import _planned, grpo_env_factories
-
     init_ray(config.ray_address, num_cpus=config.num_workers)
     W = config.num_workers
     n = config.rollouts_per_step // W
@@ -259,4 +256,4 @@ def make_ray_collector(config: GRPOConfig, actor, *, plan: ResetPlan | None = No
         reset_at_each_iter=True, trajs_per_batch=n,
         remote_configs={"num_cpus": 1, "num_gpus": 0, "memory": 2 * 1024 ** 3},
         collector_kwargs=dict(traj_format="cat", auto_register_policy_transforms=False))
-    return GRPORayCollector(ray_collector, actor, plan=plan if _planned(config) else None)
+    return GRPORayCollector(ray_collector, actor, plan=plan if config.plans_every_start else None)

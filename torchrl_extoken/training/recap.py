@@ -50,24 +50,26 @@ from ..modules.value import make_success_value
 from ..progress import progress_bar
 from ..utils import atomic_write_json
 from ..validation import check_fraction, check_int
-from .grpo import (
-    _configure_actor,
-    _log,
-    _make_logger,
-    _make_planner,
-    _make_selector_trainer,
-    _selector_step,
-    _worker_processes,
+from .grpo_collection import make_grpo_collector, step_seed, trajectory_summary
+from .grpo_config import GRPOConfig, GRPOResult, config_record
+from .grpo_envs import as_policy_interface, max_decisions
+from .recap_data import RecapDataset, demo_rows, rollout_rows
+from .run_common import (
     check_same_run,
     close_collection,
     collect_step,
+    configure_actor,
     evaluate_run,
+    evaluation_due,
+    first_evaluation,
+    log_row,
+    make_logger,
+    make_planner,
+    make_selector_trainer,
+    make_watchdog,
+    selector_step,
 )
-from .grpo_collection import _interface, _step_seed, make_grpo_collector, trajectory_summary
-from .grpo_config import GRPOConfig, GRPOResult, config_record
-from .recap_data import RecapDataset, demo_rows, rollout_rows
 from .warmup import warmup
-from .watchdog import WorkerWatchdog
 
 __all__ = ["RecapConfig", "RecapResult", "recap_config", "train_recap", "fit_value", "predict_value",
            "advantage_labels", "recap_samples"]
@@ -155,6 +157,13 @@ class RecapConfig(GRPOConfig):
         if self.advantage_threshold is not None and not math.isfinite(self.advantage_threshold):
             raise ValueError(f"advantage_threshold must be finite or None, got "
                              f"{self.advantage_threshold}.")
+        grpo_only = {"skip_solved": 0, "target_kl": None, "adaptive_lr": False,
+                     "noise_std_bounds": None}
+        for name, off in grpo_only.items():
+            if getattr(self, name) != off:
+                raise ValueError(f"{name}={getattr(self, name)!r} is a GRPO update setting that "
+                                 f"train_recap does not use (its policy update is SFT): leave it "
+                                 f"at {off!r}.")
         return self
 
 
@@ -326,15 +335,14 @@ def _check_actor(actor, config: RecapConfig) -> None:
                          "this policy was built without one: pass actor.with_advantage_input() "
                          "(an ExTokenActor with the indicator input; it starts out acting as "
                          "the given policy).")
-    iface = _interface(actor)
+    iface = as_policy_interface(actor)
     if iface.use_token and config.tokens is None:
         raise ValueError("The policy is token-conditioned but tokens=None: use the baseline "
                          "policy for RECAP without tokens, or tokens='uniform' / 'selector'.")
 
 
 def _capacity(config: RecapConfig, chunk: int, demo_count: int) -> int:
-    per_episode = math.ceil(config.env.max_steps / chunk)
-    return demo_count + config.steps * config.rollouts_per_step * per_episode
+    return demo_count + config.steps * config.rollouts_per_step * max_decisions(config, chunk)
 
 
 class _Run:
@@ -359,6 +367,24 @@ class _Run:
         if phase == "done":
             for sft in self.out.glob("sft-*.pt"):
                 sft.unlink(missing_ok=True)
+
+    def load(self, actor, value, value_optim, selector_trainer, config, capacity):
+        """Restores the checkpoint in place (after the same-run check) and loads its dump.
+
+        Returns:
+            ``(iteration, phase, interactions, history, evals, wall, pending_row, dataset)``.
+        """
+        ckpt = load_checkpoint(self.ckpt, restore_rng=False)
+        check_same_run(self.ckpt, ckpt.extra.get("config", {}), config)
+        ckpt.restore(modules={"policy": actor, "value": value},
+                     optimizers={"value_optimizer": value_optim}, rng=False)
+        if selector_trainer is not None:
+            selector_trainer.load_state_dict(ckpt.extra["selector_trainer"])
+        x = ckpt.extra
+        dataset = RecapDataset.load(self.out / x["dataset"], capacity, gamma=config.gamma)
+        RecapDataset.clean(self.out, keep=x["dataset"])  # a dump cut mid-write, if any
+        return (x["iteration"], x["phase"], x["interactions"], x["history"], x["evals"],
+                x["wall"], x["pending_row"], dataset)
 
 
 def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_tokens=None
@@ -397,21 +423,14 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
         ...                      selector, demos=demos, demo_tokens=book)  # doctest: +SKIP
     """
     config.validate()
-    grpo_only = {"skip_solved": 0, "target_kl": None, "adaptive_lr": False,
-                 "noise_std_bounds": None}
-    for name, off in grpo_only.items():
-        if getattr(config, name) != off:
-            raise ValueError(f"{name}={getattr(config, name)!r} is a GRPO update setting that "
-                             f"train_recap does not use (its policy update is SFT): leave it "
-                             f"at {off!r}.")
     _check_actor(actor, config)
     if demos is not None and config.tokens is not None and demo_tokens is None:
         raise ValueError(f"tokens={config.tokens!r}: the demos need their tokens "
                          "(demo_tokens=book) to enter a token-conditioned dataset.")
-    _configure_actor(actor, config)
+    configure_actor(actor, config)
     actor.set_advantage(1)  # collection (every worker's copy) and evaluation: I = 1
-    iface = _interface(actor)
-    selector_trainer = _make_selector_trainer(config, actor, selector)
+    iface = as_policy_interface(actor)
+    selector_trainer = make_selector_trainer(config, actor, selector)
     net = actor.net
     num_tokens = iface.num_tokens if config.tokens is not None else 0
     value = make_success_value(net.state_dim, config.env.num_tasks, num_tokens,
@@ -433,36 +452,21 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
     start, phase, interactions, pending_row = 0, "done", 0, None
     dataset = None
     if run.ckpt is not None and config.resume and run.ckpt.exists():
-        ckpt = load_checkpoint(run.ckpt, restore_rng=False)
-        check_same_run(run.ckpt, ckpt.extra.get("config", {}), config)
-        ckpt.restore(modules={"policy": actor, "value": value},
-                     optimizers={"value_optimizer": value_optim}, rng=False)
-        if selector_trainer is not None:
-            selector_trainer.load_state_dict(ckpt.extra["selector_trainer"])
-        x = ckpt.extra
-        start, phase, interactions = x["iteration"], x["phase"], x["interactions"]
-        history, evals, wall, pending_row = x["history"], x["evals"], x["wall"], x["pending_row"]
-        dataset = RecapDataset.load(out / x["dataset"], capacity, gamma=config.gamma)
-        RecapDataset.clean(out, keep=x["dataset"])  # a dump cut mid-write, if any
+        (start, phase, interactions, history, evals, wall, pending_row,
+         dataset) = run.load(actor, value, value_optim, selector_trainer, config, capacity)
     if dataset is None:
         dataset = RecapDataset(capacity, gamma=config.gamma)
         if first_rows is not None:
             dataset.add(first_rows)
-    logger = _make_logger(config, "recap")
+    logger = make_logger(config, "recap")
+    first_evaluation(actor, config, selector=selector, evals=evals, wall=wall, logger=logger)
 
-    if not evals:
-        t0 = time.perf_counter()
-        evals.append({**evaluate_run(actor, config, selector=selector, step=0), "interactions": 0})
-        wall["eval"] += time.perf_counter() - t0
-        _log(logger, {"eval/success": evals[-1]["success"]}, 0)
-
-    planner, plan = _make_planner(config, actor, selector)
+    planner, plan = make_planner(config, actor, selector)
     collector, env = make_grpo_collector(config, actor, selector=selector, plan=plan)
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
                        progress=config.progress, desc=f"RECAP {config.env.name}")
-    watchdog = WorkerWatchdog(_worker_processes(collector, env),
-                              what=f"{config.resolved_collector} worker",
-                              hint="Rerun with the same config and out= to resume.")
+    watchdog = make_watchdog(collector, env, config,
+                             hint="Rerun with the same config and out= to resume.")
     try:
         with watchdog:
             iterator = iter(collector)
@@ -479,7 +483,7 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                     row["train/success"] = float(summary["success"].mean())
                     row["charts/interactions"] = int(interactions)
                     if selector_trainer is not None:
-                        row.update(_selector_step(selector_trainer, batch, it, iface.token_key))
+                        row.update(selector_step(selector_trainer, batch, it, iface.token_key))
                     dataset.add(rollout_rows(batch, iteration=i, gamma=config.gamma,
                                              episode_offset=dataset.num_episodes,
                                              token_key=iface.token_key))
@@ -492,44 +496,10 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                                  pending_row=row)
                 phase = "done"
                 wall["collect"] += row.get("time/collect", 0.0)
-                # ---- value, labels
-                t0 = time.perf_counter()
-                data = dataset.data()
-                row.update(fit_value(value, value_optim, data, steps=config.value_steps,
-                                     batch_size=config.value_batch_size,
-                                     seed=_step_seed(config.seed, 2 * i)))
-                advantage = data["success_to_go"] - predict_value(value, data)
-                indicator, thresholds = advantage_labels(
-                    advantage, data["task_id"], threshold=config.advantage_threshold,
-                    positive_fraction=config.positive_fraction)
-                dataset.set_labels(advantage, indicator)
-                row["data/rows"] = int(data.batch_size[0])
-                row["data/positive"] = float(indicator.float().mean())
-                row["data/mean_threshold"] = float(sum(thresholds.values()) / len(thresholds))
-                row["time/value"] = time.perf_counter() - t0
-                # ---- SFT on every row, conditioned on I (a share dropped)
-                t0 = time.perf_counter()
-                if config.update_policy and config.sft_steps > 0:
-                    samples = recap_samples(data, indicator, dropout=config.indicator_dropout,
-                                            seed=_step_seed(config.seed, 2 * i + 1),
-                                            instructions=instructions)
-                    actor.set_advantage("input")
-                    try:
-                        sft = warmup(actor, samples, steps=config.sft_steps,
-                                     batch_size=config.sft_batch_size, lr=config.lr,
-                                     lr_schedule="cosine", lr_floor=config.lr_floor,
-                                     max_grad_norm=config.max_grad_norm,
-                                     seed=_step_seed(config.seed, 2 * i + 1),
-                                     checkpoint=None if out is None else out / f"sft-{i:04d}.pt",
-                                     checkpoint_every=config.sft_checkpoint_every,
-                                     log_every=max(config.sft_steps // 4, 1), progress=False)
-                    finally:
-                        actor.set_advantage(1)
-                    if sft.history:
-                        row["sft/loss_bc"] = sft.history[-1]["loss_bc"]
-                row["time/sft"] = time.perf_counter() - t0
+                data, indicator = _label_phase(value, value_optim, dataset, config, i, row)
+                _sft_phase(actor, data, indicator, config, i, out, instructions, row)
                 # ---- evaluate (greedy, I = 1, the mode's token)
-                if (config.eval_every and i % config.eval_every == 0) or i == config.steps:
+                if evaluation_due(config, i):
                     t0 = time.perf_counter()
                     evals.append({**evaluate_run(actor, config, selector=selector, step=i),
                                   "interactions": int(interactions)})
@@ -538,7 +508,7 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                 for k in ("value", "sft", "eval"):
                     wall[k] += row.get(f"time/{k}", 0.0)
                 history.append(row)
-                _log(logger, row, i)
+                log_row(logger, row, i)
                 bar.set_postfix(success=f"{row['train/success']:.2f}",
                                 positive=f"{row['data/positive']:.2f}",
                                 eval=f"{evals[-1]['success']:.2f}")
@@ -554,6 +524,51 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())
     return result
+
+
+def _label_phase(value, value_optim, dataset: RecapDataset, config: RecapConfig, i: int,
+                 row: dict):
+    """Fits the value on the whole dataset and labels every row with ``I``."""
+    t0 = time.perf_counter()
+    data = dataset.data()
+    row.update(fit_value(value, value_optim, data, steps=config.value_steps,
+                         batch_size=config.value_batch_size,
+                         seed=step_seed(config.seed, 2 * i)))
+    advantage = data["success_to_go"] - predict_value(value, data)
+    indicator, thresholds = advantage_labels(
+        advantage, data["task_id"], threshold=config.advantage_threshold,
+        positive_fraction=config.positive_fraction)
+    dataset.set_labels(advantage, indicator)
+    row["data/rows"] = int(data.batch_size[0])
+    row["data/positive"] = float(indicator.float().mean())
+    row["data/mean_threshold"] = float(sum(thresholds.values()) / len(thresholds))
+    row["time/value"] = time.perf_counter() - t0
+    return data, indicator
+
+
+def _sft_phase(actor, data, indicator, config: RecapConfig, i: int, out: Path | None,
+               instructions, row: dict) -> None:
+    """SFT on every row, conditioned on ``I`` (a share of the rows dropped)."""
+    t0 = time.perf_counter()
+    if config.update_policy and config.sft_steps > 0:
+        samples = recap_samples(data, indicator, dropout=config.indicator_dropout,
+                                seed=step_seed(config.seed, 2 * i + 1),
+                                instructions=instructions)
+        actor.set_advantage("input")
+        try:
+            sft = warmup(actor, samples, steps=config.sft_steps,
+                         batch_size=config.sft_batch_size, lr=config.lr,
+                         lr_schedule="cosine", lr_floor=config.lr_floor,
+                         max_grad_norm=config.max_grad_norm,
+                         seed=step_seed(config.seed, 2 * i + 1),
+                         checkpoint=None if out is None else out / f"sft-{i:04d}.pt",
+                         checkpoint_every=config.sft_checkpoint_every,
+                         log_every=max(config.sft_steps // 4, 1), progress=False)
+        finally:
+            actor.set_advantage(1)
+        if sft.history:
+            row["sft/loss_bc"] = sft.history[-1]["loss_bc"]
+    row["time/sft"] = time.perf_counter() - t0
 
 
 def recap_config(config: GRPOConfig, **overrides) -> RecapConfig:

@@ -44,7 +44,7 @@ from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, STATE_KEY
 
 from ..validation import MissingKeyError
-from .grpo_collection import ENV_STEPS_KEY
+from .grpo_envs import ENV_STEPS_KEY
 from .warmup import chunk_dataset
 
 __all__ = ["RecapDataset", "success_to_go", "rollout_rows", "demo_rows", "SOURCE_DEMO",
