@@ -251,7 +251,7 @@ def make_diversity_fn(start_of, progress: bool):
         selector = None
         if m["mode"] == "extoken":
             selector = copy.deepcopy(start.selector)
-            selector.set_temperature(config.selector_temperature)
+            selector.set_temperature(config.selector.temperature)
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[m["mode"]]
         rollout_filter = (DiverseRolloutFilter(start.book, suite=s["suite"])
                           if m.get("filter") == "diverse" else None)

@@ -78,8 +78,8 @@ from pathlib import Path
 import torch
 
 from torchrl_extoken.recipes import (
-    RECIPE_GRPO_V1,
     FEW_SHOT_START,
+    RECIPE_GRPO_V1,
     RECIPE_START,
     Grid,
     add_cell_arguments,
@@ -88,7 +88,7 @@ from torchrl_extoken.recipes import (
     run_cells,
     run_mode,
 )
-from torchrl_extoken.training import GRPOConfig
+from torchrl_extoken.training import GRPOConfig, config_record
 
 BENCHMARK = "rl_climb"
 #: each lever's GRPOConfig fields over RECIPE_GRPO_V1
@@ -235,7 +235,7 @@ def make_cell_fn(out: Path, progress):
             "cell_seconds": time.perf_counter() - t0,
             "lever_changes": {k: list(v) if isinstance(v, tuple) else v
                               for k, v in LEVERS[cell.params["lever"]].items()},
-            "config": {k: v for k, v in dataclasses.asdict(config).items()
+            "config": {k: v for k, v in config_record(config).items()
                        if k not in ("out", "progress")},
         }
 

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import json
 from pathlib import Path
 
@@ -66,7 +65,7 @@ from torchrl_extoken.recipes import (
     run_cells,
     start_path,
 )
-from torchrl_extoken.training import GRPOConfig, train_grpo
+from torchrl_extoken.training import GRPOConfig, config_record, train_grpo
 from torchrl_extoken.utils import atomic_write_json
 
 BENCHMARK = "selector_learning"
@@ -197,7 +196,7 @@ def make_cell_fn(progress: bool):
             "selector_warmup": warmup or {
                 "held_out_accuracy": start.selector_warmup.held_out_accuracy,
                 "train_accuracy": start.selector_warmup.train_accuracy},
-            "config": dataclasses.asdict(config) | {"out": None},
+            "config": config_record(config) | {"out": None},
             "wall_time": result.wall_time,
         }
 

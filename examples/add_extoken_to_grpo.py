@@ -32,7 +32,6 @@ written synchronously and small: ``TinyVLA`` (token action head) on ``ToyVLAEnv`
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
@@ -55,6 +54,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.llm import MCAdvantage
 
 from torchrl_extoken.modules import TokenSelector  # [ExToken c]
+from torchrl_extoken.recipes import parse_args_into
 from torchrl_extoken.tokens import PrecomputedEncoder, fit_tokens  # [ExToken a]
 from torchrl_extoken.training import SelectorTrainer, token_records  # [ExToken c]
 from torchrl_extoken.transforms import ExplorationTokenTransform, TokenInState  # [ExToken b]
@@ -88,14 +88,6 @@ class Args:
     selector_every: int = 2
     """GRPO steps between selector updates"""
     selector_lr: float = 3e-3
-
-
-def parse_args(argv=None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for field in dataclasses.fields(Args):
-        parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default),
-                            default=field.default, help=field.__doc__)
-    return Args(**vars(parser.parse_args(argv)))
 
 
 def make_env(args: Args, tokenizer, seed: int) -> TransformedEnv:
@@ -143,7 +135,7 @@ def oracle_demos(args: Args, seed: int) -> TensorDict:
 
 
 def main(argv=None) -> dict:
-    args = parse_args(argv)
+    args = parse_args_into(Args, argv, description=__doc__.split("\n\n")[0])
     torch.manual_seed(args.seed)
     t0 = time.time()
     tokenizer = UniformActionTokenizer(args.vocab_size, low=-1.0, high=1.0)

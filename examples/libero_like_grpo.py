@@ -21,7 +21,6 @@ Stages, top to bottom (each prints a table; everything lands in ``--out`` as JSO
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 from pathlib import Path
@@ -43,11 +42,13 @@ from torchrl_extoken.recipes import (  # noqa: E402
     make_selector,
     make_warmup,
     mode_policy,
+    parse_args_into,
+    run_config,
     run_mode,
     write_results,
 )
 from torchrl_extoken.tokens import cluster_quality, format_quality_table  # noqa: E402
-from torchrl_extoken.training import GRPOConfig  # noqa: E402
+from torchrl_extoken.training import format_config  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -89,30 +90,8 @@ class Args:
     out: str = "runs/libero_like_grpo"
 
 
-def selector_settings(token_assignment: str) -> dict:
-    """The recipe's selector training (RECIPE_SELECTOR) with the chosen token assignment:
-    the same-state baseline needs one token per rollout, one token per group the per-task
-    baseline."""
-    baseline = "state" if token_assignment == "per_rollout" else "task"
-    return {**RECIPE_SELECTOR, "token_assignment": token_assignment,
-            "selector_baseline": baseline}
-
-
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for field in dataclasses.fields(Args):
-        parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default),
-                            default=field.default)
-    parser.add_argument("--no-progress", dest="progress", action="store_const", const="lines",
-                        default=True, help="plain progress lines instead of bars (what a log "
-                        "file gets anyway)")
-    ns = vars(parser.parse_args())
-    progress = ns.pop("progress")
-    return Args(**ns), progress
-
-
 def main() -> None:
-    args, progress = parse_args()
+    args, progress = parse_args_into(Args, description=__doc__.split("\n\n")[0], progress_flag=True)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -166,13 +145,20 @@ def main() -> None:
     modes = args.modes.split(",")
     results, evals, chosen = {}, {}, {}
     for mode in modes:
-        config = GRPOConfig(suite=args.suite, steps=args.rl_steps, rollouts_per_step=args.budget,
-                            lr=args.lr, sampling="gaussian", noise_std=args.noise_std,
-                            **selector_settings(args.token_assignment),
+        # the recipe's selector training (RECIPE_SELECTOR) with the chosen token assignment:
+        # the same-state baseline needs one token per rollout, one per group the per-task one
+        config = run_config(mode, ["selector"], suite=args.suite, steps=args.rl_steps,
+                            rollouts_per_step=args.budget, lr=args.lr, sampling="gaussian",
+                            noise_std=args.noise_std, token_assignment=args.token_assignment,
+                            selector_baseline="state" if args.token_assignment == "per_rollout"
+                            else "task",
                             eval_every=max(args.rl_steps // 2, 1),
                             eval_init_states=args.periodic_eval_init_states,
                             eval_decoding="mean", seed=args.seed, progress=progress,
                             out=str(out / f"grpo_{mode}"))
+        if mode == modes[0]:
+            print(f"\n## GRPO config (mode {mode}; the others differ in tokens and "
+                  "update_policy only)\n" + format_config(config))
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
         ev = dict(n_init_states=args.eval_init_states, seed=args.seed, progress=progress)
         evals[f"{mode}: warm-up"] = evaluate(mode_policy(mode, run), args.suite, tokens=tokens,

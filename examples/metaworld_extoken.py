@@ -26,7 +26,6 @@ action noise of std ``--action-noise``). Stages, top to bottom:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 from pathlib import Path
@@ -43,15 +42,16 @@ from torchrl_extoken.envs import metaworld_demos, metaworld_env_spec  # noqa: E4
 from torchrl_extoken.envs.metaworld import metaworld_task_env  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import (  # noqa: E402
-    RECIPE_SELECTOR,
     make_book,
     make_selector,
     make_warmup,
     mode_policy,
+    parse_args_into,
+    run_config,
     run_mode,
     write_results,
 )
-from torchrl_extoken.training import GRPOConfig  # noqa: E402
+from torchrl_extoken.training import format_config  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -90,18 +90,6 @@ class Args:
     out: str = "runs/metaworld_extoken"
 
 
-def parse_args() -> tuple[Args, bool | str]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for field in dataclasses.fields(Args):
-        parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default),
-                            default=field.default)
-    parser.add_argument("--no-progress", dest="progress", action="store_const", const="lines",
-                        default=True, help="plain progress lines instead of bars")
-    ns = vars(parser.parse_args())
-    progress = ns.pop("progress")
-    return Args(**ns), progress
-
-
 def bare_steps_per_second(task: str, steps: int, seed: int) -> float:
     """A bare gymnasium loop on one Meta-World env, random actions, resets on episode end."""
     env = metaworld_task_env(task)
@@ -117,7 +105,7 @@ def bare_steps_per_second(task: str, steps: int, seed: int) -> float:
 
 
 def main() -> None:
-    args, progress = parse_args()
+    args, progress = parse_args_into(Args, description=__doc__.split("\n\n")[0], progress_flag=True)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -180,15 +168,17 @@ def main() -> None:
 
     results, evals, throughput = {}, {}, {}
     for mode in modes:
-        config = GRPOConfig(suite=spec, steps=args.rl_steps, rollouts_per_step=args.budget,
-                            lr=args.lr, sampling="gaussian", noise_std=args.noise_std,
-                            eval_every=max(args.rl_steps // 3, 1),
+        # the recipe's selector training (RECIPE_SELECTOR): per-rollout tokens, the
+        # same-state baseline, T=1, an entropy bonus, 5 steps at 3e-4
+        config = run_config(mode, ["selector"], suite=spec, steps=args.rl_steps,
+                            rollouts_per_step=args.budget, lr=args.lr, sampling="gaussian",
+                            noise_std=args.noise_std, eval_every=max(args.rl_steps // 3, 1),
                             eval_init_states=args.periodic_eval_init_states,
                             eval_decoding="mean", seed=args.seed, progress=progress,
-                            out=str(out / f"grpo_{mode}"),
-                            # the recipe's selector training: per-rollout tokens, the
-                            # same-state baseline, T=1, an entropy bonus, 5 steps at 3e-4
-                            **RECIPE_SELECTOR)
+                            out=str(out / f"grpo_{mode}"))
+        if mode == modes[0]:
+            print(f"\n## GRPO config (mode {mode}; the others differ in tokens and "
+                  "update_policy only)\n" + format_config(config))
         tokens = {"grpo": None, "uniform": "uniform", "extoken": selector}[mode]
         for kind in ("greedy", "sampled"):
             evals[f"{mode}: warm-up, {kind}"] = held_out(mode_policy(mode, run), tokens,

@@ -20,7 +20,6 @@ Writes ``<out>/summary.json`` and ``<out>/summary.png`` (eval success over itera
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 from pathlib import Path
@@ -32,8 +31,18 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from torchrl_extoken.analysis import success_ci  # noqa: E402
-from torchrl_extoken.recipes import RECIPE_GRPO, prepare_rl, write_results  # noqa: E402
-from torchrl_extoken.training import RecapConfig, evaluate_run, train_recap  # noqa: E402
+from torchrl_extoken.recipes import (  # noqa: E402
+    parse_args_into,
+    prepare_rl,
+    run_config,
+    write_results,
+)
+from torchrl_extoken.training import (  # noqa: E402
+    RecapConfig,
+    evaluate_run,
+    format_config,
+    train_recap,
+)
 
 MODE_TOKENS = {"recap": None, "recap_tokens": "selector"}
 
@@ -66,20 +75,8 @@ class Args:
     """output folder"""
 
 
-def parse_args() -> tuple[Args, bool | str]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for field in dataclasses.fields(Args):
-        parser.add_argument("--" + field.name.replace("_", "-"), type=type(field.default),
-                            default=field.default, help=field.metadata.get("help"))
-    parser.add_argument("--no-progress", dest="progress", action="store_const", const="lines",
-                        default=True, help="plain progress lines instead of bars")
-    ns = vars(parser.parse_args())
-    progress = ns.pop("progress")
-    return Args(**ns), progress
-
-
 def main() -> None:
-    args, progress = parse_args()
+    args, progress = parse_args_into(Args, description=__doc__.split("\n\n")[0], progress_flag=True)
     torch.set_num_threads(1)
     tasks = None if args.tasks == "all" else [int(t) for t in args.tasks.split(",")]
     out = Path(args.out)
@@ -97,11 +94,12 @@ def main() -> None:
         warm = start.warmup.policies["baseline" if tokens is None else "extoken"]
         actor = warm.with_advantage_input()
         selector = copy.deepcopy(start.selector) if tokens else None
-        config = RecapConfig(suite=args.suite, tasks=tasks, tokens=tokens,
-                             steps=args.iterations, rollouts_per_step=args.budget,
-                             sft_steps=args.sft_steps, eval_init_states=args.eval_init_states,
-                             eval_every=1, seed=args.seed, out=str(out / mode),
-                             progress=progress, **RECIPE_GRPO)
+        config = run_config(None, ["grpo"], cls=RecapConfig, suite=args.suite, tasks=tasks,
+                            tokens=tokens, steps=args.iterations, rollouts_per_step=args.budget,
+                            sft_steps=args.sft_steps, eval_init_states=args.eval_init_states,
+                            eval_every=1, seed=args.seed, out=str(out / mode),
+                            progress=progress)
+        print(f"\n## RECAP config ({mode})\n" + format_config(config))
         result = train_recap(config, actor, selector, demos=start.demos,
                              demo_tokens=start.book)
 

@@ -25,6 +25,7 @@ from .cells import (
     parse_shard,
     run_cells,
 )
+from .cli import parse_args_into
 from .factories import (
     WORKER_GROUP_OFFSET,
     WarmupRun,
@@ -39,12 +40,14 @@ from .presets import (
     FEW_SHOT_START,
     MODE_SETTINGS,
     MODES,
+    PRESETS,
     RECIPE_GRPO,
     RECIPE_GRPO_V1,
     RECIPE_K,
     RECIPE_SELECTOR,
     RECIPE_START,
     RECIPE_WARMUP_STEPS,
+    run_config,
 )
 from .reporting import command_line, source_fingerprint, to_jsonable, versions, write_results
 from .rl import (
@@ -66,9 +69,11 @@ __all__ = [
     "start_path",
     # presets
     "MODES", "MODE_SETTINGS", "RECIPE_GRPO", "RECIPE_GRPO_V1", "RECIPE_SELECTOR", "RECIPE_K",
-    "RECIPE_WARMUP_STEPS", "RECIPE_START", "FEW_SHOT_START",
+    "RECIPE_WARMUP_STEPS", "RECIPE_START", "FEW_SHOT_START", "PRESETS", "run_config",
     # reporting and benchmark cells
     "versions", "source_fingerprint", "command_line", "to_jsonable", "write_results",
     "Grid", "Cell", "run_cells", "load_cells", "add_cell_arguments", "parse_shard",
     "default_out", "SCALES",
+    # the examples' command line
+    "parse_args_into",
 ]

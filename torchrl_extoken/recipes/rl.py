@@ -31,11 +31,11 @@ from ..validation import check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 from .presets import (
     FEW_SHOT_START,
-    MODE_SETTINGS,
     MODES,
     RECIPE_K,
     RECIPE_START,
     RECIPE_WARMUP_STEPS,
+    run_config,
 )
 
 __all__ = ["make_selector", "run_mode", "mode_policy", "prepare_rl", "RLStart", "start_path",
@@ -209,7 +209,7 @@ def run_mode(
         ...                                     selector=sel)  # doctest: +SKIP
     """
     actor = mode_policy(mode, warmup)
-    config = dataclasses.replace(config, **MODE_SETTINGS[mode])
+    config = run_config(mode, base=config)
     if config.mean_offset:
         actor = actor.with_mean_offset()  # zero at first: the same actions
     if config.noise_std_bounds is not None:
@@ -248,17 +248,11 @@ class RLStart:
     selector_warmup: SelectorWarmupResult
 
 
-#: the settings of caches made before ``prepare_rl.json`` was written
-_CACHE_DEFAULTS = {"demo_modes": "sample", "blocked_tokens": "none"}
-
-
 def _check_cache(path: Path, settings: dict) -> None:
     """Refuses a cache made with other demo settings; records them in a new one."""
     record = path / "prepare_rl.json"
     if record.exists():
         cached = json.loads(record.read_text())
-    elif any(path.glob("token_book_K*.pt")):  # an older cache: its demos used the defaults
-        cached = {**settings, **_CACHE_DEFAULTS}
     else:
         path.mkdir(parents=True, exist_ok=True)
         atomic_write_json(record, settings)
@@ -270,8 +264,6 @@ def _check_cache(path: Path, settings: dict) -> None:
             f"({', '.join(f'{k}: {a!r} (cache) vs {b!r}' for k, (a, b) in diff.items())}); "
             "use another path, or delete it to rebuild."
         )
-    if not record.exists():
-        atomic_write_json(record, settings)
 
 
 def prepare_rl(

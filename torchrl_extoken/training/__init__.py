@@ -21,7 +21,7 @@ from ..evaluation import (
     uniform_tokens,
 )
 from .grpo import train_grpo
-from .grpo_config import GRPOConfig, GRPOResult, config_record
+from .grpo_config import GRPOConfig, GRPOResult, config_record, format_config
 from .recap import (
     RecapConfig,
     RecapResult,
@@ -34,6 +34,7 @@ from .recap import (
 from .recap_data import RecapDataset, demo_rows, rollout_rows, success_to_go
 from .run_common import evaluate_run
 from .selector import SelectorTrainer, token_records
+from .selector_config import SelectorConfig
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .step_plan import StepDraw, StepPlanner
 from .warmup import LR_SCHEDULES, WarmupResult, chunk_dataset, lr_at, warmup
@@ -42,6 +43,8 @@ __all__ = [
     "GRPOConfig",
     "GRPOResult",
     "config_record",
+    "format_config",
+    "SelectorConfig",
     "train_grpo",
     "RecapConfig",
     "RecapResult",

@@ -140,8 +140,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
             only used when ``config.kl_coef > 0``).
         selector (TokenSelector, optional): with ``config.tokens="selector"`` (mode
             ``extoken``), the token selector: it draws each group's token at reset (at
-            ``config.selector_temperature``), is updated by REINFORCE on (s0, task,
-            token, group mean success) records every ``config.selector_every`` steps
+            ``config.selector.temperature``), is updated by REINFORCE on (s0, task,
+            token, group mean success) records every ``config.selector.every`` steps
             (:class:`~torchrl_extoken.training.SelectorTrainer`), and picks its argmax
             token at evaluation. Trained in place; its state is checkpointed.
         rollout_filter (callable, optional): with ``config.candidates_per_group = C``,

@@ -3,24 +3,61 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
-from ..envs.spec import GRPOEnvSpec, env_spec
-from ..validation import check_fraction, check_token_mask
+import torch
 
-__all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS", "config_record"]
+from ..envs.spec import GRPOEnvSpec, env_spec
+from ..validation import check_token_mask
+from .selector_config import SELECTOR_PREFIX, SelectorConfig, selector_record_names
+
+__all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS", "config_record",
+           "format_config", "accepts_record_names"]
 
 COLLECTORS = ("auto", "single", "parallel", "multisync", "ray")
 #: where the tokens (and, with them, the init states) of a step are drawn
 TOKEN_DRAWS = ("planned", "at_reset")
 
 
+def accepts_record_names(cls):
+    """Class decorator of a config dataclass: its constructor (and so ``dataclasses.replace``)
+    also takes the selector section's fields by their record names.
+
+    ``GRPOConfig(selector_lr=3e-4)`` is ``GRPOConfig(selector=SelectorConfig(lr=3e-4))``;
+    given with ``selector=``, the record names replace that section's fields. Presets and
+    run records use the record names (:func:`config_record`).
+
+    Example:
+        >>> GRPOConfig(selector_lr=3e-4, selector_every=1).selector.every
+        1
+    """
+    init = cls.__init__
+    names = selector_record_names()
+
+    @functools.wraps(init)
+    def __init__(self, *args, **kwargs):
+        flat = {names[k]: kwargs.pop(k) for k in [k for k in kwargs if k in names]}
+        if flat:
+            section = kwargs.get("selector")
+            if section is None:
+                section = type(self).__dataclass_fields__["selector"].default_factory()
+            kwargs["selector"] = dataclasses.replace(section, **flat)
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__
+    return cls
+
+
+@accepts_record_names
 @dataclass
 class GRPOConfig:
-    """Every setting of a GRPO run (CleanRL style: one flat dataclass, documented fields).
+    """Every setting of a GRPO run: documented fields, with the selector's in a section
+    (:class:`SelectorConfig`, ``config.selector``).
 
     The defaults are the small setting that learns visibly in minutes on 2 CPU cores;
-    :meth:`paper` gives the peers' scale (B = 512, 100 steps).
+    :meth:`paper` gives the peers' scale (B = 512, 100 steps). :func:`format_config`
+    prints a config with where each value came from.
 
     Example:
         >>> cfg = GRPOConfig(rollouts_per_step=64, group_size=8)
@@ -150,25 +187,9 @@ class GRPOConfig:
     """False switches GRPO's policy update off (mode selector_only): rollouts are still
     collected with the policy's sampling, and only the selector learns, by REINFORCE;
     the policy's parameters stay bit-identical. Needs tokens="selector"."""
-    selector_every: int = 5
-    """tokens="selector": RL steps between selector updates (on the records since the last)"""
-    selector_lr: float = 3e-3
-    """tokens="selector": the selector's Adam learning rate"""
-    selector_epochs: int = 1
-    """tokens="selector": gradient steps of each selector update on its records (the
-    baseline moves once, on the first)"""
-    selector_temperature: float = 2.0
-    """tokens="selector": sampling temperature of the selector during RL"""
-    selector_entropy_coef: float = 0.0
-    """tokens="selector": entropy bonus of the selector's REINFORCE loss"""
-    selector_baseline_decay: float = 0.9
-    """tokens="selector": decay of the per-task running-mean reward baseline"""
-    selector_baseline: str = "task"
-    """tokens="selector": "task" (a running per-task mean) or "state" (the mean of the
-    same initial state's rollouts, leave-one-out; needs token_assignment="per_rollout")"""
-    selector_epsilon: float = 0.0
-    """tokens="selector": epsilon-uniform mixture of the selector's sampling (and of its
-    log-prob in REINFORCE): every token keeps at least epsilon / K"""
+    selector: SelectorConfig = dataclasses.field(default_factory=SelectorConfig)
+    """tokens="selector": how the selector learns (:class:`SelectorConfig`); its fields may
+    also be given by their record names, ``GRPOConfig(selector_lr=3e-4)``"""
     eval_every: int = 10
     """RL steps between greedy evaluations on the eval init states (0: only at the end)"""
     eval_init_states: int = 10
@@ -260,8 +281,37 @@ class GRPOConfig:
         return dataclasses.replace(self, group_size=c, rollouts_per_step=self.groups_per_step * c,
                                    candidates_per_group=None, rollout_filter=None)
 
+    def __post_init__(self) -> None:
+        if self.token_mask is not None:
+            # plain tuples: the config is compared on resume and written to JSON
+            # (a malformed mask is left as given, for validate to name)
+            try:
+                mask = torch.as_tensor(self.token_mask)
+            except (TypeError, ValueError, RuntimeError):
+                return
+            if mask.dtype == torch.bool and mask.dim() == 2:
+                self.token_mask = tuple(tuple(row) for row in mask.tolist())
+
     def validate(self) -> GRPOConfig:
-        """Raises a ``ValueError`` naming the first bad setting; returns ``self``."""
+        """Raises a ``ValueError`` naming the first bad setting; returns ``self``.
+
+        Only checks: the config is left as it is.
+
+        Example:
+            >>> GRPOConfig(rollouts_per_step=12, group_size=8).validate()
+            Traceback (most recent call last):
+            ...
+            ValueError: rollouts_per_step (B) must be a positive multiple of group_size (G=8): B = groups x G, got 12.
+        """
+        self._check_batch()
+        self._check_rollouts()
+        self._check_update()
+        self._check_tokens()
+        self._check_choices()
+        self._check_collection()
+        return self
+
+    def _check_batch(self) -> None:
         if int(self.group_size) < 2:
             raise ValueError(f"group_size (G) must be >= 2, got {self.group_size}.")
         if self.rollouts_per_step < 1 or self.rollouts_per_step % self.group_size:
@@ -290,8 +340,6 @@ class GRPOConfig:
             if mask.shape[0] <= max(tasks):
                 raise ValueError(f"token_mask has {mask.shape[0]} rows, but task id {max(tasks)} "
                                  "is trained: one row per task id (book.token_mask()).")
-            # plain tuples: the config is compared on resume and written to JSON
-            self.token_mask = tuple(tuple(row) for row in mask.tolist())
         for name in ("steps", "epochs", "minibatch_size", "eval_init_states", "num_workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
@@ -300,6 +348,8 @@ class GRPOConfig:
             raise ValueError(f"train_init_states must be in [1, {n_train}] (the train split "
                              f"holds {n_train} per task) or None, got "
                              f"{self.train_init_states}.")
+
+    def _check_rollouts(self) -> None:
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}.")
         if self.train_split not in ("train", "eval"):
@@ -328,6 +378,8 @@ class GRPOConfig:
                                  "noise_std_bounds too, or noise_std_lr=None.")
             if not self.noise_std_lr > 0:
                 raise ValueError(f"noise_std_lr must be > 0, got {self.noise_std_lr!r}.")
+
+    def _check_update(self) -> None:
         if self.advantage not in ("group", "gae"):
             raise ValueError(f"advantage must be 'group' (GRPO) or 'gae' (a learned value), got "
                              f"{self.advantage!r}.")
@@ -353,42 +405,46 @@ class GRPOConfig:
         if self.token_draw not in TOKEN_DRAWS:
             raise ValueError(f"token_draw must be one of {list(TOKEN_DRAWS)}, got "
                              f"{self.token_draw!r}.")
+
+    def _check_tokens(self) -> None:
         if not self.update_policy and self.tokens != "selector":
             raise ValueError("update_policy=False (mode selector_only) trains the token "
                              "selector alone: it needs tokens='selector' and a token-"
                              f"conditioned policy, got tokens={self.tokens!r}.")
-        if self.eval_oracle and self.tokens is None:
-            raise ValueError("eval_oracle=True sweeps the exploration tokens at evaluation: it "
-                             "needs tokens='uniform' or 'selector' (a token-conditioned "
-                             "policy), got tokens=None.")
+        self.check_eval_oracle(self.eval_oracle)
         if self.tokens == "selector":
             if self.token_draw == "at_reset":
                 if self.resolved_collector in ("multisync", "ray"):
                     raise ValueError(
                         "tokens='selector' with token_draw='at_reset' draws on the outer env, "
                         f"in this process: collector={self.resolved_collector!r} cannot honour "
-                        "it (its workers "
-                        "would hold stale selector weights). Use token_draw='planned', or "
-                        "collector='single' or 'parallel'.")
+                        "it (its workers would hold stale selector weights). Use "
+                        "token_draw='planned', or collector='single' or 'parallel'.")
                 if self.token_assignment != "per_group":
                     raise ValueError(
                         "token_draw='at_reset' keeps the selector's one draw per group: "
                         f"token_assignment={self.token_assignment!r} needs token_draw='planned'.")
-            if self.selector_baseline not in ("task", "state"):
-                raise ValueError(f"selector_baseline must be one of ['task', 'state'], got "
-                                 f"{self.selector_baseline!r}.")
-            if self.selector_baseline == "state" and self.token_assignment != "per_rollout":
+            self.selector.validate()
+            if self.selector.baseline == "state" and self.token_assignment != "per_rollout":
                 raise ValueError("selector_baseline='state' compares tokens at the same state: "
                                  "it needs token_assignment='per_rollout' (with one token per "
                                  "group every advantage would be 0).")
-            check_fraction("selector_epsilon", self.selector_epsilon)
-            if not self.selector_lr > 0 or not self.selector_temperature > 0:
-                raise ValueError(f"selector_lr and selector_temperature must be > 0, got "
-                                 f"{self.selector_lr} and {self.selector_temperature}.")
-            for name in ("selector_every", "selector_epochs"):
-                if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                    raise ValueError(f"{name} must be an integer >= 1, got "
-                                     f"{getattr(self, name)!r}.")
+
+    def check_eval_oracle(self, oracle: bool) -> None:
+        """Refuses an oracle sweep (every token evaluated) on a run without tokens.
+
+        Example:
+            >>> GRPOConfig().check_eval_oracle(True)
+            Traceback (most recent call last):
+            ...
+            ValueError: An oracle evaluation (eval_oracle=True) sweeps the exploration tokens: it needs tokens='uniform' or 'selector' (a token-conditioned policy), got tokens=None.
+        """
+        if oracle and self.tokens is None:
+            raise ValueError("An oracle evaluation (eval_oracle=True) sweeps the exploration "
+                             "tokens: it needs tokens='uniform' or 'selector' (a token-"
+                             "conditioned policy), got tokens=None.")
+
+    def _check_choices(self) -> None:
         if not self.noise_std > 0:
             raise ValueError(f"noise_std must be > 0, got {self.noise_std}.")
         if self.lr <= 0:
@@ -403,10 +459,12 @@ class GRPOConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {list(allowed)}, got "
                                  f"{getattr(self, name)!r}.")
+
+    def _check_collection(self) -> None:
         if self.resolved_collector != "single" and self.groups_per_step % self.num_workers:
             raise ValueError(
-                f"collector={self.resolved_collector!r} splits the {self.groups_per_step} groups of a "
-                f"step (B={self.rollouts_per_step} / G={self.group_size}) over "
+                f"collector={self.resolved_collector!r} splits the {self.groups_per_step} groups "
+                f"of a step (B={self.rollouts_per_step} / G={self.group_size}) over "
                 f"num_workers={self.num_workers} workers, which does not divide: a group must "
                 "not straddle two workers. Make groups_per_step a multiple of num_workers."
             )
@@ -421,7 +479,6 @@ class GRPOConfig:
             raise ValueError(f"{spec.name!r} envs cannot restrict their starts to tasks "
                              "(GRPOEnvSpec.selects_tasks=False): the trainer must plan them, "
                              "token_draw='planned'.")
-        return self
 
 
 @dataclass
@@ -465,7 +522,8 @@ class GRPOResult:
 
 
 def config_record(config: GRPOConfig) -> dict:
-    """The config as a JSON-ready dict: tuples as lists, an env spec as its name.
+    """The config as a flat JSON-ready dict: tuples as lists, an env spec as its name, the
+    selector section's fields by their record names (``selector_lr``).
 
     Example:
         >>> config_record(GRPOConfig(clip_epsilon=(0.2, 0.28)))["clip_epsilon"]
@@ -474,9 +532,42 @@ def config_record(config: GRPOConfig) -> dict:
     out = {}
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
+        if isinstance(value, SelectorConfig):
+            # a section is recorded flat, by its fields' record names
+            for sub in dataclasses.fields(value):
+                out[SELECTOR_PREFIX + sub.name] = getattr(value, sub.name)
+            continue
         if isinstance(value, GRPOEnvSpec):
             value = value.name
         elif isinstance(value, tuple | list):
             value = list(value)
         out[field.name] = value
     return out
+
+
+def format_config(config: GRPOConfig, sources: dict | None = None) -> str:
+    """The config as one ``name = value  (source)`` line per recorded setting.
+
+    ``source`` says where the value came from: ``sources[name]`` where given (what
+    :func:`~torchrl_extoken.recipes.run_config` records: a preset's name, ``"mode"`` or
+    ``"user"``), else ``"default"`` for a field's default value and ``"set"`` for any
+    other.
+
+    Args:
+        config (GRPOConfig): the config (or a subclass's).
+        sources (dict, optional): ``{record name: source}``; default
+            ``config.sources`` when the config has one.
+
+    Example:
+        >>> print(format_config(GRPOConfig(steps=3)).splitlines()[8])
+        steps                   = 3  (set)
+    """
+    sources = getattr(config, "sources", None) if sources is None else sources
+    record, defaults = config_record(config), config_record(type(config)())
+    width = max(len(k) for k in record)
+    lines = []
+    for name, value in record.items():
+        source = (sources or {}).get(name) or ("default" if value == defaults.get(name)
+                                               else "set")
+        lines.append(f"{name:<{width}} = {value!r}  ({source})")
+    return "\n".join(lines)

@@ -36,6 +36,7 @@ cut iteration are never collected twice.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -51,7 +52,7 @@ from ..progress import progress_bar
 from ..utils import atomic_write_json
 from ..validation import check_fraction, check_int
 from .grpo_collection import make_grpo_collector, step_seed, trajectory_summary
-from .grpo_config import GRPOConfig, GRPOResult, config_record
+from .grpo_config import GRPOConfig, GRPOResult, accepts_record_names, config_record
 from .grpo_envs import as_policy_interface, max_decisions
 from .recap_data import RecapDataset, demo_rows, rollout_rows
 from .run_common import (
@@ -69,6 +70,7 @@ from .run_common import (
     make_watchdog,
     selector_step,
 )
+from .selector_config import SelectorConfig
 from .warmup import warmup
 
 __all__ = ["RecapConfig", "RecapResult", "recap_config", "train_recap", "fit_value", "predict_value",
@@ -77,6 +79,7 @@ __all__ = ["RecapConfig", "RecapResult", "recap_config", "train_recap", "fit_val
 _ADVANTAGE = "advantage_indicator"
 
 
+@accepts_record_names
 @dataclass
 class RecapConfig(GRPOConfig):
     """Every setting of a RECAP run: :class:`GRPOConfig`'s collection, token, selector,
@@ -89,12 +92,9 @@ class RecapConfig(GRPOConfig):
     phase, and its SFT every ``sft_checkpoint_every`` steps); ``candidates_per_group`` is
     refused.
 
-    What changed from the paper's settings, and why (a CPU-sized policy, not pi0.5):
-    the paper's 20K SFT steps per iteration at 2.5e-7 would not move a 64-wide policy
-    in a CPU budget; ``sft_steps=400`` at ``lr=1e-4`` (a third of the warm-up's 3e-4)
-    continues from the current weights instead, still with a cosine decay to 0.1 of the
-    peak. The indicator is dropped on 30% of the rows, the share RECAP-style classifier-
-    free conditioning usually takes.
+    Each iteration's SFT continues from the current weights: ``sft_steps=400`` at
+    ``lr=1e-4`` with a cosine decay to 0.1 of the peak, the indicator dropped on 30% of
+    the rows.
 
     Example:
         >>> cfg = RecapConfig(steps=4, rollouts_per_step=64, tokens="selector")
@@ -132,8 +132,10 @@ class RecapConfig(GRPOConfig):
     positive_fraction of its rows positive"""
     positive_fraction: float = 0.3
     """with advantage_threshold=None: the share of each task's rows labelled I = 1"""
-    selector_every: int = 1
-    """iterations between selector updates (each iteration's records)"""
+    selector: SelectorConfig = dataclasses.field(
+        default_factory=functools.partial(SelectorConfig, every=1))
+    """the selector's section; ``every`` counts iterations here (default 1: each
+    iteration's records)"""
 
     def validate(self) -> RecapConfig:
         """Raises a ``ValueError`` naming the first bad setting; returns ``self``."""
@@ -579,5 +581,8 @@ def recap_config(config: GRPOConfig, **overrides) -> RecapConfig:
         3
     """
     shared = {f.name: getattr(config, f.name) for f in dataclasses.fields(GRPOConfig)
-              if f.name not in ("steps", "lr", "selector_every")}
+              if f.name not in ("steps", "lr")}
+    # the selector's schedule counts iterations in RECAP: RecapConfig's own
+    shared["selector"] = dataclasses.replace(config.selector,
+                                             every=RecapConfig().selector.every)
     return RecapConfig(**{**shared, **overrides})

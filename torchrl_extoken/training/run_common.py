@@ -86,9 +86,7 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
     """
     n = config.eval_init_states if n_init_states is None else int(n_init_states)
     oracle = config.eval_oracle if oracle is None else bool(oracle)
-    if oracle and config.tokens is None:
-        raise ValueError("oracle=True sweeps the exploration tokens: it needs a token-"
-                         "conditioned run (config.tokens 'uniform' or 'selector'), got None.")
+    config.check_eval_oracle(oracle)
     previous = actor.decoding
     actor.set_distribution(decoding=config.eval_decoding)
     try:
@@ -269,16 +267,10 @@ def make_selector_trainer(config: GRPOConfig, actor, selector) -> SelectorTraine
         return None
     if selector is None:
         raise ValueError("tokens='selector' (mode extoken) needs selector= (a TokenSelector).")
-    selector.check_num_tokens(as_policy_interface(actor).num_tokens)
-    selector.set_temperature(config.selector_temperature)
-    selector.set_epsilon(config.selector_epsilon)
-    return SelectorTrainer(selector, update_every=config.selector_every, lr=config.selector_lr,
-                           epochs=config.selector_epochs,
-                           num_tasks=config.env.num_tasks,
-                           baseline_decay=config.selector_baseline_decay,
-                           entropy_coef=config.selector_entropy_coef,
-                           baseline=config.selector_baseline,
-                           num_tokens=as_policy_interface(actor).num_tokens)
+    num_tokens = as_policy_interface(actor).num_tokens
+    selector.check_num_tokens(num_tokens)
+    return SelectorTrainer.from_config(selector, config.selector, num_tasks=config.env.num_tasks,
+                                       num_tokens=num_tokens)
 
 
 def make_planner(config: GRPOConfig, actor, selector):

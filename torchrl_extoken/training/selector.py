@@ -19,6 +19,7 @@ from tensordict.utils import NestedKey
 
 from ..objectives.reinforce import TokenReinforceLoss
 from ..validation import check_index, check_int, num_tokens_of, require_entry
+from .selector_config import SelectorConfig
 
 __all__ = ["SelectorTrainer", "token_records"]
 
@@ -196,6 +197,39 @@ class SelectorTrainer:
             [p for p in self.loss.parameters() if p.requires_grad], lr=self.lr)
         self._pending: list[TensorDict] = []
         self.history: list[dict] = []
+
+    @classmethod
+    def from_config(cls, selector, config: SelectorConfig, *, num_tasks: int | None = None,
+                    num_tokens=None, **kwargs) -> SelectorTrainer:
+        """The trainer of a run's selector section, the selector set to its sampling.
+
+        Sets the selector's temperature and epsilon from ``config``, then builds the
+        trainer with the section's schedule, rate, epochs and baseline.
+
+        Args:
+            selector (TokenSelector): the selector to train.
+            config (SelectorConfig): the run's selector section (``GRPOConfig.selector``).
+
+        Keyword Args:
+            num_tasks (int, optional), num_tokens (int or TokenBook, optional): as in the
+                constructor.
+            **kwargs: the constructor's other arguments (``max_grad_norm``, ``best_tokens``).
+
+        Example:
+            >>> from torchrl_extoken.modules import TokenSelector
+            >>> from torchrl_extoken.training.selector_config import SelectorConfig
+            >>> selector = TokenSelector(num_tokens=2, instruction="task_id", num_tasks=1)
+            >>> trainer = SelectorTrainer.from_config(selector, SelectorConfig(every=2),
+            ...                                       num_tasks=1)
+            >>> trainer.update_every, trainer.lr
+            (2, 0.003)
+        """
+        selector.set_temperature(config.temperature)
+        selector.set_epsilon(config.epsilon)
+        return cls(selector, update_every=config.every, lr=config.lr, epochs=config.epochs,
+                   num_tasks=num_tasks, baseline_decay=config.baseline_decay,
+                   entropy_coef=config.entropy_coef, baseline=config.baseline,
+                   num_tokens=num_tokens, **kwargs)
 
     @property
     def num_pending(self) -> int:
