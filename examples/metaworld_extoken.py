@@ -3,7 +3,7 @@
     pip install -e ".[metaworld]"
     python examples/metaworld_extoken.py                          # 3 tasks x 3 modes: over an hour on 2 cores
     python examples/metaworld_extoken.py --tasks push-v3 --modes grpo --budget 128 \
-        --rl-steps 20 --eval-init-states 200        # results/metaworld/push_grpo/: 23 min here
+        --rl-steps 20 --eval-init-states 200        # one task, one mode: ~25 min on 2 cores
 
 Nothing here is Meta-World-specific but the first two lines of ``main``: the env spec
 (:func:`~torchrl_extoken.envs.metaworld_env_spec`, Meta-World v3 through TorchRL's
@@ -70,8 +70,7 @@ class Args:
     chunk_size: int = 8
     """H, env steps per policy decision"""
     warmup_steps: int = 3000
-    """SFT steps per policy (batch 128, lr 3e-4): a start that leaves RL room (push-v3:
-    0.77 greedy held-out success, results/metaworld/push_grpo/)"""
+    """SFT steps per policy (batch 128, lr 3e-4): a start that leaves RL room"""
     selector_warmup_steps: int = 200
     modes: str = "grpo,uniform,extoken"
     """comma-separated RL modes"""

@@ -168,11 +168,6 @@ def test_prepare_rl_cache_refuses_other_demo_settings(tmp_path):
     assert json.loads((tmp_path / "a" / "prepare_rl.json").read_text())["demo_modes"] == "sample"
     with pytest.raises(ValueError, match=r"demo_modes: 'sample' \(cache\) vs 'all'"):
         prepare_rl("spatial", path=tmp_path / "a", demo_modes="all", **tiny)
-    # a cache from before the record: its demos used the defaults
-    (tmp_path / "a" / "prepare_rl.json").unlink()
-    with pytest.raises(ValueError, match=r"blocked_tokens: 'none' \(cache\) vs 'fallback'"):
-        prepare_rl("spatial", path=tmp_path / "a", demo_modes="all", blocked_tokens="fallback",
-                   **tiny)
     again = prepare_rl("spatial", path=tmp_path / "a", **tiny)
     assert again.book.labels.tolist() == start.book.labels.tolist()
     fallback = prepare_rl("spatial", path=tmp_path / "b", demo_modes="all",

@@ -227,7 +227,7 @@ def make_env(
         seed (int, optional): seeds the env (``env.set_seed``) and the token draws.
         parallel_kwargs (dict, optional): forwarded to ``ParallelEnv``; by default
             ``use_buffers=False``, whose parent blocks on pipes instead of spin-polling
-            shared memory (see ``results/env_throughput.md``).
+            shared memory.
         **env_kwargs: forwarded to ``LiberoLikeEnv`` (``tasks``, ``init_state_mode``,
             ``max_steps``, ``from_pixels``, ...).
 

@@ -308,10 +308,9 @@ def prepare_rl(
         tasks (list of int, optional): task ids (default: every task of the suite).
         demos_per_task (int): expert demos per task. Defaults to ``50``.
         K (int): tokens per task. Defaults to :data:`RECIPE_K` (``3``: one token per
-            behaviour mode of this suite, results/token_following/k3_12k_check.md).
+            behaviour mode of this suite).
         warmup_steps (int): SFT steps per policy. Defaults to
-            :data:`RECIPE_WARMUP_STEPS` (``12000``: converged; 3,000 and 6,000 left
-            tokens less followed and the baseline weaker).
+            :data:`RECIPE_WARMUP_STEPS` (``12000``: a converged warm-up).
         selector_warmup_steps (int): the selector's cross-entropy steps. Defaults to ``300``.
         seed (int): seeds demos, tokens, warm-up and selector. Defaults to ``0``.
         baseline (bool): also warm up the ``use_token=False`` policy (mode ``grpo``).

@@ -108,8 +108,7 @@ class GRPOConfig:
     controller does not average away; with rho > 0 one PPO ratio per action dimension
     and decision (log_prob_level="element")"""
     noise_std_lr: float | None = None
-    """with noise_std_bounds: the learned std's own Adam learning rate (None: lr). At the
-    policy's lr 3e-5 the std barely moves in tens of steps (0.1002 after 20 x 512)"""
+    """with noise_std_bounds: the learned std's own Adam learning rate (None: lr)"""
     noise_std_bounds: tuple[float, float] | None = None
     """(low, high): learn the "gaussian" rollout std, one state-independent value per
     action dimension kept inside the bounds (DPPO: (0.01, 0.2)); the actor must carry it
@@ -124,7 +123,7 @@ class GRPOConfig:
     """"element": one PPO ratio per action token (SimpleVLA-RL); "chunk": one per decision"""
     lr: float = 3e-5
     """policy learning rate (Adam); 3e-5 keeps the per-element approximate KL of the
-    gaussian rollouts near 0.01 (1e-4 reached 0.07-0.5 and fell; "bins" suits 1e-4)"""
+    gaussian rollouts near 0.01 ("bins" suits 1e-4)"""
     anneal_lr: bool = False
     """decay the learning rate linearly to 0 at the last step (CleanRL's anneal_lr)"""
     target_kl: float | None = None
@@ -254,8 +253,8 @@ class GRPOConfig:
     def plans_every_start(self) -> bool:
         """Whether the trainer plans every rollout's start (task, init state) itself:
         with tokens, or on an env that cannot restrict its own draws to ``tasks``. Plain
-        GRPO on the embedded suite keeps the env's own draws (its results predate the
-        plan). Only with ``token_draw="planned"``."""
+        GRPO on the embedded suite keeps the env's own draws. Only with
+        ``token_draw="planned"``."""
         if self.token_draw != "planned":
             return False
         return self.tokens is not None or not self.env.selects_tasks or self.skip_solved > 0

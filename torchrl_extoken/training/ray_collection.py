@@ -17,8 +17,8 @@ and :class:`GRPORayCollector` does them:
   episodes lasted, so the batches differ in length. Concatenation keeps them whole.
 * **Weights travel through Ray's object store.** RayCollector's default
   ``RayWeightSyncScheme`` opens a torch.distributed Gloo group between the trainer and
-  the actors; on this machine its rendezvous timed out (60 s, the workers never joined)
-  with the actors up and idle. The trainer instead ``ray.put``-s its weights once per
+  the actors, whose rendezvous can time out with the actors up and idle. The trainer
+  instead ``ray.put``-s its weights once per
   step and every remote collector loads them into its policy (``__ray_call__``), which
   works on one machine and across nodes alike.
 * **Trajectory ids stay unique.** Each remote collector numbers its trajectories from

@@ -51,25 +51,11 @@ from ..modules.value import make_success_value
 from ..progress import progress_bar
 from ..utils import atomic_write_json
 from ..validation import check_fraction, check_int
+from . import run_common
 from .grpo_collection import make_grpo_collector, step_seed, trajectory_summary
 from .grpo_config import GRPOConfig, GRPOResult, accepts_record_names, config_record
 from .grpo_envs import as_policy_interface, max_decisions
 from .recap_data import RecapDataset, demo_rows, rollout_rows
-from .run_common import (
-    check_same_run,
-    close_collection,
-    collect_step,
-    configure_actor,
-    evaluate_run,
-    evaluation_due,
-    first_evaluation,
-    log_row,
-    make_logger,
-    make_planner,
-    make_selector_trainer,
-    make_watchdog,
-    selector_step,
-)
 from .selector_config import SelectorConfig
 from .warmup import warmup
 
@@ -377,7 +363,7 @@ class _Run:
             ``(iteration, phase, interactions, history, evals, wall, pending_row, dataset)``.
         """
         ckpt = load_checkpoint(self.ckpt, restore_rng=False)
-        check_same_run(self.ckpt, ckpt.extra.get("config", {}), config)
+        run_common.check_same_run(self.ckpt, ckpt.extra.get("config", {}), config)
         ckpt.restore(modules={"policy": actor, "value": value},
                      optimizers={"value_optimizer": value_optim}, rng=False)
         if selector_trainer is not None:
@@ -396,7 +382,7 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
     The modes are :func:`~torchrl_extoken.training.train_grpo`'s: ``tokens=None`` (RECAP
     alone, on the baseline policy), ``"uniform"`` (a uniform token per group) and
     ``"selector"`` (the selector's tokens, trained by REINFORCE every
-    ``selector_every`` iterations; its argmax at evaluation). ``update_policy=False``
+    ``config.selector.every`` iterations; its argmax at evaluation). ``update_policy=False``
     trains only the selector.
 
     Logged per iteration (CSV by default): ``train/success`` (sampled, ``I = 1``),
@@ -429,10 +415,10 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
     if demos is not None and config.tokens is not None and demo_tokens is None:
         raise ValueError(f"tokens={config.tokens!r}: the demos need their tokens "
                          "(demo_tokens=book) to enter a token-conditioned dataset.")
-    configure_actor(actor, config)
+    run_common.configure_actor(actor, config)
     actor.set_advantage(1)  # collection (every worker's copy) and evaluation: I = 1
     iface = as_policy_interface(actor)
-    selector_trainer = make_selector_trainer(config, actor, selector)
+    selector_trainer = run_common.make_selector_trainer(config, actor, selector)
     net = actor.net
     num_tokens = iface.num_tokens if config.tokens is not None else 0
     value = make_success_value(net.state_dim, config.env.num_tasks, num_tokens,
@@ -460,14 +446,15 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
         dataset = RecapDataset(capacity, gamma=config.gamma)
         if first_rows is not None:
             dataset.add(first_rows)
-    logger = make_logger(config, "recap")
-    first_evaluation(actor, config, selector=selector, evals=evals, wall=wall, logger=logger)
+    logger = run_common.make_logger(config, "recap")
+    run_common.first_evaluation(actor, config, selector=selector, evals=evals, wall=wall,
+                                logger=logger)
 
-    planner, plan = make_planner(config, actor, selector)
+    planner, plan = run_common.make_planner(config, actor, selector)
     collector, env = make_grpo_collector(config, actor, selector=selector, plan=plan)
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
                        progress=config.progress, desc=f"RECAP {config.env.name}")
-    watchdog = make_watchdog(collector, env, config,
+    watchdog = run_common.make_watchdog(collector, env, config,
                              hint="Rerun with the same config and out= to resume.")
     try:
         with watchdog:
@@ -478,14 +465,15 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                     row = dict(pending_row)  # this iteration's rollouts are in the dataset
                 else:
                     row = {"step": i}
-                    batch = collect_step(iterator, collector, config, it, row,
+                    batch = run_common.collect_step(iterator, collector, config, it, row,
                                          planner=planner, plan=plan)
                     summary = trajectory_summary(batch)
                     interactions += int(summary["env_steps"].sum())
                     row["train/success"] = float(summary["success"].mean())
                     row["charts/interactions"] = int(interactions)
                     if selector_trainer is not None:
-                        row.update(selector_step(selector_trainer, batch, it, iface.token_key))
+                        row.update(run_common.selector_step(selector_trainer, batch, it,
+                                                            iface.token_key))
                     dataset.add(rollout_rows(batch, iteration=i, gamma=config.gamma,
                                              episode_offset=dataset.num_episodes,
                                              token_key=iface.token_key))
@@ -501,16 +489,17 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                 data, indicator = _label_phase(value, value_optim, dataset, config, i, row)
                 _sft_phase(actor, data, indicator, config, i, out, instructions, row)
                 # ---- evaluate (greedy, I = 1, the mode's token)
-                if evaluation_due(config, i):
+                if run_common.evaluation_due(config, i):
                     t0 = time.perf_counter()
-                    evals.append({**evaluate_run(actor, config, selector=selector, step=i),
+                    evals.append({**run_common.evaluate_run(actor, config, selector=selector,
+                                                            step=i),
                                   "interactions": int(interactions)})
                     row["time/eval"] = time.perf_counter() - t0
                     row["eval/success"] = evals[-1]["success"]
                 for k in ("value", "sft", "eval"):
                     wall[k] += row.get(f"time/{k}", 0.0)
                 history.append(row)
-                log_row(logger, row, i)
+                run_common.log_row(logger, row, i)
                 bar.set_postfix(success=f"{row['train/success']:.2f}",
                                 positive=f"{row['data/positive']:.2f}",
                                 eval=f"{evals[-1]['success']:.2f}")
@@ -521,7 +510,7 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                              evals=evals, wall=wall, interactions=interactions, config=config,
                              selector_trainer=selector_trainer, pending_row=None)
     finally:
-        close_collection(collector, watchdog, planner, plan)
+        run_common.close_collection(collector, watchdog, planner, plan)
     result = RecapResult(history, evals, config, wall, dataset=dataset, value=value)
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())

@@ -38,7 +38,8 @@ class SelectorConfig:
     every: int = 5
     """RL steps between selector updates (on the records since the last)"""
     lr: float = 3e-3
-    """the selector's Adam learning rate"""
+    """the learning rate of the selector's own Adam (the policy's ``GRPOConfig.lr`` plays no
+    part)"""
     epochs: int = 1
     """gradient steps of each update on its records (the baseline moves once, on the first)"""
     temperature: float = 2.0
