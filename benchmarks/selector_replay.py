@@ -47,7 +47,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_extoken.recipes import default_out
-from torchrl_extoken.training import GRPOConfig, SelectorTrainer
+from torchrl_extoken.training import GRPOConfig, SelectorTrainer, config_record
 from torchrl_extoken.utils import atomic_write_json
 
 # the sibling benchmark defines the cells' variants and the start; the folder is not a
@@ -90,7 +90,7 @@ VARIANTS = {
 }
 
 #: GRPOConfig's selector defaults (the fields a variant may leave out)
-DEFAULTS = {name: getattr(GRPOConfig(), name) for name in (
+DEFAULTS = {name: config_record(GRPOConfig())[name] for name in (
     "token_assignment", "selector_baseline", "selector_temperature", "selector_every",
     "selector_lr", "selector_epochs", "selector_epsilon", "selector_entropy_coef",
     "selector_baseline_decay")}
