@@ -191,12 +191,8 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
         planner.load_state_dict(planner_state)
     collector, env = make_grpo_collector(collection, actor, selector=selector, plan=plan)
     iface = as_policy_interface(actor)
-    capacity = config.rollouts_per_step * max_decisions(config, iface.chunk_size)
-    if baseline is None:
-        rb = make_grpo_buffer(config.group_size, capacity, minibatch_size=config.minibatch_size,
-                              keep_return_bounds=config.keep_return_bounds)
-    else:
-        rb = make_decision_buffer(capacity, minibatch_size=config.minibatch_size)
+    rb = _make_buffer(config, baseline, config.rollouts_per_step * max_decisions(
+        config, iface.chunk_size))
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
                        progress=config.progress, desc=f"GRPO {config.env.name}")
     watchdog = make_watchdog(collector, env, config, hint=(
@@ -266,6 +262,15 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     if out is not None:
         atomic_write_json(out / "result.json", result.to_dict())
     return result
+
+
+def _make_buffer(config: GRPOConfig, baseline, capacity: int):
+    """The step's buffer: GRPO's group advantages, or the decisions of ``advantage="gae"``."""
+    if baseline is None:
+        return make_grpo_buffer(config.group_size, capacity,
+                                minibatch_size=config.minibatch_size,
+                                keep_return_bounds=config.keep_return_bounds)
+    return make_decision_buffer(capacity, minibatch_size=config.minibatch_size)
 
 
 def _filter_candidates(rollout_filter, batch, config: GRPOConfig, row: dict):

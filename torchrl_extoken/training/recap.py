@@ -329,6 +329,17 @@ def _check_actor(actor, config: RecapConfig) -> None:
                          "policy for RECAP without tokens, or tokens='uniform' / 'selector'.")
 
 
+def _make_value(actor, config: RecapConfig):
+    """The success value over the policy's state, task and token, and its Adam."""
+    iface, net = as_policy_interface(actor), actor.net
+    num_tokens = iface.num_tokens if config.tokens is not None else 0
+    value = make_success_value(net.state_dim, config.env.num_tasks, num_tokens,
+                               hidden=config.value_hidden, seed=config.seed,
+                               state_key=net.tensor_keys.state,
+                               task_id_key=net.tensor_keys.task_id, token_key=iface.token_key)
+    return value, torch.optim.Adam(value.parameters(), lr=config.value_lr)
+
+
 def _capacity(config: RecapConfig, chunk: int, demo_count: int) -> int:
     return demo_count + config.steps * config.rollouts_per_step * max_decisions(config, chunk)
 
@@ -419,13 +430,7 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
     actor.set_advantage(1)  # collection (every worker's copy) and evaluation: I = 1
     iface = as_policy_interface(actor)
     selector_trainer = run_common.make_selector_trainer(config, actor, selector)
-    net = actor.net
-    num_tokens = iface.num_tokens if config.tokens is not None else 0
-    value = make_success_value(net.state_dim, config.env.num_tasks, num_tokens,
-                               hidden=config.value_hidden, seed=config.seed,
-                               state_key=net.tensor_keys.state,
-                               task_id_key=net.tensor_keys.task_id, token_key=iface.token_key)
-    value_optim = torch.optim.Adam(value.parameters(), lr=config.value_lr)
+    value, value_optim = _make_value(actor, config)
     instructions = list(config.env.instructions) if iface.instruction_key is not None else None
 
     out = None if config.out is None else Path(config.out)
