@@ -83,7 +83,7 @@ from torchrl_extoken.recipes import (
     run_mode,
 )
 from torchrl_extoken.recipes.cells import grid_main
-from torchrl_extoken.training import GRPOConfig
+from torchrl_extoken.training import GRPOConfig, config_record
 
 BENCHMARK = "rl_climb"
 #: each lever's GRPOConfig fields over RECIPE_GRPO_V1
@@ -230,7 +230,7 @@ def make_cell_fn(out: Path, progress):
             "cell_seconds": time.perf_counter() - t0,
             "lever_changes": {k: list(v) if isinstance(v, tuple) else v
                               for k, v in LEVERS[cell.params["lever"]].items()},
-            "config": {k: v for k, v in dataclasses.asdict(config).items()
+            "config": {k: v for k, v in config_record(config).items()
                        if k not in ("out", "progress")},
         }
 

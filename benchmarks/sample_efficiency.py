@@ -62,6 +62,7 @@ import dataclasses
 from pathlib import Path
 
 from torchrl_extoken.recipes import (
+    MODE_SETTINGS,
     RECIPE_GRPO,
     RECIPE_START,
     Grid,
@@ -70,7 +71,7 @@ from torchrl_extoken.recipes import (
     run_mode,
 )
 from torchrl_extoken.recipes.cells import grid_main
-from torchrl_extoken.training import MODE_SETTINGS, GRPOConfig, evaluate_run
+from torchrl_extoken.training import GRPOConfig, evaluate_run
 
 BENCHMARK = "sample_efficiency"
 METHODS = ["grpo", "uniform", "extoken"]

@@ -20,8 +20,8 @@ from ..evaluation import (
     token_distinctness,
     uniform_tokens,
 )
-from .grpo import MODE_SETTINGS, MODES, GRPOConfig, GRPOResult, evaluate_run, train_grpo
-from .grpo_config import config_record
+from .grpo import train_grpo
+from .grpo_config import GRPOConfig, GRPOResult, config_record, format_config
 from .recap import (
     RecapConfig,
     RecapResult,
@@ -32,7 +32,9 @@ from .recap import (
     train_recap,
 )
 from .recap_data import RecapDataset, demo_rows, rollout_rows, success_to_go
+from .run_common import evaluate_run
 from .selector import SelectorTrainer, token_records
+from .selector_config import SelectorConfig
 from .selector_warmup import SelectorWarmupResult, selector_samples, warmup_selector
 from .step_plan import StepDraw, StepPlanner
 from .warmup import LR_SCHEDULES, WarmupResult, chunk_dataset, lr_at, warmup
@@ -41,6 +43,8 @@ __all__ = [
     "GRPOConfig",
     "GRPOResult",
     "config_record",
+    "format_config",
+    "SelectorConfig",
     "train_grpo",
     "RecapConfig",
     "RecapResult",
@@ -54,8 +58,6 @@ __all__ = [
     "rollout_rows",
     "success_to_go",
     "evaluate_run",
-    "MODES",
-    "MODE_SETTINGS",
     "StepPlanner",
     "StepDraw",
     "WarmupResult",
