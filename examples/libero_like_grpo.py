@@ -31,8 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-from torchrl_extoken.envs import get_suite  # noqa: E402
-from torchrl_extoken.envs.suite.demos import format_success_table  # noqa: E402
+from torchrl_extoken.envs import format_success_table, get_suite  # noqa: E402
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import (  # noqa: E402
     RECIPE_SELECTOR,

@@ -38,8 +38,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from torchrl_extoken.analysis import paired_bootstrap, success_ci  # noqa: E402
-from torchrl_extoken.envs import metaworld_demos, metaworld_env_spec  # noqa: E402
-from torchrl_extoken.envs.adapters.metaworld import metaworld_task_env  # noqa: E402
+from torchrl_extoken.envs import (  # noqa: E402
+    metaworld_demos,
+    metaworld_env_spec,
+    metaworld_task_env,
+)
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import (  # noqa: E402
     make_book,

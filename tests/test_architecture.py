@@ -9,11 +9,8 @@ from __future__ import annotations
 import ast
 import importlib
 import re
-import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 import torchrl_extoken
 
@@ -208,6 +205,18 @@ def _public_imports() -> dict[str, set[str]]:
     return names
 
 
+def test_the_public_imports_match_the_packages():
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        from architecture_files import public_imports
+    finally:
+        sys.path.pop(0)
+    block = re.search(r"```python\n(.*?)```", _doc_section("Public imports"), re.S).group(1)
+    assert block == public_imports(), (
+        "docs/ARCHITECTURE.md's public imports are stale: python scripts/architecture_files.py "
+        "--write")
+
+
 def test_every_public_import_works():
     for module, names in _public_imports().items():
         loaded = importlib.import_module(module)
@@ -216,9 +225,11 @@ def test_every_public_import_works():
 
 
 def _user_imports() -> list[tuple[str, str, str]]:
-    """(where, module, name) of every ``from torchrl_extoken... import`` users are shown."""
-    sources = [(REPO / "README.md", "\n".join(re.findall(r"```python\n(.*?)```",
-                                                       (REPO / "README.md").read_text(), re.S)))]
+    """(where, module, name) of every ``from torchrl_extoken... import`` users are shown:
+    the README's and the docs' Python blocks, and the examples."""
+    pages = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    sources = [(p, "\n".join(re.findall(r"```python\n(.*?)```", p.read_text(), re.S)))
+               for p in pages if p != DOC]
     sources += [(p, p.read_text()) for p in sorted((REPO / "examples").glob("*.py"))]
     out = []
     for where, text in sources:
@@ -229,7 +240,7 @@ def _user_imports() -> list[tuple[str, str, str]]:
     return out
 
 
-def test_the_readme_and_the_examples_import_only_public_names():
+def test_the_readme_the_docs_and_the_examples_import_only_public_names():
     public = _public_imports()
     bad = [f"{where}: from {m} import {n}" for where, m, n in _user_imports()
            if n not in public.get(m, ())]

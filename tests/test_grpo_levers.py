@@ -8,8 +8,13 @@ import torch
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.objectives.grpo import make_grpo_buffer, make_grpo_loss
 from torchrl_extoken.recipes import RECIPE_GRPO, RECIPE_GRPO_V1
-from torchrl_extoken.training.grpo import GRPOConfig, make_grpo_collector, train_grpo
-from torchrl_extoken.training.grpo import _adapt_lr, grpo_update
+from torchrl_extoken.training.grpo import (
+    GRPOConfig,
+    _adapt_lr,
+    grpo_update,
+    make_grpo_collector,
+    train_grpo,
+)
 from torchrl_extoken.training.step_plan import StepPlanner
 
 G = 4

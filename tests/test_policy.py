@@ -262,10 +262,6 @@ class TestExTokenActor:
         assert base.instruction_key == "language_instruction" and base.task_table_size is None
         with pytest.raises(TypeError, match="Linear is not a chunk policy: it must declare chunk_size"):
             policy_interface(torch.nn.Linear(2, 2))
-        # the chunking transform's old import path still works
-        from torchrl_extoken import modules, transforms
-
-        assert modules.make_chunked_env is transforms.make_chunked_env
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -15,11 +15,16 @@
 
 from .adapters.gym import GymGRPOEnv, TaskSwitchingGymEnv
 from .adapters.libero import RealLiberoEnv, libero_available
-from .adapters.metaworld import make_metaworld_env, metaworld_demos, metaworld_env_spec
+from .adapters.metaworld import (
+    make_metaworld_env,
+    metaworld_demos,
+    metaworld_env_spec,
+    metaworld_task_env,
+)
 from .contract import GRPOEnvContractError, check_grpo_env
 from .dataset import DemoDataset, load_demos
 from .spec import SPLITS, GRPOEnvSpec, env_sizes, env_spec, register_env_names
-from .suite.demos import generate_demos
+from .suite.demos import format_success_table, generate_demos
 from .suite.env import LiberoLikeEnv, suite_env_spec
 from .suite.experts import ScriptedExpert
 from .suite.layout import LAYOUT_DIM, STATE_DIM
@@ -52,6 +57,8 @@ __all__ = [
     "make_metaworld_env",
     "metaworld_demos",
     "metaworld_env_spec",
+    "metaworld_task_env",
+    "format_success_table",
     "GRPOEnvSpec",
     "env_spec",
     "suite_env_spec",

@@ -5,11 +5,9 @@ token selector, HF hooks.
 not imported here: import ``torchrl_extoken.modules.hf`` / ``.hf_vision`` explicitly;
 they need ``transformers`` only for the objects passed to them (or, for
 ``HFVisionEncoder.from_pretrained``, when called). The chunking transform lives in
-:mod:`torchrl_extoken.transforms` with the other TorchRL transforms; ``ChunkedAction`` and
-``make_chunked_env`` are also public here (docs/ARCHITECTURE.md names them).
+:mod:`torchrl_extoken.transforms` with the other TorchRL transforms.
 """
 
-from ..transforms.chunking import ChunkedAction, make_chunked_env
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal, TemperedCategorical
 from .observation import ObservationEncoder
 from .policy import ExTokenActor
@@ -20,13 +18,11 @@ from .selector import DEFAULT_SELECTOR_TEMPERATURE, TokenSelector, TokenSelector
 __all__ = [
     "BinnedChunkDistribution",
     "ChunkTanhNormal",
-    "ChunkedAction",
     "ExTokenActor",
     "ExTokenPolicyNet",
     "HashedInstructionEmbedding",
     "ImageEncoder",
     "instruction_strings",
-    "make_chunked_env",
     "ObservationEncoder",
     "TemperedCategorical",
     "TokenSelector",

@@ -4,24 +4,13 @@ conditioned improvement (:func:`train_recap` with a :class:`RecapConfig`, its da
 :class:`RecapDataset`), and the token selector's
 warm-up (:func:`warmup_selector`) and REINFORCE schedule (:class:`SelectorTrainer`).
 
-The evaluation functions now live in :mod:`torchrl_extoken.evaluation`; they are
-re-exported here so that existing ``from torchrl_extoken.training import evaluate`` code
-keeps working.
+Evaluation lives in :mod:`torchrl_extoken.evaluation`.
 """
 
-from ..evaluation import (
-    SUCCESS_METRIC,
-    Distinctness,
-    EvalResult,
-    TokenSweep,
-    evaluate,
-    evaluate_tokens,
-    path_distance,
-    token_distinctness,
-    uniform_tokens,
-)
 from .grpo import train_grpo
+from .grpo_collection import make_grpo_collector
 from .grpo_config import GRPOConfig, GRPOResult, config_record, format_config
+from .grpo_envs import grpo_env_factories
 from .recap import (
     RecapConfig,
     RecapResult,
@@ -40,6 +29,8 @@ from .step_plan import StepDraw, StepPlanner
 from .warmup import LR_SCHEDULES, WarmupResult, chunk_dataset, lr_at, warmup
 
 __all__ = [
+    "grpo_env_factories",
+    "make_grpo_collector",
     "GRPOConfig",
     "GRPOResult",
     "config_record",
@@ -70,13 +61,4 @@ __all__ = [
     "SelectorWarmupResult",
     "selector_samples",
     "warmup_selector",
-    "EvalResult",
-    "TokenSweep",
-    "Distinctness",
-    "evaluate",
-    "evaluate_tokens",
-    "token_distinctness",
-    "path_distance",
-    "uniform_tokens",
-    "SUCCESS_METRIC",
 ]
