@@ -45,8 +45,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--final-eval-states", type=int, default=50)
     parser.add_argument("--out", default="results/grpo_learning")
     for f in dataclasses.fields(GRPOConfig):
+        # the selector section is left out: the modes run here draw no selector token
         if f.name in ("suite", "tokens", "out", "tasks", "keep_return_bounds",
-                      "clip_epsilon", "max_grad_norm", "train_init_states"):
+                      "clip_epsilon", "max_grad_norm", "train_init_states", "selector"):
             continue
         kind = type(f.default) if f.default is not None else str
         if kind is bool:
