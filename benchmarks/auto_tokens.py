@@ -1,7 +1,7 @@
 """Tokens that fit a task on their own: ``K="auto"`` and ``features="auto"`` against a fixed K=3.
 
 For every suite (the four of ``SUITES`` and the ``held_out`` one, whose push task moves
-every object the same way in every mode, :class:`~torchrl_extoken.envs.tasks.ApproachPushTask`),
+every object the same way in every mode, :class:`~torchrl_extoken.envs.suite.tasks.ApproachPushTask`),
 demos are generated (``--demos-per-task`` per task, ``--seed``) and tokens are fitted per
 task with the default :class:`~torchrl_extoken.tokens.StatePathEncoder` four ways:
 
@@ -33,8 +33,8 @@ import time
 import numpy as np
 import torch
 
-from torchrl_extoken.envs.demos import generate_demos
-from torchrl_extoken.envs.suites import HELD_OUT_SUITES, SUITES
+from torchrl_extoken.envs import generate_demos
+from torchrl_extoken.envs.suite.suites import HELD_OUT_SUITES, SUITES
 from torchrl_extoken.recipes import command_line, source_fingerprint, versions, write_results
 from torchrl_extoken.tokens import AUTO, StatePathEncoder, nmi_against_modes
 

@@ -31,13 +31,13 @@ import torch
 import torchrl
 
 from torchrl_extoken.envs import get_suite, init_states
-from torchrl_extoken.envs.layout import apply_layout
-from torchrl_extoken.envs.scene import (
+from torchrl_extoken.envs.suite.layout import apply_layout
+from torchrl_extoken.envs.suite.scene import (
     SceneConfig,
     SceneIndex,
     build_model,
 )
-from torchrl_extoken.envs.sim import set_control
+from torchrl_extoken.envs.suite.sim import set_control
 from torchrl_extoken.recipes import make_env, versions, write_results
 
 
@@ -87,7 +87,8 @@ def main(argv=None) -> dict:
     rows = {}
     rows["raw mj_step loop"] = raw_loop(args.seconds)
     # "strings": the default env, which also emits the language_instruction strings;
-    # "ids": instruction_key=None, the instruction left to the task id (docs/FINDINGS.md)
+    # "ids": instruction_key=None, the instruction left to the task id (docs/GUIDE.md,
+    # "Design notes")
     configs = {"strings": {}, "ids": {"instruction_key": None}}
     for tag, kwargs in configs.items():
         for n in (1, 16, 64, 256):

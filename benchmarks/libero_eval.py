@@ -11,7 +11,7 @@ LIBERO suite (state observations, no camera):
    steps) and an :class:`~torchrl_extoken.transforms.ExplorationTokenTransform`. The
    project's ``evaluation.evaluate`` builds the embedded suite from a suite name, so it
    cannot take this env; the loop here is TorchRL's own rollout.
-2. **env throughput**: env-steps/s of :class:`~torchrl_extoken.envs.libero.RealLiberoEnv`
+2. **env throughput**: env-steps/s of :class:`~torchrl_extoken.envs.adapters.libero.RealLiberoEnv`
    with random actions (``N`` simulations stepped in turn), against bare robosuite loops
    (``ControlEnv.step`` on the same ``N`` simulations in turn, and on one of them), in
    interleaved rounds (:func:`throughput`).
@@ -39,7 +39,7 @@ import torch
 from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_extoken.envs.libero import RealLiberoEnv
+from torchrl_extoken.envs.adapters.libero import RealLiberoEnv
 from torchrl_extoken.modules import ExTokenActor
 from torchrl_extoken.recipes import versions, write_results
 from torchrl_extoken.transforms import ExplorationTokenTransform, make_chunked_env

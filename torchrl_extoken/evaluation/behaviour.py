@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..envs.suites import get_suite, init_states
+from ..envs.suite.suites import get_suite, init_states
 from ..tokens import TokenBook, book_encoder, cluster_modes
 from ..validation import check_one_of, num_tokens_of, policy_interface
 from .results import NO_TOKEN, EvalResult, TokenSweep
@@ -237,7 +237,7 @@ def feasible_modes(suite: str, task_ids, split: str = "eval",
 
     Returns:
         one bool ``[n_init_states, n_modes]`` tensor per task, in ``task_ids`` order; column
-        ``m`` is the task's mode ``m`` (:attr:`~torchrl_extoken.envs.tasks.TaskFamily.modes`).
+        ``m`` is the task's mode ``m`` (:attr:`~torchrl_extoken.envs.suite.tasks.TaskFamily.modes`).
 
     Example:
         >>> ok = feasible_modes("spatial", [0], n_init_states=3)
@@ -291,7 +291,7 @@ def executed_modes(result: EvalResult, book: TokenBook, demos, *, encoder=None,
 
     Returns:
         int64 ``[n_tasks, n_init]``, indices into each task's
-        :attr:`~torchrl_extoken.envs.tasks.TaskFamily.modes` (``-1``: an empty cluster).
+        :attr:`~torchrl_extoken.envs.suite.tasks.TaskFamily.modes` (``-1``: an empty cluster).
 
     Example:
         >>> from torchrl_extoken.envs import generate_demos
@@ -322,7 +322,7 @@ def feasible_tokens(book: TokenBook, demos, suite: str, task_ids, *, split: str 
 
     A token's mode is the majority expert mode of its cluster
     (:func:`~torchrl_extoken.tokens.cluster_modes`); feasibility is the task's own
-    (:meth:`~torchrl_extoken.envs.tasks.TaskFamily.feasible_modes`). A token to a blocked
+    (:meth:`~torchrl_extoken.envs.suite.tasks.TaskFamily.feasible_modes`). A token to a blocked
     mode asks the policy for something no demo showed from such a state: this is how
     often a uniform token does that, and whether a selector avoids it.
 
@@ -383,7 +383,7 @@ def token_following(
       majority mode is read.
 
     Only episodes on init states where two or more modes are feasible
-    (:meth:`~torchrl_extoken.envs.tasks.TaskFamily.feasible_modes`) count: with one
+    (:meth:`~torchrl_extoken.envs.suite.tasks.TaskFamily.feasible_modes`) count: with one
     feasible mode there is no choice to follow. With ``tokens="feasible"`` (default), an
     episode counts only if its token's mode is itself feasible from its init state: in
     this suite a multi-mode state leaves some mode blocked (a route task's wall leaves
@@ -416,11 +416,11 @@ def token_following(
 
     Example:
         >>> from torchrl_extoken.envs import generate_demos
-        >>> from torchrl_extoken.evaluation import evaluate_tokens
-        >>> from torchrl_extoken.modules import ExTokenActor
         >>> from torchrl_extoken.tokens import fit_tokens
         >>> ds = generate_demos("spatial", demos_per_task=6, tasks=[0], progress=False)
         >>> book = fit_tokens(ds, K=2, seed=0)
+        >>> from torchrl_extoken.evaluation import evaluate_tokens
+        >>> from torchrl_extoken.modules import ExTokenActor
         >>> actor = ExTokenActor(num_tokens=2, instruction="none", chunk_size=8, seed=0)
         >>> sweep = evaluate_tokens(actor, "spatial", 2, tasks=[0], n_init_states=2,
         ...                         max_steps=16, record_paths=True, progress=False)

@@ -1,7 +1,7 @@
 """Where a carry episode of the embedded suite got to: reach, grasp, lift, over the target, placed.
 
 A failed episode says little by its success bit alone. For a task that carries one
-object onto a target (:class:`~torchrl_extoken.envs.tasks.RouteTask`: the plate, the
+object onto a target (:class:`~torchrl_extoken.envs.suite.tasks.RouteTask`: the plate, the
 zone, or another cube for stacking), :func:`carry_stages` reads the recorded state path
 and says which stage the episode reached, from the sim state only:
 
@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..envs.layout import state_fixture, state_object
-from ..envs.tasks import RouteTask, object_half_height
+from ..envs.suite.layout import state_fixture, state_object
+from ..envs.suite.tasks import RouteTask, object_half_height
 
 __all__ = ["CARRY_STAGES", "CarryStages", "carry_stages", "stage_table"]
 

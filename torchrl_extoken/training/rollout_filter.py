@@ -34,9 +34,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..analysis.diversity import farthest_point_subset, random_subset
-from ..envs.demos import demo_steps
-from ..envs.layout import STATE_DIM
-from ..envs.suites import N_INIT_STATES, get_suite, init_states
+from ..envs.spec import N_INIT_STATES
+from ..envs.suite.demos import demo_steps
+from ..envs.suite.layout import STATE_DIM
+from ..envs.suite.suites import get_suite, init_states
 from ..tokens.book import TokenBook, book_encoder
 from ..validation import check_int
 
@@ -146,7 +147,7 @@ def collected_trajectories(batch: TensorDictBase, suite: str, rows: dict | None 
 
     Returns:
         a TensorDict, batch ``[n]``: ``task_id``, ``init_id``, ``group_id``, ``length``,
-        ``frame_origin``, ``frame_yaw`` and ``steps`` (:func:`~torchrl_extoken.envs.demos.demo_steps`).
+        ``frame_origin``, ``frame_yaw`` and ``steps`` (:func:`~torchrl_extoken.envs.suite.demos.demo_steps`).
 
     Example:
         >>> td = collected_trajectories(batch, "spatial")  # doctest: +SKIP

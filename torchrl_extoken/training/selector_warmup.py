@@ -3,7 +3,7 @@
 Before REINFORCE, the token selector is fitted to the demos: demo ``i`` started from
 ``s0_i`` and behaved like cluster ``k_i`` of its task, so the selector learns ``s0 -> k``
 (the demos' own choice of behaviour). :func:`selector_samples` builds the pairs from a
-:class:`~torchrl_extoken.envs.demos.DemoDataset` and its
+:class:`~torchrl_extoken.envs.dataset.DemoDataset` and its
 :class:`~torchrl_extoken.tokens.TokenBook`; :func:`warmup_selector` fits them and
 reports the label accuracy on the training demos and on held-out demos, against chance
 (``1/K``) and against always answering the task's most frequent token.
@@ -37,7 +37,7 @@ def selector_samples(
     """One (initial observation, token) sample per demo the book labels.
 
     Args:
-        demos: a :class:`~torchrl_extoken.envs.demos.DemoDataset` (or its TensorDict,
+        demos: a :class:`~torchrl_extoken.envs.dataset.DemoDataset` (or its TensorDict,
             batch ``[D]``, with ``("steps", "observation", "state")`` and ``"task_id"``).
         book: the :class:`~torchrl_extoken.tokens.TokenBook` fitted on ``demos`` (its
             ``demo_index`` rows and ``labels``).
@@ -189,7 +189,7 @@ def warmup_selector(
     Args:
         selector (TokenSelector): the selector; its inputs must be in the samples
             (state, ``"task_id"`` and/or the instruction, see :func:`selector_samples`).
-        demos: the :class:`~torchrl_extoken.envs.demos.DemoDataset`.
+        demos: the :class:`~torchrl_extoken.envs.dataset.DemoDataset`.
         book: its :class:`~torchrl_extoken.tokens.TokenBook`; ``book.K`` must equal the
             selector's ``K``.
 
@@ -203,9 +203,9 @@ def warmup_selector(
         weight_decay (float): AdamW weight decay. Defaults to ``0.0``.
         label_smoothing (float): in ``[0, 1)``: the target puts ``1 - eps`` on the demo's
             token and spreads ``eps`` evenly over all ``K`` (over the tokens of the demo's
-            task, for a selector built with a ``token_mask``). A cross-entropy warm-up to
-            one-hot labels leaves a selector too sure of itself for REINFORCE to try other
-            tokens (sampling entropy 0.1-0.4 nats of ln 3); smoothing keeps it exploring.
+            task, for a selector built with a ``token_mask``). One-hot targets make a
+            selector too sure of itself for REINFORCE to try other tokens; smoothing keeps
+            it exploring.
             Defaults to ``0.0``.
         token_key (NestedKey): the selector's token key. Defaults to
             ``"exploration_token"``.

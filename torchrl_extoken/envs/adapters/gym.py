@@ -52,8 +52,9 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, GymWrapper, ParallelEnv, SerialEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from ..validation import check_integer, check_one_of
-from .starts import INIT_STATE_MODES, StartDrawer, check_grouping, done_spec
+from ...validation import check_integer, check_one_of
+from ..base import done_spec
+from ..starts import INIT_STATE_MODES, StartDrawer, check_grouping
 
 __all__ = ["GymGRPOEnv", "TaskSwitchingGymEnv", "SuccessFn"]
 
@@ -267,7 +268,7 @@ class GymGRPOEnv(EnvBase):
     seeded RNG) or ``"cycle"`` (every (task, init) pair in order), unless
     :meth:`set_reset_targets` forces them for the next reset (``-1``: choose as usual), or
     ``"reset_task_id"`` / ``"reset_init_id"`` entries (int64 ``[N, 1]``) of the tensordict
-    given to the bare env's :meth:`reset` do (the shared :class:`~.starts.StartDrawer`).
+    given to the bare env's :meth:`reset` do (the shared :class:`~..starts.StartDrawer`).
     With ``group_repeats=G``, consecutive blocks of ``G`` sub-envs are GRPO groups: the
     ``k``-th episode of every member of a block starts from the same (task, init state),
     hence the same seed, and carries the same ``group_id``.
