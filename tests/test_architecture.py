@@ -1,7 +1,5 @@
 """The package's shape, file by file: layers, no import cycle, no private reach-in, sizes,
 and docs/ARCHITECTURE.md kept in step with the tree (its file table and public imports).
-
-The envs/ audiences (no adapter imports the suite) are checked in tests/test_envs_layout.py.
 """
 
 from __future__ import annotations
@@ -146,6 +144,32 @@ def test_no_underscore_name_crosses_a_module():
                     and not name.startswith("__")):
                 bad.append(f"{module} imports {target}.{name}")
     assert not bad, "private names used across modules:\n" + "\n".join(bad)
+
+
+def test_no_env_root_module_or_adapter_imports_the_suite():
+    # envs/ by audience: a foreign env's user needs the contract, not our MuJoCo scenes and
+    # experts. Followed through every file reached (deferred imports too); the package
+    # __init__ files are not followed: importing any module runs them, and
+    # torchrl_extoken.envs exports the whole folder on purpose.
+    envs, suite = "torchrl_extoken.envs", "torchrl_extoken.envs.suite"
+    checked = [m for m in GRAPH if m.startswith(envs + ".") and not m.startswith(suite)
+               and (m.startswith(envs + ".adapters") or m.count(".") == 2)]
+    assert f"{envs}.spec" in checked and f"{envs}.adapters.libero" in checked
+    bad = []
+    for start in checked:
+        parent, todo = {start: None}, [start]
+        while todo:
+            here = todo.pop()
+            for nxt in sorted(GRAPH[here] - {"torchrl_extoken", envs} - set(parent)):
+                parent[nxt] = here
+                if nxt == suite or nxt.startswith(suite + "."):
+                    chain = [nxt]
+                    while parent[chain[-1]] is not None:
+                        chain.append(parent[chain[-1]])
+                    bad.append(" -> ".join(reversed(chain)))
+                else:
+                    todo.append(nxt)
+    assert not bad, "the env root or an adapter reaches the suite:\n" + "\n".join(bad)
 
 
 def _code_lines(node: ast.AST, lines: list[str]) -> int:
