@@ -28,7 +28,7 @@ BOUNDED = ["torch", "torchrl", "tensordict", "gymnasium", "mujoco", "dm-control"
 # The numbers' stack: the running env must hold the locked versions of these.
 NUMBERS_STACK = ["torch", "torchrl", "tensordict", "mujoco"]
 # The extras README and .ci/run install with the lock.
-LOCKED_EXTRAS = ["dev", "hf", "ray", "libero", "metaworld"]
+LOCKED_EXTRAS = ["dev", "hf", "ray", "libero", "metaworld", "hdf5", "lerobot"]
 
 
 def _project() -> dict:

@@ -3,8 +3,9 @@
 * this folder: what every env meets or uses: the GRPO env contract and its checker
   (:func:`check_grpo_env`), the spec the pipeline builds envs from (:class:`GRPOEnvSpec`),
   the starts of the sub-envs (:mod:`.starts`), the base of the batched simulator envs
-  (:mod:`.base`), the demo dataset (:class:`DemoDataset`) and demos from the user's data
-  (:mod:`.user_demos`);
+  (:mod:`.base`), the demo dataset (:class:`DemoDataset`), demos from the user's data
+  (:mod:`.user_demos`) and from their demo files (:mod:`.demo_files`: robomimic / LIBERO
+  HDF5, extra ``[hdf5]``; LeRobot datasets, extra ``[lerobot]``; loaded when read);
 * :mod:`.suite`: the embedded LIBERO-like MuJoCo suite (scene, tasks, :class:`LiberoLikeEnv`,
   experts, demo generation, gymnasium registration);
 * :mod:`.adapters`: foreign envs that meet the contract: any gymnasium env
@@ -23,6 +24,7 @@ from .adapters.metaworld import (
 )
 from .contract import GRPOEnvContractError, check_grpo_env
 from .dataset import DemoDataset, load_demos
+from .demo_files import DemoFileError, demos_from_hdf5, demos_from_lerobot
 from .spec import SPLITS, GRPOEnvSpec, env_sizes, env_spec, register_env_names
 from .suite.demos import format_success_table, generate_demos
 from .suite.env import LiberoLikeEnv, suite_env_spec
@@ -30,6 +32,7 @@ from .suite.experts import ScriptedExpert
 from .suite.layout import LAYOUT_DIM, STATE_DIM
 from .suite.sim import ACTION_DIM, BatchedSim
 from .suite.suites import HELD_OUT_SUITES, SUITES, Suite, get_suite, get_task, init_states
+from .user_demos import StateLayout
 
 __all__ = [
     "check_grpo_env",
@@ -38,6 +41,10 @@ __all__ = [
     "DemoDataset",
     "generate_demos",
     "load_demos",
+    "demos_from_hdf5",
+    "demos_from_lerobot",
+    "DemoFileError",
+    "StateLayout",
     "ScriptedExpert",
     "BatchedSim",
     "Suite",

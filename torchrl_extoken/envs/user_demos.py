@@ -153,7 +153,9 @@ def demos_from_trajectories(
             * ``"action"``: ``[T, A]``;
             * ``"task_id"``: an int in ``[0, len(task_names))``;
             * optional ``"init_id"`` (int, default ``-1``), ``"success"`` (bool, default
-              ``True``), ``"mode"`` (int, the behaviour mode if known, default ``-1``).
+              ``True``), ``"mode"`` (int, the behaviour mode if known, default ``-1``);
+            * optional ``"image"``: ``[T + 1, C, H, W]`` uint8 camera frames, stored as
+              ``("observation", "image")`` (on every trajectory or on none).
         layout (StateLayout): where the end effector, gripper, objects and goal sit in S.
 
     Keyword Args:
@@ -185,7 +187,7 @@ def demos_from_trajectories(
     task_names = [str(t) for t in task_names]
     if not task_names:
         raise ValueError("task_names is empty: give one name per task id.")
-    states, actions, rows = [], [], []
+    states, actions, images, rows = [], [], [], []
     state_dim = action_dim = None
     for i, traj in enumerate(trajectories):
         s = _states_of(traj, i)
@@ -207,6 +209,12 @@ def demos_from_trajectories(
         if task is None or not 0 <= int(task) < len(task_names):
             raise ValueError(f"Trajectory {i}: task_id must be an int in [0, {len(task_names)}), "
                              f"got {task!r}.")
+        images.append(_image_of(traj, i, s.shape[0]))
+        if (images[-1] is None) != (images[0] is None):
+            raise ValueError(f"Trajectory {i} {'lacks' if images[-1] is None else 'has'} an "
+                             "'image' entry that trajectory 0 "
+                             f"{'has' if images[-1] is None else 'lacks'}: give it on every "
+                             "trajectory or on none.")
         states.append(s)
         actions.append(a)
         rows.append((int(task), int(_get(traj, "init_id", -1)),
@@ -225,17 +233,37 @@ def demos_from_trajectories(
         S[j, : s.shape[0]] = s
         S[j, s.shape[0]:] = s[-1]  # padded with the last state, as the experts' demos
         A[j, : a.shape[0]] = a
+    image = None
+    if images[0] is not None:
+        image = torch.zeros(n, T + 1, *images[0].shape[1:], dtype=torch.uint8)
+        for j, frames in enumerate(images):
+            image[j, : frames.shape[0]] = frames
+            image[j, frames.shape[0]:] = frames[-1]
     return _dataset(S, A, length, rows, layout, task_names=task_names,
-                    instructions=instructions, name=name, max_steps=T, meta=meta, path=path)
+                    instructions=instructions, name=name, max_steps=T, meta=meta, path=path,
+                    image=image)
+
+
+def _image_of(traj, i: int, n_states: int) -> torch.Tensor | None:
+    image = _get(traj, "image")
+    if image is None:
+        return None
+    image = torch.as_tensor(np.asarray(image))
+    if image.dtype != torch.uint8 or image.ndim != 4 or image.shape[0] != n_states:
+        raise ValueError(f"Trajectory {i}: 'image' must be uint8 [T + 1, C, H, W] with "
+                         f"T + 1 = {n_states}, got {image.dtype} {list(image.shape)}.")
+    return image
 
 
 def _dataset(S, A, length, rows, layout, *, task_names, instructions, name, max_steps, meta,
-             path) -> DemoDataset:
+             path, image=None) -> DemoDataset:
     n, T1 = S.shape[:2]
     task, init, success, mode = (torch.tensor(c) for c in zip(*rows))
     steps = TensorDict({("observation", "state"): S, "action": A, **layout.split(S),
                         "mask": torch.arange(T1)[None, :] <= length[:, None]},
                        batch_size=[n, T1])
+    if image is not None:
+        steps["observation", "image"] = image
     origin, yaw = layout.frame(S[:, 0])
     td = TensorDict({"task_id": task.long(), "init_id": init.long(), "mode": mode.long(),
                      "success": success.bool(), "length": length.long(),
@@ -257,7 +285,7 @@ def _dataset(S, A, length, rows, layout, *, task_names, instructions, name, max_
         "action_dim": int(A.shape[-1]),
         "max_steps": int(max_steps),
         "tasks": sorted(set(task.tolist())),
-        "render": False,
+        "render": image is not None,
         **dict(meta or {}),
     }
     if known:
