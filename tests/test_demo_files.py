@@ -303,3 +303,16 @@ def test_a_missing_extra_is_named(tmp_path, monkeypatch, reader, module, extra):
     monkeypatch.setitem(sys.modules, module, None)  # what an uninstalled package looks like
     with pytest.raises(ImportError, match=rf"needs {module}.*torchrl-extoken\[{extra}\]"):
         reader(tmp_path, PROPRIO, state_keys=["ee_pos"])
+
+
+@pytest.mark.slow
+def test_prepare_rl_takes_demos_read_from_files(demos, tmp_path):
+    from torchrl_extoken.recipes import prepare_rl
+
+    files = write_hdf5(demos, tmp_path, next_obs=False)
+    read = read_hdf5(files, task_ids=TASKS, task_names=demos.meta["task_names"],
+                     name="spatial")
+    start = prepare_rl("spatial", demos=read, K=3, warmup_steps=3, selector_warmup_steps=2,
+                       progress=False)
+    assert start.demos is read and start.book.K == 3
+    assert start.warmup.policies["extoken"].net.state_dim == demos.meta["state_dim"]

@@ -312,7 +312,9 @@ def _lerobot_tasks(pq, root: Path) -> dict[int, str]:
     if table_file.is_file():
         table = pq.read_table(table_file)
         # LeRobot writes a pandas frame indexed by the task string: its index is a column
-        text = next((c for c in ("task", "__index_level_0__") if c in table.column_names), None)
+        index = (table.schema.pandas_metadata or {}).get("index_columns", [])
+        candidates = ["task", *(c for c in index if isinstance(c, str)), "__index_level_0__"]
+        text = next((c for c in candidates if c in table.column_names), None)
         if text is None or "task_index" not in table.column_names:
             raise DemoFileError(table_file, "task_index", f"or the task column is missing "
                                 f"(columns {table.column_names}).")
