@@ -21,9 +21,10 @@ MAX_FILE_LINES = 600
 MAX_FUNCTION_CODE_LINES = 120
 
 # what each top-level unit may import (docs/ARCHITECTURE.md, "Layers")
-_BASE = {"utils", "validation", "progress"}  # layer 0: importable by every layer
+_BASE = {"utils", "validation", "progress", "manifest"}  # layer 0: importable by every layer
 ALLOWED = {
     "utils": set(),
+    "manifest": set(),
     "validation": set(),
     "progress": set(),
     "envs": _BASE,
