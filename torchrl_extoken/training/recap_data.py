@@ -2,8 +2,7 @@
 
 :class:`RecapDataset` is a TorchRL :class:`~torchrl.data.ReplayBuffer` on a
 :class:`~torchrl.data.LazyMemmapStorage`, so the rows live on disk (memory-mapped), not in
-the trainer's memory, and TorchRL's own ``dumps`` / ``loads`` save and restore it. A row
-is one decision (one action chunk):
+the trainer's memory. A row is one decision (one action chunk):
 
 ===================================  =========================================================
 entry                                what
@@ -23,11 +22,17 @@ entry                                what
                                      (``-1`` until labelled)
 ===================================  =========================================================
 
-**Saving is atomic.** :meth:`save` dumps the buffer into a temporary folder and renames
-it into place; a cut while saving leaves the previous dump whole and a stray temporary
-folder that the next :meth:`save` or :meth:`clean` removes. :func:`train_recap` writes a
-new dump at each phase and names it in its (also atomic) checkpoint, so the checkpoint
-never points at a dataset it did not see complete.
+**Saving is atomic and loading runs no code.** :meth:`save` writes the rows as a
+memory-mapped TensorDict (``rows/``) with a manifest (each file's size and SHA-256, each
+column's shape and dtype, the row count) into a temporary folder and renames it into place;
+a cut while saving leaves the previous dump whole and a stray temporary folder that the next
+:meth:`save` or :meth:`clean` removes. :meth:`load` checks the manifest and refuses a dump
+that does not match it, naming the file. TorchRL's ``ReplayBuffer.dumps`` / ``loads`` are
+not used: ``loads`` unpickles the buffer's ``prefetch.pkl`` and its storage checkpointer
+opens the memory maps with ``allow_pickle=True``, and the rows are the dataset's whole
+state (the default sampler and a writer that never wraps hold nothing else).
+:func:`train_recap` writes a new dump at each phase and names it in its (also atomic)
+checkpoint, so the checkpoint never points at a dataset it did not see complete.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, STATE_KEY
 
+from ..manifest import BadDumpError, check_manifest, read_tensordict, write_manifest
 from ..validation import MissingKeyError
 from .grpo_envs import ENV_STEPS_KEY
 from .warmup import chunk_dataset
@@ -52,6 +58,7 @@ __all__ = ["RecapDataset", "success_to_go", "rollout_rows", "demo_rows", "SOURCE
 
 SOURCE_DEMO, SOURCE_ROLLOUT = 0, 1
 _META = "recap_dataset.json"
+_ROWS = "rows"
 _TOKEN = "exploration_token"
 _COLUMNS = (STATE_KEY, "task_id", _TOKEN, ACTION_KEY, ACTION_IS_PAD_KEY, "success",
             "steps_to_end", "success_to_go", "episode", "iteration", "source", "advantage",
@@ -261,39 +268,62 @@ class RecapDataset:
         self.buffer.storage.set(torch.arange(n), rows, set_cursor=False)
 
     def save(self, path) -> Path:
-        """Dumps the buffer to ``path`` atomically (a temporary folder renamed into place).
+        """Dumps the rows to ``path`` atomically (a temporary folder renamed into place).
 
-        ``path`` must not exist yet (each phase writes a new dump).
+        ``path`` must not exist yet (each phase writes a new dump). The folder holds
+        ``recap_dataset.json`` (capacity, gamma, rows), ``rows/`` (a memory-mapped
+        TensorDict) and ``manifest.json`` over both.
         """
         path = Path(path)
         if path.exists():
             raise FileExistsError(f"{str(path)!r} exists: a RECAP dataset dump is written once.")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-        self.buffer.dumps(str(tmp))
-        (tmp / _META).write_text(json.dumps({"capacity": self.capacity, "gamma": self.gamma,
-                                             "rows": len(self)}))
-        os.replace(tmp, path)
+        tmp.mkdir()
+        try:
+            if len(self):
+                self.buffer[:].memmap(tmp / _ROWS, copy_existing=True)
+            (tmp / _META).write_text(json.dumps({"capacity": self.capacity, "gamma": self.gamma,
+                                                 "rows": len(self)}))
+            write_manifest(tmp, rows=len(self), what="RECAP dataset")
+            os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         return path
 
     @classmethod
     def load(cls, path, capacity: int, *, gamma: float = 0.99) -> RecapDataset:
-        """A dataset restored from a :meth:`save` dump."""
+        """A dataset restored from a :meth:`save` dump, in a memory map of ``capacity`` rows.
+
+        Raises:
+            FileNotFoundError: if ``path`` holds no dump.
+            BadDumpError: naming the file, if the dump does not match its manifest (a file
+                missing, added, truncated or overwritten), holds pickled or non-tensor
+                entries, or its columns are not the dataset's. Nothing is unpickled.
+            ValueError: if the dump's ``gamma`` is not ``gamma``.
+        """
         path = Path(path)
         if not (path / _META).is_file():
             raise FileNotFoundError(f"{str(path)!r} holds no RECAP dataset dump "
                                     "(RecapDataset.save writes one).")
+        manifest = check_manifest(path, what="RECAP dataset")
         meta = json.loads((path / _META).read_text())
-        if meta["gamma"] != float(gamma):
+        if meta.get("gamma") != float(gamma):
             raise ValueError(f"The dump at {str(path)!r} holds targets discounted with gamma="
-                             f"{meta['gamma']}, not {gamma}.")
-        saved = cls(meta["capacity"], gamma=gamma)
-        saved.buffer.loads(str(path))
-        if int(capacity) == saved.capacity:
-            return saved
-        # a longer run than the one that saved it: the same rows in a larger memory map
-        out = cls(max(int(capacity), len(saved)), gamma=gamma)
-        out.add(saved.data())
+                             f"{meta.get('gamma')}, not {gamma}.")
+        n = manifest["rows"]
+        out = cls(max(int(capacity), n), gamma=gamma)
+        if n == 0:
+            return out
+        rows = read_tensordict(path / _ROWS, what="RECAP dataset")
+        found = set(rows.keys(include_nested=True, leaves_only=True))
+        if rows.batch_size != (n,) or meta.get("rows") != n or found != set(_COLUMNS):
+            raise BadDumpError(
+                f"The RECAP dataset at {str(path)!r} holds {list(rows.batch_size)} rows of "
+                f"{sorted(map(str, found))}; its manifest says {n} rows of "
+                f"{sorted(map(str, _COLUMNS))}.")
+        out.add(rows)
         return out
 
     @staticmethod
