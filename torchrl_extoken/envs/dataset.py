@@ -17,6 +17,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from ..manifest import MANIFEST, BadDumpError, check_manifest, read_tensordict, write_manifest
+
 __all__ = ["DemoDataset", "load_demos", "FORMAT_VERSION"]
 
 #: the ``meta.json`` format this library writes and reads
@@ -86,6 +88,7 @@ class DemoDataset:
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:
             self.td.memmap(tmp / "td", copy_existing=True)
+            write_manifest(tmp / "td", rows=len(self), what="demo dataset")
             with open(tmp / "meta.json", "w") as f:
                 json.dump(self.meta, f, indent=1)
             if path.exists():
@@ -106,6 +109,9 @@ def load_demos(path: str | os.PathLike) -> DemoDataset:
     Raises:
         FileNotFoundError: if ``path`` holds no dataset.
         ValueError: if the dataset was written by an incompatible format version.
+        BadDumpError: naming the file, if ``td/`` does not match its manifest (truncated,
+            overwritten), holds pickled or non-tensor entries, or a tensor file whose
+            size does not fit its shape. Nothing is unpickled.
 
     Example:
         >>> import tempfile
@@ -126,4 +132,13 @@ def load_demos(path: str | os.PathLike) -> DemoDataset:
             f"Demo dataset at {str(path)!r} has format_version {meta.get('format_version')!r}; "
             f"this library reads version {FORMAT_VERSION}. Regenerate it."
         )
-    return DemoDataset(TensorDict.load_memmap(path / "td"), meta, path)
+    rows = None
+    if (path / "td" / MANIFEST).is_file():
+        rows = check_manifest(path / "td", what="demo dataset")["rows"]
+    # a dataset written before manifests has none: it is still read without unpickling,
+    # each file's size checked against its shape
+    td = read_tensordict(path / "td", what="demo dataset")
+    if rows is not None and td.batch_size[:1] != (rows,):
+        raise BadDumpError(f"The demo dataset at {str(path)!r} holds {list(td.batch_size)} "
+                           f"demos; its manifest says {rows}.")
+    return DemoDataset(td, meta, path)
