@@ -217,7 +217,7 @@ def _cell_path(out: Path, name: str) -> Path:
 def _read_record(path: Path) -> dict:
     try:
         record = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:  # ValueError: bad JSON, or bytes that are not UTF-8
         raise ValueError(f"{str(path)!r} is not a readable cell record: {err}") from err
     if not isinstance(record, dict) or record.get("schema") != CELL_SCHEMA:
         raise ValueError(f"{str(path)!r} is not a cell record (no schema {CELL_SCHEMA!r}).")
