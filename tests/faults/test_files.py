@@ -389,3 +389,11 @@ def test_manifest_lists_every_file_with_its_layout(recap_dump):
     state = manifest["tensors"][os.path.join("rows", "observation", "state.memmap")]
     assert state == {"shape": [30, 5], "dtype": "torch.float32"}
     assert all(len(f["sha256"]) == 64 and f["bytes"] >= 0 for f in manifest["files"].values())
+
+
+def test_demo_save_over_an_existing_dataset_leaves_no_stray_folder(demo_source, tmp_path):
+    demos = load_demos(demo_source)
+    first = demos.save(tmp_path / "d")
+    again = load_demos(first.path).save(tmp_path / "d")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+    assert (again.td == demos.td).all()

@@ -81,6 +81,10 @@ class DemoDataset:
     def save(self, path: str | os.PathLike) -> DemoDataset:
         """Writes the dataset to ``path`` atomically (temp folder, then rename).
 
+        ``td/`` gets a manifest (see :mod:`torchrl_extoken.manifest`). A dataset already
+        at ``path`` is moved aside before the rename and removed after it, so a cut leaves
+        it whole (under its ``.old`` name) rather than deleted.
+
         Returns the dataset re-opened from disk (memory-mapped).
         """
         path = Path(path)
@@ -91,12 +95,16 @@ class DemoDataset:
             write_manifest(tmp / "td", rows=len(self), what="demo dataset")
             with open(tmp / "meta.json", "w") as f:
                 json.dump(self.meta, f, indent=1)
+            old = None
             if path.exists():
-                shutil.rmtree(path)
+                old = path.parent / f".{path.name}.old-{tmp.name[-8:]}"
+                os.replace(path, old)
             os.replace(tmp, path)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
         return load_demos(path)
 
 
