@@ -397,3 +397,34 @@ def test_demo_save_over_an_existing_dataset_leaves_no_stray_folder(demo_source, 
     again = load_demos(first.path).save(tmp_path / "d")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
     assert (again.td == demos.td).all()
+
+
+@pytest.fixture(scope="module")
+def recap_start():
+    from torchrl_extoken.recipes import prepare_rl
+
+    return prepare_rl("spatial", tasks=[0], demos_per_task=4, warmup_steps=20,
+                      selector_warmup_steps=5, K=2, progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", ["truncated", "nan", "prefetch.pkl"])
+def test_train_recap_resume_refuses_a_damaged_dump(recap_start, tmp_path, marker, damage):
+    """End to end: a run's own dump, damaged after the run, is refused by its resume."""
+    import sys
+
+    if str(ROOT / "tests") not in sys.path:
+        sys.path.insert(0, str(ROOT / "tests"))
+    import test_recap as recap_tests
+
+    start = recap_start
+    out = tmp_path / "run"
+    recap_tests._run(start, out, steps=1)
+    dump = out / load_checkpoint(out / "checkpoint.pt", restore_rng=False).extra["dataset"]
+    if damage == "prefetch.pkl":
+        target = dump / "prefetch.pkl"
+        target.write_bytes(_evil_bytes(marker))
+    else:
+        target = _memmap_of(dump / "rows")
+        DAMAGE[damage](target)
+    _refused(lambda: recap_tests._run(start, out, steps=1), target.name, error=BadDumpError)
