@@ -134,6 +134,10 @@ def check_manifest(folder: str | os.PathLike, *, what: str) -> dict:
                            f"list: {extra}.")
     for name, entry in files.items():
         file = folder / name
+        if not isinstance(entry, dict) or not isinstance(entry.get("bytes"), int) or not \
+                isinstance(entry.get("sha256"), str):
+            raise BadDumpError(f"{str(path)!r} lists {name!r} as {entry!r}; expected "
+                               "{'bytes': int, 'sha256': str}.")
         if name not in present:
             raise BadDumpError(f"The {what} file {str(file)!r} is missing.")
         size = file.stat().st_size

@@ -274,6 +274,14 @@ def test_recap_dump_with_other_row_count_is_refused(recap_dump):
     _refused(lambda: RecapDataset.load(recap_dump, 64, gamma=0.9), "90", error=BadDumpError)
 
 
+def test_recap_manifest_with_a_bad_entry_is_refused(recap_dump):
+    manifest = json.loads((recap_dump / MANIFEST).read_text())
+    manifest["files"]["recap_dataset.json"] = {"bytes": "many"}
+    (recap_dump / MANIFEST).write_text(json.dumps(manifest))
+    _refused(lambda: RecapDataset.load(recap_dump, 64, gamma=0.9), "recap_dataset.json",
+             error=BadDumpError)
+
+
 def test_recap_dump_round_trip_is_exact(recap_dump):
     back = RecapDataset.load(recap_dump, 64, gamma=0.9)
     assert len(back) == 30 and (back.data() == _rows()).all()
