@@ -37,7 +37,7 @@ from .utils import atomic_write, load_torch_file
 from .validation import check_int
 
 __all__ = ["CHECKPOINT_VERSION", "Checkpoint", "save_checkpoint", "load_checkpoint",
-           "rng_state", "set_rng_state"]
+           "rng_state", "set_rng_state", "state_on_cpu"]
 
 #: version of the file layout written by :func:`save_checkpoint`
 CHECKPOINT_VERSION = 1
@@ -127,8 +127,10 @@ def save_checkpoint(
         "kind": _KIND,
         "version": CHECKPOINT_VERSION,
         "step": check_int("step", step, low=0),
-        "modules": {name: m.state_dict() for name, m in (modules or {}).items()},
-        "optimizers": {name: o.state_dict() for name, o in (optimizers or {}).items()},
+        # device-free: a run trained on a GPU resumes on any device (load_state_dict moves
+        # each tensor to its parameter's device)
+        "modules": {name: state_on_cpu(m.state_dict()) for name, m in (modules or {}).items()},
+        "optimizers": {name: state_on_cpu(o.state_dict()) for name, o in (optimizers or {}).items()},
         "rng": rng_state(),
         "token_book": None if token_book is None else token_book.state_dict(),
         "extra": dict(extra or {}),
@@ -203,6 +205,29 @@ class Checkpoint:
         if rng:
             set_rng_state(self.state["rng"])
         return self
+
+
+def state_on_cpu(state):
+    """``state`` (nested dicts, lists and tensors) with every tensor on the CPU: what a
+    checkpoint saves, so that it loads onto any device.
+
+    Args:
+        state: a state dict, or any nesting of dicts, lists, tuples and tensors.
+
+    Example:
+        >>> state_on_cpu({"w": [torch.zeros(1)]})["w"][0].device
+        device(type='cpu')
+    """
+    if isinstance(state, torch.Tensor):
+        return state.cpu()
+    if isinstance(state, dict):
+        out = type(state)((k, state_on_cpu(v)) for k, v in state.items())
+        if hasattr(state, "_metadata"):  # a module's state dict: its versions load with it
+            out._metadata = state._metadata
+        return out
+    if isinstance(state, list | tuple):
+        return type(state)(state_on_cpu(v) for v in state)
+    return state
 
 
 def load_checkpoint(

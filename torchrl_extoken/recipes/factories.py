@@ -328,6 +328,7 @@ def make_warmup(
     max_val_samples: int = 2048,
     net_kwargs: dict | None = None,
     blocked_tokens: str = "none",
+    device: str = "cpu",
 ) -> WarmupRun:
     """Token-conditioned warm-up SFT on a few demos per token, and the baseline on the same.
 
@@ -370,6 +371,8 @@ def make_warmup(
             ``"all"``, every tenth demo of each task (``demo index % 10 == 9``), which is
             then left out of training. ``None`` (default) trains all ``steps``.
         val_every (int): steps between validations. Defaults to ``100``.
+        device (str): where the SFT runs (``"cpu"``, ``"cuda"``, ``"cuda:N"``, ``"auto"``);
+            the policies come back on the CPU, where the envs are. Defaults to ``"cpu"``.
         max_val_samples (int): held-out samples drawn (seeded) for validation. Defaults
             to ``2048``.
         net_kwargs (dict, optional): extra :class:`~torchrl_extoken.modules.ExTokenPolicyNet`
@@ -436,7 +439,8 @@ def make_warmup(
         result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr,
                         lr_schedule=lr_schedule, seed=seed,
                         checkpoint=ckpt, progress=progress, val_data=val,
-                        val_every=val_every, patience=early_stopping)
+                        val_every=val_every, patience=early_stopping, device=device)
+        actor.to("cpu")
         run.policies[name], run.histories[name] = actor, result.history
         run.results[name] = result
         run.seconds[f"sft_{name}"] = round(time.perf_counter() - t0, 1)

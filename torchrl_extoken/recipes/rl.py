@@ -285,6 +285,7 @@ def prepare_rl(
     selector_label_smoothing: float = 0.0,
     demos_used: str = "all",
     per_cluster: int | None = None,
+    device: str = "cpu",
 ) -> RLStart:
     """Demos, tokens, warm-up (both policies) and the selector, cached under ``path``.
 
@@ -333,6 +334,9 @@ def prepare_rl(
             :data:`FEW_SHOT_START`); the tokens are fitted on every demo either way.
         per_cluster (int, optional): demos per token with ``demos_used="subset"``
             (default: the suite's, 2, or 6 for ``long``).
+        device (str): where the policies' warm-up SFT runs (``"cpu"``, ``"cuda"``,
+            ``"cuda:N"``, ``"auto"``); the policies come back on the CPU, where the envs
+            are. Not part of the cache's identity. Defaults to ``"cpu"``.
 
     Returns:
         an :class:`RLStart`.
@@ -379,7 +383,7 @@ def prepare_rl(
     warmup = make_warmup(demos, book, steps=warmup_steps, seed=seed, instruction="task_id",
                          demos_used=demos_used, per_cluster=per_cluster, decoding="mean",
                          progress=progress, baseline=baseline, token_policy=token_policy,
-                         blocked_tokens=blocked_tokens,
+                         blocked_tokens=blocked_tokens, device=device,
                          checkpoint_dir=None if path is None else path / name)
     selector, selector_result = make_selector(demos, book, steps=selector_warmup_steps,
                                               seed=seed,

@@ -63,6 +63,7 @@ from ..progress import progress_bar
 from ..utils import atomic_write_json
 from .grpo_collection import make_grpo_collector, trajectory_summary
 from .grpo_config import GRPOConfig, GRPOResult
+from .device import collecting_policy, place_learner, sync_policy_weights, to_learner
 from .grpo_envs import as_policy_interface, max_decisions
 from .rollout_filter import RandomRolloutFilter
 from .run_common import (
@@ -167,6 +168,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
     rollout_filter = _rollout_filter(config, rollout_filter)
     configure_actor(actor, config)
     _check_selector_only(config, actor)
+    device = place_learner(config.device, actor, reference)
     selector_trainer = make_selector_trainer(config, actor, selector)
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = make_policy_optimizer(actor, config)
@@ -183,13 +185,14 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
             ckpt, actor, optim, config, selector_trainer, baseline)
     logger = make_logger(config)
     interactions = history[-1]["charts/interactions"] if history else 0
-    first_evaluation(actor, config, selector=selector, evals=evals, wall=wall, logger=logger)
+    collecting = collecting_policy(actor, device)  # the envs' side: a CPU copy
+    first_evaluation(collecting, config, selector=selector, evals=evals, wall=wall, logger=logger)
 
     collection = config.collection_config()
     planner, plan = make_planner(collection, actor, selector)
     if planner is not None and planner_state is not None:
         planner.load_state_dict(planner_state)
-    collector, env = make_grpo_collector(collection, actor, selector=selector, plan=plan)
+    collector, env = make_grpo_collector(collection, collecting, selector=selector, plan=plan)
     iface = as_policy_interface(actor)
     rb = _make_buffer(config, baseline, config.rollouts_per_step * max_decisions(
         config, iface.chunk_size))
@@ -239,12 +242,13 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 else:
                     row.update(grpo_update(rb, loss_module, optim, params, config, kl_term))
                     row["train/skipped"] = 0
+                    sync_policy_weights(collector, actor, collecting)
                     row.update(_after_update(actor, optim, config, row, baseline, batch, step))
                 if selector_trainer is not None:
                     row.update(selector_step(selector_trainer, batch, step, iface.token_key))
                 row["time/update"] = time.perf_counter() - t0
                 if evaluation_due(config, step + 1):
-                    _evaluate_step(actor, config, selector, step + 1, interactions, evals, row)
+                    _evaluate_step(collecting, config, selector, step + 1, interactions, evals, row)
                 for k in ("collect", "update", "eval"):
                     wall[k] += row.get(f"time/{k}", 0.0)
                 history.append(row)
@@ -369,13 +373,14 @@ def grpo_update(rb, loss_module, optim, params, config: GRPOConfig, kl_term=None
         >>> stats = grpo_update(rb, loss, optim, params, config)  # doctest: +SKIP
     """
     n = len(rb)
+    device = config.torch_device
     per_epoch = math.ceil(n / config.minibatch_size)
     stats = {"clip": [], "kl": [], "ent": [], "ref_kl": [], "grad_norm": []}
     ratio_first = None
     for epoch in range(config.epochs):
         epoch_kl = []
         for it in range(epoch * per_epoch, (epoch + 1) * per_epoch):
-            mb = rb.sample()
+            mb = to_learner(rb.sample(), device)
             out = loss_module(mb)
             loss = out["loss_objective"] + out.get("loss_entropy", 0.0)
             if kl_term is not None:

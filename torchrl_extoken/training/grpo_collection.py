@@ -38,7 +38,8 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
     Args:
         config (GRPOConfig): ``collector`` picks one process, ``ParallelEnv``,
             ``MultiSyncCollector`` or Ray (:mod:`~torchrl_extoken.training.ray_collection`).
-        actor: the policy.
+        actor: the policy the collection runs, on the CPU (the trainers pass
+            :func:`~torchrl_extoken.training.device.collecting_policy`'s copy).
 
     Keyword Args:
         selector (TokenSelector, optional): the token selector of
@@ -72,8 +73,11 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
             raise ValueError(f"The reset plan holds {plan.num_envs} rows; the collector runs "
                              f"rollouts_per_step={B} sub-envs.")
     frames = B * max_decisions(config, as_policy_interface(actor).chunk_size)
+    # the envs, the collecting copy of the policy and the batches stay on the CPU; the
+    # learner (config.device) hands its weights over with update_policy_weights_()
     common = dict(total_frames=-1, trajs_per_batch=B, traj_format="cat",
-                  reset_at_each_iter=True)
+                  reset_at_each_iter=True, env_device="cpu", policy_device="cpu",
+                  storing_device="cpu")
     kind = config.resolved_collector
     if kind == "ray":
         from .ray_collection import make_ray_collector

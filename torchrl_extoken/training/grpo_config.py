@@ -10,6 +10,7 @@ import torch
 
 from ..envs.spec import GRPOEnvSpec, env_spec
 from ..validation import check_token_mask
+from .device import resolve_device
 from .selector_config import SELECTOR_PREFIX, SelectorConfig, selector_record_names
 
 __all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS", "config_record",
@@ -212,6 +213,11 @@ class GRPOConfig:
     """collector="ray": the cluster to join (ray.init(address=...), e.g. "auto" or
     "ray://head:10001"); None: the Ray instance this process already joined, else a
     local one with num_workers CPUs"""
+    device: str = "cpu"
+    """where the learner (the policy, its loss and its optimiser) lives: "cpu", "cuda",
+    "cuda:N", or "auto" (CUDA when a GPU is there). The envs and the collection stay on
+    the CPU, on a copy of the policy that gets the learner's weights after each update;
+    free to change on resume"""
     seed: int = 0
     """seeds the init states, the tokens and the action sampling of every step"""
     out: str | None = None
@@ -459,7 +465,13 @@ class GRPOConfig:
                 raise ValueError(f"{name} must be one of {list(allowed)}, got "
                                  f"{getattr(self, name)!r}.")
 
+    @property
+    def torch_device(self) -> torch.device:
+        """The :class:`torch.device` of the learner (``"auto"`` resolved)."""
+        return resolve_device(self.device)
+
     def _check_collection(self) -> None:
+        resolve_device(self.device)
         if self.resolved_collector != "single" and self.groups_per_step % self.num_workers:
             raise ValueError(
                 f"collector={self.resolved_collector!r} splits the {self.groups_per_step} groups "

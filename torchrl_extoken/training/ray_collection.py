@@ -134,6 +134,7 @@ class GRPORayCollector:
         self.policy = policy
         self.plan = plan
         self._sent_version = 0
+        self._weights_sent = False
         self._workers = list(ray_collector.remote_collectors)
         self.worker_pids = self._ray.get([w.__ray_call__.remote(_worker_pid)
                                           for w in self._workers])
@@ -163,6 +164,20 @@ class GRPORayCollector:
         ref = self._ray.put(TensorDict.from_module(self.policy).data)
         self._get([w.__ray_call__.remote(_load_weights, ref) for w in self._workers])
 
+    def update_policy_weights_(self, policy_or_weights=None) -> None:
+        """TorchRL's collector call: ``policy_or_weights`` (a module or its weights,
+        optional) into this process's policy, then into every worker, now.
+
+        The next collection does not send them again.
+        """
+        if policy_or_weights is not None:
+            weights = policy_or_weights
+            if isinstance(weights, torch.nn.Module):
+                weights = TensorDict.from_module(weights)
+            TensorDict.from_module(self.policy).data.update_(weights.data.to("cpu"))
+        self.send_weights()
+        self._weights_sent = True
+
     def worker_weights(self, worker: int = 0):
         """The policy weights worker ``worker`` holds (a TensorDict copy)."""
         return self._get([self._workers[worker].__ray_call__.remote(_policy_weights)])[0]
@@ -183,7 +198,9 @@ class GRPORayCollector:
 
     def next(self):
         """One batch: each worker's whole trajectories, concatenated in worker order."""
-        self.send_weights()
+        if not self._weights_sent:
+            self.send_weights()
+        self._weights_sent = False
         self._send_plan()
         batches = [b.reshape(-1) for b in self._get([w.next.remote() for w in self._workers])]
         # every remote collector numbers its trajectories from 0: shift them past the

@@ -52,6 +52,7 @@ from ..progress import progress_bar
 from ..utils import atomic_write_json
 from ..validation import check_fraction, check_int
 from . import run_common
+from .device import collecting_policy, place_learner, sync_policy_weights
 from .grpo_collection import make_grpo_collector, step_seed, trajectory_summary
 from .grpo_config import GRPOConfig, GRPOResult, accepts_record_names, config_record
 from .grpo_envs import as_policy_interface, max_decisions
@@ -452,11 +453,13 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
         if first_rows is not None:
             dataset.add(first_rows)
     logger = run_common.make_logger(config, "recap")
-    run_common.first_evaluation(actor, config, selector=selector, evals=evals, wall=wall,
+    # the learner on config.device; the envs' side runs a CPU copy
+    collecting = collecting_policy(actor, place_learner(config.device, actor))
+    run_common.first_evaluation(collecting, config, selector=selector, evals=evals, wall=wall,
                                 logger=logger)
 
     planner, plan = run_common.make_planner(config, actor, selector)
-    collector, env = make_grpo_collector(config, actor, selector=selector, plan=plan)
+    collector, env = make_grpo_collector(config, collecting, selector=selector, plan=plan)
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
                        progress=config.progress, desc=f"RECAP {config.env.name}")
     watchdog = run_common.make_watchdog(collector, env, config,
@@ -493,10 +496,11 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                 wall["collect"] += row.get("time/collect", 0.0)
                 data, indicator = _label_phase(value, value_optim, dataset, config, i, row)
                 _sft_phase(actor, data, indicator, config, i, out, instructions, row)
+                sync_policy_weights(collector, actor, collecting)
                 # ---- evaluate (greedy, I = 1, the mode's token)
                 if run_common.evaluation_due(config, i):
                     t0 = time.perf_counter()
-                    evals.append({**run_common.evaluate_run(actor, config, selector=selector,
+                    evals.append({**run_common.evaluate_run(collecting, config, selector=selector,
                                                             step=i),
                                   "interactions": int(interactions)})
                     row["time/eval"] = time.perf_counter() - t0
@@ -559,7 +563,8 @@ def _sft_phase(actor, data, indicator, config: RecapConfig, i: int, out: Path | 
                          seed=step_seed(config.seed, 2 * i + 1),
                          checkpoint=None if out is None else out / f"sft-{i:04d}.pt",
                          checkpoint_every=config.sft_checkpoint_every,
-                         log_every=max(config.sft_steps // 4, 1), progress=False)
+                         log_every=max(config.sft_steps // 4, 1), progress=False,
+                         device=config.torch_device)
         finally:
             actor.set_advantage(1)
         if sft.history:

@@ -223,8 +223,8 @@ def load_run_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_t
 def check_same_run(path, saved: dict, config: GRPOConfig) -> None:
     """Refuses to resume from a checkpoint whose run had other settings.
 
-    Only a run's length and bookkeeping (``steps``, ``out``, ``resume``, ``progress``,
-    ``checkpoint_every``, ``logger``) may change; a field added after the checkpoint
+    Only a run's length, its bookkeeping (``steps``, ``out``, ``resume``, ``progress``,
+    ``checkpoint_every``, ``logger``) and the learner's ``device`` may change; a field added after the checkpoint
     was written ran at its default value then.
 
     Args:
@@ -238,7 +238,7 @@ def check_same_run(path, saved: dict, config: GRPOConfig) -> None:
         ...
         ValueError: 'ckpt.pt' was saved by a run with other settings (['seed']); resume with the same config, or use another out directory.
     """
-    free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger"}
+    free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger", "device"}
     now = config_record(config)
     defaults = config_record(type(config)())
     changed = sorted(k for k in now if k not in free and saved.get(k, defaults[k]) != now[k])
@@ -270,7 +270,7 @@ def make_selector_trainer(config: GRPOConfig, actor, selector) -> SelectorTraine
     num_tokens = as_policy_interface(actor).num_tokens
     selector.check_num_tokens(num_tokens)
     return SelectorTrainer.from_config(selector, config.selector, num_tasks=config.env.num_tasks,
-                                       num_tokens=num_tokens)
+                                       num_tokens=num_tokens, device=config.device)
 
 
 def make_planner(config: GRPOConfig, actor, selector):

@@ -17,8 +17,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..checkpoint import state_on_cpu
 from ..objectives.reinforce import TokenReinforceLoss
 from ..validation import check_index, check_int, num_tokens_of, require_entry
+from .device import resolve_device
 from .selector_config import SelectorConfig
 
 __all__ = ["SelectorTrainer", "token_records"]
@@ -145,6 +147,10 @@ class SelectorTrainer:
             which the selector's argmax is their task's best token.
         num_tokens (int or TokenBook, optional): the records' ``K``, checked against the
             selector's.
+        device (str or torch.device): where the update runs (``"cpu"``, ``"cuda"``,
+            ``"cuda:N"``, ``"auto"``). Off the CPU a copy of the selector learns there
+            (:attr:`learner`), and ``selector``, which draws the tokens in this process,
+            gets its weights after each update. Defaults to ``"cpu"``.
 
     Examples:
         >>> from torchrl_extoken.modules import TokenSelector
@@ -177,18 +183,25 @@ class SelectorTrainer:
         max_grad_norm: float | None = 1.0,
         best_tokens: torch.Tensor | None = None,
         num_tokens=None,
+        device: str | torch.device = "cpu",
     ) -> None:
         self.selector = selector
+        self.device = resolve_device(device)
+        # the selector draws in this process, on the CPU; off it, a copy learns on device
+        self.learner = selector if self.device.type == "cpu" else \
+            copy.deepcopy(selector).to(self.device)
         self.update_every = check_int("update_every", update_every)
         self.epochs = check_int("epochs", epochs)
         if not lr > 0:
             raise ValueError(f"lr must be > 0, got {lr}.")
         self.lr = float(lr)
         self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
-        self.loss = TokenReinforceLoss(selector, num_tasks=num_tasks,
+        self.loss = TokenReinforceLoss(self.learner, num_tasks=num_tasks,
                                        baseline_decay=baseline_decay,
                                        entropy_coef=entropy_coef, num_tokens=num_tokens,
                                        baseline=baseline)
+        if self.learner is not selector:
+            self.loss.to(self.device)
         self.best_tokens = None
         if best_tokens is not None:
             self.best_tokens = check_index(torch.as_tensor(best_tokens).reshape(-1),
@@ -213,7 +226,8 @@ class SelectorTrainer:
         Keyword Args:
             num_tasks (int, optional), num_tokens (int or TokenBook, optional): as in the
                 constructor.
-            **kwargs: the constructor's other arguments (``max_grad_norm``, ``best_tokens``).
+            **kwargs: the constructor's other arguments (``max_grad_norm``, ``best_tokens``,
+                ``device``).
 
         Example:
             >>> from torchrl_extoken.modules import TokenSelector
@@ -285,6 +299,9 @@ class SelectorTrainer:
                     metrics[key] = float(out[key])
             metrics["loss"] = float(total.detach())
         self.loss.update_baseline = True
+        if self.learner is not self.selector:
+            TensorDict.from_module(self.selector).data.update_(
+                TensorDict.from_module(self.learner).data.to("cpu"))
         if self.best_tokens is not None:
             metrics["accuracy_to_best"] = self.accuracy_to_best(records)
         self._pending = []
@@ -298,7 +315,7 @@ class SelectorTrainer:
         task = check_index(records.get(self.loss.tensor_keys.task_id).reshape(-1),
                            self.best_tokens.numel(), what="the records' task ids")
         with torch.no_grad():
-            logits = self.selector.net(records.copy()).get(self.selector.logits_key)
+            logits = self.learner.net(records.copy()).get(self.learner.logits_key)
         return float((logits.argmax(-1).cpu() == self.best_tokens[task.cpu()]).float().mean())
 
     # ------------------------------------------------------------------ checkpoint
@@ -306,19 +323,21 @@ class SelectorTrainer:
         """A snapshot (copies, not views) of the selector, optimiser, baseline, waiting
         records and history; plain tensors, lists and dicts (``torch.load(...,
         weights_only=True)`` reads it)."""
-        return copy.deepcopy({
-            "selector": self.selector.state_dict(),
+        return state_on_cpu(copy.deepcopy({
+            "selector": self.learner.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "baseline": self.loss.baseline.clone(),
             "baseline_initialised": self.loss.baseline_initialised.clone(),
             "pending": [r.to_dict() for r in self._pending],
             "pending_sizes": [int(r.batch_size[0]) for r in self._pending],
             "history": list(self.history),
-        })
+        }))
 
     def load_state_dict(self, state: dict) -> None:
         """Restores :meth:`state_dict`: the next update is the one the saved run would run."""
-        self.selector.load_state_dict(state["selector"])
+        self.learner.load_state_dict(state["selector"])
+        if self.learner is not self.selector:
+            self.selector.load_state_dict(state["selector"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.loss.baseline.copy_(state["baseline"])
         self.loss.baseline_initialised.copy_(state["baseline_initialised"])

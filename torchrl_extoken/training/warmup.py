@@ -23,6 +23,7 @@ from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, INSTRUCTION_K
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..objectives.bc import TokenBCLoss
 from ..progress import progress_bar
+from .device import resolve_device, to_learner
 from ..validation import MissingKeyError, TokenPolicy, check_index, check_int, check_one_of
 
 __all__ = ["LR_SCHEDULES", "WarmupResult", "chunk_dataset", "lr_at", "warmup"]
@@ -319,6 +320,7 @@ def warmup(
     val_data: TensorDictBase | None = None,
     val_every: int = 100,
     patience: int | None = None,
+    device: str | torch.device = "cpu",
 ) -> WarmupResult:
     """Behaviour-clones ``policy`` on chunk samples (the warm-up SFT).
 
@@ -365,6 +367,10 @@ def warmup(
         val_every (int): steps between validations. Defaults to ``100``.
         patience (int, optional): with ``val_data``, stop after this many validations
             without improvement (early stopping); ``None`` trains all ``steps``.
+        device (str or torch.device): where the policy, its loss and its optimiser train:
+            ``"cpu"`` (default), ``"cuda"``, ``"cuda:N"`` or ``"auto"``
+            (:func:`~torchrl_extoken.training.device.resolve_device`). The samples move
+            there a minibatch at a time; the policy is left on it.
 
     Returns:
         a :class:`WarmupResult`.
@@ -390,7 +396,13 @@ def warmup(
         if checkpoint is not None:
             raise ValueError("Early stopping (val_data) keeps its best weights in memory and does "
                              "not resume from a checkpoint: pass checkpoint=None.")
+    device = resolve_device(device)
+    policy.to(device)
     loss_fn = TokenBCLoss(policy) if loss_module is None else loss_module
+    if loss_module is not None:
+        loss_fn.to(device)
+    if val_data is not None:
+        val_data = to_learner(val_data, device)
     optim = torch.optim.AdamW(loss_fn.parameters(), lr=lr, weight_decay=weight_decay)
     n = data.batch_size[0]
     batch_size = min(batch_size, n)
@@ -415,7 +427,7 @@ def warmup(
     bar = progress_bar(range(start, steps), desc="warm-up SFT", progress=progress, initial=start,
                total=steps)
     for step in bar:
-        batch = data[_batch_indices(step, n, batch_size, seed)]
+        batch = to_learner(data[_batch_indices(step, n, batch_size, seed)], device)
         for group in optim.param_groups:
             group["lr"] = lr_at(step, steps, lr, lr_schedule, lr_floor)
         out = loss_fn(batch)
