@@ -217,3 +217,72 @@ def test_cuda_resume_on_the_gpu_is_bit_identical(tmp_path):
     train_grpo(GRPOConfig(steps=2, out=str(tmp_path / "b"), **base), resumed_actor)
     for a, b in zip(full_actor.parameters(), resumed_actor.parameters()):
         assert torch.equal(a, b)
+
+
+# ---------------------------------------------------------------- warm-up and selector
+def _warmup_data():
+    from torchrl_extoken.envs import generate_demos
+    from torchrl_extoken.training.warmup import chunk_dataset
+
+    demos = generate_demos("spatial", 2, seed=0, tasks=[0], progress=False)
+    return chunk_dataset(demos, 8)
+
+
+def _warmup_actor():
+    return ExTokenActor(instruction="task_id", num_tasks=10, use_token=False, seed=0)
+
+
+def test_warmup_on_cpu_matches_the_default():
+    from torchrl_extoken.training.warmup import warmup
+
+    data = _warmup_data()
+    a, b = _warmup_actor(), _warmup_actor()
+    warmup(a, data, steps=5, batch_size=16, progress=False)
+    warmup(b, data, steps=5, batch_size=16, progress=False, device="cpu")
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        assert torch.equal(pa, pb)
+
+
+def _selector_and_records():
+    from torchrl_extoken.modules import TokenSelector
+
+    selector = TokenSelector(num_tokens=3, instruction="task_id", num_tasks=2, seed=0)
+    obs = TensorDict({("observation", "state"): torch.randn(4, selector.net.state_dim),
+                      "task_id": torch.tensor([[0], [1], [0], [1]])}, [4])
+    rec = selector(obs).select(("observation", "state"), "task_id", "exploration_token")
+    rec["reward"] = torch.tensor([[1.0], [0.0], [0.5], [0.0]])
+    return selector, rec
+
+
+def test_selector_trainer_on_cpu_trains_the_selector_itself():
+    from torchrl_extoken.training import SelectorTrainer
+
+    selector, rec = _selector_and_records()
+    trainer = SelectorTrainer(selector, update_every=1, lr=0.1, num_tasks=2, device="cpu")
+    assert trainer.learner is selector
+    with pytest.raises(ValueError, match="device='npu'"):
+        SelectorTrainer(selector, num_tasks=2, device="npu")
+
+
+@CUDA
+def test_cuda_warmup_and_selector_trainer_match_the_cpu():
+    from torchrl_extoken.training import SelectorTrainer
+    from torchrl_extoken.training.warmup import warmup
+
+    data = _warmup_data()
+    a, b = _warmup_actor(), _warmup_actor()
+    warmup(a, data, steps=5, batch_size=16, progress=False)
+    warmup(b, data, steps=5, batch_size=16, progress=False, device="cuda")
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb.cpu(), rtol=1e-4, atol=1e-5)
+    selector, rec = _selector_and_records()
+    twin = copy.deepcopy(selector)
+    cpu = SelectorTrainer(selector, update_every=1, lr=0.1, num_tasks=2)
+    gpu = SelectorTrainer(twin, update_every=1, lr=0.1, num_tasks=2, device="cuda")
+    for trainer in (cpu, gpu):
+        trainer.add_records(rec)
+        trainer.step(0)
+    # the CPU selector that draws the tokens got the GPU learner's weights
+    for pa, pb in zip(selector.parameters(), twin.parameters()):
+        assert pb.device.type == "cpu"
+        torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-5)
