@@ -1,6 +1,7 @@
 """The learner's ``device``: its setting, the collecting copy's weights, device-free checkpoints."""
 
 import copy
+import importlib.util
 
 import pytest
 import torch
@@ -103,13 +104,15 @@ def _log_prob_gap(learner, batch) -> float:
     return float((lp - batch.get("action_log_prob")).abs().max())
 
 
-@pytest.mark.parametrize("collector_kind", ["single", pytest.param("multisync",
-                                                                   marks=pytest.mark.slow)])
+@pytest.mark.parametrize("collector_kind", [
+    "single", pytest.param("multisync", marks=pytest.mark.slow),
+    pytest.param("ray", marks=[pytest.mark.slow, pytest.mark.skipif(
+        importlib.util.find_spec("ray") is None, reason="needs the [ray] extra")])])
 def test_the_collecting_copy_gets_the_learners_weights_after_each_update(collector_kind):
     # a separate collecting copy (what a GPU learner has) on every collector: after each
     # update, the episodes are sampled with the learner's new weights
     config = GRPOConfig(rollouts_per_step=8, group_size=G, tasks=[0, 1] if
-                        collector_kind == "multisync" else [0], collector=collector_kind,
+                        collector_kind != "single" else [0], collector=collector_kind,
                         num_workers=2, progress=False)
     learner = _actor()
     configure_actor(learner, config)
