@@ -7,9 +7,9 @@ message wherever it enters: what the value is, what was given, what was expected
 * :class:`MissingKeyError`: a tensordict lacks an entry a module reads.
 * :func:`check_index`: the one check that integer ids (exploration tokens, task ids) lie
   in ``[0, n)``.
-* :func:`check_integer`, :func:`check_int`, :func:`check_one_of`, :func:`check_finite`,
-  :func:`num_tokens_of`: dtype, integer, choice and finiteness checks, and the reader of
-  ``K``.
+* :func:`check_integer`, :func:`check_int`, :func:`check_real`, :func:`check_fraction`,
+  :func:`check_bool`, :func:`check_one_of`, :func:`check_finite`, :func:`num_tokens_of`:
+  dtype, integer, number, flag, choice and finiteness checks, and the reader of ``K``.
 * :func:`check_token_mask`, :func:`allowed_tokens`: the per-task token mask (which of the
   ``K`` tokens exist for each task, ``TokenBook.token_mask()``) and its rows for a batch
   of task ids, shared by every component that draws or scores tokens.
@@ -19,6 +19,7 @@ message wherever it enters: what the value is, what was given, what was expected
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,7 +34,9 @@ __all__ = [
     "check_index",
     "check_integer",
     "check_int",
+    "check_real",
     "check_fraction",
+    "check_bool",
     "check_one_of",
     "check_finite",
     "num_tokens_of",
@@ -164,24 +167,101 @@ def check_index(values, size: int | None, *, what: str, hint: str = "") -> torch
     return t
 
 
-def check_int(name: str, value, low: int = 1) -> int:
+def check_int(name: str, value, low: int | None = 1, *, strict: bool = False) -> int:
     """Returns ``value`` as an ``int`` if it is an integer ``>= low``, else raises.
 
     Args:
         name (str): the argument's name, for the message.
-        value: the value given (``bool`` is refused; integral floats such as ``3.0`` pass).
-        low (int): the smallest accepted value. Defaults to ``1``.
+        value: the value given (``bool`` is refused; integral floats such as ``3.0`` pass
+            unless ``strict``).
+        low (int, optional): the smallest accepted value; ``None``: any integer. Defaults
+            to ``1``.
+
+    Keyword Args:
+        strict (bool): refuse every float, integral ones too (a count that the code
+            passes to ``range`` or a tensor shape as given). Defaults to ``False``.
 
     Example:
         >>> check_int("num_envs", 0)
         Traceback (most recent call last):
         ...
         ValueError: num_envs must be an integer >= 1, got 0.
+        >>> check_int("steps", 2.0, strict=True)
+        Traceback (most recent call last):
+        ...
+        ValueError: steps must be an integer >= 1, got 2.0 (a float).
     """
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if not ok or int(value) != value or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}.")
+    kind = numbers.Integral if strict else numbers.Real
+    allowed = "an integer" if low is None else f"an integer >= {low}"
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be {allowed}, got {value!r}.")
+    if not isinstance(value, kind):
+        raise ValueError(f"{name} must be {allowed}, got {value!r} (a float).")
+    if not math.isfinite(value) or int(value) != value or (low is not None and value < low):
+        raise ValueError(f"{name} must be {allowed}, got {value!r}.")
     return int(value)
+
+
+def check_real(name: str, value, low: float | None = None, high: float | None = None, *,
+               low_open: bool = False, high_open: bool = False) -> float:
+    """Returns ``value`` as a ``float`` if it is a finite number inside the bounds, else raises.
+
+    Args:
+        name (str): the argument's name, for the message.
+        value: the value given (``bool``, strings, NaN and inf are refused).
+        low (float, optional): the lower bound (``None``: none).
+        high (float, optional): the upper bound (``None``: none).
+
+    Keyword Args:
+        low_open (bool): exclude ``low`` itself. Defaults to ``False``.
+        high_open (bool): exclude ``high`` itself. Defaults to ``False``.
+
+    Example:
+        >>> check_real("temperature", float("nan"), 0, low_open=True)
+        Traceback (most recent call last):
+        ...
+        ValueError: temperature must be > 0, got nan (not finite).
+        >>> check_real("gamma", 1.5, 0, 1, low_open=True)
+        Traceback (most recent call last):
+        ...
+        ValueError: gamma must be in (0, 1], got 1.5.
+    """
+    if low is not None and high is not None:
+        allowed = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    elif low is not None:
+        allowed = f"{'>' if low_open else '>='} {low:g}"
+    elif high is not None:
+        allowed = f"{'<' if high_open else '<='} {high:g}"
+    else:
+        allowed = "a finite number"
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be {allowed}, got {value!r} (not a number).")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be {allowed}, got {value!r} (not finite).")
+    below = low is not None and (v <= low if low_open else v < low)
+    above = high is not None and (v >= high if high_open else v > high)
+    if below or above:
+        raise ValueError(f"{name} must be {allowed}, got {value!r}.")
+    return v
+
+
+def check_bool(name: str, value) -> bool:
+    """Returns ``value`` if it is a ``bool``, else raises (``"no"`` or ``0`` is not a flag).
+
+    Args:
+        name (str): the argument's name, for the message.
+        value: the value given.
+
+    Example:
+        >>> check_bool("resume", "no")
+        Traceback (most recent call last):
+        ...
+        ValueError: resume must be True or False, got 'no'.
+    """
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}.")
+    return value
 
 
 def check_fraction(name: str, value) -> float:
@@ -195,11 +275,9 @@ def check_fraction(name: str, value) -> float:
         >>> check_fraction("epsilon", 1.0)
         Traceback (most recent call last):
         ...
-        ValueError: epsilon must lie in [0, 1), got 1.0.
+        ValueError: epsilon must be in [0, 1), got 1.0.
     """
-    if not 0.0 <= float(value) < 1.0:
-        raise ValueError(f"{name} must lie in [0, 1), got {value}.")
-    return float(value)
+    return check_real(name, value, 0.0, 1.0, high_open=True)
 
 
 def check_one_of(what: str, value, choices) -> None:
@@ -301,7 +379,7 @@ def check_token_mask(mask, num_tokens: int, *, what: str = "token_mask") -> torc
 
     Raises:
         TypeError: for a mask that is not boolean.
-        ValueError: for a mask that is not 2-D, of another width than ``K``, or empty.
+        ValueError: for a mask that is ragged, not 2-D, of another width than ``K``, or empty.
 
     Example:
         >>> check_token_mask([[True, True, False], [True, True, True]], 3).sum(-1).tolist()
@@ -311,7 +389,11 @@ def check_token_mask(mask, num_tokens: int, *, what: str = "token_mask") -> torc
         ...
         ValueError: token_mask must have shape [num_tasks, 3] (one column per token), got [1, 2].
     """
-    mask = torch.as_tensor(mask)
+    try:
+        mask = torch.as_tensor(mask)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{what} must have shape [num_tasks, {int(num_tokens)}] (one row of bools "
+                         f"per task, all of one length), got {mask!r}.") from None
     if mask.dtype != torch.bool:
         raise TypeError(f"{what} must be a bool tensor [num_tasks, K] (True: the token exists for "
                         f"that task), got dtype {mask.dtype}.")

@@ -19,9 +19,11 @@ The factory must be picklable (a module-level function, a class instance or a
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
+import torch
 from torchrl.envs import EnvBase
 
 from ..validation import check_one_of
@@ -123,6 +125,11 @@ class GRPOEnvSpec:
                 raise ValueError(f"Unknown task {task!r} in {self.label}; expected one of "
                                  f"{list(self.task_names)}.")
             return self.task_names.index(task)
+        if isinstance(task, torch.Tensor) and task.numel() == 1 and not task.is_floating_point():
+            task = task.item()
+        if isinstance(task, bool) or not isinstance(task, numbers.Integral):
+            raise ValueError(f"Task id {task!r} of {self.label} must be an int in "
+                             f"[0, {self.num_tasks}) or a task name, got {type(task).__name__}.")
         if not 0 <= int(task) < self.num_tasks:
             raise ValueError(f"Task id {task} out of range for {self.label}: expected "
                              f"0 <= id < {self.num_tasks}.")

@@ -10,6 +10,7 @@ import torch
 
 from ..envs.spec import GRPOEnvSpec, env_spec
 from ..validation import check_token_mask
+from .config_fields import GRPO_FIELDS, check_fields
 from .selector_config import SELECTOR_PREFIX, SelectorConfig, selector_record_names
 
 __all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS", "config_record",
@@ -302,6 +303,10 @@ class GRPOConfig:
             ...
             ValueError: rollouts_per_step (B) must be a positive multiple of group_size (G=8): B = groups x G, got 12.
         """
+        check_fields(self, GRPO_FIELDS)
+        if not isinstance(self.selector, SelectorConfig):
+            raise ValueError(f"selector must be a SelectorConfig (or give its fields by their "
+                             f"record names, selector_lr=...), got {self.selector!r}.")
         self._check_batch()
         self._check_rollouts()
         self._check_update()
@@ -339,9 +344,6 @@ class GRPOConfig:
             if mask.shape[0] <= max(tasks):
                 raise ValueError(f"token_mask has {mask.shape[0]} rows, but task id {max(tasks)} "
                                  "is trained: one row per task id (book.token_mask()).")
-        for name in ("steps", "epochs", "minibatch_size", "eval_init_states", "num_workers"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
         n_train = self.env.n_init_states
         if self.train_init_states is not None and not 1 <= self.train_init_states <= n_train:
             raise ValueError(f"train_init_states must be in [1, {n_train}] (the train split "
@@ -395,9 +397,6 @@ class GRPOConfig:
         if self.adaptive_lr and self.anneal_lr:
             raise ValueError("adaptive_lr and anneal_lr both set the learning rate every step: "
                              "choose one.")
-        if int(self.skip_solved) != self.skip_solved or self.skip_solved < 0:
-            raise ValueError(f"skip_solved must be an integer >= 0 (0: off), got "
-                             f"{self.skip_solved!r}.")
         if self.skip_solved and self.token_draw != "planned":
             raise ValueError("skip_solved plans the starts in the trainer: it needs "
                              "token_draw='planned'.")
@@ -467,13 +466,20 @@ class GRPOConfig:
                 f"num_workers={self.num_workers} workers, which does not divide: a group must "
                 "not straddle two workers. Make groups_per_step a multiple of num_workers."
             )
+        if self.ray_address is not None and self.resolved_collector != "ray":
+            raise ValueError(f"ray_address={self.ray_address!r} names the Ray cluster of "
+                             f"collector='ray', but the collector is {self.resolved_collector!r}: "
+                             "set collector='ray', or ray_address=None.")
         spec = self.env  # raises on an unknown suite
         if self.tasks is not None:
             if len(self.tasks) == 0:
                 raise ValueError(
                     f"tasks is empty: no train init states to sample. Give task ids of "
                     f"{spec.name!r} (0..{spec.num_tasks - 1}) or None for all of them.")
-            spec.task_ids(self.tasks)
+            try:
+                spec.task_ids(self.tasks)
+            except ValueError as err:
+                raise ValueError(f"tasks={list(self.tasks)!r}: {err}") from None
         if not spec.selects_tasks and self.token_draw != "planned":
             raise ValueError(f"{spec.name!r} envs cannot restrict their starts to tasks "
                              "(GRPOEnvSpec.selects_tasks=False): the trainer must plan them, "

@@ -50,8 +50,8 @@ from ..checkpoint import load_checkpoint, save_checkpoint
 from ..modules.value import make_success_value
 from ..progress import progress_bar
 from ..utils import atomic_write_json
-from ..validation import check_fraction, check_int
 from . import run_common
+from .config_fields import RECAP_FIELDS, check_fields
 from .grpo_collection import make_grpo_collector, step_seed, trajectory_summary
 from .grpo_config import GRPOConfig, GRPOResult, accepts_record_names, config_record
 from .grpo_envs import as_policy_interface, max_decisions
@@ -129,22 +129,7 @@ class RecapConfig(GRPOConfig):
         if self.candidates_per_group is not None:
             raise ValueError("RECAP keeps every rollout: candidates_per_group (a GRPO rollout "
                              f"filter) must be None, got {self.candidates_per_group}.")
-        for name in ("sft_steps", "value_steps"):
-            check_int(name, getattr(self, name), low=0)
-        for name in ("sft_batch_size", "sft_checkpoint_every", "value_batch_size",
-                     "value_hidden"):
-            check_int(name, getattr(self, name))
-        check_fraction("indicator_dropout", self.indicator_dropout)
-        check_fraction("lr_floor", self.lr_floor)
-        if not 0.0 < self.positive_fraction < 1.0:
-            raise ValueError(f"positive_fraction must be in (0, 1), got {self.positive_fraction}.")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}.")
-        if not self.value_lr > 0:
-            raise ValueError(f"value_lr must be > 0, got {self.value_lr}.")
-        if self.advantage_threshold is not None and not math.isfinite(self.advantage_threshold):
-            raise ValueError(f"advantage_threshold must be finite or None, got "
-                             f"{self.advantage_threshold}.")
+        check_fields(self, RECAP_FIELDS)
         grpo_only = {"skip_solved": 0, "target_kl": None, "adaptive_lr": False,
                      "noise_std_bounds": None}
         for name, off in grpo_only.items():

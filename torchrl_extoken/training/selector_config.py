@@ -8,9 +8,10 @@ fields are recorded (and may be given) under their *record names*, ``selector_<f
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 
-from ..validation import check_fraction
+from .config_fields import SELECTOR_FIELDS, check_fields
 
 __all__ = ["SelectorConfig", "SELECTOR_PREFIX", "selector_record_names"]
 
@@ -61,14 +62,11 @@ class SelectorConfig:
         if self.baseline not in SELECTOR_BASELINES:
             raise ValueError(f"selector_baseline must be one of {list(SELECTOR_BASELINES)}, got "
                              f"{self.baseline!r}.")
-        check_fraction("selector_epsilon", self.epsilon)
-        if not self.lr > 0 or not self.temperature > 0:
+        rates = (self.lr, self.temperature)
+        if all(isinstance(v, numbers.Real) for v in rates) and not (self.lr > 0 and self.temperature > 0):
             raise ValueError(f"selector_lr and selector_temperature must be > 0, got "
                              f"{self.lr} and {self.temperature}.")
-        for name in ("every", "epochs"):
-            value = getattr(self, name)
-            if int(value) != value or value < 1:
-                raise ValueError(f"selector_{name} must be an integer >= 1, got {value!r}.")
+        check_fields(self, SELECTOR_FIELDS, prefix=SELECTOR_PREFIX)
         return self
 
 
