@@ -10,6 +10,7 @@ message wherever it enters: what the value is, what was given, what was expected
 * :func:`check_integer`, :func:`check_int`, :func:`check_real`, :func:`check_fraction`,
   :func:`check_bool`, :func:`check_one_of`, :func:`check_finite`, :func:`num_tokens_of`:
   dtype, integer, number, flag, choice and finiteness checks, and the reader of ``K``.
+* :func:`check_action_bounds`: warns when an env's actions reach past a policy's range.
 * :func:`check_token_mask`, :func:`allowed_tokens`: the per-task token mask (which of the
   ``K`` tokens exist for each task, ``TokenBook.token_mask()``) and its rows for a batch
   of task ids, shared by every component that draws or scores tokens.
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -37,6 +39,7 @@ __all__ = [
     "check_real",
     "check_fraction",
     "check_bool",
+    "check_action_bounds",
     "check_one_of",
     "check_finite",
     "num_tokens_of",
@@ -280,6 +283,40 @@ def check_fraction(name: str, value) -> float:
     return check_real(name, value, 0.0, 1.0, high_open=True)
 
 
+def check_action_bounds(action_range, action_spec, *, what: str = "The policy") -> None:
+    """Warns when the env's action bounds reach outside the actions a policy can emit.
+
+    A bin head spans a fixed box (``[-1, 1]`` by default); on an env whose actions are
+    bounded wider, the rest of each axis is unreachable, and the policy still runs.
+
+    Args:
+        action_range (tuple of float or None): the policy's ``(low, high)``
+            (``ExTokenActor.action_range``); ``None``: nothing to compare.
+        action_spec: the env's action spec; one without a box (``Unbounded``) is not
+            compared.
+
+    Keyword Args:
+        what (str): the policy, for the message.
+
+    Example:
+        >>> from torchrl.data import Bounded
+        >>> check_action_bounds((-1.0, 1.0), Bounded(-2.0, 2.0, shape=(4,)))  # doctest: +SKIP
+        UserWarning: The policy emits actions in [-1, 1] (its bins' range), but the env's action bounds are [-2, 2] ...
+    """
+    space = getattr(action_spec, "space", None)
+    if action_range is None or not hasattr(space, "low") or not hasattr(space, "high"):
+        return
+    low, high = (float(v) for v in action_range)
+    env_low, env_high = float(space.low.min()), float(space.high.max())
+    if env_low < low - 1e-6 or env_high > high + 1e-6:
+        warnings.warn(
+            f"{what} emits actions in [{low:g}, {high:g}] (its bins' range), but the env's "
+            f"action bounds are [{env_low:g}, {env_high:g}]: the actions outside [{low:g}, "
+            f"{high:g}] are unreachable. Build the policy with low={env_low:g}, high="
+            f"{env_high:g} (ExTokenActor(low=..., high=...)), or rescale the env's actions.",
+            UserWarning, stacklevel=3)
+
+
 def check_one_of(what: str, value, choices) -> None:
     """Raises a ``ValueError`` naming ``value`` unless it is one of ``choices``.
 
@@ -491,6 +528,8 @@ class PolicyInterface:
         token_key (NestedKey): where it reads the token.
         instruction_key (NestedKey or None): where it reads the instruction, or ``None``.
         task_table_size (int or None): task ids it can look up, or ``None``.
+        action_range (tuple of float or None): the ``(low, high)`` its actions span, or
+            ``None`` when it declares none.
 
     Example:
         >>> PolicyInterface(8, False, 0, "exploration_token", None, None).use_token
@@ -503,6 +542,7 @@ class PolicyInterface:
     token_key: NestedKey
     instruction_key: NestedKey | None
     task_table_size: int | None
+    action_range: tuple[float, float] | None = None
 
 
 def policy_interface(actor) -> PolicyInterface:
@@ -523,7 +563,7 @@ def policy_interface(actor) -> PolicyInterface:
     Example:
         >>> from torchrl_extoken.modules import ExTokenActor
         >>> policy_interface(ExTokenActor(num_tokens=3, instruction="none", chunk_size=4))
-        PolicyInterface(chunk_size=4, use_token=True, num_tokens=3, token_key='exploration_token', instruction_key=None, task_table_size=None)
+        PolicyInterface(chunk_size=4, use_token=True, num_tokens=3, token_key='exploration_token', instruction_key=None, task_table_size=None, action_range=(-1.0, 1.0))
     """
     if not isinstance(actor, ChunkPolicy):
         raise TypeError(
@@ -535,7 +575,8 @@ def policy_interface(actor) -> PolicyInterface:
         use_token = bool(actor.use_token)
         k = check_int("num_tokens", actor.num_tokens) if use_token else 0
         return PolicyInterface(chunk, use_token, k, actor.token_key, actor.instruction_key,
-                               actor.task_table_size)
+                               actor.task_table_size, getattr(actor, "action_range", None))
     reads_text = INSTRUCTION_KEY in list(actor.in_keys or [])
     return PolicyInterface(chunk, False, 0, "exploration_token",
-                           INSTRUCTION_KEY if reads_text else None, None)
+                           INSTRUCTION_KEY if reads_text else None, None,
+                           getattr(actor, "action_range", None))

@@ -188,11 +188,41 @@ class GRPOEnvSpec:
                 f"at {instruction_key!r}: build the policy with instruction='task_id'.")
         # the spec's count unless narrowed: the planner draws init ids from the same range
         n_init = self.n_init_states if n_init_states is None else int(n_init_states)
-        return self.factory(int(num_envs), tasks=None if tasks is None else self.task_ids(tasks),
-                            split=split, n_init_states=n_init,
-                            init_state_mode=init_state_mode, group_repeats=group_repeats,
-                            group_id_offset=group_id_offset, instruction_key=instruction_key,
-                            max_steps=max_steps)
+        env = self.factory(int(num_envs), tasks=None if tasks is None else self.task_ids(tasks),
+                           split=split, n_init_states=n_init,
+                           init_state_mode=init_state_mode, group_repeats=group_repeats,
+                           group_id_offset=group_id_offset, instruction_key=instruction_key,
+                           max_steps=max_steps)
+        self.check_episode_length(env, self.max_steps if max_steps is None else int(max_steps))
+        return env
+
+    def check_episode_length(self, env, max_steps: int) -> None:
+        """Raises if ``env`` declares episodes longer than ``max_steps`` env steps.
+
+        The pipeline sizes a step's collection and an evaluation's horizon by the spec's
+        ``max_steps``; an env whose episodes run longer would leave them unfinished (a
+        collector waiting for whole episodes never returns). An env that declares no
+        ``max_steps`` attribute is not checked.
+
+        Args:
+            env (EnvBase): the env the factory built.
+            max_steps (int): the episode length it was asked for.
+
+        Example:
+            >>> spec = env_spec("spatial")
+            >>> spec.check_episode_length(spec.make(1, max_steps=20), 12)
+            Traceback (most recent call last):
+            ...
+            ValueError: GRPOEnvSpec 'spatial' expects episodes of at most max_steps=12 env steps, but its factory built an env whose episodes run 20 (env.max_steps): a collection sized for 12 steps would wait for episodes that have not ended. Give the spec max_steps=20, or make the factory honour its max_steps argument.
+        """
+        length = getattr(env, "max_steps", None)
+        if isinstance(length, numbers.Integral) and length > max_steps:
+            raise ValueError(
+                f"GRPOEnvSpec {self.name!r} expects episodes of at most max_steps={max_steps} "
+                f"env steps, but its factory built an env whose episodes run {length} "
+                f"(env.max_steps): a collection sized for {max_steps} steps would wait for "
+                f"episodes that have not ended. Give the spec max_steps={length}, or make the "
+                "factory honour its max_steps argument.")
 
 
 #: the spec builder of each name :func:`env_spec` accepts, in registration order

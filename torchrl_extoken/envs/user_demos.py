@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 from collections.abc import Callable, Mapping, Sequence
 
@@ -27,6 +28,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..progress import progress_bar
+from ..validation import check_int
 from .dataset import FORMAT_VERSION, DemoDataset
 
 __all__ = ["StateLayout", "demos_from_trajectories", "collect_demos", "ScriptedPolicy"]
@@ -123,6 +125,15 @@ def _get(traj, key, default=None):
     return traj.get(key, default)
 
 
+def _scalar(value):
+    """A one-element integer tensor or array as a Python int; anything else as given."""
+    if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.is_floating_point():
+        return value.item()
+    if isinstance(value, np.ndarray) and value.size == 1 and np.issubdtype(value.dtype, np.integer):
+        return value.item()
+    return value
+
+
 def _states_of(traj, i: int) -> torch.Tensor:
     for key in (("observation", "state"), "observation", "state"):
         value = _get(traj, key)
@@ -203,14 +214,16 @@ def demos_from_trajectories(
                              f"has S={state_dim}, A={action_dim}.")
         if not (torch.isfinite(s).all() and torch.isfinite(a).all()):
             raise ValueError(f"Trajectory {i} holds a non-finite state or action.")
-        task = _get(traj, "task_id")
-        if task is None or not 0 <= int(task) < len(task_names):
+        task = _scalar(_get(traj, "task_id"))
+        if isinstance(task, bool) or not isinstance(task, numbers.Integral) \
+                or not 0 <= task < len(task_names):
             raise ValueError(f"Trajectory {i}: task_id must be an int in [0, {len(task_names)}), "
                              f"got {task!r}.")
+        init_id, mode = (check_int(f"Trajectory {i}: {key}", _scalar(_get(traj, key, -1)), -1,
+                                   strict=True) for key in ("init_id", "mode"))
         states.append(s)
         actions.append(a)
-        rows.append((int(task), int(_get(traj, "init_id", -1)),
-                     bool(_get(traj, "success", True)), int(_get(traj, "mode", -1))))
+        rows.append((int(task), init_id, bool(_get(traj, "success", True)), mode))
     layout.check(state_dim)
     longest = max(a.shape[0] for a in actions)
     T = longest if max_steps is None else int(max_steps)

@@ -33,6 +33,7 @@ from ..transforms import ExplorationTokenTransform, make_chunked_env
 from ..validation import (
     PolicyInterface,
     allowed_tokens,
+    check_action_bounds,
     check_int,
     check_one_of,
     check_token_mask,
@@ -145,6 +146,7 @@ def _make_env(s: GRPOEnvSpec, task_ids, split, n_init, n_envs, max_steps,
     base = s.make(n_envs, tasks=task_ids, split=split, init_state_mode="cycle",
                   n_init_states=n_init, instruction_key=policy.instruction_key,
                   max_steps=max_steps)
+    check_action_bounds(policy.action_range, base.action_spec)
     recorder = _EpisodeRecorder(record_paths)
     env = make_chunked_env(TransformedEnv(base, recorder), policy.chunk_size)
     if plan.selector is not None:

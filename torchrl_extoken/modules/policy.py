@@ -258,6 +258,12 @@ class ExTokenActor(ProbabilisticActor):
         return self
 
     @property
+    def action_range(self) -> tuple[float, float]:
+        """``(low, high)``: the actions its bins span (``ExTokenPolicyNet(low=, high=)``)."""
+        tok = self.net.tokenizer
+        return float(tok.low.min()), float(tok.high.max())
+
+    @property
     def learned_noise(self) -> bool:
         """Whether the Gaussian rollouts' std is learned (:meth:`with_learned_noise`)."""
         return self.net.learned_noise

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import torch
 
-from ..envs.spec import GRPOEnvSpec, env_spec
+from ..envs.dataset import DemoDataset
+from ..envs.spec import GRPOEnvSpec, env_sizes, env_spec
 from ..modules import TokenSelector
 from ..tokens import TokenBook
 from ..training import GRPOConfig, GRPOResult, train_grpo
@@ -266,6 +267,30 @@ def _check_cache(path: Path, settings: dict) -> None:
         )
 
 
+def check_demos_fit(demos, spec: GRPOEnvSpec) -> None:
+    """Raises unless ``demos`` are a :class:`~torchrl_extoken.envs.DemoDataset` whose state
+    and action widths and task ids fit ``spec``'s env (one env is built to read them).
+
+    Example:
+        >>> check_demos_fit(make_demos("spatial", 1, tasks=[0], progress=False),
+        ...                 env_spec("spatial"))
+    """
+    if not isinstance(demos, DemoDataset):
+        raise TypeError(f"demos must be a DemoDataset (make_demos, collect_demos or "
+                        f"demos_from_trajectories), got {type(demos).__name__}.")
+    state_dim, action_dim = env_sizes(spec)
+    sizes = demo_sizes(demos)
+    if (sizes["state_dim"], sizes["action_dim"]) != (state_dim, action_dim):
+        raise ValueError(
+            f"The demos have state_dim={sizes['state_dim']} and action_dim="
+            f"{sizes['action_dim']}, but {spec.label}'s env has state_dim={state_dim} and "
+            f"action_dim={action_dim}: give demos recorded in this env.")
+    tasks = demos.td["task_id"]
+    if int(tasks.max()) >= spec.num_tasks:
+        raise ValueError(f"The demos hold task id {int(tasks.max())}, but {spec.label} has "
+                         f"{spec.num_tasks} tasks (ids 0..{spec.num_tasks - 1}).")
+
+
 def prepare_rl(
     suite: str | GRPOEnvSpec,
     *,
@@ -338,7 +363,8 @@ def prepare_rl(
         an :class:`RLStart`.
 
     Raises:
-        ValueError: for a cache folder made with other demo settings.
+        ValueError: for a cache folder made with other demo settings, or demos whose
+            state or action width or task ids do not fit the env.
 
     Example:
         >>> start = prepare_rl("spatial", tasks=[0], demos_per_task=4, warmup_steps=2,
@@ -351,6 +377,8 @@ def prepare_rl(
         raise ValueError(f"prepare_rl on {spec.name!r} needs demos=: the embedded experts act "
                          "in the embedded suite only (see collect_demos / "
                          "demos_from_trajectories).")
+    if demos is not None:
+        check_demos_fit(demos, spec)
     path = None if path is None else Path(path)
     if path is not None:
         given = None if demos is None else {"demos": len(demos), "seed": demos.meta.get("seed")}
