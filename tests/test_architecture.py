@@ -21,10 +21,11 @@ MAX_FILE_LINES = 600
 MAX_FUNCTION_CODE_LINES = 120
 
 # what each top-level unit may import (docs/ARCHITECTURE.md, "Layers")
-_BASE = {"utils", "validation", "progress"}  # layer 0: importable by every layer
+_BASE = {"utils", "validation", "arguments", "progress"}  # layer 0: importable by every layer
 ALLOWED = {
     "utils": set(),
     "validation": set(),
+    "arguments": {"validation"},
     "progress": set(),
     "envs": _BASE,
     "transforms": _BASE,

@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torchrl.envs import EnvBase
 
-from ..validation import check_one_of
+from ..validation import check_bool, check_int, check_one_of
 
 __all__ = ["GRPOEnvSpec", "env_spec", "env_sizes", "register_env_names", "FACTORY_KEYWORDS",
            "N_INIT_STATES", "SPLITS"]
@@ -86,6 +86,9 @@ class GRPOEnvSpec:
     suite: Any = None
 
     def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"GRPOEnvSpec name must be a non-empty string, got {self.name!r}.")
+        check_bool(f"GRPOEnvSpec {self.name!r}: selects_tasks", self.selects_tasks)
         if not callable(self.factory):
             raise TypeError(f"GRPOEnvSpec {self.name!r}: factory must be callable, got "
                             f"{type(self.factory).__name__}.")
@@ -99,9 +102,7 @@ class GRPOEnvSpec:
                 raise ValueError(f"GRPOEnvSpec {self.name!r}: {len(self.instructions)} "
                                  f"instructions for {len(self.task_names)} tasks.")
         for field in ("max_steps", "n_init_states", "warmup_per_cluster"):
-            if int(getattr(self, field)) < 1:
-                raise ValueError(f"GRPOEnvSpec {self.name!r}: {field} must be >= 1, got "
-                                 f"{getattr(self, field)}.")
+            check_int(f"GRPOEnvSpec {self.name!r}: {field}", getattr(self, field), strict=True)
 
     @property
     def label(self) -> str:

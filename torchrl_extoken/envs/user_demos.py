@@ -193,6 +193,8 @@ def demos_from_trajectories(
     """
     if len(trajectories) == 0:
         raise ValueError("trajectories is empty: give at least one trajectory.")
+    if max_steps is not None:
+        check_int("max_steps", max_steps, strict=True)
     task_names = [str(t) for t in task_names]
     if not task_names:
         raise ValueError("task_names is empty: give one name per task id.")

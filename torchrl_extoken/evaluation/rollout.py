@@ -25,6 +25,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from ..arguments import check_arguments, choice, count, flag, optional, task_list
 from ..envs.spec import SPLITS, GRPOEnvSpec, env_spec
 from ..envs.suite.layout import STATE_DIM
 from ..envs.suite.suites import init_states
@@ -115,13 +116,25 @@ class _Episodes:
 
 
 # ----------------------------------------------------------------------------- evaluate
+#: the rules of :func:`evaluate`'s scalar arguments
+EVALUATE_ARGUMENTS = {
+    "n_init_states": count(1), "tasks": optional(task_list()), "seed": count(None),
+    "deterministic": flag(), "record_paths": flag(), "progress": choice(True, False, "lines"),
+    "num_envs": optional(count(1)), "max_steps": optional(count(1)),
+}
+
+
 def _task_ids(s: GRPOEnvSpec, tasks: Sequence[int | str] | None) -> list[int]:
     """The env's ids of ``tasks`` (ids or names), in the given order."""
     if tasks is None:
         return s.task_ids(None)
     if len(tasks) == 0:
-        raise ValueError("tasks must name at least one task.")
-    task_ids = s.task_ids(tasks)
+        raise ValueError(f"tasks is empty: give task ids of {s.name!r} "
+                         f"(0..{s.num_tasks - 1}) or None for all of them.")
+    try:
+        task_ids = s.task_ids(tasks)
+    except ValueError as err:
+        raise ValueError(f"tasks={list(tasks)!r}: {err}") from None
     if len(set(task_ids)) != len(task_ids):
         raise ValueError(f"tasks must be distinct, got {task_ids}.")
     return task_ids
@@ -345,7 +358,10 @@ def evaluate(
     t0 = time.perf_counter()
     s = env_spec(suite)  # raises on an unknown suite
     check_one_of("split", split, SPLITS)
-    n_init = check_int("n_init_states", n_init_states)
+    check_arguments(EVALUATE_ARGUMENTS, n_init_states=n_init_states, tasks=tasks, seed=seed,
+                    deterministic=deterministic, record_paths=record_paths, progress=progress,
+                    num_envs=num_envs, max_steps=max_steps)
+    n_init = int(n_init_states)
     if n_init > s.n_init_states:
         raise ValueError(
             f"n_init_states={n_init} exceeds the {s.n_init_states} fixed init states per task "

@@ -16,11 +16,21 @@ from tensordict.nn import InteractionType
 from tensordict.utils import NestedKey
 from torchrl.modules import ProbabilisticActor
 
+from ..arguments import check_arguments, choice, flag, number
 from .distributions import BinnedChunkDistribution, ChunkTanhNormal
 from .net_attribute import NetAttribute
 from .policy_net import ExTokenPolicyNet
 
 __all__ = ["ExTokenActor"]
+
+
+#: the rules of :class:`ExTokenActor`'s sampling arguments
+ACTOR_ARGUMENTS = {
+    "temperature": number(0, low_open=True), "noise_std": number(0, low_open=True),
+    "noise_correlation": number(0, 1, high_open=True), "return_dist_params": flag(),
+    "log_prob_level": choice("chunk", "element"), "decoding": choice("argmax", "mean"),
+    "sampling": choice("bins", "gaussian"),
+}
 
 
 class ExTokenActor(ProbabilisticActor):
@@ -109,6 +119,10 @@ class ExTokenActor(ProbabilisticActor):
         return_dist_params: bool = False,
         **net_kwargs,
     ) -> None:
+        check_arguments(ACTOR_ARGUMENTS, temperature=temperature, noise_std=noise_std,
+                        noise_correlation=noise_correlation,
+                        return_dist_params=return_dist_params, log_prob_level=log_prob_level,
+                        decoding=decoding, sampling=sampling)
         if net is None:
             net = ExTokenPolicyNet(**net_kwargs)
         elif net_kwargs:

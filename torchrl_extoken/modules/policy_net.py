@@ -23,7 +23,8 @@ from torch import nn
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 
-from ..validation import num_tokens_of
+from ..arguments import check_arguments, count, number, optional
+from ..validation import check_int, num_tokens_of
 from .advantage_input import ADVANTAGE_FROM_INPUT, ADVANTAGE_KEY, AdvantageInput
 from .observation import InstructionMode, ObservationEncoder, check_instruction_mode, index_entry
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder
@@ -38,6 +39,15 @@ TOKEN_INPUTS = ("slot", "queries", "film")
 
 TOKEN_KEY: NestedKey = "exploration_token"
 TASK_ID_KEY: NestedKey = "task_id"
+
+
+#: the rules of :class:`ExTokenPolicyNet`'s size arguments
+NET_ARGUMENTS = {
+    "state_dim": count(1), "action_dim": count(1), "chunk_size": count(1), "num_bins": count(1),
+    "d_model": count(1), "num_layers": count(1), "num_heads": count(1),
+    "num_tasks": optional(count(1)), "text_buckets": count(1), "low": number(),
+    "high": number(), "seed": optional(count(None)),
+}
 
 
 class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase):
@@ -194,6 +204,15 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
         scale_key: NestedKey = ("vla_action", "scale"),
     ) -> None:
         super().__init__()
+        check_arguments(NET_ARGUMENTS, state_dim=state_dim, action_dim=action_dim,
+                        chunk_size=chunk_size, num_bins=num_bins, d_model=d_model,
+                        num_layers=num_layers, num_heads=num_heads, num_tasks=num_tasks,
+                        text_buckets=text_buckets, low=low, high=high, seed=seed)
+        if not low < high:
+            raise ValueError(f"low must be < high (the bins span [low, high]), got low={low} "
+                             f"and high={high}.")
+        if not any(hasattr(num_tokens, attr) for attr in ("K", "num_tokens")):
+            check_int("num_tokens", num_tokens, 0, strict=True)
         num_tokens = num_tokens_of(num_tokens)
         if action_head not in ("bins", "continuous"):
             raise ValueError(f"action_head must be 'bins' or 'continuous', got {action_head!r}.")

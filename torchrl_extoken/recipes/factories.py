@@ -25,6 +25,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 
+from ..arguments import check_arguments, count, optional
 from ..envs import DemoDataset, LiberoLikeEnv, env_sizes, env_spec, generate_demos
 from ..evaluation import TokenSweep, evaluate_tokens
 from ..modules import ExTokenActor
@@ -178,6 +179,13 @@ def _worker_env(suite: str, num_envs: int, chunk_size: int | None, **kwargs) -> 
     return env if chunk_size is None else make_chunked_env(env, chunk_size)
 
 
+#: the rules of :func:`make_env`'s counts
+MAKE_ENV_ARGUMENTS = {
+    "num_envs": count(1), "group_repeats": optional(count(1)), "chunk_size": optional(count(1)),
+    "num_workers": count(0), "seed": optional(count(None)),
+}
+
+
 def make_env(
     suite: str = "spatial",
     num_envs: int = 1,
@@ -238,8 +246,8 @@ def make_env(
         >>> env.action_spec.shape, bool(td["exploration_token"][0] == td["exploration_token"][1])
         (torch.Size([4, 8, 4]), True)
     """
-    num_envs = check_int("num_envs", num_envs)
-    num_workers = check_int("num_workers", num_workers, low=0)
+    check_arguments(MAKE_ENV_ARGUMENTS, num_envs=num_envs, group_repeats=group_repeats,
+                    chunk_size=chunk_size, num_workers=num_workers, seed=seed)
     kwargs = dict(group_repeats=group_repeats, split=split, instruction_key=instruction_key,
                   **env_kwargs)
     if num_workers == 0:

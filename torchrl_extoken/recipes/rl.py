@@ -28,7 +28,8 @@ from ..tokens import TokenBook
 from ..training import GRPOConfig, GRPOResult, train_grpo
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..utils import atomic_write_json
-from ..validation import check_one_of
+from ..arguments import check_arguments, choice, count, flag, number, optional, task_list
+from ..validation import check_int, check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 from .presets import (
     FEW_SHOT_START,
@@ -267,6 +268,17 @@ def _check_cache(path: Path, settings: dict) -> None:
         )
 
 
+#: the rules of :func:`prepare_rl`'s arguments (``K``: an integer >= 1 or "auto")
+PREPARE_RL_ARGUMENTS = {
+    "demos_per_task": count(1), "warmup_steps": count(0), "selector_warmup_steps": count(0),
+    "seed": count(None), "baseline": flag(), "token_policy": flag(),
+    "progress": choice(True, False, "lines"), "demo_modes": choice("sample", "all"),
+    "blocked_tokens": choice("none", "fallback"), "demos_used": choice("all", "subset"),
+    "per_cluster": optional(count(1)), "selector_label_smoothing": number(0, 1, high_open=True),
+    "tasks": optional(task_list()),
+}
+
+
 def check_demos_fit(demos, spec: GRPOEnvSpec) -> None:
     """Raises unless ``demos`` are a :class:`~torchrl_extoken.envs.DemoDataset` whose state
     and action widths and task ids fit ``spec``'s env (one env is built to read them).
@@ -372,6 +384,14 @@ def prepare_rl(
         >>> sorted(start.warmup.policies), start.selector.num_tokens
         (['baseline', 'extoken'], 2)
     """
+    check_arguments(PREPARE_RL_ARGUMENTS, demos_per_task=demos_per_task,
+                    warmup_steps=warmup_steps, selector_warmup_steps=selector_warmup_steps,
+                    seed=seed, baseline=baseline, token_policy=token_policy, progress=progress,
+                    demo_modes=demo_modes, blocked_tokens=blocked_tokens, demos_used=demos_used,
+                    per_cluster=per_cluster, selector_label_smoothing=selector_label_smoothing,
+                    tasks=tasks)
+    if not (isinstance(K, str) and K == "auto"):
+        check_int("K", K, strict=True)
     spec = env_spec(suite)
     if demos is None and spec.suite is None:
         raise ValueError(f"prepare_rl on {spec.name!r} needs demos=: the embedded experts act "

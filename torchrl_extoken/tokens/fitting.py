@@ -35,6 +35,7 @@ from sklearn.cluster import KMeans
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..arguments import check_arguments, count, flag, optional, task_list
 from ..validation import check_int
 from .auto import AUTO, DEFAULT_K_MAX, DEFAULT_N_REFERENCE, choose_tokens
 from .book import TokenBook, TokenWarning, canonical_config
@@ -118,6 +119,11 @@ def _demo_data(dataset) -> tuple[TensorDictBase, dict]:
     if len(td.batch_size) != 1 or td.batch_size[0] == 0:
         raise ValueError(f"Expected a non-empty demo TensorDict with batch [D], got {td.batch_size}.")
     return td, meta
+
+
+#: the rules of :func:`fit_tokens`'s scalar arguments (``K`` and ``K_max``: below)
+FIT_ARGUMENTS = {"per_task": flag(), "seed": count(None), "success_only": flag(),
+                 "n_init": count(1), "tasks": optional(task_list())}
 
 
 def _check_token_counts(K, K_max, n_reference) -> tuple[int | str, int | None, int]:
@@ -293,6 +299,8 @@ def fit_tokens(
         >>> 2 <= auto.num_tokens(0) <= 4, auto.selection["tasks"]["0"]["k"] == auto.num_tokens(0)
         (True, True)
     """
+    check_arguments(FIT_ARGUMENTS, per_task=per_task, seed=seed, success_only=success_only,
+                    n_init=n_init, tasks=tasks)
     td, meta = _demo_data(dataset)
     K, K_max, n_reference = _check_token_counts(K, K_max, n_reference)
     encoder = StatePathEncoder() if encoder is None else encoder

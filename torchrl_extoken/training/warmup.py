@@ -20,6 +20,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, INSTRUCTION_KEY
 
+from ..arguments import check_arguments, choice, count, flag, number, optional
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..objectives.bc import TokenBCLoss
 from ..progress import progress_bar
@@ -195,6 +196,15 @@ class WarmupResult:
 
 #: the learning-rate schedules :func:`warmup` accepts
 LR_SCHEDULES = ("constant", "cosine")
+#: the rules of :func:`warmup`'s scalar arguments
+WARMUP_ARGUMENTS = {
+    "steps": count(0), "batch_size": count(1), "lr": number(0, low_open=True),
+    "lr_floor": number(0, 1), "weight_decay": number(0),
+    "max_grad_norm": optional(number(0, low_open=True)), "seed": count(None),
+    "checkpoint_every": count(1), "resume": flag(), "log_every": count(1),
+    "progress": choice(True, False, "lines"), "val_every": count(1),
+    "patience": optional(count(1)),
+}
 
 
 def lr_at(step: int, steps: int, lr: float, schedule: str = "constant",
@@ -377,16 +387,21 @@ def warmup(
         >>> actor = ExTokenActor(num_tokens=3, chunk_size=8, seed=0)  # doctest: +SKIP
         >>> result = warmup(actor, data, steps=500, checkpoint="warmup.pt")  # doctest: +SKIP
     """
-    steps = check_int("steps", steps, low=0)
-    batch_size = check_int("batch_size", batch_size)
+    check_arguments(WARMUP_ARGUMENTS, steps=steps, batch_size=batch_size, lr=lr,
+                    lr_floor=lr_floor, weight_decay=weight_decay,
+                    max_grad_norm=max_grad_norm, seed=seed, checkpoint_every=checkpoint_every,
+                    resume=resume, log_every=log_every, progress=progress, val_every=val_every,
+                    patience=patience)
     check_one_of("lr_schedule", lr_schedule, LR_SCHEDULES)
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"data must be a TensorDict of chunk samples (chunk_dataset), got "
+                        f"{type(data).__name__}.")
     if data.batch_dims != 1 or data.batch_size[0] == 0:
         raise ValueError(f"data must be a non-empty TensorDict with batch [M], got {data.batch_size}.")
     _check_tokens(policy, data)
     if patience is not None and val_data is None:
         raise ValueError(f"patience={patience} needs val_data (held-out samples) to stop on.")
     if val_data is not None:
-        val_every = check_int("val_every", val_every)
         if checkpoint is not None:
             raise ValueError("Early stopping (val_data) keeps its best weights in memory and does "
                              "not resume from a checkpoint: pass checkpoint=None.")

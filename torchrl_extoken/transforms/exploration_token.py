@@ -156,12 +156,19 @@ class ExplorationTokenTransform(Transform):
         token_mask: torch.Tensor | None = None,
         task_key: NestedKey = "task_id",
     ):
+        if not any(hasattr(num_tokens, attr) for attr in ("K", "num_tokens")):
+            check_int("num_tokens", num_tokens, strict=True)
         num_tokens = check_int("num_tokens", num_tokens_of(num_tokens))
+        check_int("group_memory", group_memory, strict=True)
+        if seed is not None:
+            check_int("seed", seed, None, strict=True)
         check_one_of("token source", source, TOKEN_SOURCES)
         check_one_of("assignment", assignment, TOKEN_ASSIGNMENTS)
         if source == "fixed":
             if fixed_token is None:
                 raise ValueError(f"source='fixed' needs a fixed_token in [0, {num_tokens}), got None.")
+            if not isinstance(fixed_token, torch.Tensor):
+                check_int("fixed_token", fixed_token, None, strict=True)
             check_index(fixed_token, num_tokens, what="fixed_token", hint=" for source='fixed'")
         if source == "selector" and selector is None:
             raise ValueError("source='selector' needs a selector module (got selector=None).")
