@@ -268,17 +268,12 @@ def check_bool(name: str, value) -> bool:
 
 
 def check_fraction(name: str, value) -> float:
-    """Returns ``value`` as a ``float`` if it lies in ``[0, 1)``, else raises.
-
-    Args:
-        name (str): the argument's name, for the message.
-        value: the value given.
+    """A fraction in ``[0, 1)`` as a ``float``: :func:`check_real` with those bounds (``name``
+    and ``value`` as there).
 
     Example:
-        >>> check_fraction("epsilon", 1.0)
-        Traceback (most recent call last):
-        ...
-        ValueError: epsilon must be in [0, 1), got 1.0.
+        >>> check_fraction("epsilon", 0.25), check_fraction("epsilon", 0)
+        (0.25, 0.0)
     """
     return check_real(name, value, 0.0, 1.0, high_open=True)
 
