@@ -14,8 +14,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fault_battery import (Choice, Count, Fault, Flag, Pair, Real, Tasks, Text, cases_of,
-                           expect_fault)
+from fault_battery import (
+    Choice,
+    Count,
+    Fault,
+    Flag,
+    Pair,
+    Real,
+    Tasks,
+    Text,
+    cases_of,
+    expect_fault,
+)
 
 from torchrl_extoken.training import GRPOConfig, RecapConfig, SelectorConfig
 

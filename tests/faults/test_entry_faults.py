@@ -14,8 +14,19 @@ import functools
 
 import pytest
 import torch
-from fault_battery import (INF, NAN, Choice, Count, Fault, Flag, Real, Tasks, Text, cases_of,
-                           expect_fault)
+from fault_battery import (
+    INF,
+    NAN,
+    Choice,
+    Count,
+    Fault,
+    Flag,
+    Real,
+    Tasks,
+    Text,
+    cases_of,
+    expect_fault,
+)
 
 from torchrl_extoken.envs import GRPOEnvSpec, LiberoLikeEnv, env_spec
 from torchrl_extoken.envs.user_demos import StateLayout, demos_from_trajectories
@@ -333,3 +344,18 @@ def test_prepare_rl_faults(case):
         value = {"suite": GRPOEnvSpec("mine", _factory, ("push",), max_steps=8), "demos": None}
     case = dataclasses.replace(case, value=value)
     expect_fault("prepare_rl", case, lambda: call_with(case, prepare_rl, **base))
+
+
+# ----------------------------------------------------------------------------- train_grpo
+def test_train_grpo_names_an_episode_longer_than_its_spec():
+    """A spec of 12 steps over an env of 24 once made train_grpo wait forever."""
+    from torchrl_extoken.training import GRPOConfig, train_grpo
+
+    spec = GRPOEnvSpec("mine", functools.partial(_fixed_length, 24),
+                       env_spec("spatial").task_names, max_steps=12)
+    actor = ExTokenActor(num_tokens=0, chunk_size=4, d_model=8, num_layers=1, num_heads=1,
+                         instruction="task_id", num_tasks=10, seed=0)
+    config = GRPOConfig(suite=spec, tasks=[0], steps=1, rollouts_per_step=4, group_size=2,
+                        collector="single", eval_init_states=1, progress=False)
+    case = Fault("episodes-outrun-spec", None, ("max_steps=12", "24", "'mine'"))
+    expect_fault("train_grpo", case, lambda: train_grpo(config, actor))

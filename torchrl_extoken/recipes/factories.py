@@ -39,7 +39,7 @@ from ..tokens import (
 from ..tokens.encoders import TrajectoryEncoder
 from ..training import chunk_dataset, warmup
 from ..transforms import ExplorationTokenTransform, make_chunked_env
-from ..validation import check_int, check_one_of, num_tokens_of
+from ..validation import check_one_of, num_tokens_of
 
 __all__ = [
     "make_demos",

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from ..arguments import check_arguments, choice, count, flag, number, optional, task_list
 from ..envs.dataset import DemoDataset
 from ..envs.spec import GRPOEnvSpec, env_sizes, env_spec
 from ..modules import TokenSelector
@@ -28,7 +29,6 @@ from ..tokens import TokenBook
 from ..training import GRPOConfig, GRPOResult, train_grpo
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..utils import atomic_write_json
-from ..arguments import check_arguments, choice, count, flag, number, optional, task_list
 from ..validation import check_int, check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 from .presets import (

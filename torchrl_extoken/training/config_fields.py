@@ -9,8 +9,19 @@ tables of :class:`~torchrl_extoken.training.GRPOConfig`, its selector section an
 
 from __future__ import annotations
 
-from ..arguments import (Rule, check_fields, choice, count, flag, number, optional, pair,
-                         path_like, task_list, text)
+from ..arguments import (
+                         Rule,
+                         check_fields,
+                         choice,
+                         count,
+                         flag,
+                         number,
+                         optional,
+                         pair,
+                         path_like,
+                         task_list,
+                         text,
+)
 
 __all__ = ["GRPO_FIELDS", "SELECTOR_FIELDS", "RECAP_FIELDS", "check_fields"]
 
