@@ -359,3 +359,29 @@ def test_train_grpo_names_an_episode_longer_than_its_spec():
                         collector="single", eval_init_states=1, progress=False)
     case = Fault("episodes-outrun-spec", None, ("max_steps=12", "24", "'mine'"))
     expect_fault("train_grpo", case, lambda: train_grpo(config, actor))
+
+
+# ----------------------------------------------------------------------------- collect_demos
+def _nan_policy(observation, task_id):
+    return [float("nan")] * 4
+
+
+def _short_policy(observation, task_id):
+    return [0.0, 0.0]
+
+
+COLLECT_CASES = [
+    Fault("policy-nan", _nan_policy, ("task_id=0", "4 finite action values", "nan")),
+    Fault("policy-short", _short_policy, ("task_id=0", "4 finite action values", "[0.0, 0.0]")),
+]
+
+
+@pytest.mark.parametrize("case", COLLECT_CASES, ids=ids(COLLECT_CASES))
+def test_collect_demos_faults(case):
+    from torchrl_extoken.envs.user_demos import collect_demos
+
+    layout = StateLayout(ee=slice(0, 3), gripper=slice(3, 4), objects=[slice(4, 7)])
+    expect_fault("collect_demos", case, lambda: collect_demos(
+        "spatial", case.value, layout, demos_per_task=1, tasks=[0], max_steps=4, num_envs=1,
+        progress=False))
+

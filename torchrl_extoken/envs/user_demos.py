@@ -420,6 +420,11 @@ def _rollout(env, policy: ScriptedPolicy, task_id: int, inits: np.ndarray, T1: i
         act = np.zeros((n, A), np.float32)
         for i in np.flatnonzero(alive):
             a = np.asarray(policy(obs[i], task_id), np.float64)
+            if a.size != A or not np.isfinite(a).all():
+                raise ValueError(
+                    f"policy(observation, task_id={task_id}) must return {A} finite action "
+                    f"values, got {a.tolist()!r} at step {t} of sub-env {i}: a NaN or "
+                    "infinite action would be recorded into the demos.")
             if noise > 0:
                 a = a + rng.normal(0.0, noise, size=a.shape)
             act[i] = np.clip(a, low, high)
