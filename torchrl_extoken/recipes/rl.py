@@ -21,13 +21,15 @@ from pathlib import Path
 
 import torch
 
-from ..envs.spec import GRPOEnvSpec, env_spec
+from ..arguments import check_arguments, choice, count, flag, number, optional, task_list
+from ..envs.dataset import DemoDataset
+from ..envs.spec import GRPOEnvSpec, env_sizes, env_spec
 from ..modules import TokenSelector
 from ..tokens import TokenBook
 from ..training import GRPOConfig, GRPOResult, train_grpo
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
 from ..utils import atomic_write_json
-from ..validation import check_one_of
+from ..validation import check_int, check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 from .presets import (
     FEW_SHOT_START,
@@ -266,6 +268,41 @@ def _check_cache(path: Path, settings: dict) -> None:
         )
 
 
+#: the rules of :func:`prepare_rl`'s arguments (``K``: an integer >= 1 or "auto")
+PREPARE_RL_ARGUMENTS = {
+    "demos_per_task": count(1), "warmup_steps": count(0), "selector_warmup_steps": count(0),
+    "seed": count(None), "baseline": flag(), "token_policy": flag(),
+    "progress": choice(True, False, "lines"), "demo_modes": choice("sample", "all"),
+    "blocked_tokens": choice("none", "fallback"), "demos_used": choice("all", "subset"),
+    "per_cluster": optional(count(1)), "selector_label_smoothing": number(0, 1, high_open=True),
+    "tasks": optional(task_list()),
+}
+
+
+def check_demos_fit(demos, spec: GRPOEnvSpec) -> None:
+    """Raises unless ``demos`` are a :class:`~torchrl_extoken.envs.DemoDataset` whose state
+    and action widths and task ids fit ``spec``'s env (one env is built to read them).
+
+    Example:
+        >>> check_demos_fit(make_demos("spatial", 1, tasks=[0], progress=False),
+        ...                 env_spec("spatial"))
+    """
+    if not isinstance(demos, DemoDataset):
+        raise TypeError(f"demos must be a DemoDataset (make_demos, collect_demos or "
+                        f"demos_from_trajectories), got {type(demos).__name__}.")
+    state_dim, action_dim = env_sizes(spec)
+    sizes = demo_sizes(demos)
+    if (sizes["state_dim"], sizes["action_dim"]) != (state_dim, action_dim):
+        raise ValueError(
+            f"The demos have state_dim={sizes['state_dim']} and action_dim="
+            f"{sizes['action_dim']}, but {spec.label}'s env has state_dim={state_dim} and "
+            f"action_dim={action_dim}: give demos recorded in this env.")
+    tasks = demos.td["task_id"]
+    if int(tasks.max()) >= spec.num_tasks:
+        raise ValueError(f"The demos hold task id {int(tasks.max())}, but {spec.label} has "
+                         f"{spec.num_tasks} tasks (ids 0..{spec.num_tasks - 1}).")
+
+
 def prepare_rl(
     suite: str | GRPOEnvSpec,
     *,
@@ -342,7 +379,8 @@ def prepare_rl(
         an :class:`RLStart`.
 
     Raises:
-        ValueError: for a cache folder made with other demo settings.
+        ValueError: for a cache folder made with other demo settings, or demos whose
+            state or action width or task ids do not fit the env.
 
     Example:
         >>> start = prepare_rl("spatial", tasks=[0], demos_per_task=4, warmup_steps=2,
@@ -350,11 +388,21 @@ def prepare_rl(
         >>> sorted(start.warmup.policies), start.selector.num_tokens
         (['baseline', 'extoken'], 2)
     """
+    check_arguments(PREPARE_RL_ARGUMENTS, demos_per_task=demos_per_task,
+                    warmup_steps=warmup_steps, selector_warmup_steps=selector_warmup_steps,
+                    seed=seed, baseline=baseline, token_policy=token_policy, progress=progress,
+                    demo_modes=demo_modes, blocked_tokens=blocked_tokens, demos_used=demos_used,
+                    per_cluster=per_cluster, selector_label_smoothing=selector_label_smoothing,
+                    tasks=tasks)
+    if not (isinstance(K, str) and K == "auto"):
+        check_int("K", K, strict=True)
     spec = env_spec(suite)
     if demos is None and spec.suite is None:
         raise ValueError(f"prepare_rl on {spec.name!r} needs demos=: the embedded experts act "
                          "in the embedded suite only (see collect_demos / "
                          "demos_from_trajectories).")
+    if demos is not None:
+        check_demos_fit(demos, spec)
     path = None if path is None else Path(path)
     if path is not None:
         given = None if demos is None else {"demos": len(demos), "seed": demos.meta.get("seed")}
