@@ -81,8 +81,9 @@ GRPO_FIELDS = {
     "resume": Flag(),
     "logger": Choice(("csv", "tensorboard")),
 }
-#: fields whose bad values are named by a check that combines fields (see CROSS_CASES)
-GRPO_COMBINED = {"token_mask", "selector", "out", "progress"}
+#: fields whose bad values are named by a check that combines fields (see CROSS_CASES), or
+#: by their own validator with its own tests (``device``: tests/test_device.py)
+GRPO_COMBINED = {"token_mask", "selector", "out", "progress", "device"}
 
 SELECTOR_FIELDS = {
     "every": Count(1), "lr": Real(0, low_open=True), "epochs": Count(1),
