@@ -19,12 +19,14 @@ The factory must be picklable (a module-level function, a class instance or a
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
+import torch
 from torchrl.envs import EnvBase
 
-from ..validation import check_one_of
+from ..validation import check_bool, check_int, check_one_of
 
 __all__ = ["GRPOEnvSpec", "env_spec", "env_sizes", "register_env_names", "FACTORY_KEYWORDS",
            "N_INIT_STATES", "SPLITS"]
@@ -84,6 +86,9 @@ class GRPOEnvSpec:
     suite: Any = None
 
     def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"GRPOEnvSpec name must be a non-empty string, got {self.name!r}.")
+        check_bool(f"GRPOEnvSpec {self.name!r}: selects_tasks", self.selects_tasks)
         if not callable(self.factory):
             raise TypeError(f"GRPOEnvSpec {self.name!r}: factory must be callable, got "
                             f"{type(self.factory).__name__}.")
@@ -97,9 +102,7 @@ class GRPOEnvSpec:
                 raise ValueError(f"GRPOEnvSpec {self.name!r}: {len(self.instructions)} "
                                  f"instructions for {len(self.task_names)} tasks.")
         for field in ("max_steps", "n_init_states", "warmup_per_cluster"):
-            if int(getattr(self, field)) < 1:
-                raise ValueError(f"GRPOEnvSpec {self.name!r}: {field} must be >= 1, got "
-                                 f"{getattr(self, field)}.")
+            check_int(f"GRPOEnvSpec {self.name!r}: {field}", getattr(self, field), strict=True)
 
     @property
     def label(self) -> str:
@@ -123,6 +126,11 @@ class GRPOEnvSpec:
                 raise ValueError(f"Unknown task {task!r} in {self.label}; expected one of "
                                  f"{list(self.task_names)}.")
             return self.task_names.index(task)
+        if isinstance(task, torch.Tensor) and task.numel() == 1 and not task.is_floating_point():
+            task = task.item()
+        if isinstance(task, bool) or not isinstance(task, numbers.Integral):
+            raise ValueError(f"Task id {task!r} of {self.label} must be an int in "
+                             f"[0, {self.num_tasks}) or a task name, got {type(task).__name__}.")
         if not 0 <= int(task) < self.num_tasks:
             raise ValueError(f"Task id {task} out of range for {self.label}: expected "
                              f"0 <= id < {self.num_tasks}.")
@@ -181,11 +189,41 @@ class GRPOEnvSpec:
                 f"at {instruction_key!r}: build the policy with instruction='task_id'.")
         # the spec's count unless narrowed: the planner draws init ids from the same range
         n_init = self.n_init_states if n_init_states is None else int(n_init_states)
-        return self.factory(int(num_envs), tasks=None if tasks is None else self.task_ids(tasks),
-                            split=split, n_init_states=n_init,
-                            init_state_mode=init_state_mode, group_repeats=group_repeats,
-                            group_id_offset=group_id_offset, instruction_key=instruction_key,
-                            max_steps=max_steps)
+        env = self.factory(int(num_envs), tasks=None if tasks is None else self.task_ids(tasks),
+                           split=split, n_init_states=n_init,
+                           init_state_mode=init_state_mode, group_repeats=group_repeats,
+                           group_id_offset=group_id_offset, instruction_key=instruction_key,
+                           max_steps=max_steps)
+        self.check_episode_length(env, self.max_steps if max_steps is None else int(max_steps))
+        return env
+
+    def check_episode_length(self, env, max_steps: int) -> None:
+        """Raises if ``env`` declares episodes longer than ``max_steps`` env steps.
+
+        The pipeline sizes a step's collection and an evaluation's horizon by the spec's
+        ``max_steps``; an env whose episodes run longer would leave them unfinished (a
+        collector waiting for whole episodes never returns). An env that declares no
+        ``max_steps`` attribute is not checked.
+
+        Args:
+            env (EnvBase): the env the factory built.
+            max_steps (int): the episode length it was asked for.
+
+        Example:
+            >>> spec = env_spec("spatial")
+            >>> spec.check_episode_length(spec.make(1, max_steps=20), 12)
+            Traceback (most recent call last):
+            ...
+            ValueError: GRPOEnvSpec 'spatial' expects episodes of at most max_steps=12 env steps, but its factory built an env whose episodes run 20 (env.max_steps): a collection sized for 12 steps would wait for episodes that have not ended. Give the spec max_steps=20, or make the factory honour its max_steps argument.
+        """
+        length = getattr(env, "max_steps", None)
+        if isinstance(length, numbers.Integral) and length > max_steps:
+            raise ValueError(
+                f"GRPOEnvSpec {self.name!r} expects episodes of at most max_steps={max_steps} "
+                f"env steps, but its factory built an env whose episodes run {length} "
+                f"(env.max_steps): a collection sized for {max_steps} steps would wait for "
+                f"episodes that have not ended. Give the spec max_steps={length}, or make the "
+                "factory honour its max_steps argument.")
 
 
 #: the spec builder of each name :func:`env_spec` accepts, in registration order

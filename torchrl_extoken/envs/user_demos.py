@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 from collections.abc import Callable, Mapping, Sequence
 
@@ -27,6 +28,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..progress import progress_bar
+from ..validation import check_int
 from .dataset import FORMAT_VERSION, DemoDataset
 
 __all__ = ["StateLayout", "demos_from_trajectories", "collect_demos", "ScriptedPolicy"]
@@ -123,6 +125,15 @@ def _get(traj, key, default=None):
     return traj.get(key, default)
 
 
+def _scalar(value):
+    """A one-element integer tensor or array as a Python int; anything else as given."""
+    if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.is_floating_point():
+        return value.item()
+    if isinstance(value, np.ndarray) and value.size == 1 and np.issubdtype(value.dtype, np.integer):
+        return value.item()
+    return value
+
+
 def _states_of(traj, i: int) -> torch.Tensor:
     for key in (("observation", "state"), "observation", "state"):
         value = _get(traj, key)
@@ -153,7 +164,9 @@ def demos_from_trajectories(
             * ``"action"``: ``[T, A]``;
             * ``"task_id"``: an int in ``[0, len(task_names))``;
             * optional ``"init_id"`` (int, default ``-1``), ``"success"`` (bool, default
-              ``True``), ``"mode"`` (int, the behaviour mode if known, default ``-1``).
+              ``True``), ``"mode"`` (int, the behaviour mode if known, default ``-1``);
+            * optional ``"image"``: ``[T + 1, C, H, W]`` uint8 camera frames, stored as
+              ``("observation", "image")`` (on every trajectory or on none).
         layout (StateLayout): where the end effector, gripper, objects and goal sit in S.
 
     Keyword Args:
@@ -182,10 +195,12 @@ def demos_from_trajectories(
     """
     if len(trajectories) == 0:
         raise ValueError("trajectories is empty: give at least one trajectory.")
+    if max_steps is not None:
+        check_int("max_steps", max_steps, strict=True)
     task_names = [str(t) for t in task_names]
     if not task_names:
         raise ValueError("task_names is empty: give one name per task id.")
-    states, actions, rows = [], [], []
+    states, actions, images, rows = [], [], [], []
     state_dim = action_dim = None
     for i, traj in enumerate(trajectories):
         s = _states_of(traj, i)
@@ -203,14 +218,22 @@ def demos_from_trajectories(
                              f"has S={state_dim}, A={action_dim}.")
         if not (torch.isfinite(s).all() and torch.isfinite(a).all()):
             raise ValueError(f"Trajectory {i} holds a non-finite state or action.")
-        task = _get(traj, "task_id")
-        if task is None or not 0 <= int(task) < len(task_names):
+        task = _scalar(_get(traj, "task_id"))
+        if isinstance(task, bool) or not isinstance(task, numbers.Integral) \
+                or not 0 <= task < len(task_names):
             raise ValueError(f"Trajectory {i}: task_id must be an int in [0, {len(task_names)}), "
                              f"got {task!r}.")
+        images.append(_image_of(traj, i, s.shape[0]))
+        if (images[-1] is None) != (images[0] is None):
+            raise ValueError(f"Trajectory {i} {'lacks' if images[-1] is None else 'has'} an "
+                             "'image' entry that trajectory 0 "
+                             f"{'has' if images[-1] is None else 'lacks'}: give it on every "
+                             "trajectory or on none.")
+        init_id, mode = (check_int(f"Trajectory {i}: {key}", _scalar(_get(traj, key, -1)), -1,
+                                   strict=True) for key in ("init_id", "mode"))
         states.append(s)
         actions.append(a)
-        rows.append((int(task), int(_get(traj, "init_id", -1)),
-                     bool(_get(traj, "success", True)), int(_get(traj, "mode", -1))))
+        rows.append((int(task), init_id, bool(_get(traj, "success", True)), mode))
     layout.check(state_dim)
     longest = max(a.shape[0] for a in actions)
     T = longest if max_steps is None else int(max_steps)
@@ -225,17 +248,37 @@ def demos_from_trajectories(
         S[j, : s.shape[0]] = s
         S[j, s.shape[0]:] = s[-1]  # padded with the last state, as the experts' demos
         A[j, : a.shape[0]] = a
+    image = None
+    if images[0] is not None:
+        image = torch.zeros(n, T + 1, *images[0].shape[1:], dtype=torch.uint8)
+        for j, frames in enumerate(images):
+            image[j, : frames.shape[0]] = frames
+            image[j, frames.shape[0]:] = frames[-1]
     return _dataset(S, A, length, rows, layout, task_names=task_names,
-                    instructions=instructions, name=name, max_steps=T, meta=meta, path=path)
+                    instructions=instructions, name=name, max_steps=T, meta=meta, path=path,
+                    image=image)
+
+
+def _image_of(traj, i: int, n_states: int) -> torch.Tensor | None:
+    image = _get(traj, "image")
+    if image is None:
+        return None
+    image = torch.as_tensor(np.asarray(image))
+    if image.dtype != torch.uint8 or image.ndim != 4 or image.shape[0] != n_states:
+        raise ValueError(f"Trajectory {i}: 'image' must be uint8 [T + 1, C, H, W] with "
+                         f"T + 1 = {n_states}, got {image.dtype} {list(image.shape)}.")
+    return image
 
 
 def _dataset(S, A, length, rows, layout, *, task_names, instructions, name, max_steps, meta,
-             path) -> DemoDataset:
+             path, image=None) -> DemoDataset:
     n, T1 = S.shape[:2]
     task, init, success, mode = (torch.tensor(c) for c in zip(*rows))
     steps = TensorDict({("observation", "state"): S, "action": A, **layout.split(S),
                         "mask": torch.arange(T1)[None, :] <= length[:, None]},
                        batch_size=[n, T1])
+    if image is not None:
+        steps["observation", "image"] = image
     origin, yaw = layout.frame(S[:, 0])
     td = TensorDict({"task_id": task.long(), "init_id": init.long(), "mode": mode.long(),
                      "success": success.bool(), "length": length.long(),
@@ -257,7 +300,7 @@ def _dataset(S, A, length, rows, layout, *, task_names, instructions, name, max_
         "action_dim": int(A.shape[-1]),
         "max_steps": int(max_steps),
         "tasks": sorted(set(task.tolist())),
-        "render": False,
+        "render": image is not None,
         **dict(meta or {}),
     }
     if known:
@@ -405,6 +448,11 @@ def _rollout(env, policy: ScriptedPolicy, task_id: int, inits: np.ndarray, T1: i
         act = np.zeros((n, A), np.float32)
         for i in np.flatnonzero(alive):
             a = np.asarray(policy(obs[i], task_id), np.float64)
+            if a.size != A or not np.isfinite(a).all():
+                raise ValueError(
+                    f"policy(observation, task_id={task_id}) must return {A} finite action "
+                    f"values, got {a.tolist()!r} at step {t} of sub-env {i}: a NaN or "
+                    "infinite action would be recorded into the demos.")
             if noise > 0:
                 a = a + rng.normal(0.0, noise, size=a.shape)
             act[i] = np.clip(a, low, high)

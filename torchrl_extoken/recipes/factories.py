@@ -25,6 +25,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 
+from ..arguments import check_arguments, count, optional
 from ..envs import DemoDataset, LiberoLikeEnv, env_sizes, env_spec, generate_demos
 from ..evaluation import TokenSweep, evaluate_tokens
 from ..modules import ExTokenActor
@@ -38,7 +39,7 @@ from ..tokens import (
 from ..tokens.encoders import TrajectoryEncoder
 from ..training import chunk_dataset, warmup
 from ..transforms import ExplorationTokenTransform, make_chunked_env
-from ..validation import check_int, check_one_of, num_tokens_of
+from ..validation import check_one_of, num_tokens_of
 
 __all__ = [
     "make_demos",
@@ -178,6 +179,13 @@ def _worker_env(suite: str, num_envs: int, chunk_size: int | None, **kwargs) -> 
     return env if chunk_size is None else make_chunked_env(env, chunk_size)
 
 
+#: the rules of :func:`make_env`'s counts
+MAKE_ENV_ARGUMENTS = {
+    "num_envs": count(1), "group_repeats": optional(count(1)), "chunk_size": optional(count(1)),
+    "num_workers": count(0), "seed": optional(count(None)),
+}
+
+
 def make_env(
     suite: str = "spatial",
     num_envs: int = 1,
@@ -238,8 +246,8 @@ def make_env(
         >>> env.action_spec.shape, bool(td["exploration_token"][0] == td["exploration_token"][1])
         (torch.Size([4, 8, 4]), True)
     """
-    num_envs = check_int("num_envs", num_envs)
-    num_workers = check_int("num_workers", num_workers, low=0)
+    check_arguments(MAKE_ENV_ARGUMENTS, num_envs=num_envs, group_repeats=group_repeats,
+                    chunk_size=chunk_size, num_workers=num_workers, seed=seed)
     kwargs = dict(group_repeats=group_repeats, split=split, instruction_key=instruction_key,
                   **env_kwargs)
     if num_workers == 0:
@@ -328,6 +336,7 @@ def make_warmup(
     max_val_samples: int = 2048,
     net_kwargs: dict | None = None,
     blocked_tokens: str = "none",
+    device: str = "cpu",
 ) -> WarmupRun:
     """Token-conditioned warm-up SFT on a few demos per token, and the baseline on the same.
 
@@ -370,6 +379,8 @@ def make_warmup(
             ``"all"``, every tenth demo of each task (``demo index % 10 == 9``), which is
             then left out of training. ``None`` (default) trains all ``steps``.
         val_every (int): steps between validations. Defaults to ``100``.
+        device (str): where the SFT runs (``"cpu"``, ``"cuda"``, ``"cuda:N"``, ``"auto"``);
+            the policies come back on the CPU, where the envs are. Defaults to ``"cpu"``.
         max_val_samples (int): held-out samples drawn (seeded) for validation. Defaults
             to ``2048``.
         net_kwargs (dict, optional): extra :class:`~torchrl_extoken.modules.ExTokenPolicyNet`
@@ -436,7 +447,8 @@ def make_warmup(
         result = warmup(actor, data, steps=steps, batch_size=batch_size, lr=lr,
                         lr_schedule=lr_schedule, seed=seed,
                         checkpoint=ckpt, progress=progress, val_data=val,
-                        val_every=val_every, patience=early_stopping)
+                        val_every=val_every, patience=early_stopping, device=device)
+        actor.to("cpu")
         run.policies[name], run.histories[name] = actor, result.history
         run.results[name] = result
         run.seconds[f"sft_{name}"] = round(time.perf_counter() - t0, 1)

@@ -50,8 +50,9 @@ from ..checkpoint import load_checkpoint, save_checkpoint
 from ..modules.value import make_success_value
 from ..progress import progress_bar
 from ..utils import atomic_write_json
-from ..validation import check_fraction, check_int
 from . import run_common
+from .config_fields import RECAP_FIELDS, check_fields
+from .device import collecting_policy, place_learner, sync_policy_weights
 from .grpo_collection import make_grpo_collector, step_seed, trajectory_summary
 from .grpo_config import GRPOConfig, GRPOResult, accepts_record_names, config_record
 from .grpo_envs import as_policy_interface, max_decisions
@@ -129,22 +130,7 @@ class RecapConfig(GRPOConfig):
         if self.candidates_per_group is not None:
             raise ValueError("RECAP keeps every rollout: candidates_per_group (a GRPO rollout "
                              f"filter) must be None, got {self.candidates_per_group}.")
-        for name in ("sft_steps", "value_steps"):
-            check_int(name, getattr(self, name), low=0)
-        for name in ("sft_batch_size", "sft_checkpoint_every", "value_batch_size",
-                     "value_hidden"):
-            check_int(name, getattr(self, name))
-        check_fraction("indicator_dropout", self.indicator_dropout)
-        check_fraction("lr_floor", self.lr_floor)
-        if not 0.0 < self.positive_fraction < 1.0:
-            raise ValueError(f"positive_fraction must be in (0, 1), got {self.positive_fraction}.")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}.")
-        if not self.value_lr > 0:
-            raise ValueError(f"value_lr must be > 0, got {self.value_lr}.")
-        if self.advantage_threshold is not None and not math.isfinite(self.advantage_threshold):
-            raise ValueError(f"advantage_threshold must be finite or None, got "
-                             f"{self.advantage_threshold}.")
+        check_fields(self, RECAP_FIELDS)
         grpo_only = {"skip_solved": 0, "target_kl": None, "adaptive_lr": False,
                      "noise_std_bounds": None}
         for name, off in grpo_only.items():
@@ -452,11 +438,13 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
         if first_rows is not None:
             dataset.add(first_rows)
     logger = run_common.make_logger(config, "recap")
-    run_common.first_evaluation(actor, config, selector=selector, evals=evals, wall=wall,
+    # the learner on config.device; the envs' side runs a CPU copy
+    collecting = collecting_policy(actor, place_learner(config.device, actor))
+    run_common.first_evaluation(collecting, config, selector=selector, evals=evals, wall=wall,
                                 logger=logger)
 
     planner, plan = run_common.make_planner(config, actor, selector)
-    collector, env = make_grpo_collector(config, actor, selector=selector, plan=plan)
+    collector, env = make_grpo_collector(config, collecting, selector=selector, plan=plan)
     bar = progress_bar(range(start, config.steps), initial=start, total=config.steps,
                        progress=config.progress, desc=f"RECAP {config.env.name}")
     watchdog = run_common.make_watchdog(collector, env, config,
@@ -493,10 +481,11 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                 wall["collect"] += row.get("time/collect", 0.0)
                 data, indicator = _label_phase(value, value_optim, dataset, config, i, row)
                 _sft_phase(actor, data, indicator, config, i, out, instructions, row)
+                sync_policy_weights(collector, actor, collecting)
                 # ---- evaluate (greedy, I = 1, the mode's token)
                 if run_common.evaluation_due(config, i):
                     t0 = time.perf_counter()
-                    evals.append({**run_common.evaluate_run(actor, config, selector=selector,
+                    evals.append({**run_common.evaluate_run(collecting, config, selector=selector,
                                                             step=i),
                                   "interactions": int(interactions)})
                     row["time/eval"] = time.perf_counter() - t0
@@ -559,7 +548,8 @@ def _sft_phase(actor, data, indicator, config: RecapConfig, i: int, out: Path | 
                          seed=step_seed(config.seed, 2 * i + 1),
                          checkpoint=None if out is None else out / f"sft-{i:04d}.pt",
                          checkpoint_every=config.sft_checkpoint_every,
-                         log_every=max(config.sft_steps // 4, 1), progress=False)
+                         log_every=max(config.sft_steps // 4, 1), progress=False,
+                         device=config.torch_device)
         finally:
             actor.set_advantage(1)
         if sft.history:

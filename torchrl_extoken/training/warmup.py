@@ -20,9 +20,11 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data.vla.schema import ACTION_IS_PAD_KEY, ACTION_KEY, INSTRUCTION_KEY
 
+from ..arguments import check_arguments, choice, count, flag, number, optional
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..objectives.bc import TokenBCLoss
 from ..progress import progress_bar
+from .device import resolve_device, to_learner
 from ..validation import MissingKeyError, TokenPolicy, check_index, check_int, check_one_of
 
 __all__ = ["LR_SCHEDULES", "WarmupResult", "chunk_dataset", "lr_at", "warmup"]
@@ -195,6 +197,15 @@ class WarmupResult:
 
 #: the learning-rate schedules :func:`warmup` accepts
 LR_SCHEDULES = ("constant", "cosine")
+#: the rules of :func:`warmup`'s scalar arguments
+WARMUP_ARGUMENTS = {
+    "steps": count(0), "batch_size": count(1), "lr": number(0, low_open=True),
+    "lr_floor": number(0, 1), "weight_decay": number(0),
+    "max_grad_norm": optional(number(0, low_open=True)), "seed": count(None),
+    "checkpoint_every": count(1), "resume": flag(), "log_every": count(1),
+    "progress": choice(True, False, "lines"), "val_every": count(1),
+    "patience": optional(count(1)),
+}
 
 
 def lr_at(step: int, steps: int, lr: float, schedule: str = "constant",
@@ -319,6 +330,7 @@ def warmup(
     val_data: TensorDictBase | None = None,
     val_every: int = 100,
     patience: int | None = None,
+    device: str | torch.device = "cpu",
 ) -> WarmupResult:
     """Behaviour-clones ``policy`` on chunk samples (the warm-up SFT).
 
@@ -365,6 +377,10 @@ def warmup(
         val_every (int): steps between validations. Defaults to ``100``.
         patience (int, optional): with ``val_data``, stop after this many validations
             without improvement (early stopping); ``None`` trains all ``steps``.
+        device (str or torch.device): where the policy, its loss and its optimiser train:
+            ``"cpu"`` (default), ``"cuda"``, ``"cuda:N"`` or ``"auto"``
+            (:func:`~torchrl_extoken.training.device.resolve_device`). The samples move
+            there a minibatch at a time; the policy is left on it.
 
     Returns:
         a :class:`WarmupResult`.
@@ -377,20 +393,31 @@ def warmup(
         >>> actor = ExTokenActor(num_tokens=3, chunk_size=8, seed=0)  # doctest: +SKIP
         >>> result = warmup(actor, data, steps=500, checkpoint="warmup.pt")  # doctest: +SKIP
     """
-    steps = check_int("steps", steps, low=0)
-    batch_size = check_int("batch_size", batch_size)
+    check_arguments(WARMUP_ARGUMENTS, steps=steps, batch_size=batch_size, lr=lr,
+                    lr_floor=lr_floor, weight_decay=weight_decay,
+                    max_grad_norm=max_grad_norm, seed=seed, checkpoint_every=checkpoint_every,
+                    resume=resume, log_every=log_every, progress=progress, val_every=val_every,
+                    patience=patience)
     check_one_of("lr_schedule", lr_schedule, LR_SCHEDULES)
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"data must be a TensorDict of chunk samples (chunk_dataset), got "
+                        f"{type(data).__name__}.")
     if data.batch_dims != 1 or data.batch_size[0] == 0:
         raise ValueError(f"data must be a non-empty TensorDict with batch [M], got {data.batch_size}.")
     _check_tokens(policy, data)
     if patience is not None and val_data is None:
         raise ValueError(f"patience={patience} needs val_data (held-out samples) to stop on.")
     if val_data is not None:
-        val_every = check_int("val_every", val_every)
         if checkpoint is not None:
             raise ValueError("Early stopping (val_data) keeps its best weights in memory and does "
                              "not resume from a checkpoint: pass checkpoint=None.")
+    device = resolve_device(device)
+    policy.to(device)
     loss_fn = TokenBCLoss(policy) if loss_module is None else loss_module
+    if loss_module is not None:
+        loss_fn.to(device)
+    if val_data is not None:
+        val_data = to_learner(val_data, device)
     optim = torch.optim.AdamW(loss_fn.parameters(), lr=lr, weight_decay=weight_decay)
     n = data.batch_size[0]
     batch_size = min(batch_size, n)
@@ -415,7 +442,7 @@ def warmup(
     bar = progress_bar(range(start, steps), desc="warm-up SFT", progress=progress, initial=start,
                total=steps)
     for step in bar:
-        batch = data[_batch_indices(step, n, batch_size, seed)]
+        batch = to_learner(data[_batch_indices(step, n, batch_size, seed)], device)
         for group in optim.param_groups:
             group["lr"] = lr_at(step, steps, lr, lr_schedule, lr_floor)
         out = loss_fn(batch)
