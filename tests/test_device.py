@@ -18,9 +18,9 @@ from torchrl_extoken.training.device import (
     sync_policy_weights,
 )
 from torchrl_extoken.training.grpo_collection import make_grpo_collector, seed_step
+from torchrl_extoken.training.grpo_config import config_record
 from torchrl_extoken.training.recap import RecapConfig
 from torchrl_extoken.training.run_common import check_same_run, configure_actor
-from torchrl_extoken.training.grpo_config import config_record
 
 G = 4
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(),
@@ -235,13 +235,19 @@ def _warmup_actor():
     return ExTokenActor(instruction="task_id", num_tasks=10, use_token=False, seed=0)
 
 
-def test_warmup_on_cpu_matches_the_default():
+def _warmup_twins(device: str):
+    """Two seeded actors warmed up alike, the second on ``device``."""
     from torchrl_extoken.training.warmup import warmup
 
     data = _warmup_data()
     a, b = _warmup_actor(), _warmup_actor()
     warmup(a, data, steps=5, batch_size=16, progress=False)
-    warmup(b, data, steps=5, batch_size=16, progress=False, device="cpu")
+    warmup(b, data, steps=5, batch_size=16, progress=False, device=device)
+    return a, b
+
+
+def test_warmup_on_cpu_matches_the_default():
+    a, b = _warmup_twins("cpu")
     for pa, pb in zip(a.parameters(), b.parameters()):
         assert torch.equal(pa, pb)
 
@@ -270,12 +276,8 @@ def test_selector_trainer_on_cpu_trains_the_selector_itself():
 @CUDA
 def test_cuda_warmup_and_selector_trainer_match_the_cpu():
     from torchrl_extoken.training import SelectorTrainer
-    from torchrl_extoken.training.warmup import warmup
 
-    data = _warmup_data()
-    a, b = _warmup_actor(), _warmup_actor()
-    warmup(a, data, steps=5, batch_size=16, progress=False)
-    warmup(b, data, steps=5, batch_size=16, progress=False, device="cuda")
+    a, b = _warmup_twins("cuda")
     for pa, pb in zip(a.parameters(), b.parameters()):
         torch.testing.assert_close(pa, pb.cpu(), rtol=1e-4, atol=1e-5)
     selector, rec = _selector_and_records()

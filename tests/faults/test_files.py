@@ -149,24 +149,26 @@ def test_planted_non_tensor_entry_runs_code_under_tensordict(tmp_path, marker):
     marker.unlink()
 
 
-@pytest.mark.parametrize("how", ["pickle", "torch.save"])
-def test_checkpoint_with_code_is_refused(tmp_path, marker, how):
-    path = tmp_path / "ckpt.pt"
-    if how == "pickle":
-        path.write_bytes(_evil_bytes(marker))
-    else:
-        torch.save({"kind": "torchrl_extoken.checkpoint", "extra": _Payload(marker)}, path)
-    _refused(lambda: load_checkpoint(path, restore_rng=False), path, "not a readable checkpoint")
+#: (file name, what torch.save plants, the loader, what its error says) of the .pt readers
+_PT_LOADERS = {
+    "checkpoint": ("ckpt.pt", lambda p: {"kind": "torchrl_extoken.checkpoint", "extra": p},
+                   lambda path: load_checkpoint(path, restore_rng=False),
+                   "not a readable checkpoint"),
+    "token_book": ("book.pt", lambda p: {"centroids": p}, lambda path: TokenBook.load(path),
+                   "not a readable TokenBook"),
+}
 
 
 @pytest.mark.parametrize("how", ["pickle", "torch.save"])
-def test_token_book_with_code_is_refused(tmp_path, marker, how):
-    path = tmp_path / "book.pt"
+@pytest.mark.parametrize("reader", sorted(_PT_LOADERS))
+def test_a_pt_file_with_code_is_refused(tmp_path, marker, how, reader):
+    name, planted, load, message = _PT_LOADERS[reader]
+    path = tmp_path / name
     if how == "pickle":
         path.write_bytes(_evil_bytes(marker))
     else:
-        torch.save({"centroids": _Payload(marker)}, path)
-    _refused(lambda: TokenBook.load(path), path, "not a readable TokenBook")
+        torch.save(planted(_Payload(marker)), path)
+    _refused(lambda: load(path), path, message)
 
 
 def test_recap_prefetch_pkl_is_never_read(recap_dump, marker):

@@ -61,9 +61,9 @@ import torch
 from ..objectives.grpo import ReferenceKL, make_grpo_buffer, make_grpo_loss
 from ..progress import progress_bar
 from ..utils import atomic_write_json
+from .device import collecting_policy, place_learner, sync_policy_weights, to_learner
 from .grpo_collection import make_grpo_collector, trajectory_summary
 from .grpo_config import GRPOConfig, GRPOResult
-from .device import collecting_policy, place_learner, sync_policy_weights, to_learner
 from .grpo_envs import as_policy_interface, max_decisions
 from .rollout_filter import RandomRolloutFilter
 from .run_common import (

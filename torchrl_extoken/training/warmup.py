@@ -24,8 +24,8 @@ from ..arguments import check_arguments, choice, count, flag, number, optional
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..objectives.bc import TokenBCLoss
 from ..progress import progress_bar
-from .device import resolve_device, to_learner
 from ..validation import MissingKeyError, TokenPolicy, check_index, check_int, check_one_of
+from .device import resolve_device, to_learner
 
 __all__ = ["LR_SCHEDULES", "WarmupResult", "chunk_dataset", "lr_at", "warmup"]
 
