@@ -47,13 +47,18 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def device_step(config: GRPOConfig) -> dict:
+def device_step(config: GRPOConfig, actor=None) -> dict:
     """One collection, update and weight sync at ``config`` (its ``device``); timings in s.
+
+    Args:
+        config (GRPOConfig): the step's settings.
+        actor (optional): the policy; default: the default ``ExTokenActor`` (task ids).
 
     Example:
         >>> device_step(GRPOConfig(rollouts_per_step=16, collector="single"))  # doctest: +SKIP
     """
-    actor = ExTokenActor(instruction="task_id", num_tasks=config.env.num_tasks, seed=0)
+    if actor is None:
+        actor = ExTokenActor(instruction="task_id", num_tasks=config.env.num_tasks, seed=0)
     configure_actor(actor, config)
     device = place_learner(config.device, actor)
     collecting = collecting_policy(actor, device)

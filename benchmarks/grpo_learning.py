@@ -31,12 +31,17 @@ import torch  # noqa: E402
 
 from torchrl_extoken.evaluation import evaluate  # noqa: E402
 from torchrl_extoken.recipes import make_book, make_demos, make_warmup  # noqa: E402
+from torchrl_extoken.recipes.cli import add_field_arguments  # noqa: E402
 from torchrl_extoken.recipes.reporting import command_line, versions  # noqa: E402
 from torchrl_extoken.training import GRPOConfig, train_grpo  # noqa: E402
 from torchrl_extoken.utils import atomic_write, atomic_write_json  # noqa: E402
 
+#: GRPOConfig fields this benchmark sets itself, or that the command line cannot give
+SET_HERE = ("suite", "tokens", "out", "selector", "token_mask")
 
-def main(argv=None) -> dict:
+
+def build_parser() -> argparse.ArgumentParser:
+    """The benchmark's own flags, and one per GRPOConfig field (typed by its annotation)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--suite", default="spatial")
     parser.add_argument("--demos-per-task", type=int, default=50)
@@ -44,23 +49,19 @@ def main(argv=None) -> dict:
     parser.add_argument("--mode", default="grpo", choices=["grpo", "uniform"])
     parser.add_argument("--final-eval-states", type=int, default=50)
     parser.add_argument("--out", default="results/grpo_learning")
-    for f in dataclasses.fields(GRPOConfig):
-        # the selector section is left out: the modes run here draw no selector token
-        if f.name in ("suite", "tokens", "out", "tasks", "keep_return_bounds",
-                      "clip_epsilon", "max_grad_norm", "train_init_states", "selector"):
-            continue
-        kind = type(f.default) if f.default is not None else str
-        if kind is bool:
-            parser.add_argument("--" + f.name.replace("_", "-"), default=None,
-                                type=lambda v: v.lower() in ("1", "true", "yes"))
-            continue
-        parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=None)
-    args = parser.parse_args(argv)
+    # the selector section is left out: the modes run here draw no selector token; a flag
+    # not given leaves the benchmark's own default below
+    add_field_arguments(parser, GRPOConfig, skip=SET_HERE, defaults=False)
+    return parser
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(GRPOConfig)
-                 if f.name != "out" and getattr(args, f.name, None) is not None}
+                 if f.name not in SET_HERE and hasattr(args, f.name)}
     config = GRPOConfig(**{**dict(suite=args.suite, tokens=None if args.mode == "grpo"
                                   else "uniform", out=str(out / "grpo"), eval_decoding="mean",
                                   lr=1e-4, epochs=4, minibatch_size=256), **overrides})

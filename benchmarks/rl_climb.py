@@ -84,6 +84,7 @@ from torchrl_extoken.recipes import (
 )
 from torchrl_extoken.recipes.cells import grid_main
 from torchrl_extoken.training import GRPOConfig, config_record
+from torchrl_extoken.utils import atomic_write
 
 BENCHMARK = "rl_climb"
 #: each lever's GRPOConfig fields over RECIPE_GRPO_V1
@@ -183,8 +184,8 @@ def _resume_from_screen(cell, out: Path) -> None:
     name = f"protocol={p['protocol']}__lever={p['lever']}__seed={p['seed']}"
     screen = out.parent / "small" / "scratch" / name / "checkpoint.pt"
     if not own.exists() and screen.exists():
-        own.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(screen, own)
+        # a copy cut short must not leave a truncated checkpoint the cell would resume from
+        atomic_write(own, lambda tmp: shutil.copyfile(screen, tmp))
         print(f"{cell.name}: resuming from the screen's checkpoint {screen}", flush=True)
 
 

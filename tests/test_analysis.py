@@ -591,3 +591,164 @@ def test_make_results_keeps_the_verdict_pending_until_every_seed_is_in(tmp_path)
     page = out.read_text()
     assert "**Verdict pending**" in page and "extoken@256 2/3" in page
     assert "**Verdict:" not in page
+
+
+# ---------------------------------------------------------------- make_results: Stacks
+
+
+def _stacks(page: str) -> str:
+    return page.split("## Stacks\n\n", 1)[1]
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload))
+
+
+def _device_payload(rows: list[dict], gpu=None) -> dict:
+    return {"config": {"B": 64, "G": 8, "collector": "multi_sync", "num_workers": 2,
+                       "epochs": 4, "minibatch_size": 256},
+            "cuda": gpu is not None, "gpu": gpu, "rows": rows,
+            "command": "python benchmarks/device.py --B 64", "fingerprint": "abc123"}
+
+
+def _device_row(device: str, collect: float) -> dict:
+    return {"device": device, "collect_s": collect, "update_s": 2.25, "sync_s": 0.0625,
+            "step_s": collect + 2.3125, "decisions": 1500}
+
+
+def _stacks_results(results: Path) -> None:
+    """Small result files of the four Stacks benchmarks, and two hf_actor cells."""
+    _write_json(results / "device" / "device.json", _device_payload([_device_row("cpu", 10.5)]))
+    rows = [{"suite": "spatial", "format": fmt, "demos": 300, "tasks": 10,
+             "write_s": None if fmt == "in memory" else 0.5,
+             "read_s": None if fmt == "in memory" else 0.75, "modes_equal": True,
+             "frame_equal": fmt == "in memory", "nmi": {"K=3": 1.0, "auto": 0.875},
+             "labels_equal": {"K=3": True, "auto": fmt != "lerobot v3.0"}}
+            for fmt in ("in memory", "hdf5 (LIBERO)", "lerobot v3.0")]
+    _write_json(results / "demo_files" / "demo_files.json",
+                {"command": "python benchmarks/demo_files.py", "source_sha1": "def456",
+                 "config": {"suites": ["spatial"], "demos_per_task": 30, "seed": 0,
+                            "methods": {"K=3": {"K": 3}, "auto": {"K": "auto"}}},
+                 "rows": rows})
+
+    def scored(k3: float, auto: float, tasks: int) -> dict:
+        return {"K=3": {"nmi": k3, "per_task": dict.fromkeys(map(str, range(tasks)))},
+                "auto": {"nmi": auto, "per_task": dict.fromkeys(map(str, range(tasks)))}}
+
+    _write_json(results / "auto_tokens" / "auto_tokens.json",
+                {"command": "python benchmarks/auto_tokens.py", "source_sha1": "789abc",
+                 "config": {"suites": ["spatial", "held_out"], "demos_per_task": 30, "seed": 0,
+                            "K_max": 6}, "tolerance": 0.02,
+                 "targets": {"spatial": {"auto": 0.5, "K=3": 0.75, "met": False}},
+                 "results": {"spatial": scored(0.75, 0.5, 10), "held_out": scored(0.625, 1.0, 1)},
+                 "held_out_task": {"name": "push, 3 approaches",
+                                   "results": scored(0.8125, 0.875, 1)}})
+    settings = {"suite": "spatial", "tasks": [0, 1], "num_layers": 2, "hidden_size": 32,
+                "warmup_steps": 20, "demos_per_task": 4, "rl_steps": 1, "B": 8,
+                "eval_init_states": 2, "step_B": 8}
+
+    def hf_cell(c):
+        step = {"device": "cpu", "collect_s": 1.0, "update_s": 0.5, "sync_s": 0.0}
+        return {"success_before": 0.25 + 0.25 * c.seed, "success_after": 0.5 + 0.25 * c.seed,
+                "parameters": 12345,
+                "step": {"hf": {**step, "step_s": 1.5}, "extoken": {**step, "step_s": 0.75}}}
+
+    out = results / "hf_actor" / "small"
+    records = run_cells(Grid("hf_actor", {"seed": [0, 1]}, settings), hf_cell, out,
+                        argv=["benchmarks/hf_actor.py"], progress=False)
+    _write_json(out / "hf_actor.json", {"records": records})
+
+
+def test_make_results_stacks_section_reads_the_result_files(tmp_path):
+    make_results = _make_results()
+    results, out = tmp_path / "results", tmp_path / "RESULTS.md"
+    _stacks_results(results)
+    argv = ["--results", str(results), "--out", str(out)]
+    make_results.main(argv)
+    first = out.read_bytes()
+    make_results.main(argv)
+    assert out.read_bytes() == first  # deterministic
+    page = first.decode()
+    stacks = _stacks(page)
+    assert "Not measured yet" not in stacks and "## Other records" not in page
+    # the device table: the file's CPU row; no CUDA row in the file: not run
+    assert "this file holds B=64" in stacks
+    assert "| cpu | 10.50 | 2.25 | 0.062 | 12.81 | 1500 |" in stacks
+    assert "| cuda | not run: no GPU was lent | n/a | n/a | n/a | n/a |" in stacks
+    # demo files: one row per suite and format, with the file's numbers
+    assert ("| spatial | hdf5 (LIBERO) | 300 | 10 | 0.75 | yes | no | 1.000 | 0.875 | yes "
+            "| yes |") in stacks
+    assert "| spatial | lerobot v3.0 | 300 | 10 | 0.75 | yes | no | 1.000 | 0.875 | yes | no |" \
+        in stacks
+    assert "| spatial | in memory | 300 | 10 | n/a | yes | yes |" in stacks
+    # the HF actor: success before and after RL per seed, both step times, the mean
+    assert "Scale `small`" in stacks
+    assert "| 0 | 0.250 | 0.500 | 1.50 | 0.75 | 12345 | cpu |" in stacks
+    assert "| 1 | 0.500 | 0.750 | 1.50 | 0.75 | 12345 | cpu |" in stacks
+    assert "| mean [95% t] | 0.375 [" in stacks
+    # the auto rule beside K=3, per suite and on the held-out task
+    assert "| spatial | 10 | 0.750 | 0.500 | -0.250 | missed |" in stacks
+    assert "| held_out | 1 | 0.625 | 1.000 | 0.375 | n/a |" in stacks
+    assert "| push, 3 approaches (not ours, not tuned on) | 1 | 0.812 | 0.875 | 0.062 | n/a |" \
+        in stacks
+    # a CUDA run fills its row in
+    _write_json(results / "device" / "device.json", _device_payload(
+        [_device_row("cpu", 10.5), _device_row("cuda:0", 4.5)], gpu="NVIDIA H100"))
+    make_results.main(argv)
+    stacks = _stacks(out.read_text())
+    assert "| cuda:0 (NVIDIA H100) | 4.50 | 2.25 | 0.062 | 6.81 | 1500 |" in stacks
+    assert "not run" not in stacks
+
+
+def test_make_results_stacks_section_without_files(tmp_path):
+    make_results = _make_results()
+    out = tmp_path / "RESULTS.md"
+    none = tmp_path / "none"
+    make_results.main(["--results", str(none), "--out", str(out)])
+    stacks = _stacks(out.read_text())
+    for file in ("device/device.json", "demo_files/demo_files.json",
+                 "hf_actor/<scale>/hf_actor.json", "auto_tokens/auto_tokens.json"):
+        assert f"Not measured yet: no `{none.as_posix()}/{file}`" in stacks
+    assert stacks.count("Not measured yet") == 4
+
+
+def test_make_results_stacks_section_names_a_bad_file(tmp_path):
+    make_results = _make_results()
+    results, out = tmp_path / "results", tmp_path / "RESULTS.md"
+    _write_json(results / "device" / "device.json", {"rows": []})
+    with pytest.raises(ValueError, match=r"device/device\.json has no entry 'config'"):
+        make_results.main(["--results", str(results), "--out", str(out)])
+    (results / "device" / "device.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"device/device\.json: not a JSON result file"):
+        make_results.main(["--results", str(results), "--out", str(out)])
+    assert not out.exists()  # nothing half-written
+
+
+@pytest.mark.slow
+def test_demo_files_benchmark_output_renders_in_the_stacks_section(tmp_path):
+    """benchmarks/demo_files.py at a tiny size: its real file, rendered by make_results."""
+    pytest.importorskip("h5py", reason="extra [hdf5] (h5py) is not installed")
+    pytest.importorskip("pyarrow", reason="extra [lerobot] (pyarrow) is not installed")
+    path = Path(__file__).parents[1] / "benchmarks" / "demo_files.py"
+    spec = importlib.util.spec_from_file_location("demo_files_benchmark", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    results = tmp_path / "results"
+    payload = bench.main(["--suites", "spatial", "--demos-per-task", "4",
+                          "--out", str(results / "demo_files")])
+    rows = {r["format"]: r for r in payload["rows"]}
+    assert list(rows) == ["in memory", *bench.FORMATS]
+    first = rows[bench.FORMATS[0]]
+    for fmt in bench.FORMATS:  # every format holds the same demos: the same tokens
+        assert rows[fmt]["demos"] == 40 and rows[fmt]["tasks"] == 10 and rows[fmt]["modes_equal"]
+        assert rows[fmt]["nmi"] == first["nmi"] and rows[fmt]["labels_equal"] == \
+            first["labels_equal"], fmt
+        assert 0.0 <= rows[fmt]["nmi"]["K=3"] <= 1.0 and rows[fmt]["read_s"] > 0
+    assert (results / "demo_files" / "demo_files.md").is_file()
+    out = tmp_path / "RESULTS.md"
+    _make_results().main(["--results", str(results), "--out", str(out)])
+    stacks = _stacks(out.read_text())
+    k3 = f"{rows['lerobot v3.0']['nmi']['K=3']:.3f}"
+    assert f"| spatial | lerobot v3.0 | 40 | 10 | {rows['lerobot v3.0']['read_s']:.2f} | yes " \
+           f"| no | {k3} |" in stacks

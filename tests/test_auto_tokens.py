@@ -8,11 +8,13 @@ independently of fit_tokens' new code paths.
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 import torch
 from sklearn.cluster import KMeans
+from sklearn.metrics import normalized_mutual_info_score
 from tensordict import TensorDict
 
 from torchrl_extoken.envs import HELD_OUT_SUITES, SUITES, generate_demos, get_suite
@@ -30,8 +32,11 @@ from torchrl_extoken.tokens import (
     cluster_quality,
     feature_candidates,
     fit_tokens,
+    nmi_against_modes,
     parsimonious_k,
     silhouette_gain,
+    split_stability,
+    split_up,
 )
 from torchrl_extoken.tokens import book as book_module
 from torchrl_extoken.tokens import fitting as fitting_module
@@ -157,10 +162,89 @@ def test_choose_k_takes_a_split_only_when_it_beats_the_noise():
     close = choose_tokens(x_with_split(1.2), K=AUTO, K_max=6, groups=None, seed=0)
     sil = {int(k): v["silhouette"] for k, v in close.record["silhouette"].items()}
     assert sil[4] > sil[3] and close.k == 3, close.record  # argmax would take 4
-    assert close.record["rule"] == "parsimonious silhouette" and close.record["n_se"] == DEFAULT_N_SE
+    assert close.record["rule"] == "parsimonious silhouette, then stable gain splits"
+    assert close.record["n_se"] == DEFAULT_N_SE and close.record["parsimonious_k"] == 3
     assert choose_tokens(x_with_split(1.2), K=AUTO, K_max=6, groups=None, seed=0,
                          n_se=0.0).k == 4
     assert choose_tokens(x_with_split(1.5), K=AUTO, K_max=6, groups=None, seed=0).k == 4
+
+
+def test_split_up_takes_the_split_that_parsimony_merges():
+    """Three modes, two of them close: the raw silhouette prefers k=2, the gain does not."""
+    x = _blobs([(0, 0), (0.8, 0), (0.4, 2.0)])
+    choice = choose_tokens(x, K=AUTO, K_max=5, groups=None, seed=0)
+    assert choice.record["parsimonious_k"] == 2 and choice.k == 3, choice.record
+    first, second = choice.record["splits"]
+    assert first["k"] == 3 and first["taken"] and first["stability"] == 1.0
+    assert second["k"] == 4 and not second["taken"]
+    k, steps = split_up(x, 2, 5, seed=0)
+    assert k == 3 and steps == choice.record["splits"]
+    # K_max caps the steps; without a gain that rises, nothing is taken
+    assert split_up(x, 2, 2, seed=0) == (2, [])
+    assert choose_tokens(x, K=AUTO, K_max=5, groups=None, seed=0, stability=1.0).k == 3
+    assert choose_tokens(x, K=AUTO, K_max=5, groups=None, seed=0, split_se=100.0).k == 2
+    # split_se=inf: no steps, the parsimonious k alone
+    none = choose_tokens(x, K=AUTO, K_max=5, groups=None, seed=0, split_se=math.inf)
+    assert none.k == 2 and not any(step["taken"] for step in none.record["splits"])
+    # fit_tokens takes it too, and checks it whatever K is
+    td = TensorDict({"embedding": x.float(), "task_id": torch.zeros(24, dtype=torch.long)}, [24])
+    assert fit_tokens(td, PrecomputedEncoder(), K=AUTO, K_max=5).num_tokens(0) == 3
+    assert fit_tokens(td, PrecomputedEncoder(), K=AUTO, K_max=5, split_se=math.inf).num_tokens(0) == 2
+    with pytest.raises(ValueError, match="split_se must be >= 0"):
+        fit_tokens(td, PrecomputedEncoder(), K=2, split_se=-0.5)
+
+
+def test_split_stability_tells_clusters_from_an_arbitrary_cut():
+    g = torch.Generator().manual_seed(0)
+    assert split_stability(_blobs([(0, 0), (4, 0), (0, 4)], n=10), 3, seed=0) == 1.0
+    cloud = torch.randn(40, 6, generator=g, dtype=torch.float64)
+    assert split_stability(cloud, 3, seed=0) < 0.8
+    assert split_stability(cloud, 3, seed=0) == split_stability(cloud, 3, seed=0)
+    with pytest.raises(ValueError, match="split_stability needs 2 <= k <= n - 1 = 39, got k=40"):
+        split_stability(cloud, 40, seed=0)
+
+
+def _blocks(modes: int, seed=0, n=10):
+    """``modes`` separable modes in a 6-column "ee" block, wide noise in a 12-column "objects" one."""
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.eye(6, dtype=torch.float64)[:modes] * 3.0
+    ee = torch.cat([torch.randn(n, 6, generator=g, dtype=torch.float64) * 0.2 + c for c in centres])
+    noise = torch.randn(modes * n, 12, generator=g, dtype=torch.float64) * 3.0
+    groups = {"ee": torch.arange(6), "gripper": torch.tensor([], dtype=torch.int64),
+              "objects": torch.arange(6, 18)}
+    return torch.cat([ee, noise], 1), groups
+
+
+def test_auto_picks_the_block_with_the_modes_and_their_number():
+    x, groups = _blocks(3)
+    choice = choose_tokens(x, K=AUTO, K_max=6, groups=groups, seed=0)
+    assert choice.k == 3 and choice.candidate.name == "ee/encoder", choice.record["features"]
+    assert choice.candidate.weights == {"ee": 1.0, "gripper": 1.0, "objects": 0.0}
+    # the encoder's own space, where the noise dominates, would not find them
+    truth = [i // 10 for i in range(30)]
+    own = KMeans(3, n_init=10, random_state=0).fit(x.numpy()).labels_
+    assert normalized_mutual_info_score(truth, own) < 0.5
+
+
+def test_one_mode_gets_the_minimum_k_and_no_split():
+    x, groups = _blocks(1, n=30)
+    choice = choose_tokens(x, K=AUTO, K_max=6, groups=groups, seed=0)
+    assert choice.k == 2 == choice.record["parsimonious_k"], choice.record  # K="auto"'s minimum
+    assert not any(step["taken"] for step in choice.record["splits"])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"split_se": -1.0}, "split_se must be >= 0 \\(or math.inf: no split steps\\), got -1.0"),
+    ({"split_se": float("nan")}, "split_se must be >= 0 .*, got nan"),
+    ({"split_se": "1"}, "split_se must be >= 0 .*, got '1'"),
+    ({"stability": 0.0}, "stability must be in \\(0, 1\\], got 0.0"),
+    ({"stability": 1.5}, "stability must be in \\(0, 1\\], got 1.5"),
+    ({"n_boot": 0}, "n_boot must be an integer >= 1, got 0"),
+    ({"n_boot": 2.5}, "n_boot must be an integer >= 1, got 2.5"),
+])
+def test_bad_split_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        choose_tokens(_blobs([(0, 0), (3, 0)]), K=AUTO, K_max=4, groups=None, seed=0, **kwargs)
 
 
 def test_silhouette_gain_separates_clusters_from_a_shapeless_cloud():
@@ -224,7 +308,11 @@ def test_auto_book_judges_every_space_at_its_own_k(auto_book):
             assert entry["gain"] == pytest.approx(sil[entry["k"]]["silhouette"] - entry["reference"])
         best = max(v["gain"] for v in table.values())
         chosen = table[rec["features"]["chosen"]]
-        assert chosen["gain"] == best and rec["k"] == chosen["k"] == auto_book.num_tokens(t)
+        assert chosen["gain"] == best and rec["parsimonious_k"] == chosen["k"]
+        # the split steps start from the chosen space's own k
+        taken = [step["k"] for step in rec["splits"] if step["taken"]]
+        assert taken == list(range(chosen["k"] + 1, rec["k"] + 1))
+        assert rec["k"] == auto_book.num_tokens(t)
 
 
 def test_auto_finds_the_three_modes_where_the_gripper_outliers_fooled_the_old_rule():
@@ -318,3 +406,14 @@ def test_held_out_suite_is_separate_and_its_experts_succeed(held_out):
     assert bool((shift > 0.15).all())
     assert np.allclose([float(shift[td["mode"] == m].mean()) for m in range(3)],
                        float(shift.mean()), atol=0.05)
+
+
+# -- the embedded suites at the benchmark's size ---------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("suite", list(SUITES))
+def test_auto_stays_at_the_nmi_of_k3_on_every_embedded_suite(suite):
+    """benchmarks/auto_tokens.py's target: within 0.02 of the oracle K=3 (30 demos per task)."""
+    ds = generate_demos(suite, demos_per_task=30, seed=0, progress=False)
+    scored = nmi_against_modes(ds, {"K=3": {"K": 3}, "auto": {"K": AUTO, "features": AUTO}}, seed=0)
+    assert scored["auto"]["nmi"] >= scored["K=3"]["nmi"] - 0.02, (
+        suite, scored["auto"]["nmi"], scored["K=3"]["nmi"])

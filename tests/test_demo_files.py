@@ -21,18 +21,18 @@ pa = pytest.importorskip("pyarrow", reason="extra [lerobot] (pyarrow) is not ins
 pq = pytest.importorskip("pyarrow.parquet", reason="extra [lerobot] (pyarrow) is not installed")
 
 from torchrl_extoken.envs import (  # noqa: E402
+    SUITE_STATE_LAYOUT,
     DemoFileError,
     StateLayout,
     demos_from_hdf5,
     demos_from_lerobot,
+    demos_to_hdf5,
+    demos_to_lerobot,
     generate_demos,
 )
 from torchrl_extoken.recipes import make_warmup  # noqa: E402
 from torchrl_extoken.tokens import fit_tokens  # noqa: E402
 
-# the embedded suite's state: ee 0:3, gripper 3, four objects' xyz, then the fixtures
-SUITE_LAYOUT = StateLayout(ee=slice(0, 3), gripper=slice(3, 4),
-                           objects=[slice(4 + 3 * i, 7 + 3 * i) for i in range(4)])
 # the state split into named observation keys, as a file would hold it
 KEYS = {"ee_pos": slice(0, 3), "gripper_states": slice(3, 4), "object_states": slice(4, 31)}
 TASKS = [0, 1]
@@ -43,88 +43,18 @@ def demos():
     return generate_demos("spatial", 8, tasks=TASKS, progress=False)
 
 
-def _episodes(ds):
-    """Per demo: task, mode, success, states ``[T + 1, S]``, actions ``[T, A]`` (numpy)."""
-    out = []
-    for i in range(len(ds)):
-        n = int(ds.td["length"][i])
-        out.append({"task": int(ds.td["task_id"][i]), "mode": int(ds.td["mode"][i]),
-                    "success": bool(ds.td["success"][i]),
-                    "states": ds.td["steps", "observation", "state"][i, : n + 1].numpy(),
-                    "actions": ds.td["steps", "action"][i, :n].numpy()})
-    return out
-
-
 def write_hdf5(ds, folder, *, next_obs: bool) -> list:
-    """One file per task, ``data/demo_<i>``: LIBERO's layout (obs and actions of one length,
-    the last action padded) or, with ``next_obs``, robomimic's."""
-    files = []
-    for task in TASKS:
-        name = ds.meta["task_names"][task]
-        file = folder / f"{name}_demo.hdf5"
-        with h5py.File(file, "w") as f:
-            data = f.create_group("data")
-            data.attrs["problem_info"] = json.dumps({"problem_name": "libero_tabletop_manipulation",
-                                                     "language_instruction": ds.meta["instructions"][task]})
-            data.attrs["env_args"] = json.dumps({"env_name": "LiberoLike", "type": 1})
-            demos = [e for e in _episodes(ds) if e["task"] == task]
-            for i, ep in enumerate(demos):
-                demo = data.create_group(f"demo_{i}")
-                s, a = ep["states"], ep["actions"]
-                if next_obs:
-                    obs, nxt = s[:-1], s[1:]
-                    for key, cols in KEYS.items():
-                        demo[f"next_obs/{key}"] = nxt[:, cols]
-                else:
-                    obs, a = s, np.concatenate([a, np.zeros_like(a[:1])])
-                for key, cols in KEYS.items():
-                    demo[f"obs/{key}"] = obs[:, cols]
-                demo["actions"] = a
-                rewards = np.zeros(len(a), np.uint8)
-                rewards[-1] = ep["success"]
-                demo["rewards"], demo["dones"] = rewards, rewards
-                demo.attrs["mode"] = ep["mode"]
-                demo.attrs["num_samples"] = len(a)
-            data.attrs["num_demos"] = len(demos)
-        files.append(file)
-    return files
+    """One file per task in LIBERO's layout or, with ``next_obs``, robomimic's."""
+    return demos_to_hdf5(ds, folder, obs_keys=KEYS, next_obs=next_obs)
 
 
 def write_lerobot(ds, root, *, files: int = 2):
-    """A LeRobot v3.0 folder: ``meta/info.json``, ``meta/tasks.parquet`` (a pandas frame
-    indexed by the task string, as LeRobot writes it), frames in ``data/chunk-000/``."""
-    (root / "meta").mkdir(parents=True)
-    (root / "data" / "chunk-000").mkdir(parents=True)
-    episodes = _episodes(ds)
-    S, A = episodes[0]["states"].shape[1], episodes[0]["actions"].shape[1]
-    features = {"observation.state": {"dtype": "float32", "shape": [S], "names": None},
-                "action": {"dtype": "float32", "shape": [A], "names": None}}
-    (root / "meta" / "info.json").write_text(json.dumps({
-        "codebase_version": "v3.0", "fps": 20, "total_episodes": len(episodes),
-        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-        "features": features}))
-    pq.write_table(pa.table({"task_index": TASKS,
-                             "__index_level_0__": [ds.meta["instructions"][t] for t in TASKS]}),
-                   root / "meta" / "tasks.parquet")
-    rows = {k: [] for k in ("observation.state", "action", "timestamp", "frame_index",
-                            "episode_index", "index", "task_index", "mode")}
-    for e, ep in enumerate(episodes):
-        actions = np.concatenate([ep["actions"], np.zeros_like(ep["actions"][:1])])
-        for t, (s, a) in enumerate(zip(ep["states"], actions)):
-            for key, value in (("observation.state", s.tolist()), ("action", a.tolist()),
-                               ("timestamp", t / 20), ("frame_index", t), ("episode_index", e),
-                               ("index", len(rows["index"])), ("task_index", ep["task"]),
-                               ("mode", ep["mode"])):
-                rows[key].append(value)
-    table = pa.table(rows)
-    cut = [0, *(table.num_rows * (i + 1) // files for i in range(files))]
-    for i in range(files):
-        pq.write_table(table.slice(cut[i], cut[i + 1] - cut[i]),
-                       root / "data" / "chunk-000" / f"file-{i:03d}.parquet")
+    """A LeRobot v3.0 folder, the frames over two parquet files."""
+    return demos_to_lerobot(ds, root, files=files)
 
 
 def read_hdf5(files, **kw):
-    return demos_from_hdf5(files, SUITE_LAYOUT, state_keys=list(KEYS), **kw)
+    return demos_from_hdf5(files, SUITE_STATE_LAYOUT, state_keys=list(KEYS), **kw)
 
 
 def _assert_same_demos(read, ds):
@@ -150,19 +80,19 @@ def test_hdf5_round_trip_gives_the_same_demos_and_tokens(demos, tmp_path, next_o
     _assert_same_demos(read, demos)
     assert read.meta["task_names"] == [demos.meta["task_names"][t] for t in TASKS]
     assert read.meta["instructions"] == [demos.meta["instructions"][t] for t in TASKS]
-    assert read.meta["source"]["files"][0]["env_name"] == "LiberoLike"
+    assert read.meta["source"]["files"][0]["env_name"] == "spatial"
     assert read.meta["modes"] == "given"
 
 
 def test_lerobot_round_trip_gives_the_same_demos_and_tokens(demos, tmp_path):
     write_lerobot(demos, tmp_path / "ds")
-    read = demos_from_lerobot(tmp_path / "ds", SUITE_LAYOUT, mode_key="mode",
+    read = demos_from_lerobot(tmp_path / "ds", SUITE_STATE_LAYOUT, mode_key="mode",
                               max_steps=demos.meta["max_steps"])
     _assert_same_demos(read, demos)
     assert read.meta["instructions"] == [demos.meta["instructions"][t] for t in TASKS]
     assert read.meta["source"]["codebase_version"] == "v3.0"
     # the grouping given by the user instead of the file's task_index
-    regrouped = demos_from_lerobot(tmp_path / "ds", SUITE_LAYOUT, task_ids=dict.fromkeys(
+    regrouped = demos_from_lerobot(tmp_path / "ds", SUITE_STATE_LAYOUT, task_ids=dict.fromkeys(
         range(len(demos)), 0), task_names=["all"])
     assert set(regrouped.td["task_id"].tolist()) == {0}
 
@@ -294,7 +224,7 @@ def test_nothing_is_unpickled_on_load(demos, tmp_path, monkeypatch):
     for module, name in ((pickle, "load"), (pickle, "loads"), (torch, "load"), (np, "load")):
         monkeypatch.setattr(module, name, refuse)
     assert len(read_hdf5(files)) == len(demos)
-    assert len(demos_from_lerobot(tmp_path / "ds", SUITE_LAYOUT)) == len(demos)
+    assert len(demos_from_lerobot(tmp_path / "ds", SUITE_STATE_LAYOUT)) == len(demos)
 
 
 @pytest.mark.parametrize("reader, module, extra", [

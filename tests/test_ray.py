@@ -152,8 +152,10 @@ def test_a_killed_ray_worker_stops_train_grpo_fast_with_an_error_naming_it(tmp_p
     cfg = GRPOConfig(rollouts_per_step=16, group_size=G, tasks=[0], steps=50, eval_every=0,
                      eval_init_states=1, tokens="uniform", collector="ray", num_workers=2,
                      progress=False, seed=3, out=str(tmp_path), checkpoint_every=1)
-    with pytest.raises(WorkerDiedError, match=r"ray worker [01] \(pid \d+\) died; the run "
-                                              r"stopped") as err:
+    # where the trainer waits on Ray, or from the watchdog (no exit code: Ray's reaper
+    # holds it), whichever sees it first
+    with pytest.raises(WorkerDiedError, match=r"ray worker [01] \(pid \d+\) died(, no exit "
+                                              r"code)?; the run stopped") as err:
         train_grpo(cfg, _actor())
     assert "pid" in killed, "no Ray collector process was found to kill"
     assert err.value.pid == killed["pid"]

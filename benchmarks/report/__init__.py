@@ -1,8 +1,9 @@
-"""Builds ``benchmarks/RESULTS.md`` and its plots from the benchmark cell records alone.
+"""Builds ``benchmarks/RESULTS.md`` and its plots from the benchmark records alone.
 
 Nothing in RESULTS.md is typed by hand: every number comes from the cell records
 (``<results>/**/cells/*.json``, written by :func:`torchrl_extoken.recipes.run_cells`;
-schema in docs/CONTRACTS.md, "Benchmark cells"). The output is deterministic: the same
+schema in docs/CONTRACTS.md, "Benchmark cells"), and the Stacks section's from the result
+files of its benchmarks. The output is deterministic: the same
 records and options give byte-identical Markdown and PNGs (sorted keys, fixed float
 formats, no clock reads; the only timestamps are those the records store).
 
@@ -24,8 +25,16 @@ One section per benchmark, each in its own module here, each "no results yet" wh
 
 Where a benchmark has records at several scales, the largest one is reported.
 
+After them, the sections read from the result files of non-cell benchmarks (``FILE_SECTIONS``
+in :mod:`.page`, each renderer reading its JSON under the records' folder, each part "Not
+measured yet" while its file is absent):
+
+* ``stacks`` ("Stacks"): the device benchmark's step times, demos read back from each
+  file format with their tokens' NMI, the HF actor's success before and after RL and its
+  step time, and the auto rule's NMI beside K=3 (:mod:`.stacks`).
+
 The modules: :mod:`.context` (what every section shares: options, number formats,
-tables, grouping), one module per section, and :mod:`.page` (the page, the README
+tables, grouping, result files), one module per section, and :mod:`.page` (the page, the README
 blocks, the command line). ``benchmarks/make_results.py`` is the command.
 """
 

@@ -4,6 +4,7 @@ folder, fixed number formats, tables, and the grouping of cell records.
 
 from __future__ import annotations
 
+import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -122,6 +123,38 @@ def result_of(cell: dict, key: str, required: bool = True):
                              f"{key!r} (docs/CONTRACTS.md, 'Benchmark cells').")
         return None
     return cell["result"][key]
+
+
+def result_file(ctx: Context, relative: str) -> tuple[dict | None, str]:
+    """A non-cell benchmark's result file under the records' folder, and how the page names it.
+
+    Args:
+        ctx (Context): its ``results`` is the folder (None: no file is read).
+        relative (str): the file's path inside that folder, e.g. ``"device/device.json"``.
+
+    Returns:
+        ``(payload, label)``: the parsed JSON (None when the file is absent) and the path
+        as the page shows it.
+
+    Raises:
+        ValueError: the file is not JSON, or not a JSON object.
+
+    Example:
+        >>> result_file(Context(Path("/tmp/plots"), "plots", None, 1, "grpo"), "device/device.json")
+        (None, 'results/device/device.json')
+    """
+    root = ctx.results if ctx.results is not None else Path("results")
+    path = root / relative
+    label = path.as_posix()
+    if ctx.results is None or not path.is_file():
+        return None, label
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{label}: not a JSON result file ({e}).") from e
+    if not isinstance(payload, dict):
+        raise ValueError(f"{label}: holds a {type(payload).__name__}, expected a JSON object.")
+    return payload, label
 
 
 def save_png(fig: Figure, path: Path) -> None:

@@ -1,16 +1,11 @@
-from fault_battery import TALLY
+from fault_battery import tally_table
 
 
 def pytest_terminal_summary(terminalreporter):
-    """Prints the battery's size per surface: cases, clear errors, warnings."""
-    if not TALLY:
+    """Prints the battery's size per surface: cases, and each outcome's count."""
+    lines = tally_table()
+    if not lines:
         return
     terminalreporter.section("fault battery")
-    total = {"cases": 0, "clear": 0, "warned": 0}
-    for surface, counts in sorted(TALLY.items()):
-        terminalreporter.write_line(f"{surface:<28} cases {counts['cases']:>4}  clear "
-                                    f"{counts['clear']:>4}  warned {counts['warned']:>3}")
-        for k in total:
-            total[k] += counts[k]
-    terminalreporter.write_line(f"{'total':<28} cases {total['cases']:>4}  clear "
-                                f"{total['clear']:>4}  warned {total['warned']:>3}")
+    for line in lines:
+        terminalreporter.write_line(line)

@@ -6,21 +6,27 @@ argument's bad values from its type and documented range.
 
 A :class:`Fault` is a bad input and what it must give: an error of a type whose message
 names the argument, the value and what is allowed, or a documented fallback's warning
-that names them. :func:`expect_fault` is the only assertion the battery makes;
-:data:`TALLY` counts the outcomes per surface, printed at the end of the run.
+that names them. :func:`expect_fault` is the only assertion the battery makes. It sorts
+each case's outcome into one of :data:`OUTCOMES` before it asserts, and :data:`TALLY`
+counts them per surface: tests/faults/conftest.py prints the table at the end of a run,
+and ``scripts/fault_battery_count.py`` prints it for docs/RELIABILITY.md.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import signal
+import threading
 import warnings
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
-import pytest
-
-#: {surface: Counter(cases=, clear=, warned=)}, printed by tests/faults/conftest.py
+#: what a case can give: the two a case may (``clear``, ``warned``) and the four it may not
+OUTCOMES = ("clear", "warned", "silent", "unclear", "hung")
+#: {surface: Counter(cases=, clear=, warned=, silent=, unclear=, hung=)}
 TALLY: dict[str, Counter] = defaultdict(Counter)
+#: seconds a case may take before it counts as hung
+HANG_SECONDS = 120
 
 
 @dataclass(frozen=True)
@@ -32,38 +38,89 @@ class Fault:
         value: the bad value (what the entry point or config field receives).
         names (tuple of str): what the message must contain: the argument, the value as
             it prints, and a fragment of what is allowed.
-        error (type or None): the exception type; ``None`` for a warning.
+        error (type, tuple of types, or None): the exception type; ``None`` for a warning.
         warning (type): the warning category when ``error`` is ``None``.
     """
 
     id: str
     value: object
     names: tuple[str, ...]
-    error: type | None = ValueError
+    error: type | tuple[type, ...] | None = ValueError
     warning: type = UserWarning
     extra: dict = field(default_factory=dict)
 
 
-def expect_fault(surface: str, case: Fault, call) -> None:
-    """Calls ``call()`` and asserts that it gives what ``case`` says, then tallies it."""
-    TALLY[surface]["cases"] += 1
-    if case.error is not None:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with pytest.raises(case.error) as info:
-                call()
-        message = str(info.value)
-        kind = "clear"
-    else:
-        with pytest.warns(case.warning) as record:
-            call()
-        message = " | ".join(str(w.message) for w in record if issubclass(w.category,
-                                                                            case.warning))
-        kind = "warned"
+class _Hung(BaseException):
+    """Raised into a case that ran past :data:`HANG_SECONDS`."""
+
+
+def _call_with_deadline(call, seconds: int):
+    if threading.current_thread() is not threading.main_thread():
+        return call()
+
+    def expire(signum, frame):
+        raise _Hung()
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        return call()
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def outcome_of(case: Fault, call) -> tuple[str, str]:
+    """Runs ``call()`` and sorts what it gives for ``case`` into one of :data:`OUTCOMES`.
+
+    Returns ``(outcome, what it gave)``: ``clear`` (the error type, naming every one of
+    ``case.names``), ``warned`` (a warning of the category naming them, where ``case``
+    documents a fallback), ``silent`` (nothing raised, nothing warned), ``unclear`` (an
+    error or warning of another type, or one whose message misses a name), or ``hung``
+    (no answer in :data:`HANG_SECONDS`).
+    """
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        try:
+            _call_with_deadline(call, HANG_SECONDS)
+            error = None
+        except _Hung:
+            return "hung", f"no answer in {HANG_SECONDS} s"
+        except Exception as err:  # noqa: BLE001  every error is sorted, not raised
+            error = err
+    warned = [str(w.message) for w in record if issubclass(w.category, case.warning)]
+    if error is not None:
+        message = f"{type(error).__name__}: {error}"
+        if case.error is None or not isinstance(error, case.error):
+            return "unclear", f"{message} (expected {_names_of(case)})"
+        missing = [n for n in case.names if n not in str(error)]
+        if missing:
+            return "unclear", f"the {type(error).__name__} does not name {missing}: {message}"
+        return "clear", message
+    if case.error is not None or not warned:
+        others = [f"{w.category.__name__}: {w.message}" for w in record]
+        return "silent", f"accepted{'; warned ' + str(others) if others else ''}"
+    message = " | ".join(warned)
     missing = [n for n in case.names if n not in message]
-    assert not missing, (f"{case.id}: the {type(info.value).__name__ if case.error else 'warning'}"
-                         f" does not name {missing}: {message!r}")
-    TALLY[surface][kind] += 1
+    if missing:
+        return "unclear", f"the warning does not name {missing}: {message!r}"
+    return "warned", message
+
+
+def _names_of(case: Fault) -> str:
+    if case.error is None:
+        return f"a {case.warning.__name__}"
+    kinds = case.error if isinstance(case.error, tuple) else (case.error,)
+    return " or ".join(k.__name__ for k in kinds)
+
+
+def expect_fault(surface: str, case: Fault, call) -> None:
+    """Calls ``call()``, tallies its outcome under ``surface``, and asserts that it gives
+    what ``case`` says (:func:`outcome_of`)."""
+    outcome, detail = outcome_of(case, call)
+    TALLY[surface]["cases"] += 1
+    TALLY[surface][outcome] += 1
+    assert outcome in ("clear", "warned"), f"{case.id}: {outcome}: {detail}"
 
 
 NAN, INF = float("nan"), float("inf")
@@ -221,3 +278,38 @@ def cases_of(name: str, kind) -> list[Fault]:
     return out
 
 
+
+
+def tally_table(tally: dict[str, Counter] | None = None, *, markdown: bool = False) -> list[str]:
+    """The tally as lines: one per surface, then the total (none for an empty tally)."""
+    tally = TALLY if tally is None else tally
+    if not tally:
+        return []
+    columns = ("cases", *OUTCOMES)
+    rows = [(surface, [tally[surface][c] for c in columns]) for surface in sorted(tally)]
+    rows.append(("total", [sum(r[1][i] for r in rows) for i in range(len(columns))]))
+    if markdown:
+        return ["| surface | " + " | ".join(columns) + " |",
+                "|---|" + "---:|" * len(columns),
+                *(f"| {name} | " + " | ".join(map(str, counts)) + " |" for name, counts in rows)]
+    width = max(len(name) for name, _ in rows) + 2
+    return [f"{'surface':<{width}}" + "".join(f"{c:>9}" for c in columns),
+            *(f"{name:<{width}}" + "".join(f"{n:>9}" for n in counts) for name, counts in rows)]
+
+
+def comparable_history(history) -> list[dict]:
+    """A run's logged history without its timings: what a rerun must repeat exactly."""
+    return [{k: v for k, v in row.items() if not k.startswith("time/")} for row in history]
+
+
+def weights_hash(module) -> str:
+    """SHA-256 of a module's state dict, names and bytes: equal only for equal weights."""
+    import hashlib
+
+    import torch
+
+    h = hashlib.sha256()
+    for name, t in module.state_dict().items():
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()

@@ -78,7 +78,7 @@ GRPO_FIELDS = {
     "ray_address": Text(),
     "seed": Count(None),
     "checkpoint_every": Count(1),
-    "resume": Flag(),
+    "resume": Choice((True, False, "force")),
     "logger": Choice(("csv", "tensorboard")),
 }
 #: fields whose bad values are named by a check that combines fields (see CROSS_CASES), or

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import numpy as np
 import pytest
 import torch
 from fault_battery import (
@@ -246,11 +247,34 @@ FIT_CASES = table("fit_tokens", FIT_ARGS, [
     Fault("tasks-unknown", dict(tasks=[5]), ("task", "5")),
     *[dataclasses.replace(c, value={"K": "auto", "K_max": c.value})
       for c in cases_of("K_max", Count(2, optional=True, integral_ok=True))],
+    *[Fault(f"features-{tag}", dict(features=value), ("features", shown, "'auto'"))
+      for tag, value, shown in (("misspelt", "atuo", "'atuo'"), ("upper", "AUTO", "'AUTO'"),
+                                ("empty", "", "''"), ("int", 3, "3"), ("true", True, "True"),
+                                ("nan", NAN, "nan"), ("list", ["ee"], "['ee']"),
+                                ("dict", {"ee": 1.0}, "{'ee': 1.0}"),
+                                ("tensor", torch.ones(2), "tensor([1., 1.])"),
+                                ("array", np.ones(2), "array([1., 1.])"))],
+    Fault("features-auto-global", dict(features="auto", per_task=False),
+          ("features='auto'", "per task")),
+    Fault("features-auto-pca", dict(features="auto", encoder="pca"),
+          ("features='auto'", "PCA", "pca_dim")),
+    Fault("features-auto-precomputed", dict(features="auto", encoder="precomputed"),
+          ("features='auto'", "PrecomputedEncoder", "StatePathEncoder")),
 ])
+
+
+def _encoder(name):
+    from torchrl_extoken.tokens import PrecomputedEncoder, StatePathEncoder
+
+    return (StatePathEncoder(pca_dim=2) if name == "pca" else
+            PrecomputedEncoder())
 
 
 @pytest.mark.parametrize("case", FIT_CASES, ids=ids(FIT_CASES))
 def test_fit_tokens_faults(case):
+    if isinstance(case.value, dict) and isinstance(case.value.get("encoder"), str):
+        case = dataclasses.replace(case, value={**case.value,
+                                                "encoder": _encoder(case.value["encoder"])})
     expect_fault("fit_tokens", case, lambda: call_with(case, fit_tokens, dataset=_demos(), K=2))
 
 
@@ -385,3 +409,64 @@ def test_collect_demos_faults(case):
         "spatial", case.value, layout, demos_per_task=1, tasks=[0], max_steps=4, num_envs=1,
         progress=False))
 
+
+
+# ------------------------------------------------------------ a built env without reset targets
+def _gym_env(**kwargs):
+    from torchrl.envs import GymEnv, StepCounter, TransformedEnv
+
+    return TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=8))
+
+
+def _gym_factory(num_envs, **kwargs):
+    return _gym_env()
+
+
+def _gym_spec():
+    return GRPOEnvSpec("gym", _gym_factory, ("swing",), max_steps=8)
+
+
+#: what each place that receives a built env must say of one without set_reset_targets
+_NO_TARGETS = ("set_reset_targets(task_ids, init_ids)", "GymGRPOEnv", "GRPO env contract")
+
+
+def _built_env_calls():
+    from torchrl_extoken.envs.user_demos import collect_demos
+    from torchrl_extoken.training import GRPOConfig, train_grpo
+
+    hold = lambda observation, task_id: [0.0]  # noqa: E731
+    layout = LAYOUT
+    actor = ExTokenActor(num_tokens=0, chunk_size=4, d_model=8, num_layers=1, num_heads=1,
+                         instruction="task_id", num_tasks=1, action_dim=1, state_dim=3, seed=0)
+    return {
+        "collect_demos-gym": (lambda: collect_demos(
+            _gym_env(), hold, layout, demos_per_task=1, tasks=[0], n_init_states=1,
+            max_steps=4), ("collect_demos(env=...)",)),
+        "collect_demos-gym-no-args": (lambda: collect_demos(
+            _gym_env(), hold, layout, demos_per_task=1),
+            ("collect_demos(env=...)", "'task_ids'", "'n_init_states'", "'max_steps'")),
+        "spec-make": (lambda: _gym_spec().make(2), ("GRPOEnvSpec 'gym'",)),
+        "evaluate": (lambda: evaluate(actor, _gym_spec(), tokens=None, tasks=[0],
+                                      n_init_states=1, progress=False),
+                     ("GRPOEnvSpec 'gym'",)),
+        "train_grpo": (lambda: train_grpo(GRPOConfig(
+            suite=_gym_spec(), tasks=[0], steps=1, rollouts_per_step=4, group_size=2,
+            collector="single", eval_init_states=1, progress=False), actor),
+            ("GRPOEnvSpec 'gym'",)),
+        "prepare_rl": (lambda: prepare_rl(_gym_spec(), demos=_demos(), K=2, warmup_steps=1,
+                                          selector_warmup_steps=1, progress=False),
+                       ("GRPOEnvSpec 'gym'",)),
+    }
+
+
+BUILT_ENV_CASES = ["collect_demos-gym", "collect_demos-gym-no-args", "spec-make", "evaluate",
+                   "train_grpo", "prepare_rl"]
+
+
+@pytest.mark.parametrize("entry", BUILT_ENV_CASES)
+def test_a_built_env_without_reset_targets_is_named(entry):
+    from torchrl_extoken.envs import GRPOEnvContractError
+
+    call, names = _built_env_calls()[entry]
+    case = Fault(entry, None, (*names, *_NO_TARGETS), error=GRPOEnvContractError)
+    expect_fault("built env without reset targets", case, call)

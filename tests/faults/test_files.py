@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from fault_battery import Fault, expect_fault
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
@@ -55,13 +56,30 @@ def _evil_bytes(marker: Path) -> bytes:
     return pickle.dumps(_Payload(marker))
 
 
-def _refused(load, *names, error=(ValueError, FileNotFoundError)):
-    """Runs ``load``; it must raise ``error`` with a message that names each of ``names``."""
-    with pytest.raises(error) as info:
-        load()
-    for name in names:
-        assert str(name) in str(info.value), (name, str(info.value))
-    return info.value
+#: the battery's surface of each test here, by a word of its name (the first that matches)
+_SURFACES = (("recap", "file: RECAP dump"), ("demo", "file: demo dataset"),
+             ("book", "file: token book"), ("checkpoint", "file: checkpoint"),
+             ("cell", "file: cell record"))
+
+
+def _refused(load, *names, error=(ValueError, FileNotFoundError), surface=None):
+    """Runs ``load``; it must raise ``error`` with a message that names each of ``names``.
+
+    The case is tallied under ``surface`` (default: from the test's name); returns the error.
+    """
+    test = os.environ.get("PYTEST_CURRENT_TEST", "")
+    surface = surface or next((s for word, s in _SURFACES if word in test), "file: other")
+    raised = []
+
+    def call():
+        try:
+            load()
+        except Exception as err:
+            raised.append(err)
+            raise
+
+    expect_fault(surface, Fault(test, None, tuple(map(str, names)), error=error), call)
+    return raised[0]
 
 
 # --- the files -----------------------------------------------------------------------------
@@ -438,3 +456,51 @@ def test_train_recap_resume_refuses_a_damaged_dump(recap_start, tmp_path, marker
         target = _memmap_of(dump / "rows")
         DAMAGE[damage](target)
     _refused(lambda: recap_tests._run(start, out, steps=1), target.name, error=BadDumpError)
+
+
+# --- the prepare_rl cache's record -------------------------------------------------------
+
+def _cache_record(tmp_path, write) -> Path:
+    record = tmp_path / "cache" / "prepare_rl.json"
+    record.parent.mkdir()
+    record.write_text(json.dumps({"suite": "spatial", "tasks": [0], "demos_per_task": 2,
+                                  "seed": 0, "demo_modes": "sample",
+                                  "blocked_tokens": "none"}))
+    write(record)
+    return record
+
+
+#: damage done to a good record, and a fragment its error must name beside the file
+_RECORD_FAULTS = {
+    "truncated": (_truncate, "not JSON"),
+    "empty": (_empty, "not JSON"),
+    "random": (_random, "not UTF-8"),
+    "nan-bytes": (_nan, "prepare_rl cache record"),
+    "a-list": (lambda p: p.write_text("[1, 2]"), "expected a JSON object"),
+    "a-number": (lambda p: p.write_text("3"), "expected a JSON object"),
+    "another-layout": (lambda p: p.write_text(json.dumps(
+        {"version": 2, "settings": json.loads(p.read_text())})), "unknown keys ['settings', "
+        "'version']"),
+    "keys-missing": (lambda p: p.write_text(json.dumps({"suite": "spatial"})),
+                     "no ['demos_per_task', 'seed']"),
+    "seed-a-string": (lambda p: p.write_text(p.read_text().replace('"seed": 0', '"seed": "0"')),
+                      "seed='0'"),
+    "tasks-a-string": (lambda p: p.write_text(p.read_text().replace('[0]', '"0"')),
+                       "tasks='0'"),
+    "demos-a-bool": (lambda p: p.write_text(p.read_text().replace(
+        '"demos_per_task": 2', '"demos_per_task": true')), "demos_per_task=True"),
+}
+
+
+@pytest.mark.parametrize("fault", sorted(_RECORD_FAULTS))
+def test_damaged_prepare_rl_record_is_refused(tmp_path, fault):
+    """Refused naming the file before any demo is made (an empty cache folder otherwise)."""
+    from torchrl_extoken.recipes import prepare_rl
+
+    damage, names = _RECORD_FAULTS[fault]
+    record = _cache_record(tmp_path, damage)
+    _refused(lambda: prepare_rl("spatial", tasks=[0], demos_per_task=2, K=2, warmup_steps=1,
+                                selector_warmup_steps=1, progress=False, path=record.parent),
+             record, names, surface="file: prepare_rl.json")
+    assert sorted(p.name for p in record.parent.iterdir()) == ["prepare_rl.json"]
+

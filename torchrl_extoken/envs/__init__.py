@@ -16,6 +16,7 @@
 
 from .adapters.gym import GymGRPOEnv, TaskSwitchingGymEnv
 from .adapters.libero import RealLiberoEnv, libero_available
+from .adapters.libero_spec import libero_env_spec
 from .adapters.metaworld import (
     make_metaworld_env,
     metaworld_demos,
@@ -24,12 +25,15 @@ from .adapters.metaworld import (
 )
 from .contract import GRPOEnvContractError, check_grpo_env
 from .dataset import DemoDataset, load_demos
-from .demo_files import DemoFileError, demos_from_hdf5, demos_from_lerobot
+from .demo_export import demos_to_hdf5, demos_to_lerobot
+from .demo_file_checks import DemoFileError
+from .demo_files import demos_from_hdf5
+from .lerobot_files import demos_from_lerobot
 from .spec import SPLITS, GRPOEnvSpec, env_sizes, env_spec, register_env_names
 from .suite.demos import format_success_table, generate_demos
 from .suite.env import LiberoLikeEnv, suite_env_spec
 from .suite.experts import ScriptedExpert
-from .suite.layout import LAYOUT_DIM, STATE_DIM
+from .suite.layout import LAYOUT_DIM, STATE_DIM, SUITE_STATE_LAYOUT
 from .suite.sim import ACTION_DIM, BatchedSim
 from .suite.suites import HELD_OUT_SUITES, SUITES, Suite, get_suite, get_task, init_states
 from .user_demos import StateLayout
@@ -43,6 +47,8 @@ __all__ = [
     "load_demos",
     "demos_from_hdf5",
     "demos_from_lerobot",
+    "demos_to_hdf5",
+    "demos_to_lerobot",
     "DemoFileError",
     "StateLayout",
     "ScriptedExpert",
@@ -55,12 +61,14 @@ __all__ = [
     "HELD_OUT_SUITES",
     "SPLITS",
     "STATE_DIM",
+    "SUITE_STATE_LAYOUT",
     "LAYOUT_DIM",
     "ACTION_DIM",
     "GymGRPOEnv",
     "TaskSwitchingGymEnv",
     "RealLiberoEnv",
     "libero_available",
+    "libero_env_spec",
     "make_metaworld_env",
     "metaworld_demos",
     "metaworld_env_spec",

@@ -28,7 +28,8 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import check_env_specs
 
-__all__ = ["check_grpo_env", "GRPOEnvContractError", "REQUIRED_OBSERVATIONS"]
+__all__ = ["check_grpo_env", "GRPOEnvContractError", "REQUIRED_OBSERVATIONS", "RESET_TARGETS",
+           "require_reset_targets"]
 
 #: the observation entries every GRPO env reports, beside the policy's own inputs
 REQUIRED_OBSERVATIONS = ("task_id", "init_id", "group_id", "success")
@@ -167,5 +168,50 @@ def check_grpo_env(
     success = step.get(("next", "success"), None)
     if success is None or success.dtype != torch.bool or success.shape != (n, 1):
         problems.append("a step must report ('next', 'success'), bool [N, 1]")
+    if problems:
+        raise GRPOEnvContractError(env, problems)
+
+
+#: what the pipeline calls on a built env besides TorchRL's API, and what it is for
+RESET_TARGETS = ("set_reset_targets(task_ids, init_ids)",
+                 "the trainer, the evaluation and the demo tools reset each sub-env onto a "
+                 "chosen (task, init state)")
+
+
+def require_reset_targets(env, *, who: str, attributes: Sequence[str] = ()) -> None:
+    """Raises unless ``env`` offers ``set_reset_targets`` and each of ``attributes``.
+
+    A cheap part of :func:`check_grpo_env`, for the places that receive a built env: an
+    env that lacks the method (a plain ``GymEnv`` or ``TransformedEnv``, whose attribute
+    lookup ends in the gymnasium wrapper's ``AttributeError``) is named there, with what
+    the pipeline needs and how to get it, instead of failing at its first reset.
+
+    Args:
+        env (EnvBase): the built env.
+
+    Keyword Args:
+        who (str): what received it, for the message (e.g. ``"collect_demos(env=...)"``).
+        attributes (sequence of str): other attributes it must have (e.g. ``"num_envs"``).
+
+    Raises:
+        GRPOEnvContractError: naming each missing part.
+
+    Example:
+        >>> from torchrl.envs import GymEnv
+        >>> require_reset_targets(GymEnv("Pendulum-v1"),
+        ...                       who="collect_demos(env=...)")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_extoken.envs.contract.GRPOEnvContractError: GymEnv does not meet ...
+    """
+    problems = []
+    if not callable(getattr(env, "set_reset_targets", None)):
+        problems.append(f"{who} got an env with no {RESET_TARGETS[0]}: {RESET_TARGETS[1]}. "
+                        "Wrap a gymnasium env in GymGRPOEnv (or give its GRPOEnvSpec), or add "
+                        "the method; check_grpo_env lists every part of the contract")
+    for name in attributes:
+        if not hasattr(env, name):
+            problems.append(f"{who} got an env with no {name!r} attribute (give it, or pass "
+                            "the matching argument)")
     if problems:
         raise GRPOEnvContractError(env, problems)

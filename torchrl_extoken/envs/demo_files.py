@@ -1,4 +1,4 @@
-"""Demos from the files users already have: robomimic / LIBERO HDF5 and LeRobot datasets.
+"""Demos from the files users already have: robomimic / LIBERO HDF5 (LeRobot: :mod:`.lerobot_files`).
 
 Both readers turn a file's episodes into trajectories for
 :func:`~.user_demos.demos_from_trajectories`, so the result is a
@@ -30,88 +30,48 @@ and metadata as JSON.
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from .dataset import DemoDataset
+from .demo_file_checks import (
+    DemoFileError,
+    StateKey,
+    check_width,
+    episode_rows,
+    numeric_rows,
+    require_extra,
+    state_key_list,
+)
 from .user_demos import StateLayout, demos_from_trajectories
 
-__all__ = ["DemoFileError", "StateKey", "demos_from_hdf5", "demos_from_lerobot"]
+__all__ = ["demos_from_hdf5"]
 
-#: an observation key, or ``(key, columns)`` to take a column range of it
-StateKey = str | tuple[str, slice]
 
 _DEMO_NAME = re.compile(r"demo_(\d+)$")
 
 
-class DemoFileError(ValueError):
-    """A demo file that cannot be read as demos; the message names the file and the key.
-
-    Example:
-        >>> str(DemoFileError("a.hdf5", "data/demo_0/actions", "is missing"))
-        'a.hdf5: data/demo_0/actions: is missing'
-    """
-
-    def __init__(self, file, key: str, problem: str):
-        super().__init__(f"{file}: {key}: {problem}")
-        self.file, self.key = str(file), key
-
-
-def _require(module: str, extra: str, reader: str):
+def _read(file, key: str, group, name: str) -> np.ndarray:
+    """``group[name]`` read whole; a damaged dataset is named (h5py raises ``OSError``)."""
     try:
-        return importlib.import_module(module)
-    except ImportError as err:
-        raise ImportError(f"{reader} needs {module}, which is not installed: "
-                          f"pip install 'torchrl-extoken[{extra}]' (or -e \".[{extra}]\").") from err
+        return group[name][()]
+    except (OSError, KeyError, RuntimeError, TypeError) as err:
+        raise DemoFileError(file, key, f"cannot be read (a truncated or damaged file?): "
+                            f"{type(err).__name__}: {err}") from None
 
 
-def _state_keys(state_keys: Sequence[StateKey]) -> list[tuple[str, slice]]:
-    if isinstance(state_keys, str):
-        state_keys = [state_keys]
-    out = []
-    for entry in state_keys:
-        key, columns = (entry, slice(None)) if isinstance(entry, str) else entry
-        if not isinstance(key, str) or not isinstance(columns, slice):
-            raise TypeError(f"state_keys entries must be a key or (key, slice), got {entry!r}.")
-        out.append((key, columns))
-    if not out:
-        raise ValueError("state_keys is empty: name the observation keys of the state.")
-    return out
-
-
-def _numeric(file, key: str, value) -> np.ndarray:
-    array = np.asarray(value)
-    if array.dtype.kind not in "fiub":
-        raise DemoFileError(file, key, f"holds {array.dtype}, expected numbers.")
-    if array.ndim == 1:
-        array = array[:, None]
-    if array.ndim != 2 or array.shape[0] == 0:
-        raise DemoFileError(file, key, f"must be [T, d] with T >= 1, got {list(array.shape)}.")
-    if not np.isfinite(array).all():
-        row = int(np.flatnonzero(~np.isfinite(array).all(axis=1))[0])
-        raise DemoFileError(file, key, f"holds a non-finite value (NaN or inf) at step {row}.")
-    return array.astype(np.float32)
-
-
-def _episode(file, where: str, states: np.ndarray, actions: np.ndarray, *,
-             next_state: np.ndarray | None, action_key: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(states [T + 1, S], actions [T, A])`` of one episode's rows, by the alignment rule."""
-    if states.shape[0] != actions.shape[0]:
-        raise DemoFileError(file, f"{where}{action_key}",
-                            f"has {actions.shape[0]} steps, the observations {states.shape[0]}: "
-                            "an episode's entries must have one row per step.")
-    if next_state is not None:
-        return np.concatenate([states, next_state[-1:]]), actions
-    if states.shape[0] < 2:
-        raise DemoFileError(file, where.rstrip("/") or action_key,
-                            "has 1 step: with no next observation it needs at least 2.")
-    return states, actions[:-1]
+def _group(h5py, file, key: str, parent, name: str):
+    """``parent[name]``, which must be an HDF5 group (robomimic's layout)."""
+    node = parent[name]
+    if not isinstance(node, h5py.Group):
+        raise DemoFileError(file, key, f"is a {type(node).__name__}, expected a group of "
+                            "datasets (robomimic's layout).")
+    return node
 
 
 def _concat(file, where: str, group, keys: list[tuple[str, slice]]) -> np.ndarray:
@@ -119,7 +79,7 @@ def _concat(file, where: str, group, keys: list[tuple[str, slice]]) -> np.ndarra
     for key, columns in keys:
         if key not in group:
             raise DemoFileError(file, f"{where}{key}", "is missing (state_keys names it).")
-        part = _numeric(file, f"{where}{key}", group[key][()])[:, columns]
+        part = numeric_rows(file, f"{where}{key}", _read(file, f"{where}{key}", group, key))[:, columns]
         if parts and part.shape[0] != parts[0].shape[0]:
             raise DemoFileError(file, f"{where}{key}",
                                 f"has {part.shape[0]} steps, {where}{keys[0][0]} "
@@ -142,58 +102,117 @@ def _attr_json(group, name: str) -> dict:
     return parsed if isinstance(parsed, dict) else {}
 
 
+def _replayed(file, where: str, demo, replay, task_id: int) -> np.ndarray:
+    """The env's states at a demo's recorded sim ``states``, by the user's ``replay``."""
+    if "states" not in demo:
+        raise DemoFileError(file, f"{where}states", "is missing (replay= reads the sim states).")
+    raw = np.asarray(demo["states"][()])
+    if raw.dtype.kind not in "fiu" or raw.ndim != 2 or len(raw) == 0:
+        raise DemoFileError(file, f"{where}states",
+                            f"must be numeric [T, D] with T >= 1, got {raw.dtype} "
+                            f"{list(raw.shape)}.")
+    if not np.isfinite(raw).all():
+        row = int(np.flatnonzero(~np.isfinite(raw).all(axis=1))[0])
+        raise DemoFileError(file, f"{where}states",
+                            f"holds a non-finite value (NaN or inf) at step {row}.")
+    states = np.asarray(replay(task_id, raw.astype(np.float64)), dtype=np.float32)
+    if states.ndim != 2 or len(states) != len(raw):
+        raise ValueError(f"replay({task_id}, states of {file}:{where}states) returned shape "
+                         f"{list(states.shape)}, expected [{len(raw)}, S].")
+    return states
+
+
 def _hdf5_file(h5py, file: Path, keys, action_key: str, image_key: str | None,
-               task_id: int) -> tuple[list[dict], dict]:
+               task_id: int, widths: dict, replay=None) -> tuple[list[dict], dict]:
     """The trajectories of one robomimic/LIBERO file, and its env and problem info."""
-    with h5py.File(file, "r") as f:
-        if "data" not in f:
-            raise DemoFileError(file, "data", "is missing: not a robomimic/LIBERO demo file.")
-        data = f["data"]
-        names = sorted((n for n in data if _DEMO_NAME.match(n)),
-                       key=lambda n: int(_DEMO_NAME.match(n).group(1)))
-        if not names:
-            raise DemoFileError(file, "data", "holds no demo_<i> group (an empty file).")
-        trajs = []
-        for name in names:
-            demo, where = data[name], f"data/{name}/"
-            if "obs" not in demo:
-                raise DemoFileError(file, f"{where}obs", "is missing.")
-            if action_key not in demo:
-                raise DemoFileError(file, f"{where}{action_key}", "is missing (the action key).")
-            states = _concat(file, f"{where}obs/", demo["obs"], keys)
-            actions = _numeric(file, f"{where}{action_key}", demo[action_key][()])
-            next_state = None
-            if "next_obs" in demo and all(k in demo["next_obs"] for k, _ in keys):
-                next_state = _concat(file, f"{where}next_obs/", demo["next_obs"], keys)
-            s, a = _episode(file, where, states, actions, next_state=next_state,
-                            action_key=action_key)
-            traj = {"observation": s, "action": a, "task_id": task_id,
-                    "success": _hdf5_success(demo), "mode": int(demo.attrs.get("mode", -1))}
-            if image_key is not None:
-                traj["image"] = _hdf5_image(file, f"{where}obs/{image_key}", demo["obs"],
-                                            image_key, states.shape[0], s.shape[0])
-            trajs.append(traj)
-        problem = _attr_json(data, "problem_info")
-        env_args = _attr_json(data, "env_args")
-        info = {"file": str(file), "demos": len(names),
-                "env_name": str(env_args.get("env_name", data.attrs.get("env_name", ""))),
-                "problem_name": str(problem.get("problem_name", "")),
-                "instruction": str(problem.get("language_instruction", ""))}
+    try:
+        handle = h5py.File(file, "r")
+    except OSError as err:  # an empty, truncated or random-byte file
+        raise DemoFileError(file, "/", f"is not a readable HDF5 file (empty, truncated or "
+                            f"not HDF5?): {err}") from None
+    try:
+        with handle as f:
+            return _hdf5_demos(h5py, file, f, keys, action_key, image_key, task_id, widths,
+                               replay)
+    except OSError as err:  # damaged past the superblock
+        raise DemoFileError(file, "/", f"cannot be read (a truncated or damaged file?): "
+                            f"{err}") from None
+
+
+def _hdf5_demos(h5py, file: Path, f, keys, action_key: str, image_key: str | None,
+                task_id: int, widths: dict, replay=None) -> tuple[list[dict], dict]:
+    """:func:`_hdf5_file`'s reading of the open file ``f``."""
+    if "data" not in f:
+        raise DemoFileError(file, "data", "is missing: not a robomimic/LIBERO demo file.")
+    data = _group(h5py, file, "data", f, "data")
+    names = sorted((n for n in data if _DEMO_NAME.match(n)),
+                   key=lambda n: int(_DEMO_NAME.match(n).group(1)))
+    if not names:
+        raise DemoFileError(file, "data", "holds no demo_<i> group (an empty file).")
+    trajs = []
+    for name in names:
+        where = f"data/{name}/"
+        demo = _group(h5py, file, where.rstrip("/"), data, name)
+        if "obs" not in demo and (replay is None or image_key is not None):
+            raise DemoFileError(file, f"{where}obs", "is missing.")
+        if action_key not in demo:
+            raise DemoFileError(file, f"{where}{action_key}", "is missing (the action key).")
+        if replay is None:
+            states = _concat(file, f"{where}obs/",
+                             _group(h5py, file, f"{where}obs", demo, "obs"), keys)
+        else:
+            states = _replayed(file, where, demo, replay, task_id)
+        actions = numeric_rows(file, f"{where}{action_key}",
+                           _read(file, f"{where}{action_key}", demo, action_key))
+        next_state = None
+        if "next_obs" in demo and replay is None:
+            next_obs = _group(h5py, file, f"{where}next_obs", demo, "next_obs")
+            if all(k in next_obs for k, _ in keys):
+                next_state = _concat(file, f"{where}next_obs/", next_obs, keys)
+        s, a = episode_rows(file, where, states, actions, next_state=next_state,
+                        action_key=action_key)
+        check_width(widths, file, f"{where}obs", "state", s.shape[1])
+        check_width(widths, file, f"{where}{action_key}", "action", a.shape[1])
+        traj = {"observation": s, "action": a, "task_id": task_id,
+                "success": _hdf5_success(file, where, demo),
+                "mode": _hdf5_mode(file, where, demo)}
+        if image_key is not None:
+            traj["image"] = _hdf5_image(file, f"{where}obs/{image_key}", demo["obs"],
+                                        image_key, states.shape[0], s.shape[0])
+        trajs.append(traj)
+    problem = _attr_json(data, "problem_info")
+    env_args = _attr_json(data, "env_args")
+    info = {"file": str(file), "demos": len(names),
+            "env_name": str(env_args.get("env_name", data.attrs.get("env_name", ""))),
+            "problem_name": str(problem.get("problem_name", "")),
+            "instruction": str(problem.get("language_instruction", ""))}
     return trajs, info
 
 
-def _hdf5_success(demo) -> bool:
+def _hdf5_success(file, where: str, demo) -> bool:
     # LIBERO and robomimic keep successful demos only and mark the last step's reward
     if "rewards" not in demo:
         return True
-    rewards = np.asarray(demo["rewards"][()])
-    return bool(rewards.size == 0 or rewards.max() > 0)
+    rewards = np.asarray(_read(file, f"{where}rewards", demo, "rewards"))
+    if rewards.size == 0:
+        return True
+    return bool(numeric_rows(file, f"{where}rewards", rewards.reshape(-1)).max() > 0)
+
+
+def _hdf5_mode(file, where: str, demo) -> int:
+    mode = demo.attrs.get("mode", -1)
+    if isinstance(mode, np.ndarray) and mode.size == 1:
+        mode = mode.item()
+    if isinstance(mode, bool | np.bool_) or not isinstance(mode, int | np.integer):
+        raise DemoFileError(file, f"{where}@mode", f"is {mode!r}, expected an integer "
+                            "behaviour mode (or no attribute).")
+    return int(mode)
 
 
 def _hdf5_image(file, key: str, obs, image_key: str, n_rows: int, n_states: int):
     if image_key not in obs:
         raise DemoFileError(file, key, "is missing (image_key names it).")
-    frames = np.asarray(obs[image_key][()])
+    frames = np.asarray(_read(file, key, obs, image_key))
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[0] != n_rows:
         raise DemoFileError(file, key, f"must be uint8 [T, H, W, C] with T = {n_rows}, got "
                             f"{frames.dtype} {list(frames.shape)}.")
@@ -207,12 +226,13 @@ def demos_from_hdf5(
     files: str | os.PathLike | Sequence[str | os.PathLike],
     layout: StateLayout,
     *,
-    state_keys: Sequence[StateKey],
+    state_keys: Sequence[StateKey] | None = None,
     action_key: str = "actions",
     task_ids: Sequence[int] | None = None,
     task_names: Sequence[str] | None = None,
     instructions: Sequence[str] | None = None,
     image_key: str | None = None,
+    replay: Callable[[int, np.ndarray], np.ndarray] | None = None,
     name: str = "hdf5",
     max_steps: int | None = None,
     path: str | os.PathLike | None = None,
@@ -238,6 +258,7 @@ def demos_from_hdf5(
     Keyword Args:
         state_keys (sequence): the ``obs`` keys concatenated into the state, each a key or
             ``(key, slice)`` for a column range (e.g. ``("gripper_states", slice(0, 1))``).
+            Required unless ``replay`` is given.
         action_key (str): the demo group's action dataset. Defaults to ``"actions"``.
         task_ids (sequence of int, optional): one task id per file (files may share one).
         task_names (sequence of str, optional): one name per task id (default: the file
@@ -246,6 +267,11 @@ def demos_from_hdf5(
             ``problem_info["language_instruction"]``, else the names as words).
         image_key (str, optional): an ``obs`` key of uint8 ``[T, H, W, C]`` frames, stored
             as ``("observation", "image")`` ``[C, H, W]``. The tokens need only the states.
+        replay (callable, optional): ``replay(task_id, sim_states [T, D]) -> [T, S]``: the
+            states come from the demo group's ``states`` dataset (MuJoCo's flat sim states,
+            as LIBERO records them) replayed in the env, instead of ``obs`` keys, e.g.
+            :meth:`~torchrl_extoken.envs.RealLiberoEnv.replay_states`, so that the demos
+            hold the env's own state vector, objects included.
         name (str): the dataset's env name. Defaults to ``"hdf5"``.
         max_steps (int, optional): the padded length (default: the longest demo).
         path (path, optional): written there atomically, and returned memory-mapped.
@@ -256,7 +282,9 @@ def demos_from_hdf5(
 
     Raises:
         DemoFileError: naming the file and the key that is missing, not numeric, not
-            finite, empty, or of another length than the episode's other entries.
+            finite, empty, of another length than the episode's other entries or of
+            another width than the first demo's, or a file that is not readable HDF5
+            (empty, truncated, random bytes: key ``"/"``).
         ImportError: without h5py (extra ``[hdf5]``).
 
     Example:
@@ -273,7 +301,7 @@ def demos_from_hdf5(
         >>> ds.meta["task_names"], int(ds.td["length"][0])
         (['put_the_bowl_on_the_plate'], 4)
     """
-    h5py = _require("h5py", "hdf5", "demos_from_hdf5")
+    h5py = require_extra("h5py", "hdf5", "demos_from_hdf5")
     files = [Path(files)] if isinstance(files, str | os.PathLike) else [Path(f) for f in files]
     if not files:
         raise ValueError("files is empty: give at least one HDF5 demo file.")
@@ -281,12 +309,19 @@ def demos_from_hdf5(
     if len(ids) != len(files) or min(ids) < 0:
         raise ValueError(f"task_ids must give one task id >= 0 per file ({len(files)} files), "
                          f"got {task_ids!r}.")
-    keys = _state_keys(state_keys)
-    trajs, infos = [], []
+    if replay is not None and not callable(replay):
+        raise TypeError(f"replay must be callable (task_id, sim_states) -> states, got "
+                        f"{type(replay).__name__}.")
+    if state_keys is None and replay is None:
+        raise ValueError("state_keys is missing: name the observation keys of the state, "
+                         "or give replay= to replay the files' sim states.")
+    keys = [] if state_keys is None else state_key_list(state_keys)
+    trajs, infos, widths = [], [], {}
     for file, task in zip(files, ids):
         if not file.is_file():
             raise FileNotFoundError(f"{file}: no such HDF5 demo file.")
-        file_trajs, info = _hdf5_file(h5py, file, keys, action_key, image_key, task)
+        file_trajs, info = _hdf5_file(h5py, file, keys, action_key, image_key, task, widths,
+                                      replay)
         trajs += file_trajs
         infos.append({**info, "task_id": task})
     first = {info["task_id"]: info for info in reversed(infos)}
@@ -303,176 +338,5 @@ def demos_from_hdf5(
         trajs, layout, task_names=task_names, instructions=instructions, name=name,
         max_steps=max_steps, path=path,
         meta={"source": {"format": "hdf5", "state_keys": [k for k, _ in keys],
+                         "replayed": replay is not None,
                          "action_key": action_key, "files": infos}})
-
-
-def _lerobot_tasks(pq, root: Path) -> dict[int, str]:
-    """``task_index -> task string`` of a LeRobot dataset (v3.0 parquet, v2.x jsonl)."""
-    table_file, legacy = root / "meta" / "tasks.parquet", root / "meta" / "tasks.jsonl"
-    if table_file.is_file():
-        table = pq.read_table(table_file)
-        # LeRobot writes a pandas frame indexed by the task string: its index is a column
-        index = (table.schema.pandas_metadata or {}).get("index_columns", [])
-        candidates = ["task", *(c for c in index if isinstance(c, str)), "__index_level_0__"]
-        text = next((c for c in candidates if c in table.column_names), None)
-        if text is None or "task_index" not in table.column_names:
-            raise DemoFileError(table_file, "task_index", f"or the task column is missing "
-                                f"(columns {table.column_names}).")
-        return dict(zip((int(i) for i in table["task_index"].to_pylist()),
-                        (str(t) for t in table[text].to_pylist())))
-    if legacy.is_file():
-        rows = [json.loads(line) for line in legacy.read_text().splitlines() if line.strip()]
-        return {int(r["task_index"]): str(r["task"]) for r in rows}
-    return {}
-
-
-def _lerobot_frames(pq, root: Path, columns: list[str]) -> tuple[dict, list[Path], np.ndarray]:
-    """Every frame's ``columns`` (one flat list each), the parquet files, and each frame's
-    file index."""
-    files = sorted((root / "data").glob("**/*.parquet"))
-    if not files:
-        raise DemoFileError(root / "data", "*.parquet", "no parquet file: an empty dataset.")
-    flat = {c: [] for c in columns}
-    owner = []
-    for i, file in enumerate(files):
-        names = pq.read_schema(file).names
-        for column in columns:
-            if column not in names:
-                raise DemoFileError(file, column, f"is missing (columns {names}).")
-        table = pq.read_table(file, columns=columns)
-        for column in columns:
-            flat[column] += table[column].to_pylist()
-        owner += [i] * table.num_rows
-    if not owner:
-        raise DemoFileError(files[0], "data", "holds no frame: an empty dataset.")
-    return flat, files, np.asarray(owner)
-
-
-def _lerobot_vectors(file, key: str, values: list, rows: np.ndarray) -> np.ndarray:
-    try:
-        array = np.asarray([values[r] for r in rows], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DemoFileError(file, key, "holds vectors of different lengths (or no "
-                            "numbers).") from None
-    return _numeric(file, key, array)
-
-
-def demos_from_lerobot(
-    root: str | os.PathLike,
-    layout: StateLayout,
-    *,
-    state_keys: Sequence[StateKey] = ("observation.state",),
-    action_key: str = "action",
-    task_key: str = "task_index",
-    task_ids: Mapping[int, int] | None = None,
-    task_names: Sequence[str] | None = None,
-    success_key: str | None = None,
-    mode_key: str | None = None,
-    name: str | None = None,
-    max_steps: int | None = None,
-    path: str | os.PathLike | None = None,
-) -> DemoDataset:
-    """A :class:`~.dataset.DemoDataset` of a LeRobot dataset folder, read with pyarrow.
-
-    The frames (one parquet row each, under ``data/``) group by ``episode_index`` and
-    order by ``frame_index``, which must run ``0 .. F - 1``. An episode's task is its
-    first frame's ``task_key``; the task strings come from ``meta/tasks.parquet`` or
-    ``meta/tasks.jsonl``, and serve as task names and instructions. Video and image
-    features are not read: the state path is enough for the tokens.
-
-    Args:
-        root: the dataset folder (with ``meta/info.json``).
-        layout (StateLayout): where the end effector, gripper, objects (and goal) sit in
-            the state vector that ``state_keys`` make.
-
-    Keyword Args:
-        state_keys (sequence): the vector features concatenated into the state, each a
-            key or ``(key, slice)``. Defaults to ``("observation.state",)``.
-        action_key (str): the action feature. Defaults to ``"action"``.
-        task_key (str): the per-frame task column. Defaults to ``"task_index"``.
-        task_ids (mapping, optional): ``episode_index -> task id``, instead of the file's
-            tasks (then give ``task_names``).
-        task_names (sequence of str, optional): one name per task id (default: the
-            dataset's task strings, by ``task_index``).
-        success_key (str, optional): a per-frame bool column (e.g. ``"next.success"``);
-            an episode succeeded when any frame did. Default: every episode did.
-        mode_key (str, optional): a per-frame int column holding the behaviour mode.
-        name (str, optional): the dataset's env name (default: the folder's name).
-        max_steps (int, optional): the padded length (default: the longest episode).
-        path (path, optional): written there atomically, and returned memory-mapped.
-
-    Returns:
-        a :class:`~.dataset.DemoDataset` (an episode of F frames gives F - 1 actions).
-
-    Raises:
-        DemoFileError: naming the file and the key that is missing, not finite, of
-            vectors of different lengths, or an episode whose frames skip.
-        ImportError: without pyarrow (extra ``[lerobot]``).
-
-    Example:
-        >>> import json, os, tempfile
-        >>> import pyarrow as pa, pyarrow.parquet as pq
-        >>> root = tempfile.mkdtemp()
-        >>> os.makedirs(f"{root}/meta"); os.makedirs(f"{root}/data/chunk-000")
-        >>> with open(f"{root}/meta/info.json", "w") as f:
-        ...     json.dump({"codebase_version": "v3.0", "fps": 10}, f)
-        >>> pq.write_table(pa.table({"task_index": [0], "task": ["push it"]}),
-        ...                f"{root}/meta/tasks.parquet")
-        >>> pq.write_table(pa.table({"episode_index": [0] * 4, "frame_index": [0, 1, 2, 3],
-        ...                          "task_index": [0] * 4, "observation.state": [[0.0] * 4] * 4,
-        ...                          "action": [[0.0] * 3] * 4}),
-        ...                f"{root}/data/chunk-000/file-000.parquet")
-        >>> ds = demos_from_lerobot(root, StateLayout(ee=slice(0, 3), gripper=slice(3, 4)))
-        >>> ds.meta["instructions"], int(ds.td["length"][0])
-        (['push it'], 3)
-    """
-    pq = _require("pyarrow.parquet", "lerobot", "demos_from_lerobot")
-    root = Path(root)
-    info_file = root / "meta" / "info.json"
-    if not info_file.is_file():
-        raise DemoFileError(info_file, "meta/info.json", "is missing: not a LeRobot dataset.")
-    info = json.loads(info_file.read_text())
-    keys = _state_keys(state_keys)
-    extra = [c for c in (success_key, mode_key) if c is not None]
-    columns = list(dict.fromkeys(["episode_index", "frame_index", task_key, action_key,
-                                  *(k for k, _ in keys), *extra]))
-    flat, files, owner = _lerobot_frames(pq, root, columns)
-    episode = np.asarray(flat["episode_index"], dtype=np.int64)
-    frame = np.asarray(flat["frame_index"], dtype=np.int64)
-    task = np.asarray(flat[task_key], dtype=np.int64)
-    file_tasks = _lerobot_tasks(pq, root)
-    trajs = []
-    for ep in np.unique(episode):
-        rows = np.flatnonzero(episode == ep)
-        rows = rows[np.argsort(frame[rows], kind="stable")]
-        file, where = files[owner[rows[0]]], f"episode {int(ep)}: "
-        if not np.array_equal(frame[rows], np.arange(len(rows))):
-            raise DemoFileError(file, f"{where}frame_index",
-                                f"runs {frame[rows][:8].tolist()}..., expected 0 .. "
-                                f"{len(rows) - 1} (a missing or repeated frame).")
-        states = np.concatenate([_lerobot_vectors(file, f"{where}{k}", flat[k], rows)[:, cols]
-                                 for k, cols in keys], axis=1)
-        actions = _lerobot_vectors(file, f"{where}{action_key}", flat[action_key], rows)
-        s, a = _episode(file, where, states, actions, next_state=None, action_key=action_key)
-        if task_ids is not None and int(ep) not in task_ids:
-            raise ValueError(f"task_ids names no task for episode {int(ep)}.")
-        trajs.append({
-            "observation": s, "action": a,
-            "task_id": int(task[rows[0]]) if task_ids is None else int(task_ids[int(ep)]),
-            "success": True if success_key is None else any(flat[success_key][r] for r in rows),
-            "mode": -1 if mode_key is None else int(flat[mode_key][rows[0]])})
-    if task_names is None:
-        if task_ids is not None:
-            raise ValueError("task_ids was given: give task_names, one per task id.")
-        n_tasks = max(max(file_tasks, default=-1), int(task.max())) + 1
-        missing = [t for t in range(n_tasks) if t not in file_tasks]
-        if missing:
-            raise DemoFileError(root / "meta", "tasks", f"names no task for task_index {missing}.")
-        task_names = [file_tasks[t] for t in range(n_tasks)]
-    return demos_from_trajectories(
-        trajs, layout, task_names=task_names, instructions=list(task_names),
-        name=name or root.name, max_steps=max_steps, path=path,
-        meta={"source": {"format": "lerobot", "root": str(root),
-                         "codebase_version": str(info.get("codebase_version", "")),
-                         "fps": info.get("fps"), "state_keys": [k for k, _ in keys],
-                         "action_key": action_key}})

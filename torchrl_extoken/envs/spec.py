@@ -27,6 +27,7 @@ import torch
 from torchrl.envs import EnvBase
 
 from ..validation import check_bool, check_int, check_one_of
+from .contract import require_reset_targets
 
 __all__ = ["GRPOEnvSpec", "env_spec", "env_sizes", "register_env_names", "FACTORY_KEYWORDS",
            "N_INIT_STATES", "SPLITS"]
@@ -194,7 +195,14 @@ class GRPOEnvSpec:
                            init_state_mode=init_state_mode, group_repeats=group_repeats,
                            group_id_offset=group_id_offset, instruction_key=instruction_key,
                            max_steps=max_steps)
-        self.check_episode_length(env, self.max_steps if max_steps is None else int(max_steps))
+        try:
+            require_reset_targets(env, who=f"GRPOEnvSpec {self.name!r}: its factory")
+            self.check_episode_length(env, self.max_steps if max_steps is None
+                                      else int(max_steps))
+        except ValueError:
+            if callable(getattr(env, "close", None)):
+                env.close()
+            raise
         return env
 
     def check_episode_length(self, env, max_steps: int) -> None:

@@ -29,6 +29,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from ..progress import progress_bar
 from ..validation import check_int
+from .contract import require_reset_targets
 from .dataset import FORMAT_VERSION, DemoDataset
 
 __all__ = ["StateLayout", "demos_from_trajectories", "collect_demos", "ScriptedPolicy"]
@@ -398,6 +399,11 @@ def collect_demos(
                         n_init_states=n_init_states, init_state_mode="cycle",
                         max_steps=max_steps)
     else:
+        # what this function reads off a built env, unless an argument gives it
+        require_reset_targets(env, who="collect_demos(env=...)", attributes=[
+            "num_envs", *(["task_ids"] if tasks is None else []),
+            *(["n_init_states"] if n_init_states is None else []),
+            *(["max_steps"] if max_steps is None else [])])
         task_ids = [int(t) for t in (tasks if tasks is not None else env.task_ids)]
         name = str(getattr(getattr(env, "suite", None), "name", getattr(env, "suite", "custom")))
         task_names = list(getattr(env, "task_names", [f"task_{t}" for t in range(max(task_ids) + 1)]))

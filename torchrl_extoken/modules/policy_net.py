@@ -11,21 +11,18 @@ sequence (or of the concatenation) is absent, nothing else changes.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import NormalParamExtractor, TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data.vla import UniformActionTokenizer
 from torchrl.data.vla.schema import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
 
 from ..arguments import check_arguments, count, number, optional
-from ..validation import check_int, num_tokens_of
-from .advantage_input import ADVANTAGE_FROM_INPUT, ADVANTAGE_KEY, AdvantageInput
+from .advantage_input import ADVANTAGE_KEY, AdvantageInput
+from .chunk_head import ChunkHead, ChunkNetKeys, token_input_count
 from .observation import InstructionMode, ObservationEncoder, check_instruction_mode, index_entry
 from .policy_inputs import HashedInstructionEmbedding, ImageEncoder
 from .seeding import seeded_init
@@ -50,7 +47,7 @@ NET_ARGUMENTS = {
 }
 
 
-class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase):
+class ExTokenPolicyNet(ObservationEncoder, ChunkHead, AdvantageInput, TensorDictModuleBase):
     """A small VLA-like network conditioned on an exploration token.
 
     Inputs, each optional except the state:
@@ -154,21 +151,8 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
 
     observation_role = "policy"
 
-    @dataclass
-    class _AcceptedKeys:
-        """Configurable tensordict keys of :class:`ExTokenPolicyNet`."""
-
-        state: NestedKey = STATE_KEY
-        image: NestedKey = IMAGE_KEY
-        instruction: NestedKey = INSTRUCTION_KEY
-        task_id: NestedKey = TASK_ID_KEY
-        exploration_token: NestedKey = TOKEN_KEY
-        advantage: NestedKey = ADVANTAGE_KEY
-        logits: NestedKey = ("vla_action", "logits")
-        loc: NestedKey = ("vla_action", "loc")
-        scale: NestedKey = ("vla_action", "scale")
-        noise_std: NestedKey = ("vla_action", "noise_std")
-        mean_offset: NestedKey = ("vla_action", "mean_offset")
+    #: the configurable tensordict keys
+    _AcceptedKeys = ChunkNetKeys
 
     def __init__(
         self,
@@ -211,9 +195,7 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
         if not low < high:
             raise ValueError(f"low must be < high (the bins span [low, high]), got low={low} "
                              f"and high={high}.")
-        if not any(hasattr(num_tokens, attr) for attr in ("K", "num_tokens")):
-            check_int("num_tokens", num_tokens, 0, strict=True)
-        num_tokens = num_tokens_of(num_tokens)
+        use_token, num_tokens = token_input_count(num_tokens, use_token)
         if action_head not in ("bins", "continuous"):
             raise ValueError(f"action_head must be 'bins' or 'continuous', got {action_head!r}.")
         if trunk not in ("transformer", "mlp"):
@@ -221,15 +203,6 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
         if token_input not in TOKEN_INPUTS:
             raise ValueError(f"token_input must be one of {TOKEN_INPUTS}, got {token_input!r}.")
         check_instruction_mode(instruction, num_tasks)
-        if num_tokens < 0:
-            raise ValueError(f"num_tokens must be >= 0, got {num_tokens}.")
-        if use_token is None:
-            use_token = num_tokens > 0
-        if use_token and num_tokens == 0:
-            raise ValueError(
-                "use_token=True needs num_tokens >= 1 (the number K of exploration tokens); "
-                "got num_tokens=0. Use use_token=False for the unconditioned baseline."
-            )
         for name, value in (("state_dim", state_dim), ("action_dim", action_dim),
                             ("chunk_size", chunk_size), ("num_bins", num_bins),
                             ("d_model", d_model), ("num_layers", num_layers)):
@@ -241,8 +214,7 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
         self.state_dim = int(state_dim)
         self.action_dim = int(action_dim)
         self.chunk_size = int(chunk_size)
-        self.use_token = bool(use_token)
-        self.num_tokens = int(num_tokens) if self.use_token else 0
+        self.use_token, self.num_tokens = use_token, num_tokens
         self.action_head = action_head
         self.num_bins = int(num_bins)
         self.trunk_type = trunk
@@ -259,16 +231,7 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
 
         with seeded_init(seed):
             self._build(num_layers=num_layers, num_heads=num_heads, text_buckets=text_buckets)
-        self.advantage_embedding = None
-        self.noise_logit = None
-        self.noise_bounds: tuple[float, float] | None = None
-        self.offset_head = None
-        self.fixed_advantage: int | str | None = ADVANTAGE_FROM_INPUT
-        if advantage_input:
-            self.add_advantage_input()
-        # the action codec is part of the policy: BC targets and sampled chunks must agree
-        self.tokenizer = UniformActionTokenizer(self.num_bins, low=low, high=high)
-        self._update_keys()
+        self.start_options(advantage_input=advantage_input, low=low, high=high)
 
     def _build(self, *, num_layers: int, num_heads: int, text_buckets: int) -> None:
         d = self.d_model
@@ -297,7 +260,6 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
             self.token_film = nn.Embedding(self.num_tokens, num_layers * 2 * width)
             nn.init.zeros_(self.token_film.weight)
         n_inputs = self.num_input_slots
-        out_per_step = self.action_dim * (self.num_bins if self.action_head == "bins" else 2)
         if self.trunk_type == "transformer":
             # one learned embedding per sequence slot: which input a token is, and which
             # chunk step a query is
@@ -308,8 +270,6 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
                 batch_first=True, norm_first=True,
             )
             self.trunk = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
-            self.out_norm = nn.LayerNorm(d)
-            self.head = nn.Linear(d, out_per_step)
         else:
             layers: list[nn.Module] = []
             width = n_inputs * d
@@ -320,12 +280,8 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
             # the head does not grow as H * action_dim * num_bins
             layers.append(nn.Linear(width, self.chunk_size * d))
             self.trunk = nn.Sequential(*layers)
-            self.out_norm = nn.LayerNorm(d)
-            self.head = nn.Linear(d, out_per_step)
-        # a small head makes the initial bin distribution close to uniform, a neutral start
-        nn.init.normal_(self.head.weight, std=0.01)
-        nn.init.zeros_(self.head.bias)
-        self._normal_params = NormalParamExtractor() if self.action_head == "continuous" else None
+        self.out_norm = nn.LayerNorm(d)
+        self.build_head(d)
 
     @property
     def num_input_slots(self) -> int:
@@ -358,129 +314,9 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
         self._update_keys()
         return self
 
-    def _update_keys(self) -> None:
-        k = self._tensor_keys
-        in_keys = self.observation_in_keys(state=True)
-        if self.use_token:
-            in_keys.append(k.exploration_token)
-        if self.advantage_input:
-            in_keys.append(k.advantage)
-        self.in_keys = in_keys
-        self.out_keys = [k.logits] if self.action_head == "bins" else [k.loc, k.scale]
-        if self.learned_noise:
-            self.out_keys.append(k.noise_std)
-        if self.mean_offset:
-            self.out_keys.append(k.mean_offset)
-
-    @property
-    def mean_offset(self) -> bool:
-        """Whether a continuous offset is added to the bins' expected value (:meth:`add_mean_offset`)."""
-        return self.offset_head is not None
-
-    def add_mean_offset(self) -> ExTokenPolicyNet:
-        """Adds a continuous, zero-initialised offset to the action the bins decode, in place.
-
-        A linear head on the trunk's features writes ``("vla_action", "mean_offset")``
-        ``[*batch, H, action_dim]``, which the distribution adds to its expected bin value
-        (and to its argmax), in the Gaussian rollouts and in the greedy action alike. The
-        expected bin value moves only through the softmax, whose Jacobian
-        ``p_i (c_i - mu)`` is small where a trained head is sharp; the offset is a
-        residual with Jacobian 1 (ResiP's residual policy), so GRPO's gradient moves the
-        deployed action directly. Zero at first: the actions stay bit-identical until RL
-        trains it. Bins head only.
-
-        Returns:
-            ``self``.
-
-        Example:
-            >>> net = ExTokenPolicyNet(instruction="none").add_mean_offset()
-            >>> net.mean_offset, net.out_keys[-1]
-            (True, ('vla_action', 'mean_offset'))
-        """
-        if self.action_head != "bins":
-            raise ValueError("add_mean_offset() offsets the bins head's decoded action; this "
-                             f"network has action_head={self.action_head!r}.")
-        if self.mean_offset:
-            raise ValueError("This network already has a mean offset.")
-        self.offset_head = nn.Linear(self.d_model, self.action_dim, device=self.head.weight.device)
-        nn.init.zeros_(self.offset_head.weight)
-        nn.init.zeros_(self.offset_head.bias)
-        self._update_keys()
-        return self
-
-    @property
-    def learned_noise(self) -> bool:
-        """Whether the Gaussian rollouts' std is a learned parameter (:meth:`add_learned_noise`)."""
-        return self.noise_logit is not None
-
-    def add_learned_noise(self, init: float = 0.1, bounds: tuple[float, float] = (0.01, 0.2)
-                          ) -> ExTokenPolicyNet:
-        """Makes the std of the Gaussian rollouts a learned, bounded parameter, in place.
-
-        One state-independent value per action dimension (ResiP's log-std; DPPO's
-        bounds), ``std = low + (high - low) * sigmoid(theta)``: smooth inside the bounds, so
-        that GRPO can narrow the exploration where precision pays (a grasp, a stack) and
-        widen it elsewhere, and never leave ``[low, high]``. It starts at ``init``, so the
-        distribution is the fixed-std one until RL moves it. The network then also writes
-        ``("vla_action", "noise_std")`` ``[*batch, H, action_dim]``. Bins head only.
-
-        Args:
-            init (float): the starting std, strictly inside ``bounds``. Defaults to ``0.1``.
-            bounds (tuple of float): ``(low, high)``, ``0 < low < high``. Defaults to
-                ``(0.01, 0.2)``.
-
-        Returns:
-            ``self``.
-
-        Example:
-            >>> net = ExTokenPolicyNet(instruction="none").add_learned_noise(0.1, (0.01, 0.2))
-            >>> round(float(net.noise_std_value()[0]), 6), net.out_keys[-1]
-            (0.1, ('vla_action', 'noise_std'))
-        """
-        if self.action_head != "bins":
-            raise ValueError("add_learned_noise() learns the std of the bins head's Gaussian "
-                             f"rollouts; this network has action_head={self.action_head!r}.")
-        if self.learned_noise:
-            raise ValueError("This network already learns its rollout std.")
-        low, high = (float(b) for b in bounds)
-        if not (0 < low < high) or not math.isfinite(high):
-            raise ValueError(f"bounds must be (low, high) with 0 < low < high < inf, got {bounds!r}.")
-        if not low < float(init) < high:
-            raise ValueError(f"init must lie strictly inside bounds {bounds!r}, got {init!r}.")
-        frac = (float(init) - low) / (high - low)
-        self.noise_bounds = (low, high)
-        self.noise_logit = nn.Parameter(torch.full((self.action_dim,), math.log(frac / (1 - frac)),
-                                                   device=self.head.weight.device))
-        self._update_keys()
-        return self
-
-    def noise_std_value(self) -> torch.Tensor:
-        """The learned rollout std ``[action_dim]`` (see :meth:`add_learned_noise`)."""
-        if not self.learned_noise:
-            raise ValueError("This network's rollout std is not learned (add_learned_noise()).")
-        low, high = self.noise_bounds
-        return low + (high - low) * torch.sigmoid(self.noise_logit)
-
-    def check_num_tokens(self, source) -> None:
-        """Raises if ``source`` (an int or a TokenBook-like object) has another ``K``.
-
-        Args:
-            source: an ``int`` or an object with ``num_tokens`` / ``K``.
-
-        Example:
-            >>> ExTokenPolicyNet(num_tokens=4, instruction="none").check_num_tokens(4)
-        """
-        k = num_tokens_of(source)
-        if not self.use_token:
-            raise ValueError(
-                f"This policy is the unconditioned baseline (use_token=False) and takes no "
-                f"exploration token, but was given a token source with K={k}."
-            )
-        if k != self.num_tokens:
-            raise ValueError(
-                f"The token source has K={k} exploration tokens but the policy was built with "
-                f"num_tokens={self.num_tokens}; rebuild the policy with num_tokens={k}."
-            )
+    def observation_keys(self) -> list[NestedKey]:
+        """The observation keys the network reads: state, image, instruction (those read)."""
+        return self.observation_in_keys(state=True)
 
     def _embeddings(self, td: TensorDictBase
                     ) -> tuple[list[torch.Tensor], torch.Size, torch.Tensor | None]:
@@ -563,20 +399,4 @@ class ExTokenPolicyNet(ObservationEncoder, AdvantageInput, TensorDictModuleBase)
         if self.advantage_input:
             advantage = self._advantage(tensordict, batch_shape, batch_shape.numel())
         feat = self._features(feats, query_token, advantage)
-        out = self.head(feat)
-        if self.action_head == "bins":
-            logits = out.reshape(*batch_shape, self.chunk_size, self.action_dim, self.num_bins)
-            tensordict.set(self._tensor_keys.logits, logits)
-            if self.learned_noise:
-                std = self.noise_std_value().expand(*batch_shape, self.chunk_size, self.action_dim)
-                tensordict.set(self._tensor_keys.noise_std, std)
-            if self.mean_offset:
-                offset = self.offset_head(feat).reshape(*batch_shape, self.chunk_size,
-                                                        self.action_dim)
-                tensordict.set(self._tensor_keys.mean_offset, offset)
-        else:
-            out = out.reshape(*batch_shape, self.chunk_size, self.action_dim, 2)
-            loc, scale = self._normal_params(out.movedim(-1, -2).flatten(-2, -1))
-            tensordict.set(self._tensor_keys.loc, loc)
-            tensordict.set(self._tensor_keys.scale, scale)
-        return tensordict
+        return self.write_head_outputs(tensordict, feat, batch_shape)

@@ -38,6 +38,7 @@ from ..tokens import (
 )
 from ..tokens.encoders import TrajectoryEncoder
 from ..training import chunk_dataset, warmup
+from ..training.device import resolve_device
 from ..transforms import ExplorationTokenTransform, make_chunked_env
 from ..validation import check_one_of, num_tokens_of
 
@@ -404,6 +405,7 @@ def make_warmup(
     """
     check_one_of("demos_used", demos_used, ("subset", "all"))
     check_one_of("blocked_tokens", blocked_tokens, ("none", "fallback"))
+    resolve_device(device)  # a device that is not there is named before any work
     per_cluster = default_warmup_per_cluster(book.suite) if per_cluster is None else per_cluster
     subset = warmup_subset(book, per_cluster)
     # "all": every demo with its cluster's token, the way the peers' RL starts from an

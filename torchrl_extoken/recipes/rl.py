@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 from pathlib import Path
 
 import torch
@@ -27,8 +26,10 @@ from ..envs.spec import GRPOEnvSpec, env_sizes, env_spec
 from ..modules import TokenSelector
 from ..tokens import TokenBook
 from ..training import GRPOConfig, GRPOResult, train_grpo
+from ..training.device import resolve_device
+from ..training.run_inputs import tensordict_digest
 from ..training.selector_warmup import SelectorWarmupResult, warmup_selector
-from ..utils import atomic_write_json
+from ..utils import atomic_write_json, read_json_file
 from ..validation import check_int, check_one_of
 from .factories import WarmupRun, demo_num_tasks, demo_sizes, make_book, make_demos, make_warmup
 from .presets import (
@@ -250,15 +251,47 @@ class RLStart:
     selector_warmup: SelectorWarmupResult
 
 
+#: the file in a prepare_rl cache folder that records the settings its demos and book came from
+CACHE_RECORD = "prepare_rl.json"
+#: each setting the record holds, and the JSON types its value may have
+_CACHE_FIELDS = {"suite": (str,), "tasks": (list, type(None)), "demos_per_task": (int,),
+                 "seed": (int,), "demo_modes": (str,), "blocked_tokens": (str,),
+                 "given_demos": (dict,)}
+#: the settings every record holds (the others came later: a record without them is older)
+_CACHE_REQUIRED = ("suite", "demos_per_task", "seed")
+
+
+def _read_cache_record(record: Path) -> dict:
+    """The settings in a cache's record, refused with the file named if it is not one."""
+    cached = read_json_file(record, "prepare_rl cache record")
+    unknown = sorted(set(cached) - set(_CACHE_FIELDS))
+    missing = [k for k in _CACHE_REQUIRED if k not in cached]
+    if unknown or missing:
+        found = ([f"unknown keys {unknown}"] if unknown else []) + \
+            ([f"no {missing}"] if missing else [])
+        raise ValueError(
+            f"{str(record)!r} is not a prepare_rl cache record of this version's layout "
+            f"({'; '.join(found)}; it writes {list(_CACHE_FIELDS)}): delete the cache folder "
+            "to rebuild it, or use another path.")
+    for key, kinds in _CACHE_FIELDS.items():
+        value = cached.get(key)
+        if key in cached and (not isinstance(value, kinds) or isinstance(value, bool)):
+            raise ValueError(
+                f"{str(record)!r} holds {key}={value!r}, which is not a "
+                f"{' or '.join('null' if k is type(None) else k.__name__ for k in kinds)}: "
+                "not a record this version wrote. Delete the cache folder to rebuild it, or "
+                "use another path.")
+    return cached
+
+
 def _check_cache(path: Path, settings: dict) -> None:
     """Refuses a cache made with other demo settings; records them in a new one."""
-    record = path / "prepare_rl.json"
-    if record.exists():
-        cached = json.loads(record.read_text())
-    else:
+    record = path / CACHE_RECORD
+    if not record.exists():
         path.mkdir(parents=True, exist_ok=True)
         atomic_write_json(record, settings)
         return
+    cached = _read_cache_record(record)
     diff = {k: (cached.get(k), v) for k, v in settings.items() if cached.get(k, v) != v}
     if diff:
         raise ValueError(
@@ -379,8 +412,9 @@ def prepare_rl(
         an :class:`RLStart`.
 
     Raises:
-        ValueError: for a cache folder made with other demo settings, or demos whose
-            state or action width or task ids do not fit the env.
+        ValueError: for a cache folder made with other demo settings or whose record
+            (``prepare_rl.json``) is unreadable or of another layout (naming the file), or
+            demos whose state or action width or task ids do not fit the env.
 
     Example:
         >>> start = prepare_rl("spatial", tasks=[0], demos_per_task=4, warmup_steps=2,
@@ -396,6 +430,7 @@ def prepare_rl(
                     tasks=tasks)
     if not (isinstance(K, str) and K == "auto"):
         check_int("K", K, strict=True)
+    resolve_device(device)  # a device that is not there is named before the demos are made
     spec = env_spec(suite)
     if demos is None and spec.suite is None:
         raise ValueError(f"prepare_rl on {spec.name!r} needs demos=: the embedded experts act "
@@ -405,12 +440,16 @@ def prepare_rl(
         check_demos_fit(demos, spec)
     path = None if path is None else Path(path)
     if path is not None:
-        given = None if demos is None else {"demos": len(demos), "seed": demos.meta.get("seed")}
+        given = None if demos is None else {"given_demos": {"demos": len(demos),
+                                                            "seed": demos.meta.get("seed")},
+                                            # the data itself: other demos of the same size
+                                            # would reuse a book and warm-up not theirs
+                                            "given_demos_sha256": tensordict_digest(demos.td)}
         _check_cache(path, {"suite": spec.name,
                             "tasks": None if tasks is None else list(tasks),
                             "demos_per_task": int(demos_per_task), "seed": int(seed),
                             "demo_modes": demo_modes, "blocked_tokens": blocked_tokens,
-                            **({} if given is None else {"given_demos": given})})
+                            **(given or {})})
     if demos is None:
         demos = make_demos(spec.name, demos_per_task, seed=seed, tasks=tasks,
                            progress=progress, path=None if path is None else path / "demos",

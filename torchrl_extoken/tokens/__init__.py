@@ -26,6 +26,8 @@ from .auto import (
     feature_candidates,
     parsimonious_k,
     silhouette_gain,
+    split_stability,
+    split_up,
 )
 from .book import FORMAT_VERSION, TokenBook, TokenWarning, book_encoder
 from .encoders import NotFittedError, PrecomputedEncoder, TrajectoryEncoder, check_encoder_type
@@ -67,6 +69,8 @@ __all__ = [
     "feature_candidates",
     "silhouette_gain",
     "parsimonious_k",
+    "split_stability",
+    "split_up",
     "DEFAULT_N_SE",
     "warmup_subset",
     "fallback_relabels",

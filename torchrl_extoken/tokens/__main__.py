@@ -22,6 +22,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..utils import atomic_write
 from .auto import AUTO
 from .fitting import fit_tokens
 from .quality import cluster_quality, format_quality_table, plot_embeddings
@@ -107,11 +108,10 @@ def run(argv: list[str] | None = None) -> dict:
     if args.out:
         print(f"saved {book} to {book.save(args.out)}")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
         payload = {"suite": ds.meta.get("suite"), "K": args.K, "seed": args.seed,
                    "encoder": book.encoder_config, **report}
-        path.write_text(json.dumps(payload, indent=1))
+        text = json.dumps(payload, indent=1)
+        path = atomic_write(args.json, lambda tmp: Path(tmp).write_text(text))
         print(f"wrote {path}")
     if args.plot:
         print(f"wrote {plot_embeddings(book, ds, args.plot, title=title)}")

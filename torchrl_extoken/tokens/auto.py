@@ -43,15 +43,25 @@ standard errors: ``silhouette(k) >= silhouette(k + 1) - n_se * se(k + 1)``
    judged at the ``k`` it would use. Ties go to fewer blocks, then to ``"encoder"``, then
    to the earlier candidate.
 3. *K* (``K="auto"``): the chosen candidate's ``k_c``; with ``features=None`` (or a
-   single varying block), the parsimonious ``k`` in the encoder's own space (one space:
-   no reference needed).
+   single varying block), the parsimonious ``k`` in the encoder's own space.
+4. *Splits the chosen space makes* (``K="auto"``, :func:`split_up`): from that ``k``, step
+   to ``k + 1`` while ``gain(k + 1) > gain(k) + split_se * se(k + 1)`` (``split_se = 1``),
+   ``gain(k + 1) > 3 se(k + 1)`` (clearly above a shapeless cloud), and the ``k + 1``
+   clustering is stable: the mean adjusted Rand index between K-means
+   on all demos and K-means refits on random 80 % subsamples is at least ``stability``
+   (``0.9``; :func:`split_stability`, ``n_boot = 10`` refits).
 
 **Why this rule.** Scoring every space at the ``k`` it would use keeps a space whose
 silhouette only creeps up with ``k`` (a nearly constant block, standardised per task,
 splitting off clusters of two or three demos) from being credited with its largest-``k``
 score; parsimony keeps noise-level silhouette differences from picking a larger ``k``.
 Like the gap rule, it stops at the first plateau, so clusters whose silhouette rises
-slowly through k = 2, 3, 4 before peaking at 5 (5 blobs on a line) get a small k.
+slowly through k = 2, 3, 4 before peaking at 5 (5 blobs on a line) get a small k. The
+raw silhouette favours the coarsest split of nested clusters (three modes, two of them
+close, score higher at ``k = 2``), so parsimony alone merges such modes; the reference
+does not share that bias, and step 4 takes the finer split only where the gain rises
+beyond its noise *and* the finer partition is reproducible on subsamples (cutting one
+elongated mode in two is not).
 
 A task with fewer than 3 fitted demos (or fewer than 3 distinct embeddings) has no
 silhouette to compare: it gets ``k = min(2, n_distinct)`` tokens and a
@@ -69,8 +79,9 @@ import warnings
 import numpy as np
 import torch
 from sklearn.cluster import KMeans
-from sklearn.metrics import silhouette_samples, silhouette_score
+from sklearn.metrics import adjusted_rand_score, silhouette_samples, silhouette_score
 
+from ..validation import check_int, check_real
 from .book import TokenWarning
 
 __all__ = [
@@ -78,12 +89,20 @@ __all__ = [
     "DEFAULT_K_MAX",
     "DEFAULT_N_REFERENCE",
     "DEFAULT_N_SE",
+    "DEFAULT_SPLIT_SE",
+    "DEFAULT_STABILITY",
+    "DEFAULT_N_BOOT",
+    "SPLIT_FLOOR_SE",
+    "BOOT_FRACTION",
     "WEIGHTINGS",
     "FeatureCandidate",
     "TaskChoice",
     "feature_candidates",
     "silhouette_gain",
     "parsimonious_k",
+    "split_stability",
+    "split_up",
+    "check_split_arguments",
     "choose_tokens",
 ]
 
@@ -95,6 +114,16 @@ DEFAULT_K_MAX = 6
 DEFAULT_N_REFERENCE = 10
 #: standard errors by which ``k + 1`` must beat ``k``'s silhouette to be chosen instead
 DEFAULT_N_SE = 3.0
+#: standard errors by which ``k + 1``'s gain must beat ``k``'s for a split step
+DEFAULT_SPLIT_SE = 1.0
+#: standard errors above the reference (zero gain) a split step's gain must reach
+SPLIT_FLOOR_SE = 3.0
+#: the mean adjusted Rand index a split step's clustering must keep over subsample refits
+DEFAULT_STABILITY = 0.9
+#: subsample refits per stability
+DEFAULT_N_BOOT = 10
+#: the share of the demos each stability refit sees
+BOOT_FRACTION = 0.8
 #: how a multi-block candidate weights its blocks
 WEIGHTINGS = ("encoder", "balanced")
 _EPS = 1e-12
@@ -312,6 +341,106 @@ def parsimonious_k(scores: dict, n_se: float = DEFAULT_N_SE) -> int:
     return ks[-1]
 
 
+def split_stability(z, k: int, seed: int, *, n_boot: int = DEFAULT_N_BOOT,
+                    n_init: int = 10) -> float:
+    """How reproducible K-means with ``k`` clusters is on subsamples of ``z``.
+
+    K-means on all of ``z`` gives the reference labels; each of ``n_boot`` refits sees a
+    random :data:`BOOT_FRACTION` of the rows (without replacement) and labels every row by
+    its nearest refitted centre. The score is the mean adjusted Rand index between the
+    reference labels and each refit's: ``1`` when every subsample finds the same
+    partition, near ``0`` when the split is arbitrary (a shapeless cloud cut in two).
+
+    Args:
+        z: embeddings ``[n, d]``.
+        k (int): the number of clusters, in ``[2, n - 1]``.
+        seed (int): seeds the reference K-means, the subsamples and the refits.
+
+    Keyword Args:
+        n_boot (int): subsample refits.
+        n_init (int): K-means restarts of the reference fit (the refits use a third).
+
+    Returns:
+        the mean adjusted Rand index, in ``[-1, 1]``.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> blobs = torch.cat([torch.randn(10, 2, generator=g) * 0.1 + c for c in (0.0, 3.0)])
+        >>> split_stability(blobs, 2, seed=0)
+        1.0
+    """
+    z = torch.as_tensor(z, dtype=torch.float64).numpy()
+    n = z.shape[0]
+    if not 2 <= int(k) <= n - 1:
+        raise ValueError(f"split_stability needs 2 <= k <= n - 1 = {n - 1}, got k={k}.")
+    k = int(k)
+    labels = KMeans(n_clusters=k, n_init=n_init, random_state=seed).fit(z).labels_
+    m = max(k + 1, int(round(BOOT_FRACTION * n)))
+    scores = []
+    for b in range(int(n_boot)):
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), k, b]))
+        rows = np.sort(rng.choice(n, m, replace=False))
+        refit = KMeans(n_clusters=k, n_init=max(1, n_init // 3), random_state=seed + b).fit(z[rows])
+        scores.append(adjusted_rand_score(labels, refit.predict(z)))
+    return float(np.mean(scores))
+
+
+def split_up(z, k: int, k_top: int, seed: int, *, n_init: int = 10,
+             n_reference: int = DEFAULT_N_REFERENCE, split_se: float = DEFAULT_SPLIT_SE,
+             stability: float = DEFAULT_STABILITY, n_boot: int = DEFAULT_N_BOOT) -> tuple[int, list]:
+    """Raises ``k`` while the next split is real: rule step 4 of :mod:`.auto`.
+
+    From ``k``, a step to ``k + 1`` is taken when all hold: the silhouette gain over the
+    Gaussian reference (:func:`silhouette_gain`) rises by more than ``split_se`` standard
+    errors of ``k + 1``'s silhouette, it exceeds :data:`SPLIT_FLOOR_SE` of them, and the
+    ``k + 1`` clustering is stable (:func:`split_stability` at least ``stability``). The
+    first step that fails stops.
+
+    Args:
+        z: embeddings ``[n, d]`` of the chosen feature space.
+        k (int): the starting ``k`` (the parsimonious one).
+        k_top (int): the largest ``k`` a step may reach.
+        seed (int): seeds the K-means, the references and the subsamples.
+
+    Keyword Args:
+        n_init, n_reference: as in :func:`silhouette_gain`.
+        split_se (float): standard errors the gain must rise by (``math.inf``: no step).
+        stability (float): the smallest mean adjusted Rand index a step's split keeps.
+        n_boot (int): subsample refits per stability.
+
+    Returns:
+        ``(k, steps)``: the final ``k`` and one JSON-serialisable dict per step tried
+        (``k``, ``gain``, ``se``, ``stability`` where the gain rose, ``taken``).
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> centres = torch.tensor([[0.0, 0.0], [0.8, 0.0], [0.4, 2.0]])  # two modes close
+        >>> x = torch.cat([torch.randn(8, 2, generator=g) * 0.1 + c for c in centres])
+        >>> k, steps = split_up(x, 2, 5, seed=0)
+        >>> k, [s["taken"] for s in steps]
+        (3, [True, False])
+    """
+    if math.isinf(split_se) or k + 1 > k_top:
+        return k, []
+    z = torch.as_tensor(z, dtype=torch.float64).numpy()
+    gain = silhouette_gain(z, [k], seed, n_init=n_init, n_reference=n_reference)[k]["gain"]
+    steps = []
+    while k + 1 <= k_top:
+        nxt = silhouette_gain(z, [k + 1], seed, n_init=n_init, n_reference=n_reference)[k + 1]
+        step = {"k": k + 1, "gain": nxt["gain"], "se": nxt["se"]}
+        taken = (nxt["gain"] > gain + split_se * nxt["se"]
+                 and nxt["gain"] > SPLIT_FLOOR_SE * nxt["se"])
+        if taken:
+            step["stability"] = split_stability(z, k + 1, seed, n_boot=n_boot, n_init=n_init)
+            taken = step["stability"] >= stability
+        step["taken"] = bool(taken)
+        steps.append(step)
+        if not taken:
+            break
+        k, gain = k + 1, nxt["gain"]
+    return k, steps
+
+
 def choose_tokens(
     x,
     *,
@@ -322,6 +451,9 @@ def choose_tokens(
     n_init: int = 10,
     n_reference: int = DEFAULT_N_REFERENCE,
     n_se: float = DEFAULT_N_SE,
+    split_se: float = DEFAULT_SPLIT_SE,
+    stability: float = DEFAULT_STABILITY,
+    n_boot: int = DEFAULT_N_BOOT,
     what: str = "task",
 ) -> TaskChoice:
     """Chooses one task's number of tokens and feature space (the rule of :mod:`.auto`).
@@ -338,12 +470,19 @@ def choose_tokens(
         n_init (int): K-means restarts.
         n_reference (int): Gaussian reference clouds per silhouette reference.
         n_se (float): the standard errors of :func:`parsimonious_k`.
+        split_se, stability, n_boot: the split steps of :func:`split_up` (``K="auto"``;
+            ``split_se=math.inf``: none).
         what (str): names the task in warnings.
 
     Returns:
         a :class:`TaskChoice`; its ``record`` holds, per candidate space, the ``k`` it
         would use, its gain there and its silhouettes (``record["features"]["scores"]``),
-        and the silhouettes behind ``k`` in the chosen space.
+        the silhouettes behind the parsimonious ``k`` in the chosen space, and the split
+        steps tried from there (``record["splits"]``).
+
+    Raises:
+        ValueError: for ``split_se < 0`` (or NaN), ``stability`` outside ``(0, 1]`` or
+            ``n_boot < 1`` (:func:`check_split_arguments`).
 
     Example:
         >>> g = torch.Generator().manual_seed(0)
@@ -351,6 +490,7 @@ def choose_tokens(
         >>> choose_tokens(x, K="auto", K_max=5, groups=None, seed=0).k
         3
     """
+    split_se, stability, n_boot = check_split_arguments(split_se, stability, n_boot)
     x = torch.as_tensor(x, dtype=torch.float64).numpy()
     n = x.shape[0]
     n_distinct = np.unique(x, axis=0).shape[0]
@@ -370,7 +510,7 @@ def choose_tokens(
     def silhouettes(scores: dict) -> dict:
         return {str(k): {"silhouette": v["silhouette"], "se": v["se"]} for k, v in scores.items()}
 
-    chosen, scores = None, None
+    chosen, scores, chosen_z = None, None, x
     if groups is not None:
         groups = {name: np.asarray(cols, dtype=np.int64) for name, cols in groups.items()}
         candidates = feature_candidates(x, groups)
@@ -392,6 +532,7 @@ def choose_tokens(
             chosen = max(candidates, key=lambda c: (table[c.name]["gain"], -len(c.blocks),
                                                     c.weighting == "encoder", -order[c.name]))
             scores = by_name[chosen.name]
+            chosen_z = _space(x, groups, chosen.weights)
             record["features"] = {"chosen": chosen.name, "weights": dict(chosen.weights),
                                   "scores": table}
             if chosen.is_identity:
@@ -404,7 +545,40 @@ def choose_tokens(
         return TaskChoice(int(K), chosen, record)
     if scores is None:
         scores = silhouette_gain(x, ks, seed, n_init=n_init, reference=False)
-    k = parsimonious_k(scores, n_se)
-    record.update(k=int(k), rule="parsimonious silhouette", n_se=float(n_se),
-                  silhouette=silhouettes(scores))
+    k0 = parsimonious_k(scores, n_se)
+    # step 4: a merge of modes the chosen space separates shows as a gain that rises
+    k, steps = split_up(chosen_z, k0, ks[-1], seed, n_init=n_init, n_reference=n_reference,
+                        split_se=split_se, stability=stability, n_boot=n_boot)
+    record.update(k=int(k), rule="parsimonious silhouette, then stable gain splits",
+                  n_se=float(n_se), parsimonious_k=int(k0), silhouette=silhouettes(scores),
+                  splits=steps, split_se=float(split_se), stability=float(stability),
+                  n_boot=int(n_boot))
     return TaskChoice(int(k), chosen, record)
+
+
+def check_split_arguments(split_se, stability, n_boot) -> tuple[float, float, int]:
+    """The split-step arguments of :func:`split_up`, checked.
+
+    Args:
+        split_se: a number ``>= 0``, or ``math.inf`` (no split steps: the parsimonious
+            ``k`` alone).
+        stability: a mean adjusted Rand index in ``(0, 1]``.
+        n_boot: an integer ``>= 1``.
+
+    Returns:
+        ``(split_se, stability, n_boot)`` as ``float, float, int``.
+
+    Example:
+        >>> check_split_arguments(1, 0.9, 10)
+        (1.0, 0.9, 10)
+        >>> check_split_arguments(-1.0, 0.9, 10)
+        Traceback (most recent call last):
+        ...
+        ValueError: split_se must be >= 0 (or math.inf: no split steps), got -1.0.
+    """
+    if not (isinstance(split_se, float) and split_se == math.inf):
+        if (isinstance(split_se, bool) or not isinstance(split_se, (int, float))
+                or not split_se >= 0 or not math.isfinite(split_se)):
+            raise ValueError(f"split_se must be >= 0 (or math.inf: no split steps), got {split_se!r}.")
+    return (float(split_se), check_real("stability", stability, 0.0, 1.0, low_open=True),
+            check_int("n_boot", n_boot, strict=True))

@@ -37,7 +37,16 @@ from tensordict.utils import NestedKey
 
 from ..arguments import check_arguments, count, flag, optional, task_list
 from ..validation import check_int
-from .auto import AUTO, DEFAULT_K_MAX, DEFAULT_N_REFERENCE, choose_tokens
+from .auto import (
+    AUTO,
+    DEFAULT_K_MAX,
+    DEFAULT_N_BOOT,
+    DEFAULT_N_REFERENCE,
+    DEFAULT_SPLIT_SE,
+    DEFAULT_STABILITY,
+    check_split_arguments,
+    choose_tokens,
+)
 from .book import TokenBook, TokenWarning, canonical_config
 from .encoders import TrajectoryEncoder, check_encoder_type, trajectory_entry
 from .normalize import ALL_TASKS
@@ -141,7 +150,7 @@ def _check_token_counts(K, K_max, n_reference) -> tuple[int | str, int | None, i
 
 def _check_features(features, encoder, per_task: bool) -> None:
     """Raises unless ``encoder`` can embed with the ``features`` choice."""
-    if features not in (None, AUTO):
+    if features is not None and not (isinstance(features, str) and features == AUTO):
         raise ValueError(f"features must be None (the encoder's own) or {AUTO!r}, got {features!r}.")
     check_encoder_type(encoder)
     if features != AUTO:
@@ -229,6 +238,7 @@ def fit_tokens(
     features: str | None = None,
     K_max: int | None = None,
     n_reference: int = DEFAULT_N_REFERENCE,
+    split_se: float = DEFAULT_SPLIT_SE,
 ) -> TokenBook:
     """Fits exploration tokens: embeds the demos, then K-means per task (sklearn).
 
@@ -238,7 +248,10 @@ def fit_tokens(
 
     **Per-task K and features.** ``K="auto"`` chooses each task's number of tokens in
     ``2 .. K_max``: the smallest ``k`` whose silhouette the next ``k`` does not beat by
-    more than 3 standard errors; ``features="auto"`` chooses each task's weighting of the
+    more than 3 standard errors, then one more while the next split is real (its
+    silhouette gain over a Gaussian reference rises beyond one standard error and it
+    survives subsample refits: mean adjusted Rand index >= 0.9), so that modes the
+    features separate are not merged; ``features="auto"`` chooses each task's weighting of the
     encoder's feature blocks (drop a block, or balance the blocks' variances) by
     silhouette gain over a Gaussian reference, each weighting judged at the ``k`` it
     would use. The rule, why, and its tie-breaking are in
@@ -276,15 +289,17 @@ def fit_tokens(
             :class:`StatePathEncoder` without ``pca_dim``, and ``per_task=True``).
         K_max: the largest K ``K="auto"`` tries (default 6, at least 2); only with
             ``K="auto"``.
-        n_reference: Gaussian reference clouds per silhouette reference
-            (``features="auto"``).
+        n_reference: Gaussian reference clouds per silhouette reference.
+        split_se: with ``K="auto"``, the standard errors by which the silhouette gain
+            must rise for a split step beyond the parsimonious ``k`` (default 1;
+            ``math.inf``: no split steps). See :func:`~.auto.split_up`.
 
     Returns:
         the :class:`TokenBook`.
 
     Raises:
         ValueError: for ``K < 1`` or a string other than ``"auto"``, ``K_max < 2`` (or
-            ``K_max`` with an integer ``K``), ``features`` other than ``None``/``"auto"``,
+            ``K_max`` with an integer ``K``), ``split_se`` negative or NaN, ``features`` other than ``None``/``"auto"``,
             ``features="auto"`` with an encoder without feature blocks or with
             ``per_task=False``, unknown task ids, a task without demos to fit on, NaN or
             infinite embeddings, or embeddings constant over all demos.
@@ -298,11 +313,15 @@ def fit_tokens(
         >>> auto = fit_tokens(ds, K="auto", features="auto", K_max=4, seed=0)
         >>> 2 <= auto.num_tokens(0) <= 4, auto.selection["tasks"]["0"]["k"] == auto.num_tokens(0)
         (True, True)
+        >>> rec = auto.selection["tasks"]["0"]  # the parsimonious k, then the split steps
+        >>> rec["parsimonious_k"] + sum(step["taken"] for step in rec["splits"]) == rec["k"]
+        True
     """
     check_arguments(FIT_ARGUMENTS, per_task=per_task, seed=seed, success_only=success_only,
                     n_init=n_init, tasks=tasks)
     td, meta = _demo_data(dataset)
     K, K_max, n_reference = _check_token_counts(K, K_max, n_reference)
+    split_se = check_split_arguments(split_se, DEFAULT_STABILITY, DEFAULT_N_BOOT)[0]
     encoder = StatePathEncoder() if encoder is None else encoder
     _check_features(features, encoder, per_task)
     tasks, rows, task_ids, fitted = _fit_rows(td, tasks, task_key, success_key, success_only)
@@ -332,7 +351,7 @@ def fit_tokens(
         feature_groups = encoder.feature_groups() if features == AUTO else None
         choices = {g: choose_tokens(x[fit_rows[g]], K=K, K_max=K_max or 0, groups=feature_groups,
                                     seed=task_seed(seed, g), n_init=n_init,
-                                    n_reference=n_reference, what=what(g))
+                                    n_reference=n_reference, split_se=split_se, what=what(g))
                    for g in groups}
         k_of = {g: c.k for g, c in choices.items()}
         reweighted = [g for g, c in choices.items() if c.candidate is not None]
@@ -344,6 +363,7 @@ def fit_tokens(
             x = emb.double()
         selection = {
             "K": K, "K_max": K_max, "features": features, "n_reference": n_reference,
+            "split_se": split_se,
             "tasks": {str(int(g)): c.record for g, c in choices.items()},
         }
     centroids = {}

@@ -26,6 +26,7 @@ import torch
 from sklearn.decomposition import PCA
 from sklearn.metrics import normalized_mutual_info_score
 
+from ..utils import atomic_write
 from .book import TokenBook
 from .encoders import trajectory_entry
 from .fitting import fit_tokens
@@ -266,7 +267,7 @@ def plot_embeddings(
     Args:
         book: the fitted :class:`~.book.TokenBook`.
         modes: the dataset the book was fitted on, or the ``[D]`` true modes.
-        path: the PNG to write (parent folders are created).
+        path: the PNG to write (parent folders are created), atomically.
 
     Keyword Args:
         mode_key: the ground-truth entry of the dataset.
@@ -323,8 +324,9 @@ def plot_embeddings(
     if title:
         fig.suptitle(title, fontsize=11)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    # the temporary file's name has no image suffix: name the format the path asks for
+    image_format = path.suffix.lstrip(".").lower() or "png"
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format=image_format, dpi=90))
     return path
 
 

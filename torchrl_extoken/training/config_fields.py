@@ -49,7 +49,7 @@ GRPO_FIELDS: dict[str, Rule] = {
     "update_policy": flag(), "eval_every": count(0), "eval_init_states": count(1),
     "eval_oracle": flag(), "num_workers": count(1), "ray_address": optional(text()),
     "seed": count(None), "out": optional(path_like()), "checkpoint_every": count(1),
-    "resume": flag(), "progress": choice(True, False, "lines"),
+    "resume": choice(True, False, "force"), "progress": choice(True, False, "lines"),
 }
 
 #: the per-field rules of :class:`~torchrl_extoken.training.SelectorConfig` (named by their

@@ -27,7 +27,8 @@ def resolve_device(device, *, argument: str = "device") -> torch.device:
 
     Args:
         device (str or torch.device): ``"cpu"``, ``"cuda"``, ``"cuda:N"``, or ``"auto"``
-            (CUDA when a GPU is there, else the CPU).
+            (CUDA when a GPU is there, else the CPU). An int (torch's CUDA index) is
+            refused: write ``"cuda:N"``.
 
     Keyword Args:
         argument (str): the argument's name in the error. Defaults to ``"device"``.
@@ -38,20 +39,24 @@ def resolve_device(device, *, argument: str = "device") -> torch.device:
     Examples:
         >>> resolve_device("cpu")
         device(type='cpu')
-        >>> resolve_device("tpu")
+        >>> resolve_device("tpu")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: device='tpu' is not a device: expected one of 'cpu', 'cuda', 'cuda:N', 'auto'.
+        ValueError: device='tpu' is not a device: expected one of 'cpu', 'cuda', 'cuda:N', ...
     """
     if isinstance(device, str) and device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        dev = None
+    dev = None
+    # a name or a torch.device: torch would also read an int as a CUDA index, and a bool
+    # as an int, which a config typo should not turn into a GPU
+    if isinstance(device, str | torch.device):
+        try:
+            dev = torch.device(device)
+        except (RuntimeError, TypeError, ValueError):
+            dev = None
     if dev is None or dev.type not in ("cpu", "cuda"):
         raise ValueError(f"{argument}={device!r} is not a device: expected one of "
-                         + ", ".join(repr(d) for d in DEVICES) + ".")
+                         + ", ".join(repr(d) for d in DEVICES) + " (or a torch.device).")
     if dev.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:

@@ -213,7 +213,7 @@ def train_grpo(config: GRPOConfig, actor, *, reference=None, selector=None,
                 row["charts/lr"] = optim.param_groups[0]["lr"]
                 # ---- plan (tokens, init states) in this process, then collect
                 batch = collect_step(iterator, collector, config, step, row,
-                                     planner=planner, plan=plan)
+                                     planner=planner, plan=plan, watchdog=watchdog)
                 summary = trajectory_summary(batch)
                 interactions += int(summary["env_steps"].sum())
                 row["train/success"] = float(summary["success"].mean())

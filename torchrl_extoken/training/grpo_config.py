@@ -225,8 +225,11 @@ class GRPOConfig:
     """directory for the CSV log, checkpoints and the result JSON (None: none)"""
     checkpoint_every: int = 10
     """RL steps between checkpoints (needs out)"""
-    resume: bool = True
-    """continue from out/checkpoint.pt when it exists"""
+    resume: bool | str = True
+    """continue from out/checkpoint.pt when it exists; the checkpoint's run must have had
+    the same inputs (the config but its free fields, the env spec, RECAP's demos), else
+    the resume is refused naming what differs. "force": go on anyway, with a warning
+    (docs/RELIABILITY.md)"""
     logger: str = "csv"
     """csv or tensorboard (needs out)"""
     progress: bool | str = True

@@ -30,7 +30,13 @@ and :class:`GRPORayCollector` does them:
 
 A worker that dies (its actor process killed, its node lost) raises
 :class:`~torchrl_extoken.training.watchdog.WorkerDiedError` naming the worker and its
-pid at the next collection, instead of a Ray traceback.
+pid, instead of a Ray traceback: at once where the trainer waits on it, and within the
+:class:`~torchrl_extoken.training.watchdog.WorkerWatchdog`'s poll wherever else the
+trainer is (the watchdog watches the workers of this node through :attr:`GRPORayCollector.procs`,
+as it watches MultiSync's). A worker that lives but never answers raises
+:class:`~torchrl_extoken.training.watchdog.CollectionTimeoutError` naming what was waited
+for: every ``ray.get`` has a timeout (:data:`RAY_CALL_TIMEOUT_S` for a weight, plan or seed
+call, :data:`~torchrl_extoken.training.watchdog.COLLECT_TIMEOUT_S` for a collection).
 """
 
 from __future__ import annotations
@@ -45,9 +51,13 @@ from torchrl.collectors import Collector
 from ..transforms import PlannedResets, ResetPlan
 from .grpo_config import GRPOConfig
 from .grpo_envs import env_transforms, grpo_env_factories
-from .watchdog import WorkerDiedError
+from .watchdog import COLLECT_TIMEOUT_S, CollectionTimeoutError, WorkerDiedError
 
-__all__ = ["GRPORayCollector", "make_ray_collector", "init_ray"]
+__all__ = ["GRPORayCollector", "RayWorkerProcess", "make_ray_collector", "init_ray",
+           "RAY_CALL_TIMEOUT_S"]
+
+#: the longest a weight, plan or seed call to a Ray worker may wait for its answer
+RAY_CALL_TIMEOUT_S = 600.0
 
 _TRAJ_KEY = ("collector", "traj_ids")
 #: frames without end: the trainer stops the iteration, not a frame budget
@@ -93,8 +103,57 @@ def _write_worker_plan(collector: Collector, task, init, token, log_prob) -> int
     raise RuntimeError("The Ray worker's env has no PlannedResets transform to plan.")
 
 
-def _worker_pid(collector: Collector) -> int:
-    return os.getpid()
+def _worker_identity(collector: Collector) -> tuple[int, str]:
+    """Runs in a Ray worker: its pid and its node's id."""
+    import ray
+
+    return os.getpid(), ray.get_runtime_context().get_node_id()
+
+
+class RayWorkerProcess:
+    """A Ray worker as a :class:`~torchrl_extoken.training.watchdog.WorkerWatchdog` sees
+    it: ``pid``, ``exitcode`` (unknown: ``None``), ``is_alive()`` and ``kill()``.
+
+    A worker on another node cannot be seen from here: it reads as alive, and its death
+    surfaces where the trainer waits on it (``ray.get`` raises ``RayActorError``).
+
+    Args:
+        actor: the worker's Ray actor handle.
+        pid (int): its process id.
+        local (bool): it runs on this process's node.
+
+    Example:
+        >>> [p.is_alive() for p in collector.procs]  # doctest: +SKIP
+        [True, True]
+    """
+
+    exitcode = None
+
+    def __init__(self, actor, pid: int, *, local: bool):
+        self.actor, self.pid, self.local = actor, int(pid), bool(local)
+
+    def is_alive(self) -> bool:
+        """Whether the worker's process runs (a process of this node reaped or a zombie:
+        dead)."""
+        if not self.local:
+            return True
+        try:
+            with open(f"/proc/{self.pid}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+        except FileNotFoundError:
+            return False
+        except OSError:  # no /proc: ask the kernel
+            try:
+                os.kill(self.pid, 0)
+            except ProcessLookupError:
+                return False
+            except PermissionError:
+                pass
+            return True
+
+    def kill(self) -> None:
+        """Kills the worker's actor."""
+        _import_ray().kill(self.actor, no_restart=True)
 
 
 def _load_weights(collector: Collector, weights) -> None:
@@ -128,30 +187,53 @@ class GRPORayCollector:
         >>> batch = next(iter(collector))  # doctest: +SKIP
     """
 
-    def __init__(self, ray_collector, policy, *, plan: ResetPlan | None = None) -> None:
+    def __init__(self, ray_collector, policy, *, plan: ResetPlan | None = None,
+                 timeout: float = RAY_CALL_TIMEOUT_S,
+                 collect_timeout: float = COLLECT_TIMEOUT_S) -> None:
         self._ray = _import_ray()
         self.ray_collector = ray_collector
         self.policy = policy
         self.plan = plan
+        self.timeout, self.collect_timeout = float(timeout), float(collect_timeout)
         self._sent_version = 0
         self._weights_sent = False
         self._workers = list(ray_collector.remote_collectors)
-        self.worker_pids = self._ray.get([w.__ray_call__.remote(_worker_pid)
-                                          for w in self._workers])
+        self.worker_pids = [None] * len(self._workers)
+        identities = self._get([w.__ray_call__.remote(_worker_identity) for w in self._workers],
+                               what="its pid (at start)")
+        self.worker_pids = [pid for pid, _ in identities]
+        node = self._ray.get_runtime_context().get_node_id()
+        #: the workers as the watchdog watches them (:class:`RayWorkerProcess`)
+        self.procs = [RayWorkerProcess(w, pid, local=worker_node == node)
+                      for w, (pid, worker_node) in zip(self._workers, identities, strict=True)]
 
     @property
     def num_workers(self) -> int:
         """Remote collectors."""
         return len(self._workers)
 
-    def _get(self, refs: list, workers: list[int] | None = None) -> list:
+    def _get(self, refs: list, workers: list[int] | None = None, *, what: str,
+             timeout: float | None = None) -> list:
         """``ray.get`` of one reference per worker (``workers``: their indices, default
-        ``0..len(refs)-1``); a dead worker raises WorkerDiedError."""
+        ``0..len(refs)-1``), each within ``timeout`` (default ``self.timeout``); a dead
+        worker raises WorkerDiedError, a silent one CollectionTimeoutError naming ``what``."""
         out = []
+        timeout = self.timeout if timeout is None else timeout
         for j, ref in enumerate(refs):
             i = j if workers is None else workers[j]
             try:
-                out.append(self._ray.get(ref))
+                out.append(self._ray.get(ref, timeout=timeout))
+            except (self._ray.exceptions.GetTimeoutError,
+                    self._ray.exceptions.ActorUnavailableError) as err:
+                # alive but silent (Ray may lose its heartbeat first); a stalled worker
+                # would hold the shutdown too
+                self._ray.kill(self._workers[i], no_restart=True)
+                said = "" if isinstance(err, self._ray.exceptions.GetTimeoutError) else \
+                    f" Ray said: {str(err).splitlines()[0]}"
+                raise CollectionTimeoutError(
+                    f"ray worker {i} (pid {self.worker_pids[i]}) gave no answer to {what} "
+                    f"within {timeout:g} s; the run stopped (the worker was killed).{said}",
+                    what=f"ray worker {i}: {what}", seconds=timeout) from err
             except self._ray.exceptions.RayActorError as err:
                 raise WorkerDiedError(
                     f"ray worker {i} (pid {self.worker_pids[i]}) died; the run stopped. "
@@ -162,7 +244,8 @@ class GRPORayCollector:
     def send_weights(self) -> None:
         """Loads this process's current policy weights into every worker."""
         ref = self._ray.put(TensorDict.from_module(self.policy).data)
-        self._get([w.__ray_call__.remote(_load_weights, ref) for w in self._workers])
+        self._get([w.__ray_call__.remote(_load_weights, ref) for w in self._workers],
+                  what="the policy weights")
 
     def update_policy_weights_(self, policy_or_weights=None) -> None:
         """TorchRL's collector call: ``policy_or_weights`` (a module or its weights,
@@ -180,7 +263,8 @@ class GRPORayCollector:
 
     def worker_weights(self, worker: int = 0):
         """The policy weights worker ``worker`` holds (a TensorDict copy)."""
-        return self._get([self._workers[worker].__ray_call__.remote(_policy_weights)])[0]
+        return self._get([self._workers[worker].__ray_call__.remote(_policy_weights)],
+                         [worker], what="its policy weights")[0]
 
     def _send_plan(self) -> None:
         plan = self.plan
@@ -193,7 +277,7 @@ class GRPORayCollector:
             refs.append(worker.__ray_call__.remote(
                 _write_worker_plan, rows.task.clone(), rows.init.clone(),
                 rows.token.clone(), rows.log_prob.clone()))
-        self._get(refs)
+        self._get(refs, what="the step's reset plan")
         self._sent_version = plan.version
 
     def next(self):
@@ -202,7 +286,9 @@ class GRPORayCollector:
             self.send_weights()
         self._weights_sent = False
         self._send_plan()
-        batches = [b.reshape(-1) for b in self._get([w.next.remote() for w in self._workers])]
+        batches = [b.reshape(-1) for b in self._get(
+            [w.next.remote() for w in self._workers], what="its batch of the step",
+            timeout=self.collect_timeout)]
         # every remote collector numbers its trajectories from 0: shift them past the
         # previous workers' ids, so that a trajectory id names one trajectory
         offset = 0
@@ -222,7 +308,8 @@ class GRPORayCollector:
         # RayCollector.set_seed, through _get: its own ray.get would raise Ray's
         # ActorDiedError, which names no worker, when a worker dies between two steps
         for i, worker in enumerate(self._workers):
-            [seed] = self._get([worker.set_seed.remote(seed, static_seed)], workers=[i])
+            [seed] = self._get([worker.set_seed.remote(seed, static_seed)], workers=[i],
+                               what="the step's seed")
         return seed
 
     def shutdown(self, timeout: float | None = None) -> None:

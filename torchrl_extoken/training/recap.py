@@ -57,6 +57,7 @@ from .grpo_collection import make_grpo_collector, step_seed, trajectory_summary
 from .grpo_config import GRPOConfig, GRPOResult, accepts_record_names, config_record
 from .grpo_envs import as_policy_interface, max_decisions
 from .recap_data import RecapDataset, demo_rows, rollout_rows
+from .run_inputs import check_resume, run_inputs
 from .selector_config import SelectorConfig
 from .warmup import warmup
 
@@ -333,16 +334,19 @@ def _capacity(config: RecapConfig, chunk: int, demo_count: int) -> int:
 class _Run:
     """The state a RECAP run checkpoints: weights, dataset dump, logs, position."""
 
-    def __init__(self, out: Path | None):
+    def __init__(self, out: Path | None, config: RecapConfig, first_rows=None):
         self.out = out
         self.ckpt = None if out is None else out / "checkpoint.pt"
+        # the demos' rows (tokens included) are an input a resume checks
+        self.first_rows = first_rows
+        self.inputs = run_inputs(config, demos=first_rows)
 
     def save(self, *, iteration, phase, dataset_dir, actor, value, value_optim, history,
              evals, wall, interactions, config, selector_trainer, pending_row):
         extra = {"iteration": iteration, "phase": phase, "dataset": dataset_dir.name,
                  "history": history, "evals": evals, "wall": wall,
                  "interactions": interactions, "config": config_record(config),
-                 "pending_row": pending_row}
+                 "inputs": self.inputs, "pending_row": pending_row}
         if selector_trainer is not None:
             extra["selector_trainer"] = selector_trainer.state_dict()
         save_checkpoint(self.ckpt, step=iteration, modules={"policy": actor, "value": value},
@@ -360,7 +364,7 @@ class _Run:
             ``(iteration, phase, interactions, history, evals, wall, pending_row, dataset)``.
         """
         ckpt = load_checkpoint(self.ckpt, restore_rng=False)
-        run_common.check_same_run(self.ckpt, ckpt.extra.get("config", {}), config)
+        check_resume(self.ckpt, ckpt.extra, config, demos=self.first_rows)
         ckpt.restore(modules={"policy": actor, "value": value},
                      optimizers={"value_optimizer": value_optim}, rng=False)
         if selector_trainer is not None:
@@ -420,10 +424,10 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
     instructions = list(config.env.instructions) if iface.instruction_key is not None else None
 
     out = None if config.out is None else Path(config.out)
-    run = _Run(out)
     first_rows = None if demos is None else demo_rows(
         demos, iface.chunk_size, tokens=demo_tokens if config.tokens is not None else None,
         gamma=config.gamma)
+    run = _Run(out, config, first_rows)
     capacity = _capacity(config, iface.chunk_size,
                          0 if first_rows is None else first_rows.batch_size[0])
     history, evals = [], []
@@ -459,7 +463,7 @@ def train_recap(config: RecapConfig, actor, selector=None, *, demos=None, demo_t
                 else:
                     row = {"step": i}
                     batch = run_common.collect_step(iterator, collector, config, it, row,
-                                         planner=planner, plan=plan)
+                                                    planner=planner, plan=plan, watchdog=watchdog)
                     summary = trajectory_summary(batch)
                     interactions += int(summary["env_steps"].sum())
                     row["train/success"] = float(summary["success"].mean())

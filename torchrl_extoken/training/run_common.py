@@ -10,6 +10,7 @@ in each trainer's own module.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -22,9 +23,10 @@ from ..transforms import ResetPlan
 from .grpo_collection import canonical_order, seed_step
 from .grpo_config import GRPOConfig, config_record
 from .grpo_envs import as_policy_interface
+from .run_inputs import check_resume, config_changes, run_inputs
 from .selector import SelectorTrainer, token_records
 from .step_plan import StepPlanner
-from .watchdog import WorkerWatchdog
+from .watchdog import COLLECT_TIMEOUT_S, WorkerWatchdog
 
 __all__ = ["make_logger", "log_row", "evaluate_run", "first_evaluation", "evaluation_due",
            "configure_actor",
@@ -176,7 +178,8 @@ def save_run_checkpoint(path: Path, actor, optim, step, history, evals, wall, co
         actor, optim: the policy and its optimiser.
         step (int): RL steps done.
         history, evals (list of dict), wall (dict): the run's rows, evaluations and times.
-        config (GRPOConfig): the run (its :func:`config_record`, for :func:`check_same_run`).
+        config (GRPOConfig): the run (its :func:`config_record` and
+            :func:`~torchrl_extoken.training.run_inputs.run_inputs`, for the resume check).
         selector_trainer, planner, baseline (optional): their states, when the run has them.
 
     Example:
@@ -184,7 +187,7 @@ def save_run_checkpoint(path: Path, actor, optim, step, history, evals, wall, co
         ...                     wall, config)  # doctest: +SKIP
     """
     extra = {"history": history, "evals": evals, "wall": wall,
-             "config": config_record(config)}
+             "config": config_record(config), "inputs": run_inputs(config)}
     if baseline is not None:
         extra["value_baseline"] = baseline.state_dict()
     if selector_trainer is not None:
@@ -197,7 +200,9 @@ def save_run_checkpoint(path: Path, actor, optim, step, history, evals, wall, co
 
 def load_run_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_trainer=None,
                         baseline=None):
-    """Restores :func:`save_run_checkpoint`'s state in place, after :func:`check_same_run`.
+    """Restores :func:`save_run_checkpoint`'s state in place, after
+    :func:`~torchrl_extoken.training.run_inputs.check_resume` (the config and the env spec
+    must be the checkpoint's, unless ``config.resume="force"``).
 
     Returns:
         ``(step, history, evals, wall, planner_state)``.
@@ -207,9 +212,9 @@ def load_run_checkpoint(path: Path, actor, optim, config: GRPOConfig, selector_t
         ...     path, actor, optim, config)  # doctest: +SKIP
     """
     ckpt = load_checkpoint(path, restore_rng=False)
+    check_resume(path, ckpt.extra, config)
     if baseline is not None:
         baseline.load_state_dict(ckpt.extra["value_baseline"])
-    check_same_run(path, ckpt.extra.get("config", {}), config)
     ckpt.restore(modules={"policy": actor}, optimizers={"optimizer": optim}, rng=False)
     for group in optim.param_groups:
         # checkpoints written before the optimiser's groups recorded their base rate
@@ -224,8 +229,10 @@ def check_same_run(path, saved: dict, config: GRPOConfig) -> None:
     """Refuses to resume from a checkpoint whose run had other settings.
 
     Only a run's length, its bookkeeping (``steps``, ``out``, ``resume``, ``progress``,
-    ``checkpoint_every``, ``logger``) and the learner's ``device`` may change; a field added after the checkpoint
-    was written ran at its default value then.
+    ``checkpoint_every``, ``logger``) and the learner's ``device`` may change
+    (:data:`~torchrl_extoken.training.run_inputs.FREE_ON_RESUME`); a field added after the
+    checkpoint was written ran at its default value then. :func:`load_run_checkpoint`
+    checks the run's other inputs too (:func:`~torchrl_extoken.training.run_inputs.check_resume`).
 
     Args:
         path: the checkpoint (for the message).
@@ -236,15 +243,15 @@ def check_same_run(path, saved: dict, config: GRPOConfig) -> None:
         >>> check_same_run("ckpt.pt", config_record(GRPOConfig(seed=1)), GRPOConfig(seed=2))
         Traceback (most recent call last):
         ...
-        ValueError: 'ckpt.pt' was saved by a run with other settings (['seed']); resume with the same config, or use another out directory.
+        ValueError: 'ckpt.pt' was saved by a run with other settings (['seed']: seed 1 in the checkpoint, 2 now); resume with the same config, or use another out directory.
     """
-    free = {"steps", "out", "resume", "progress", "checkpoint_every", "logger", "device"}
-    now = config_record(config)
-    defaults = config_record(type(config)())
-    changed = sorted(k for k in now if k not in free and saved.get(k, defaults[k]) != now[k])
+    changed = config_changes(saved, config)
     if changed:
-        raise ValueError(f"{str(path)!r} was saved by a run with other settings ({changed}); "
-                         "resume with the same config, or use another out directory.")
+        values = ", ".join(f"{k} {a!r} in the checkpoint, {b!r} now"
+                           for k, (a, b) in changed.items())
+        raise ValueError(f"{str(path)!r} was saved by a run with other settings "
+                         f"({sorted(changed)}: {values}); resume with the same config, or "
+                         "use another out directory.")
 
 
 def make_selector_trainer(config: GRPOConfig, actor, selector) -> SelectorTrainer | None:
@@ -310,7 +317,8 @@ def selector_step(trainer: SelectorTrainer, batch, step: int, token_key) -> dict
 
 
 def collect_step(iterator, collector, config: GRPOConfig, step: int, row: dict, *,
-                 planner: StepPlanner | None = None, plan: ResetPlan | None = None):
+                 planner: StepPlanner | None = None, plan: ResetPlan | None = None,
+                 watchdog: WorkerWatchdog | None = None):
     """One step's collection: the plan drawn and written, the seeds set, ``B`` episodes.
 
     Shared by :func:`train_grpo` and :func:`~torchrl_extoken.training.train_recap`: the
@@ -329,6 +337,10 @@ def collect_step(iterator, collector, config: GRPOConfig, step: int, row: dict, 
     Keyword Args:
         planner (StepPlanner, optional), plan (ResetPlan, optional): the step planner and
             its shared reset plan (``token_draw="planned"`` with tokens).
+        watchdog (WorkerWatchdog, optional): bounds the collection's wait
+            (:data:`~torchrl_extoken.training.watchdog.COLLECT_TIMEOUT_S`): a worker that
+            never answers raises
+            :class:`~torchrl_extoken.training.watchdog.CollectionTimeoutError`.
 
     Returns:
         the flat batch of decisions.
@@ -342,7 +354,10 @@ def collect_step(iterator, collector, config: GRPOConfig, step: int, row: dict, 
         row["train/token_entropy"] = draw.entropy
     seed_step(collector, config, step)
     t0 = time.perf_counter()
-    with set_exploration_type(ExplorationType.RANDOM):
+    bound = contextlib.nullcontext() if watchdog is None else watchdog.deadline(
+        f"step {step + 1}'s collection ({config.rollouts_per_step} episodes)",
+        COLLECT_TIMEOUT_S)
+    with bound, set_exploration_type(ExplorationType.RANDOM):
         batch = next(iterator)
     row["time/collect"] = time.perf_counter() - t0
     batch = batch.reshape(-1)

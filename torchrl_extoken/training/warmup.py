@@ -26,6 +26,7 @@ from ..objectives.bc import TokenBCLoss
 from ..progress import progress_bar
 from ..validation import MissingKeyError, TokenPolicy, check_index, check_int, check_one_of
 from .device import resolve_device, to_learner
+from .run_inputs import tensordict_digest
 
 __all__ = ["LR_SCHEDULES", "WarmupResult", "chunk_dataset", "lr_at", "warmup"]
 
@@ -270,7 +271,9 @@ def _resume(checkpoint, run: dict, policy: nn.Module, optim) -> tuple[int, list[
     """Restores a warm-up checkpoint of the same run; returns ``(step, history)``."""
     ckpt = load_checkpoint(checkpoint, restore_rng=False)
     # a checkpoint without the schedule entries trained at a constant rate
-    constant = {"lr_schedule": "constant", "schedule_steps": None, "lr_floor": 0.0}
+    constant = {"lr_schedule": "constant", "schedule_steps": None, "lr_floor": 0.0,
+                # one written before the samples were fingerprinted: checked on their count
+                "data_sha256": run["data_sha256"]}
     saved = {k: ckpt.extra.get(k, constant.get(k)) for k in run}
     if saved != run:
         diff = [k for k in run if saved[k] != run[k]]
@@ -281,7 +284,9 @@ def _resume(checkpoint, run: dict, policy: nn.Module, optim) -> tuple[int, list[
             f"this call has seed={run['seed']}, batch_size={run['batch_size']}, "
             f"{run['num_samples']} samples, lr_schedule={run['lr_schedule']!r} "
             f"(schedule_steps={run['schedule_steps']}). "
-            f"Resuming would change {', '.join(diff)}: pass the same arguments, or "
+            + (f"The samples differ (sha256 {saved['data_sha256']} in the checkpoint, "
+               f"{run['data_sha256']} now). " if "data_sha256" in diff else "")
+            + f"Resuming would change {', '.join(diff)}: pass the same arguments, or "
             "resume=False to start over."
         )
     ckpt.restore(modules={"policy": policy}, optimizers={"optimizer": optim})
@@ -427,7 +432,8 @@ def warmup(
     # same total steps; a constant one may be resumed to more steps
     run = {"seed": seed, "batch_size": batch_size, "num_samples": n, "lr_schedule": lr_schedule,
            "schedule_steps": None if lr_schedule == "constant" else steps,
-           "lr_floor": float(lr_floor)}
+           "lr_floor": float(lr_floor),
+           "data_sha256": None if checkpoint is None else tensordict_digest(data)}
     if checkpoint is not None and resume and Path(checkpoint).exists():
         start, history = _resume(checkpoint, run, policy, optim)
 

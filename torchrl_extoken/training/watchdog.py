@@ -12,20 +12,28 @@ records which (index, pid, exit code), kills the others, and delivers a signal t
 main thread, whose handler raises :class:`WorkerDiedError` from wherever the main thread
 was blocked. ``train_grpo`` runs its collection under one, so a dead worker stops the run
 within about a second; the last checkpoint then resumes it exactly.
+
+A worker that is alive but never answers (stopped, deadlocked, a lost node) is the other
+hang: :meth:`WorkerWatchdog.deadline` bounds a wait, and a wait that outlasts it raises
+:class:`CollectionTimeoutError` naming what it waited for, the same way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
 
-__all__ = ["WorkerWatchdog", "WorkerDiedError"]
+__all__ = ["WorkerWatchdog", "WorkerDiedError", "CollectionTimeoutError", "COLLECT_TIMEOUT_S"]
 
 #: how long an EOF or a broken pipe waits for the dead worker to show as dead
 _REAP_GRACE_S = 2.0
+#: the longest one step's collection may wait for its workers (far above any step's
+#: collection on this project's scales: a stalled worker, not a slow one, reaches it)
+COLLECT_TIMEOUT_S = 3600.0
 
 
 class WorkerDiedError(RuntimeError):
@@ -34,6 +42,23 @@ class WorkerDiedError(RuntimeError):
     def __init__(self, message: str, *, worker: int, pid: int | None, exitcode: int | None):
         super().__init__(message)
         self.worker, self.pid, self.exitcode = worker, pid, exitcode
+
+
+class CollectionTimeoutError(TimeoutError):
+    """A wait on the collection's workers outlasted its deadline; ``what`` is what it
+    waited for and ``seconds`` the deadline.
+
+    Example:
+        >>> raise CollectionTimeoutError("waited 5 s for step 3's collection", what="x",
+        ...                              seconds=5.0)
+        Traceback (most recent call last):
+        ...
+        torchrl_extoken.training.watchdog.CollectionTimeoutError: waited 5 s for step 3's collection
+    """
+
+    def __init__(self, message: str, *, what: str, seconds: float):
+        super().__init__(message)
+        self.what, self.seconds = what, seconds
 
 
 def _describe(exitcode: int | None) -> str:
@@ -91,13 +116,15 @@ class WorkerWatchdog:
             raise ValueError(f"interval must be > 0 seconds, got {interval!r}.")
         self._processes = processes if callable(processes) else (lambda: processes)
         self.what, self.hint, self.interval, self.signum = what, hint, float(interval), signum
-        self.error: WorkerDiedError | None = None
+        self.error: WorkerDiedError | CollectionTimeoutError | None = None
+        self._waiting: tuple[str, float, float] | None = None  # (what, seconds, until)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._previous = None
         self._armed = False
 
     def _dead(self) -> WorkerDiedError | None:
+        dead = []
         for i, p in enumerate(self._processes() or ()):
             if getattr(p, "_closed", False):
                 continue
@@ -106,12 +133,20 @@ class WorkerWatchdog:
             except ValueError:  # closed meanwhile
                 continue
             if not alive:
-                msg = (f"{self.what} {i} (pid {p.pid}) died, {_describe(p.exitcode)}; "
-                       "the run stopped.")
-                if self.hint:
-                    msg += " " + self.hint
-                return WorkerDiedError(msg, worker=i, pid=p.pid, exitcode=p.exitcode)
-        return None
+                dead.append((i, p.pid, p.exitcode))
+        if not dead:
+            return None
+        # when one worker dies, the collector may stop the others with SIGTERM before this
+        # poll: the worker that died of something else is the cause, and is named first
+        dead.sort(key=lambda d: d[2] == -signal.SIGTERM)
+        i, pid, exitcode = dead[0]
+        msg = f"{self.what} {i} (pid {pid}) died, {_describe(exitcode)}; the run stopped."
+        if len(dead) > 1:
+            msg += " Also stopped: " + ", ".join(
+                f"{self.what} {j} (pid {q}, {_describe(c)})" for j, q, c in dead[1:]) + "."
+        if self.hint:
+            msg += " " + self.hint
+        return WorkerDiedError(msg, worker=i, pid=pid, exitcode=exitcode)
 
     def _kill_others(self) -> None:
         # the survivors would otherwise wait on the dead one (or we on them) at shutdown
@@ -122,9 +157,43 @@ class WorkerWatchdog:
             except (ValueError, OSError):
                 pass
 
+    def _overdue(self) -> CollectionTimeoutError | None:
+        waiting = self._waiting
+        if waiting is None or time.monotonic() < waiting[2]:
+            return None
+        what, seconds, _ = waiting
+        msg = (f"Waited {seconds:g} s for {what}, and no {self.what} answered; the run "
+               "stopped (the workers were killed).")
+        if self.hint:
+            msg += " " + self.hint
+        return CollectionTimeoutError(msg, what=what, seconds=seconds)
+
+    @contextlib.contextmanager
+    def deadline(self, what: str, seconds: float | None):
+        """Bounds the wait inside the block: past ``seconds`` the workers are killed and
+        :class:`CollectionTimeoutError` naming ``what`` is raised in the main thread.
+
+        Args:
+            what (str): what the block waits for (the message names it).
+            seconds (float or None): the deadline (``None``: none).
+
+        Example:
+            >>> with WorkerWatchdog([]) as dog, dog.deadline("step 1's collection", 60):
+            ...     pass
+        """
+        if seconds is not None and not seconds > 0:
+            raise ValueError(f"deadline seconds must be > 0 or None, got {seconds!r}.")
+        self._waiting = None if seconds is None else (what, float(seconds),
+                                                      time.monotonic() + float(seconds))
+        try:
+            yield self
+        finally:
+            self._waiting = None
+        self.check()
+
     def _watch(self) -> None:
         while not self._stop.wait(self.interval):
-            error = self._dead()
+            error = self._dead() or self._overdue()
             if error is not None:
                 self.error = error
                 self._kill_others()
@@ -139,7 +208,8 @@ class WorkerWatchdog:
             self._previous(signum, frame)
 
     def check(self) -> None:
-        """Raises the recorded :class:`WorkerDiedError`, if a worker has died."""
+        """Raises the recorded :class:`WorkerDiedError` (or :class:`CollectionTimeoutError`),
+        if a worker has died (or a wait outlasted its deadline)."""
         if self.error is not None:
             raise self.error
 
@@ -169,7 +239,8 @@ class WorkerWatchdog:
                     issubclass(exc_type, (EOFError, OSError)):
                 time.sleep(0.05)
                 self.error = self._dead()
-        if self.error is not None and exc_type is not WorkerDiedError:
+        if self.error is not None and not isinstance(exc, WorkerDiedError |
+                                                     CollectionTimeoutError):
             # whatever the dead worker made the main thread raise, name the worker
             raise self.error from exc
         return False

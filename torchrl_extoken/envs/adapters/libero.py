@@ -50,6 +50,7 @@ import torch
 
 from ...validation import check_int
 from ..base import BatchedContractEnv
+from ..user_demos import StateLayout
 from .libero_scenes import (
     DEFAULT_MAX_STEPS,
     DEFAULT_PROPRIO_KEYS,
@@ -162,6 +163,10 @@ class RealLiberoEnv(BatchedContractEnv):
         tasks (sequence of int or str, optional): task ids (in the suite's standard order)
             or task names to draw from; default: every task of the suite.
         init_state_mode (str): ``"random"`` or ``"cycle"``.
+        init_ids (sequence of int, optional): the bundled init states this env's init ids
+            name: init id ``k`` restores bundled state ``init_ids[k]`` of each task
+            (default: all of them, in order). Disjoint ranges make a train and an eval
+            split (:func:`libero_env_spec`).
         group_repeats (int, optional): G, rollouts per GRPO group (must divide N).
         group_id_offset (int): added to every ``group_id``.
         proprio_keys (sequence of str): robosuite observation entries put first in the
@@ -206,6 +211,7 @@ class RealLiberoEnv(BatchedContractEnv):
         *,
         tasks: Sequence[int | str] | None = None,
         init_state_mode: str = "random",
+        init_ids: Sequence[int] | None = None,
         group_repeats: int | None = None,
         group_id_offset: int = 0,
         proprio_keys: Sequence[str] = DEFAULT_PROPRIO_KEYS,
@@ -256,7 +262,9 @@ class RealLiberoEnv(BatchedContractEnv):
         loaded = load_tasks(self._suite, self.suite_name, self.task_ids.tolist(), bddl_utils)
         self._bddl = {t: task.bddl_path for t, task in loaded.items()}
         self.instructions = {t: task.instruction for t, task in loaded.items()}
-        self._init_states = {t: task.init_states for t, task in loaded.items()}
+        self._init_states = {t: _select_init_states(task.init_states, init_ids, t)
+                             for t, task in loaded.items()}
+        self.init_ids = None if init_ids is None else [int(k) for k in init_ids]
         self.object_dims = {t: task.object_dim for t, task in loaded.items()}
         self.n_init_states = {t: len(s) for t, s in self._init_states.items()}
         self._object_pad = max(self.object_dims.values()) if self.object_state else 0
@@ -288,7 +296,8 @@ class RealLiberoEnv(BatchedContractEnv):
                 f"proprio_keys {missing} are not robosuite observations of this env; expected "
                 f"some of {sorted(k for k in obs if not k.endswith('_image'))}."
             )
-        self._robot_dim = int(sum(np.size(obs[k]) for k in self.proprio_keys))
+        self._proprio_widths = {k: int(np.size(obs[k])) for k in self.proprio_keys}
+        self._robot_dim = sum(self._proprio_widths.values())
         low, high = sim.env.action_spec
         if len(low) != LIBERO_ACTION_DIM:
             raise ValueError(f"Expected LIBERO's {LIBERO_ACTION_DIM}-dim OSC_POSE action, "
@@ -390,22 +399,117 @@ class RealLiberoEnv(BatchedContractEnv):
 
     def _read(self, i: int, obs: dict) -> bool:
         """Writes sub-env ``i``'s observation; returns whether it is finite."""
-        parts = [np.ravel(obs[k]) for k in self.proprio_keys]
         row = self._states[i]
-        row[: self._robot_dim] = np.concatenate(parts)
-        if self.object_state:
-            objects = np.ravel(obs["object-state"])
-            if len(objects) > self._object_pad:
-                raise RuntimeError(
-                    f"task {int(self._starts.task[i])}'s object-state has {len(objects)} "
-                    f"floats, more than the {self._object_pad} the BDDL files announced."
-                )
-            row[self._robot_dim: self._robot_dim + len(objects)] = objects
-            row[self._robot_dim + len(objects):] = 0.0
+        self._state_row(obs, row, task=int(self._starts.task[i]))
         if self.from_pixels:
             image = obs[f"{self.camera}_image"][::-1, ::-1]
             self._images_buffer[i] = np.ascontiguousarray(image.transpose(2, 0, 1))
         return bool(np.isfinite(row).all())
+
+    def _state_row(self, obs: dict, row: np.ndarray, *, task: int) -> None:
+        """Writes ``("observation", "state")`` of a robosuite observation into ``row``."""
+        row[: self._robot_dim] = np.concatenate([np.ravel(obs[k]) for k in self.proprio_keys])
+        if self.object_state:
+            objects = np.ravel(obs["object-state"])
+            if len(objects) > self._object_pad:
+                raise RuntimeError(
+                    f"task {task}'s object-state has {len(objects)} floats, more than the "
+                    f"{self._object_pad} the BDDL files announced."
+                )
+            row[self._robot_dim: self._robot_dim + len(objects)] = objects
+            row[self._robot_dim + len(objects):] = 0.0
+
+    # ------------------------------------------------------------------ demos
+    @property
+    def state_layout(self) -> StateLayout:
+        """Where the end effector, a finger and the objects sit in the state vector.
+
+        The :class:`~..user_demos.StateLayout` for demos recorded in this env's state
+        (:meth:`replay_states`): ``robot0_eef_pos`` is the end effector, the first entry of
+        ``robot0_gripper_qpos`` the gripper, and each object's position the first 3 of
+        its 14 ``object-state`` floats (the objects every task of the env has).
+
+        Raises:
+            ValueError: ``proprio_keys`` without ``robot0_eef_pos`` or
+                ``robot0_gripper_qpos``.
+
+        Example:
+            >>> RealLiberoEnv("libero_spatial", 1, tasks=[0]).state_layout.ee  # doctest: +SKIP
+            slice(0, 3, None)
+        """
+        offsets, at = {}, 0
+        for key in self.proprio_keys:
+            offsets[key] = at
+            at += self._proprio_widths[key]
+        missing = [k for k in ("robot0_eef_pos", "robot0_gripper_qpos") if k not in offsets]
+        if missing:
+            raise ValueError(f"state_layout needs {missing} among proprio_keys, got "
+                             f"{list(self.proprio_keys)}.")
+        ee, grip = offsets["robot0_eef_pos"], offsets["robot0_gripper_qpos"]
+        n_objects = min(self.object_dims.values()) // OBJECT_STATE_DIM if self.object_state else 0
+        objects = [slice(self._robot_dim + OBJECT_STATE_DIM * k,
+                         self._robot_dim + OBJECT_STATE_DIM * k + 3) for k in range(n_objects)]
+        return StateLayout(ee=slice(ee, ee + 3), gripper=slice(grip, grip + 1), objects=objects)
+
+    def replay_states(self, task: int, sim_states: np.ndarray) -> np.ndarray:
+        """This env's ``("observation", "state")`` at each of a demo's recorded sim states.
+
+        LIBERO's demo files hold proprioception and MuJoCo's flat ``states`` per step, not
+        the objects' poses: restoring each state in the task's scene (robosuite's
+        ``set_init_state``, as LIBERO's own replay does) gives the state vector the env
+        itself reports there, objects included, so that demos and RL see the same
+        entries. A simulation of ``task`` is built (or an idle one reused) beside the
+        sub-envs', which it leaves alone. Pass it as
+        ``demos_from_hdf5(..., replay=env.replay_states)``.
+
+        A live step's observation lags its sim state by one physics substep (MuJoCo
+        computes the poses before it integrates), while a restored state is observed at
+        that state: replayed positions differ from the live ones by one substep's motion
+        (about 1 mm for the end effector and the objects), and a relative quaternion may
+        come back with the opposite sign (the same rotation).
+
+        Args:
+            task (int): the suite task id the states were recorded in (one of
+                :attr:`task_ids`).
+            sim_states (array): ``[T, D]`` flat MuJoCo states of that task's scene.
+
+        Returns:
+            float32 ``[T, S]``.
+
+        Raises:
+            ValueError: a task not of this env, or states that are not ``[T, D]`` with the
+                scene's ``D``.
+
+        Example:
+            >>> env = RealLiberoEnv("libero_spatial", 1, tasks=[0])  # doctest: +SKIP
+            >>> env.replay_states(0, env.init_states(0)[:3]).shape  # doctest: +SKIP
+            (3, 79)
+        """
+        task = int(task)
+        if task not in self._init_states:
+            raise ValueError(f"replay_states: task {task!r} is not one of this env's tasks "
+                             f"{self.task_ids.tolist()}.")
+        sim_states = np.asarray(sim_states, dtype=np.float64)
+        width = self._init_states[task].shape[1]
+        if sim_states.ndim != 2 or sim_states.shape[1] != width or len(sim_states) == 0:
+            raise ValueError(f"replay_states: expected [T, {width}] sim states of task {task}'s "
+                             f"scene, got shape {tuple(sim_states.shape)}.")
+        sim = self._replay_sim(task)
+        out = np.zeros((len(sim_states), self._state_dim), dtype=np.float32)
+        for t, state in enumerate(sim_states):
+            self._state_row(sim.set_init_state(state), out[t], task=task)
+        self._idle[id(sim)] = (task, sim)
+        return out
+
+    def _replay_sim(self, task: int):
+        """An idle simulation of ``task``, or a new one, taken out of the idle pool."""
+        for key, (t, idle) in self._idle.items():
+            if t == task:
+                del self._idle[key]
+                return idle
+        sim = self._build(task)
+        self._reset_sim(sim, task, 0)
+        return sim
 
     # ------------------------------------------------------------------ reset / step
     def _start_episodes(self, env_ids):
@@ -450,3 +554,14 @@ class RealLiberoEnv(BatchedContractEnv):
         return {"suite": self.suite_name, "num_envs": self.num_envs,
                 "tasks": self.task_ids.tolist(), "group_repeats": self.group_repeats,
                 "state_dim": self._state_dim, "max_steps": self.max_steps}
+
+
+def _select_init_states(states: np.ndarray, init_ids, task: int) -> np.ndarray:
+    """The bundled init states of ``task`` that ``init_ids`` names, in that order."""
+    if init_ids is None:
+        return states
+    ids = np.asarray([check_int("init_ids entry", k, low=0) for k in init_ids], dtype=np.int64)
+    if len(ids) == 0 or ids.max() >= len(states):
+        raise ValueError(f"init_ids must name bundled init states of task {task} (ids in "
+                         f"[0, {len(states)})), got {list(init_ids)!r}.")
+    return states[ids]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from ..user_demos import StateLayout
 from .scene import FINGER_MAX_OPEN, FIXTURES, OBJECTS, PARK_POSITIONS, SceneIndex
 
 __all__ = [
@@ -36,6 +37,10 @@ __all__ = [
 LAYOUT_DIM = 3 + 4 * len(OBJECTS) + 3 * len(FIXTURES)
 #: see docs/CONTRACTS.md for the state layout
 STATE_DIM = 3 + 1 + 3 * len(OBJECTS) + 3 * len(FIXTURES)
+#: the state's demo layout (end effector 0:3, gripper 3, each object's xyz; the fixtures
+#: after them are not objects), for demos of the suite written to and read from files
+SUITE_STATE_LAYOUT = StateLayout(ee=slice(0, 3), gripper=slice(3, 4),
+                                 objects=[slice(4 + 3 * i, 7 + 3 * i) for i in range(len(OBJECTS))])
 #: fingertip point (site "ee") relative to the slide joints' zero, world frame
 EE_OFFSET = np.array([0.0, 0.0, 0.015])
 
