@@ -11,10 +11,10 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import torch
+from process_helpers import ray_collector_pids
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -122,19 +122,6 @@ def test_train_grpo_on_two_ray_workers_in_every_mode(mode):
         assert all("selector/num_records" in row for row in result.history)
 
 
-def _ray_collector_pids() -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if cmd.startswith(b"ray::Collector"):
-                pids.append(int(entry.name))
-    return pids
-
-
 def test_a_killed_ray_worker_stops_train_grpo_fast_with_an_error_naming_it(tmp_path):
     torch.set_num_threads(1)
     killed = {}
@@ -143,7 +130,7 @@ def test_a_killed_ray_worker_stops_train_grpo_fast_with_an_error_naming_it(tmp_p
         deadline = time.monotonic() + 600
         while not (tmp_path / "checkpoint.pt").exists() and time.monotonic() < deadline:
             time.sleep(0.05)
-        pids = _ray_collector_pids()
+        pids = ray_collector_pids()
         if pids:
             killed["pid"], killed["t"] = max(pids), time.perf_counter()
             os.kill(killed["pid"], signal.SIGKILL)

@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 import torch
 from fault_battery import TALLY, comparable_history, weights_hash
+from process_helpers import ray_collector_pids
 
 from torchrl_extoken.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_extoken.modules import ExTokenActor
@@ -189,19 +190,6 @@ def test_a_signal_mid_write_leaves_no_half_written_file(signum, tmp_path):
 # ---------------------------------------------------------------- a killed worker (slow)
 
 
-def _ray_collector_pids() -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if cmd.startswith(b"ray::Collector"):
-                pids.append(int(entry.name))
-    return pids
-
-
 def _child_pids() -> list[int]:
     return [p.pid for p in mp.active_children() if p.is_alive()]
 
@@ -216,7 +204,7 @@ class KilledWorker:
 KILLED_WORKERS = [
     KilledWorker("parallel", _child_pids, ("parallel worker", "died, killed by SIGKILL")),
     KilledWorker("multisync", _child_pids, ("multisync worker", "died, killed by SIGKILL")),
-    KilledWorker("ray", _ray_collector_pids, ("ray worker", "died")),
+    KilledWorker("ray", ray_collector_pids, ("ray worker", "died")),
 ]
 
 

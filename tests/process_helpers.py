@@ -1,0 +1,27 @@
+"""Process lookups the worker-fault tests share (a helper module, not a test module)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def ray_collector_pids() -> list[int]:
+    """The pids of this machine's Ray collector workers (their title starts ``ray::Collector``).
+
+    Ray renames a worker process after the actor class it hosts, so ``/proc/<pid>/cmdline``
+    is how a test finds one to kill without going through our own collector's bookkeeping.
+
+    Example:
+        >>> all(isinstance(pid, int) for pid in ray_collector_pids())
+        True
+    """
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmd = (entry / "cmdline").read_bytes()
+            except OSError:  # the process ended while we looked
+                continue
+            if cmd.startswith(b"ray::Collector"):
+                pids.append(int(entry.name))
+    return pids
