@@ -381,3 +381,15 @@ def test_auto_collector_is_multisync_except_with_a_selector_at_reset():
     assert GRPOConfig(tokens="selector", token_draw="at_reset").resolved_collector == "single"
     assert GRPOConfig(rollouts_per_step=24, group_size=8).resolved_collector == "single"
     assert GRPOConfig(collector="parallel").resolved_collector == "parallel"
+
+
+def test_oracle_sweeps_run_only_at_the_evaluations_eval_oracle_every_names(tmp_path):
+    actor = ExTokenActor(num_tokens=2, instruction="task_id", num_tasks=10, seed=0)
+    cfg = GRPOConfig(collector="single", rollouts_per_step=8, group_size=G, steps=3, tasks=[0],
+                     tokens="uniform", eval_every=1, eval_init_states=1, eval_oracle=True,
+                     eval_oracle_every=2, progress=False, out=str(tmp_path))
+    evals = train_grpo(cfg, actor).evals
+    assert [e["step"] for e in evals] == [0, 1, 2, 3]
+    # step 1 is not a multiple of 2; the start and the end always sweep
+    assert ["oracle" in e for e in evals] == [True, False, True, True]
+    assert all(len(e["token_success"]) == 2 for e in evals if "oracle" in e)

@@ -45,7 +45,8 @@ FLAT_RECORD = {
     "selector_every": 1, "selector_lr": 0.01, "selector_epochs": 1,
     "selector_temperature": 2.0, "selector_entropy_coef": 0.0,
     "selector_baseline_decay": 0.9, "selector_baseline": "task", "selector_epsilon": 0.0,
-    "eval_every": 0, "eval_init_states": 1, "eval_oracle": False, "eval_decoding": "mean",
+    "eval_every": 0, "eval_init_states": 1, "eval_oracle": False, "eval_oracle_every": 0,
+    "eval_decoding": "mean",
     "collector": "single", "num_workers": 2, "ray_address": None, "device": "cpu", "seed": 0, "out": None,
     "checkpoint_every": 1, "resume": True, "logger": "csv", "progress": False,
 }

@@ -199,6 +199,9 @@ class GRPOConfig:
     """token-conditioned runs: also evaluate every fixed token at each evaluation (K more
     greedy evaluations) and record per-token success, the best-of-K success per eval
     state (``"oracle"``, an upper bound) and, with the selector, its regret to it"""
+    eval_oracle_every: int = 0
+    """with ``eval_oracle``: sweep every token only at the evaluations whose step is a
+    multiple of this (the start and the end always; a sweep costs K evaluations); 0: all"""
     eval_decoding: str = "mean"
     """greedy decoding of the bin head at evaluation: mean (expected bin) or argmax"""
     collector: str = "auto"
@@ -419,6 +422,10 @@ class GRPOConfig:
                              "selector alone: it needs tokens='selector' and a token-"
                              f"conditioned policy, got tokens={self.tokens!r}.")
         self.check_eval_oracle(self.eval_oracle)
+        if self.eval_oracle_every and not self.eval_oracle:
+            raise ValueError(f"eval_oracle_every={self.eval_oracle_every} thins out the oracle "
+                             "sweeps of eval_oracle=True, but eval_oracle is False: set "
+                             "eval_oracle=True, or leave eval_oracle_every at 0.")
         if self.tokens == "selector":
             if self.token_draw == "at_reset":
                 if self.resolved_collector in ("multisync", "ray"):

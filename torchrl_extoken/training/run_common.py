@@ -28,7 +28,7 @@ from .selector import SelectorTrainer, token_records
 from .step_plan import StepPlanner
 from .watchdog import COLLECT_TIMEOUT_S, WorkerWatchdog
 
-__all__ = ["make_logger", "log_row", "evaluate_run", "first_evaluation", "evaluation_due",
+__all__ = ["make_logger", "log_row", "evaluate_run", "oracle_due", "first_evaluation", "evaluation_due",
            "configure_actor",
            "make_selector_trainer", "selector_step", "make_planner", "worker_processes",
            "make_watchdog", "collect_step", "close_collection", "check_same_run",
@@ -75,7 +75,8 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
             eval's states are a subset of a larger final one's).
         episodes (bool): also return each episode's success and token
             (``"episodes"``, ``[n_tasks, n_init]`` lists) for paired comparisons.
-        oracle (bool, optional): sweep every token as above.
+        oracle (bool, optional): sweep every token as above; default
+            :func:`oracle_due` (``config.eval_oracle``, thinned by ``eval_oracle_every``).
 
     Returns:
         a dict: ``step``, ``success``, ``per_task``, ``tokens`` (with the selector),
@@ -87,7 +88,7 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
         50
     """
     n = config.eval_init_states if n_init_states is None else int(n_init_states)
-    oracle = config.eval_oracle if oracle is None else bool(oracle)
+    oracle = oracle_due(config, step) if oracle is None else bool(oracle)
     config.check_eval_oracle(oracle)
     previous = actor.decoding
     actor.set_distribution(decoding=config.eval_decoding)
@@ -114,6 +115,21 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
         if config.tokens == "selector":
             row["selector_regret"] = row["oracle"] - row["success"]
     return row
+
+
+def oracle_due(config: GRPOConfig, step: int) -> bool:
+    """Whether the evaluation at ``step`` sweeps every token (``config.eval_oracle``).
+
+    Every evaluation does, unless ``config.eval_oracle_every`` thins the sweeps out to
+    its multiples; the first (step 0) and the last (``config.steps``) always do.
+
+    Example:
+        >>> config = GRPOConfig(tokens="uniform", steps=50, eval_oracle=True, eval_oracle_every=20)
+        >>> [s for s in range(0, 51, 10) if oracle_due(config, s)]
+        [0, 20, 40, 50]
+    """
+    every = config.eval_oracle_every
+    return bool(config.eval_oracle) and (not every or step % every == 0 or step == config.steps)
 
 
 def _mask(config: GRPOConfig):
