@@ -752,3 +752,54 @@ def test_demo_files_benchmark_output_renders_in_the_stacks_section(tmp_path):
     k3 = f"{rows['lerobot v3.0']['nmi']['K=3']:.3f}"
     assert f"| spatial | lerobot v3.0 | 40 | 10 | {rows['lerobot v3.0']['read_s']:.2f} | yes " \
            f"| no | {k3} |" in stacks
+
+
+def test_seeds_for_power_gives_the_power_it_promises_in_simulation():
+    from scipy import stats as st
+
+    from torchrl_extoken.analysis import seeds_for_power
+
+    rng = np.random.default_rng(0)
+    # a pilot whose two seeds' mean differences are 0.04 apart, on 500 paired states
+    a = (rng.random((2, 500)) < 0.55).astype(float)
+    b = (rng.random((2, 500)) < 0.50).astype(float)
+    est = seeds_for_power(a, b, delta=0.03)
+    n, sd = est.seeds, est.sd_seed_difference
+    assert est.pilot_seeds == 2 and 2 <= n < 100
+
+    def rejection_rate(n_seeds, trials=4000):
+        d = rng.normal(0.03, sd, size=(trials, n_seeds))
+        return float((st.ttest_1samp(d, 0.0, axis=1).pvalue < 0.05).mean())
+
+    # the promised count reaches 80% power; one seed fewer falls short (MC margin 2.5 pts)
+    assert rejection_rate(n) >= 0.775
+    assert rejection_rate(n - 1) < 0.80 + 0.025 or n == 2
+
+
+def test_seeds_for_power_never_trusts_two_agreeing_seeds_below_the_eval_noise():
+    from torchrl_extoken.analysis import seeds_for_power
+
+    rng = np.random.default_rng(1)
+    a = (rng.random((1, 500)) < 0.6).astype(float)
+    b = (rng.random((1, 500)) < 0.5).astype(float)
+    twin = seeds_for_power(np.vstack([a, a]), np.vstack([b, b]), delta=0.03)
+    assert twin.between == 0.0 and twin.sd_seed_difference == twin.within > 0
+    # eval noise alone on 500 states (~0.031 per seed) needs several seeds for 3 points
+    assert twin.seeds >= 5
+    # a larger effect needs fewer seeds; a smaller one more
+    assert seeds_for_power(np.vstack([a, a]), np.vstack([b, b]), delta=0.1).seeds < twin.seeds
+    assert seeds_for_power(np.vstack([a, a]), np.vstack([b, b]), delta=0.01).seeds > twin.seeds
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(a=np.ones((1, 5)), b=np.ones((1, 5)), delta=0.03), r"\[1, 5\]|seeds >= 2"),
+    (dict(a=np.ones((2, 5)), b=np.ones((2, 4)), delta=0.03), r"\(2, 5\) and \(2, 4\)"),
+    (dict(a=np.full((2, 5), np.nan), b=np.ones((2, 5)), delta=0.03), "finite"),
+    (dict(a=np.ones((2, 5)), b=np.ones((2, 5)), delta=0.0), r"delta .*\(0.0, inf\).*0.0"),
+    (dict(a=np.ones((2, 5)), b=np.ones((2, 5)), delta=0.03, power=1.5), r"power .*1.5"),
+])
+def test_seeds_for_power_names_a_bad_pilot_or_target(kwargs, match):
+    from torchrl_extoken.analysis import seeds_for_power
+
+    with pytest.raises(ValueError, match=match):
+        seeds_for_power(**kwargs)

@@ -8,7 +8,9 @@ Three concepts, one module each:
 * :mod:`~torchrl_extoken.analysis.coverage`: :func:`convex_hull_volume` of visited
   points and :func:`plot_token_scatter`;
 * :mod:`~torchrl_extoken.analysis.stats`: over seeds, :func:`mean_ci`,
-  :func:`curve_bands`, :func:`interactions_to_threshold`, :func:`interactions_ratio`.
+  :func:`curve_bands`, :func:`interactions_to_threshold`, :func:`interactions_ratio`,
+  paired differences (:func:`paired_bootstrap`) and the seeds a paired comparison needs
+  (:func:`seeds_for_power`).
 
 The benchmark cell runner that records these numbers is
 :mod:`torchrl_extoken.recipes.cells` (it needs the reporting of ``recipes``).
@@ -23,12 +25,14 @@ from .diversity import farthest_point_subset, mean_pairwise_similarity, mode_ent
 from .stats import (
     CurveBand,
     MeanCI,
+    PowerEstimate,
     bootstrap_seeds,
     curve_bands,
     interactions_ratio,
     interactions_to_threshold,
     mean_ci,
     paired_bootstrap,
+    seeds_for_power,
     success_ci,
 )
 
@@ -49,4 +53,6 @@ __all__ = [
     "CurveBand",
     "interactions_to_threshold",
     "interactions_ratio",
+    "seeds_for_power",
+    "PowerEstimate",
 ]

@@ -6,7 +6,8 @@ learning curves on a common x grid (:func:`curve_bands`), the interactions a run
 reach a success threshold (:func:`interactions_to_threshold`) and how many times fewer
 one method needs than another (:func:`interactions_ratio`); paired differences over
 (seed, init state) with a two-level bootstrap (:func:`paired_bootstrap`), and any
-statistic of seed groups with a bootstrap over seeds (:func:`bootstrap_seeds`).
+statistic of seed groups with a bootstrap over seeds (:func:`bootstrap_seeds`), and the
+seeds a paired comparison needs for a given power, from a pilot (:func:`seeds_for_power`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from ..validation import check_int
 from ._inputs import as_vector
 
 __all__ = ["MeanCI", "CurveBand", "mean_ci", "success_ci", "curve_bands", "interactions_to_threshold",
-           "interactions_ratio", "paired_bootstrap", "bootstrap_seeds"]
+           "interactions_ratio", "paired_bootstrap", "bootstrap_seeds", "PowerEstimate",
+           "seeds_for_power"]
 
 
 class MeanCI(NamedTuple):
@@ -361,3 +363,89 @@ def bootstrap_seeds(stat, groups: Sequence[Sequence], *, confidence: float = 0.9
     method = "inverted_cdf" if np.isinf(values).any() else "linear"
     lo, hi = np.quantile(values, [tail, 1 - tail], method=method)
     return (None if point is None else float(point)), float(lo), float(hi), defined
+
+
+class PowerEstimate(NamedTuple):
+    """What :func:`seeds_for_power` found: the seeds needed and what they rest on.
+
+    ``seeds`` is the smallest seed count with the asked power (``None``: more than
+    ``max_seeds``); ``sd_seed_difference`` the standard deviation of one seed's mean
+    paired difference that it used, ``between`` and ``within`` its two estimates (the
+    seeds' spread, and the eval noise alone: the per-state variance over the states);
+    ``pilot_difference`` the pilot's mean difference and ``pilot_seeds`` its seed count.
+    """
+
+    seeds: int | None
+    sd_seed_difference: float
+    between: float
+    within: float
+    pilot_difference: float
+    pilot_seeds: int
+
+
+def seeds_for_power(a, b, *, delta: float, alpha: float = 0.05, power: float = 0.8,
+                    max_seeds: int = 100) -> PowerEstimate:
+    """Seeds needed to detect a paired difference ``delta`` between two methods, from a pilot.
+
+    ``a`` and ``b`` are the pilot's outcomes, ``[seeds, init_states]`` and paired as in
+    :func:`paired_bootstrap`. One seed's mean difference ``d_s`` varies by run (warm-up
+    and RL seed) and by eval noise; its standard deviation is taken as the larger of the
+    pilot seeds' spread (``std(d_s)``, ``ddof=1``) and the eval noise alone
+    (``sqrt(var(a_si - b_si) / init_states)``, pooled over seeds), so that a pilot of two
+    seeds that happen to agree cannot promise power that the eval noise alone rules out.
+    The count is the smallest ``n >= 2`` for which a two-sided paired t-test over seeds at
+    level ``alpha`` has at least ``power`` against ``delta`` (the noncentral t
+    distribution, ``n - 1`` degrees of freedom).
+
+    Args:
+        a, b: the pilot's paired outcomes, ``[seeds, init_states]``, at least 2 seeds.
+
+    Keyword Args:
+        delta (float): the difference to detect (> 0), in the outcomes' unit.
+        alpha (float): the two-sided test level. Defaults to ``0.05``.
+        power (float): the power asked for. Defaults to ``0.8``.
+        max_seeds (int): the largest count tried. Defaults to ``100``.
+
+    Returns:
+        a :class:`PowerEstimate`.
+
+    Raises:
+        ValueError: for fewer than 2 pilot seeds, shapes that differ, non-finite values,
+            or ``delta``, ``alpha``, ``power`` out of range.
+
+    Example:
+        >>> rng = np.random.default_rng(0)
+        >>> a = rng.integers(0, 2, size=(2, 500)); b = rng.integers(0, 2, size=(2, 500))
+        >>> est = seeds_for_power(a, b, delta=0.03)
+        >>> est.seeds >= 2, est.sd_seed_difference >= est.within
+        (True, True)
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[0] < 2 or a.shape[1] < 2:
+        raise ValueError(f"seeds_for_power() needs paired pilot outcomes a and b of one shape "
+                         f"[seeds >= 2, init_states >= 2], got {a.shape} and {b.shape}.")
+    d = a - b
+    if not np.isfinite(d).all():
+        raise ValueError("seeds_for_power() values must be finite.")
+    for name, v, low, high in (("delta", delta, 0.0, math.inf), ("alpha", alpha, 0.0, 1.0),
+                               ("power", power, 0.0, 1.0)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not low < v < high:
+            raise ValueError(f"{name} must be a number in ({low}, {high}), got {v!r}.")
+    max_seeds = check_int("max_seeds", max_seeds, 2)
+    per_seed = d.mean(axis=1)
+    between = float(per_seed.std(ddof=1))
+    within = float(math.sqrt(d.var(axis=1, ddof=1).mean() / d.shape[1]))
+    sd = max(between, within)
+    needed = None
+    for n in range(2, max_seeds + 1):
+        if sd == 0:
+            needed = n
+            break
+        df = n - 1
+        crit = _scipy_stats.t.ppf(1 - alpha / 2, df)
+        shift = delta / (sd / math.sqrt(n))
+        achieved = (_scipy_stats.nct.sf(crit, df, shift) + _scipy_stats.nct.cdf(-crit, df, shift))
+        if achieved >= power:
+            needed = n
+            break
+    return PowerEstimate(needed, sd, between, within, float(d.mean()), int(d.shape[0]))
