@@ -66,9 +66,8 @@ import torch
 
 from torchrl_extoken.analysis import (
     convex_hull_volume,
-    mean_pairwise_similarity,
-    mode_entropy,
     plot_token_scatter,
+    rollout_diversity,
 )
 from torchrl_extoken.envs import load_demos
 from torchrl_extoken.evaluation import evaluate
@@ -188,10 +187,13 @@ def _set_rollout_distribution(actor, config: GRPOConfig) -> None:
 def measure_diversity(actor, tokens, start: Start, settings: dict, encoder) -> dict:
     """Similarity and mode entropy of sampled rollouts, grouped by train init state.
 
+    :func:`~torchrl_extoken.analysis.rollout_diversity` on the first
+    ``measure_init_states`` train states per task, ``measure_seeds`` rollouts each.
+
     Args:
         actor: the policy (its current rollout distribution is used).
         tokens: ``None``, ``"uniform"`` or a token selector (see ``evaluate``).
-        start (Start): the book and token modes.
+        start (Start): the demos and the book.
         settings (dict): ``suite``, ``tasks``, ``measure_init_states``, ``measure_seeds``.
         encoder: the book's fitted encoder.
 
@@ -199,26 +201,11 @@ def measure_diversity(actor, tokens, start: Start, settings: dict, encoder) -> d
         ``{"similarity", "mode_entropy", "sampled_success", "episodes"}``.
     """
     s = settings
-    n = s["measure_init_states"]
-    embeddings, groups, modes, success = [], [], [], []
-    for r in range(s["measure_seeds"]):
-        res = evaluate(actor, s["suite"], tokens=tokens, split="train", n_init_states=n,
-                       tasks=s["tasks"], seed=MEASURE_SEED + r, deterministic=False,
-                       record_paths=True, progress=False)
-        td = res.trajectories()
-        emb = torch.as_tensor(encoder(td))
-        task = td["task_id"].reshape(-1)
-        token = start.book.assign(emb, task)
-        modes.append(torch.stack([start.token_modes[int(t)][int(k)]
-                                  for t, k in zip(task, token)]))
-        embeddings.append(emb)
-        groups.append(task * n + td["init_id"].reshape(-1))  # one group per (task, init)
-        success.append(res.success.reshape(-1).float())
-    emb, grp = torch.cat(embeddings), torch.cat(groups)
-    return {"similarity": mean_pairwise_similarity(emb, grp),
-            "mode_entropy": mode_entropy(torch.cat(modes), grp),
-            "sampled_success": float(torch.cat(success).mean()),
-            "episodes": int(grp.numel())}
+    d = rollout_diversity(actor, s["suite"], start.book, start.demos, tokens=tokens,
+                          split="train", n_init_states=s["measure_init_states"],
+                          repeats=s["measure_seeds"], tasks=s["tasks"], seed=MEASURE_SEED,
+                          encoder=encoder)
+    return {k: d[k] for k in ("similarity", "mode_entropy", "sampled_success", "episodes")}
 
 
 def arm_config(method: str, settings: dict, seed: int, out) -> GRPOConfig:

@@ -205,3 +205,25 @@ def test_diversity_benchmark_end_to_end_tiny(tmp_path):
         [r["provenance"]["finished_at"] for r in records["diversity"]]
     assert json.loads((tmp_path / "cells" / "method=2B__seed=0.json").read_text())["benchmark"] \
         == "diversity"
+
+
+def test_rollout_diversity_falls_as_the_sampling_noise_grows_and_counts_every_episode():
+    from torchrl_extoken.analysis import rollout_diversity
+
+    ds = make_demos("spatial", 6, tasks=[0, 3], seed=0, progress=False)
+    book = make_book(ds, 2, seed=0)
+    actor = ExTokenActor(instruction="task_id", num_tasks=10, chunk_size=8, use_token=False,
+                         seed=0)
+    measured = {}
+    for std in (0.01, 0.5):
+        actor.set_distribution(sampling="gaussian", noise_std=std)
+        measured[std] = rollout_diversity(actor, "spatial", book, ds, tasks=[0, 3],
+                                          n_init_states=2, repeats=3)
+    quiet, loud = measured[0.01], measured[0.5]
+    assert quiet["episodes"] == loud["episodes"] == 2 * 2 * 3
+    # the same state rolled out with near-zero noise gives near-identical paths
+    assert quiet["similarity"] > 0.99 and loud["similarity"] < quiet["similarity"]
+    assert sum(m["episodes"] for m in loud["success_per_mode"].values()) == 12
+    # an untrained policy never succeeds: no successful pair to compare
+    assert loud["successful"] == {"similarity": None, "mode_entropy": None, "episodes": 0,
+                                  "states": 0}

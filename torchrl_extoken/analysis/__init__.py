@@ -1,10 +1,12 @@
 """Analysis: numbers from rollouts and results. Tensors or arrays in, numbers out.
 
-Three concepts, one module each:
+The concepts, one module each:
 
 * :mod:`~torchrl_extoken.analysis.diversity`: within-group (per init state) diversity,
   :func:`mean_pairwise_similarity` of trajectory embeddings and :func:`mode_entropy` of
   executed modes, and the subset rules :func:`farthest_point_subset` / :func:`random_subset`;
+* :mod:`~torchrl_extoken.analysis.mode_collapse`: :func:`rollout_diversity`, the two
+  measured on a policy's own sampled rollouts, per init state (the mode-collapse claim);
 * :mod:`~torchrl_extoken.analysis.coverage`: :func:`convex_hull_volume` of visited
   points and :func:`plot_token_scatter`;
 * :mod:`~torchrl_extoken.analysis.stats`: over seeds, :func:`mean_ci`,
@@ -22,6 +24,7 @@ Example:
 
 from .coverage import convex_hull_volume, hull_volume_per_group, plot_token_scatter
 from .diversity import farthest_point_subset, mean_pairwise_similarity, mode_entropy, random_subset
+from .mode_collapse import rollout_diversity
 from .stats import (
     CurveBand,
     MeanCI,
@@ -41,6 +44,7 @@ __all__ = [
     "mode_entropy",
     "farthest_point_subset",
     "random_subset",
+    "rollout_diversity",
     "convex_hull_volume",
     "hull_volume_per_group",
     "plot_token_scatter",
