@@ -30,6 +30,53 @@ the recipe's). It is judged by the same rule as the primary comparison: paired f
 success of extoken_per_rollout@256 against GRPO@256, GRPO@512 and ExToken@256, seeds
 0, 1, 2, the same 500 eval states.
 
+**The few-shot grid (#33), fixed before its first cell** (``--scale fewshot``; also stated
+in RESULTS.md by ``benchmarks/report/fewshot.py``, which holds the rule's text):
+
+* *Start*: the paper's few-shot start (``recipes.FEW_SHOT_START``: K=3, the SFT on 2 demos
+  per cluster, 2,000 steps, expected-value decoding), spatial, all 10 tasks; the warm-up
+  seed is the RL seed. #31's few-shot climb (T2: GRPO@512 from this start, seed 0
+  0.240 -> 0.434 in 100 steps, +19.4 points) came out below +20 points; it is still the
+  start where RL climbed most (from the recipe's start GRPO@512 gained +6 to +11 points in
+  60 steps), so the grid runs from it, as #33 asks in that case.
+* *RL*: ``RECIPE_GRPO`` as #31 left it (``RECIPE_GRPO_V1``), one process per cell, one
+  cell per core (``collector="single"``).
+* *Arms*: primary ``grpo``@256, ``grpo``@512 and the ExToken arm ``extoken_recipe``@256
+  (mode ``extoken`` with ``RECIPE_SELECTOR``: one selector token per rollout, the
+  same-state baseline, temperature 1, entropy 0.05, 5 Adam steps at 3e-4, updated every
+  5 RL steps); secondary, 3 seeds: ``extoken_recipe``@512 and ``uniform``@256 (the
+  control for "any token helps").
+* *The selector's warm-up at this start*: ``recipes.make_selector``'s cross-entropy on the
+  cluster labels of all 50 demos per task (the selector reads only the initial
+  observation, so it uses every demo's label even though the policy's SFT saw 6 per task).
+* *Steps*: 60, or 100 if GRPO@512's seed mean from this start rises by more than 2 points
+  between steps 40 and 60. The grid's pilot has no GRPO@512 cell, so the rule reads
+  #31's T2 cells (``results/rl_climb/medium/cells/suite=spatial__start=fewshot__*``: the
+  same arm, the same starts, 3 seeds, greedy on all 500 eval states every 20 steps).
+* *Evals*: greedy on 20 eval states per task every 10 steps; oracle sweeps (every token,
+  best per state) for the ExToken arm only, every 20 steps (``eval_oracle_every``); the
+  final eval on all 500 eval states, paired across methods.
+* *Seeds*: a pilot first, seeds 0 and 1 of ``grpo``@256 and ``extoken_recipe``@256 (the
+  first cells in the run order). From its paired final outcomes
+  (``analysis.seeds_for_power``: the seed-level spread, floored by the eval noise; a
+  two-sided paired t-test at 5%), the seeds for 80% power against a 3-point paired
+  difference at 256; the primary arms run ``max(that, 5)`` seeds (``--primary-seeds``),
+  the pilot cells count. The estimate is written here once measured:
+  *not measured yet*.
+* *The verdict*: primary (a) GRPO@512's interactions to reach its own final success over
+  the ExToken arm@256's interactions to reach it (seed-mean curves of the periodic evals;
+  > 1: ExToken needs fewer), with a bootstrap interval over seeds, a draw in which the
+  ExToken arm never reaches it counting as 0; (b) final success of the ExToken arm@256
+  against GRPO@256, paired over the 500 eval states, bootstrap over seeds (seeds, then
+  states). Secondary: the ExToken arm@512 against GRPO@512, final, paired the same way;
+  curve areas (mean periodic eval success over the RL steps). An interval of (b) above 0
+  is a win, below 0 a loss, else not resolved; (a) is a win where its interval lies
+  above 1.
+* *Cost target*: <= 6 machine-hours for the whole grid on a machine whose B=512 step takes
+  ~12 s, scaled by this machine's B=512 step timed in the same session (#31's T2 cells).
+  Cut before the grid: one shard per core with a single-process collector, oracle sweeps
+  only for the ExToken arm and only every 20 steps, periodic evals on 20 states per task.
+
 Each cell (method x budget x seed) writes ``<out>/cells/<name>.json`` as soon as it
 finishes (``recipes.cells``); a rerun skips finished cells, and a cut cell resumes from
 its own GRPO checkpoint. ``benchmarks/make_results.py`` turns the cells into
@@ -45,6 +92,8 @@ Scales (budgets keep the paper's 1:2:4 ratio)::
             the oracle and the selector's regret over RL steps), a final paired eval on
             all 50 per task                                  (~5 h on 2 cores, resumable)
     paper   as medium with 100 steps and periodic evals on all 50 init states per task
+    fewshot the few-shot grid above (#33): spatial, all tasks, the few-shot start per seed,
+            the primary arms at 256/512 on --primary-seeds seeds, the secondary on 3
 
 Usage::
 
@@ -54,24 +103,36 @@ Usage::
     python benchmarks/sample_efficiency.py --scale medium --shard 0/2 &
     python benchmarks/sample_efficiency.py --scale medium --shard 1/2
     python benchmarks/make_results.py
+
+    # the few-shot grid: the pilot cells run first; then rerun with the power estimate's
+    # seeds (--primary-seeds N), the finished cells are kept
+    python benchmarks/sample_efficiency.py --scale fewshot --shard 0/2 &
+    python benchmarks/sample_efficiency.py --scale fewshot --shard 1/2
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from pathlib import Path
 
+from torchrl_extoken.analysis import rollout_diversity
+from torchrl_extoken.evaluation import evaluate_tokens, token_following
 from torchrl_extoken.recipes import (
+    FEW_SHOT_START,
     MODE_SETTINGS,
     RECIPE_GRPO,
+    RECIPE_SELECTOR,
     RECIPE_START,
     Grid,
     benchmark_start,
     default_out,
+    mode_policy,
     run_mode,
 )
 from torchrl_extoken.recipes.cells import grid_main
 from torchrl_extoken.training import GRPOConfig, evaluate_run
+from torchrl_extoken.training.run_common import configure_actor
 
 BENCHMARK = "sample_efficiency"
 METHODS = ["grpo", "uniform", "extoken"]
@@ -79,7 +140,55 @@ METHODS = ["grpo", "uniform", "extoken"]
 SELECTOR_METHODS = ("extoken", "selector_only")
 #: design changes tried on the medium grid: method -> (the training mode it runs, the
 #: GRPOConfig fields it changes from the recipe's)
-DESIGN_CHANGES = {"extoken_per_rollout": ("extoken", dict(token_assignment="per_rollout"))}
+DESIGN_CHANGES = {"extoken_per_rollout": ("extoken", dict(token_assignment="per_rollout")),
+                  # the few-shot grid's ExToken arm: the recipe's selector training
+                  "extoken_recipe": ("extoken", dict(RECIPE_SELECTOR))}
+#: the few-shot grid's arms, as (method, budget): the primary ones run the power
+#: estimate's seeds, the secondary ones SECONDARY_SEEDS
+FEWSHOT_PRIMARY = [["grpo", 256], ["grpo", 512], ["extoken_recipe", 256]]
+FEWSHOT_SECONDARY = [["extoken_recipe", 512], ["uniform", 256]]
+#: the pilot: the cells the power estimate reads (they count in the analysis)
+FEWSHOT_PILOT = {"arms": [["grpo", 256], ["extoken_recipe", 256]], "seeds": [0, 1]}
+#: the primary arms' seeds before the estimate, and at least
+MIN_PRIMARY_SEEDS = 5
+SECONDARY_SEEDS = 3
+#: the few-shot grid's RL steps, by the docstring's rule (:func:`fewshot_steps_rule` over
+#: #31's T2 cells); ``None`` until those cells reach step 60 on every seed
+FEWSHOT_STEPS = None
+#: where the rule reads #31's T2 cells: GRPO@512 from the few-shot start, held-out protocol
+T2_CELLS = Path("results/rl_climb/medium/cells")
+T2_PATTERN = "suite=spatial__start=fewshot__protocol=held_out__lever=v1__seed=*.json"
+
+
+def fewshot_steps_rule(cells_dir=T2_CELLS, seeds=(0, 1, 2)) -> dict:
+    """The few-shot grid's steps: 100 if GRPO@512's seed mean rises > 2 points from step 40
+    to step 60 in #31's T2 cells, else 60.
+
+    Returns ``{"steps", "mean_40", "mean_60", "seeds"}``.
+
+    Raises:
+        ValueError: where a seed's T2 cell is missing or has no eval at step 40 or 60.
+
+    Example:
+        >>> fewshot_steps_rule()["steps"] in (60, 100)  # doctest: +SKIP
+        True
+    """
+    import json
+
+    found = {}
+    for path in sorted(Path(cells_dir).glob(T2_PATTERN)):
+        record = json.loads(path.read_text())
+        curve = record["result"]["curve"]
+        found[record["seed"]] = dict(zip(curve["steps"], curve["success"]))
+    missing = [s for s in seeds if s not in found or not {40, 60} <= set(found[s])]
+    if missing:
+        raise ValueError(f"fewshot_steps_rule() needs #31's T2 cells ({cells_dir}/{T2_PATTERN}) "
+                         f"with evals at steps 40 and 60 for seeds {list(seeds)}; missing for "
+                         f"seeds {missing}.")
+    mean_40 = sum(found[s][40] for s in seeds) / len(seeds)
+    mean_60 = sum(found[s][60] for s in seeds) / len(seeds)
+    return {"steps": 100 if mean_60 - mean_40 > 0.02 else 60, "mean_40": mean_40,
+            "mean_60": mean_60, "seeds": list(seeds)}
 
 
 #: the RL settings every cell of a scale shares (recorded in each cell)
@@ -92,7 +201,7 @@ SCALES = {
                   seeds=[0, 1, 2], eval_every=5, eval_init_states=40, demos_per_task=50,
                   warmup_steps=3000, K=6),
     "medium": dict(suite="spatial", **RECIPE_START,
-                   methods=[*METHODS, "selector_only", *DESIGN_CHANGES],
+                   methods=[*METHODS, "selector_only", "extoken_per_rollout"],
                    budgets=[128, 256, 512], steps=40, seeds=[0, 1, 2], eval_every=10,
                    eval_init_states=20, final_eval_init_states=50, warmup_seed="rl_seed",
                    selector_only_budgets=[256], oracle_budgets=[256]),
@@ -100,6 +209,15 @@ SCALES = {
                   budgets=[128, 256, 512], steps=100, seeds=[0, 1, 2], eval_every=10,
                   eval_init_states=50, final_eval_init_states=50, warmup_seed="rl_seed",
                   selector_only_budgets=[256], oracle_budgets=[256]),
+    # #33: see the docstring; steps from the rule there (T2's GRPO@512 seed mean)
+    "fewshot": dict(suite="spatial", **FEW_SHOT_START,
+                    methods=["grpo", "extoken_recipe", "uniform"], budgets=[256, 512],
+                    steps=FEWSHOT_STEPS, seeds=list(range(MIN_PRIMARY_SEEDS)), eval_every=10,
+                    eval_init_states=20, final_eval_init_states=50, warmup_seed="rl_seed",
+                    oracle_budgets=[256, 512], eval_oracle_every=20,
+                    arms={"primary": FEWSHOT_PRIMARY, "secondary": FEWSHOT_SECONDARY},
+                    secondary_seeds=SECONDARY_SEEDS,
+                    why=dict(init_states=4, repeats=4, following_init_states=10)),
 }
 
 #: the run order of the medium and paper grids: the primary comparison's cells first
@@ -121,14 +239,43 @@ def _priority(params: dict) -> tuple:
     return len(_TIERS), params["seed"], 0
 
 
-def make_grid(scale: str, spec: dict | None = None) -> Grid:
-    """The method x budget x seed grid of ``scale`` (or of an explicit ``spec``)."""
-    s = SCALES[scale] if spec is None else spec
+def _fewshot_priority(params: dict) -> tuple:
+    """The pilot first, then GRPO@512 and the other primary seeds, then the secondary arms."""
+    arm, seed = [params["method"], params["budget"]], params["seed"]
+    if arm in FEWSHOT_PILOT["arms"] and seed in FEWSHOT_PILOT["seeds"]:
+        return 0, seed, FEWSHOT_PILOT["arms"].index(arm)
+    if arm in FEWSHOT_PRIMARY:
+        return 1, seed, FEWSHOT_PRIMARY.index(arm)
+    return 2, seed, FEWSHOT_SECONDARY.index(arm) if arm in FEWSHOT_SECONDARY else 0
+
+
+def make_grid(scale: str, spec: dict | None = None, primary_seeds: int | None = None) -> Grid:
+    """The method x budget x seed grid of ``scale`` (or of an explicit ``spec``).
+
+    ``primary_seeds`` (the few-shot grid only): the primary arms' seeds, from the power
+    estimate; at least :data:`MIN_PRIMARY_SEEDS`.
+    """
+    s = dict(SCALES[scale] if spec is None else spec)
+    arms = s.get("arms")
+    if arms is not None:
+        if s.get("steps") is None:
+            raise ValueError("The few-shot grid's steps are not decided yet: FEWSHOT_STEPS is "
+                             "set by fewshot_steps_rule() once #31's T2 cells reach step 60 on "
+                             "every seed (see the docstring).")
+        n = MIN_PRIMARY_SEEDS if primary_seeds is None else int(primary_seeds)
+        if n < MIN_PRIMARY_SEEDS:
+            raise ValueError(f"primary_seeds must be >= {MIN_PRIMARY_SEEDS} (#33: no fewer than "
+                             f"5, and at least the power estimate's), got {primary_seeds!r}.")
+        s["seeds"] = list(range(max(n, s["secondary_seeds"])))
     settings = {k: v for k, v in s.items() if k not in ("budgets", "seeds", "methods")}
     methods = s.get("methods", METHODS)
     only = s.get("selector_only_budgets")
 
     def where(p):
+        if arms is not None:  # the few-shot grid: its arms, each on its own seeds
+            arm = [p["method"], p["budget"]]
+            return (arm in [list(a) for a in arms["primary"]] and p["seed"] < n) or \
+                (arm in [list(a) for a in arms["secondary"]] and p["seed"] < s["secondary_seeds"])
         # selector_only and the design changes run only in the 256 column
         if p["method"] == "selector_only" or p["method"] in DESIGN_CHANGES:
             return only is None or p["budget"] in only
@@ -136,7 +283,8 @@ def make_grid(scale: str, spec: dict | None = None) -> Grid:
 
     return Grid(BENCHMARK, {"method": methods, "budget": s["budgets"], "seed": s["seeds"]},
                 {**settings, "grpo": RECIPE_GRPO}, where=where,
-                priority=_priority if "warmup_seed" in s else None)
+                priority=_fewshot_priority if arms is not None
+                else _priority if "warmup_seed" in s else None)
 
 
 def warmup_seeds(s: dict) -> list[int]:
@@ -148,6 +296,37 @@ def load_start(s: dict, seed: int, out: Path, progress: bool):
     """The RL start of warm-up ``seed``: the shared recipe cache where the settings are the
     recipe's (``recipes.benchmark_start``), else a cache under ``out``."""
     return benchmark_start(s, seed, out / "shared", progress=progress)
+
+
+def why_records(actor, selector, mode: str, config: GRPOConfig, start, why: dict) -> dict:
+    """#33's "why, from the records": what the policy does now, beyond its success.
+
+    * ``diversity``: :func:`~torchrl_extoken.analysis.rollout_diversity` of the policy's
+      sampled rollouts (its RL rollout distribution, the mode's tokens) on the first
+      ``why["init_states"]`` train states per task, ``why["repeats"]`` each: similarity
+      and mode entropy over all and over successful rollouts, success per executed mode;
+    * ``following`` (token-conditioned modes): token following over the fixed-token
+      sweep on the first ``why["following_init_states"]`` eval states per task, greedy
+      (:func:`~torchrl_extoken.evaluation.token_following`, feasible tokens), and the
+      sweep's success per token.
+    """
+    run = dataclasses.replace(config, **MODE_SETTINGS[mode])
+    previous = actor.decoding
+    configure_actor(actor, run)  # the distribution RL collected with
+    tokens = selector if run.tokens == "selector" else run.tokens
+    record = {"diversity": rollout_diversity(actor, run.suite, start.book, start.demos,
+                                             tokens=tokens, n_init_states=why["init_states"],
+                                             repeats=why["repeats"], tasks=run.tasks)}
+    if run.tokens is not None:
+        actor.set_distribution(decoding=run.eval_decoding)
+        sweep = evaluate_tokens(actor, run.suite, split="eval", tasks=run.tasks,
+                                n_init_states=why["following_init_states"], seed=run.seed,
+                                record_paths=True, progress=False)
+        follow = token_following(sweep, start.book, start.demos)
+        record["following"] = {"following": follow.following, "n_counted": follow.n_counted,
+                               "success_per_token": sweep.success.float().mean((1, 2)).tolist()}
+    actor.set_distribution(decoding=previous)
+    return record
 
 
 def make_cell_fn(out, progress: bool):
@@ -162,10 +341,17 @@ def make_cell_fn(out, progress: bool):
         start = starts[seed]
         mode, changes = DESIGN_CHANGES.get(p["method"], (p["method"], {}))
         oracle = mode in SELECTOR_METHODS and p["budget"] in s.get("oracle_budgets", [])
+        why_before = None
+        if s.get("why"):  # the start's behaviour, to compare the trained policy's with
+            why_config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], seed=cell.seed,
+                                    **{**s["grpo"], **changes})
+            why_before = why_records(copy.deepcopy(mode_policy(mode, start.warmup)),
+                                     start.selector, mode, why_config, start, s["why"])
         config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["steps"],
                             rollouts_per_step=p["budget"], eval_every=s["eval_every"],
                             eval_init_states=s["eval_init_states"], seed=cell.seed,
                             out=str(cell.scratch), progress=progress, eval_oracle=oracle,
+                            eval_oracle_every=s.get("eval_oracle_every", 0) if oracle else 0,
                             collector="single",  # one process per cell, one cell per core
                             **{**s["grpo"], **changes})
         result, actor, selector = run_mode(mode, start.warmup, config, selector=start.selector)
@@ -189,10 +375,11 @@ def make_cell_fn(out, progress: bool):
             record["selector_history"] = {k: [h.get(k) for h in result.history]
                                           for k in selector_keys}
         if oracle:
-            record["oracle_curve"] = {"steps": [e["step"] for e in evals],
-                                      "oracle": [e["oracle"] for e in evals],
-                                      "success": [e["success"] for e in evals],
-                                      "token_success": [e["token_success"] for e in evals]}
+            swept = [e for e in evals if "oracle" in e]  # eval_oracle_every thins them out
+            record["oracle_curve"] = {"steps": [e["step"] for e in swept],
+                                      "oracle": [e["oracle"] for e in swept],
+                                      "success": [e["success"] for e in swept],
+                                      "token_success": [e["token_success"] for e in swept]}
         if s.get("final_eval_init_states"):
             # all eval states, the same for every method: the paired primary comparison
             final = evaluate_run(actor, dataclasses.replace(config, **MODE_SETTINGS[mode]),
@@ -201,6 +388,9 @@ def make_cell_fn(out, progress: bool):
                                  oracle=mode in SELECTOR_METHODS)
             record["final"] = final
             record["final_success"] = final["success"]
+        if why_before is not None:
+            record["why"] = {"start": why_before,
+                             "end": why_records(actor, selector, mode, config, start, s["why"])}
         return record
 
     return run
@@ -223,6 +413,9 @@ def main(argv=None) -> list[dict]:
     def add_arguments(parser):
         parser.add_argument("--prepare", action="store_true",
                             help="only build the warm-up of every seed the cells start from")
+        parser.add_argument("--primary-seeds", type=int, default=None,
+                            help=f"--scale fewshot: the primary arms' seeds (the power "
+                                 f"estimate's, at least {MIN_PRIMARY_SEEDS})")
 
     def before_cells(args, parser):
         if args.prepare:
@@ -230,7 +423,9 @@ def main(argv=None) -> list[dict]:
             return []
         return None
 
-    return grid_main(BENCHMARK, lambda args: make_grid(args.scale), make_cell_fn, argv,
+    return grid_main(BENCHMARK, lambda args: make_grid(args.scale,
+                                                       primary_seeds=args.primary_seeds),
+                     make_cell_fn, argv,
                      description=__doc__.split("\n\n")[0], add_arguments=add_arguments,
                      before_cells=before_cells)
 

@@ -75,3 +75,75 @@ def test_design_change_cell_trains_with_per_rollout_tokens_and_a_paired_final_ev
     assert res["mode"] == "extoken" and res["design_change"] == {"token_assignment": "per_rollout"}
     assert len(res["final"]["episodes"]["success"][0]) == 2  # one task x 2 eval states
     assert "oracle" in res["final"] and len(res["oracle_curve"]["steps"]) == 3
+
+
+def _fewshot_spec(bench, **changes):
+    return {**bench.SCALES["fewshot"], "steps": 60, **changes}
+
+
+def test_fewshot_grid_runs_the_pilot_first_and_each_arm_on_its_own_seeds(tmp_path,
+                                                                         load_benchmark):
+    bench = load_benchmark("sample_efficiency")
+    cells = bench.make_grid("fewshot", spec=_fewshot_spec(bench)).cells("fewshot", tmp_path)
+    keys = [(c.params["method"], c.params["budget"], c.params["seed"]) for c in cells]
+    assert len(keys) == 3 * 5 + 2 * 3  # primary arms on 5 seeds, secondary on 3
+    # the pilot (seeds 0-1 of GRPO@256 and the ExToken arm@256) runs first
+    assert set(keys[:4]) == {(m, 256, s) for m in ("grpo", "extoken_recipe") for s in (0, 1)}
+    assert {(m, b) for m, b, _ in keys} == {("grpo", 256), ("grpo", 512), ("extoken_recipe", 256),
+                                           ("extoken_recipe", 512), ("uniform", 256)}
+    assert max(s for m, b, s in keys if (m, b) == ("uniform", 256)) == 2
+    more = bench.make_grid("fewshot", spec=_fewshot_spec(bench), primary_seeds=8)
+    assert len(more.cells("fewshot", tmp_path)) == 3 * 8 + 2 * 3
+    # the arm's selector training is the recipe's, and its oracle sweeps are thinned out
+    from torchrl_extoken.recipes import RECIPE_SELECTOR
+
+    assert bench.DESIGN_CHANGES["extoken_recipe"] == ("extoken", RECIPE_SELECTOR)
+    assert cells[0].settings["eval_oracle_every"] == 20
+
+
+def test_fewshot_grid_refuses_undecided_steps_and_too_few_seeds(load_benchmark):
+    bench = load_benchmark("sample_efficiency")
+    with pytest.raises(ValueError, match="primary_seeds must be >= 5.*got 4"):
+        bench.make_grid("fewshot", spec=_fewshot_spec(bench), primary_seeds=4)
+    with pytest.raises(ValueError, match="steps are not decided yet"):
+        bench.make_grid("fewshot", spec=_fewshot_spec(bench, steps=None))
+
+
+def _t2_cell(folder, seed, at_40, at_60):
+    name = f"suite=spatial__start=fewshot__protocol=held_out__lever=v1__seed={seed}.json"
+    record = {"seed": seed, "result": {"curve": {"steps": [0, 20, 40, 60],
+                                                 "success": [0.2, 0.3, at_40, at_60]}}}
+    (folder / name).write_text(json.dumps(record))
+
+
+def test_fewshot_steps_rule_reads_the_t2_seed_mean_from_step_40_to_60(tmp_path, load_benchmark):
+    bench = load_benchmark("sample_efficiency")
+    for seed, (a, b) in enumerate([(0.40, 0.45), (0.40, 0.41), (0.40, 0.41)]):
+        _t2_cell(tmp_path, seed, a, b)
+    rule = bench.fewshot_steps_rule(tmp_path)
+    assert rule["steps"] == 100 and rule["mean_60"] - rule["mean_40"] == pytest.approx(0.0233, abs=1e-3)
+    _t2_cell(tmp_path, 0, 0.40, 0.42)  # the seed mean now rises 1.3 points: 60 steps
+    assert bench.fewshot_steps_rule(tmp_path)["steps"] == 60
+    (tmp_path / next(p.name for p in tmp_path.glob("*seed=2.json"))).unlink()
+    with pytest.raises(ValueError, match=r"missing for seeds \[2\]"):
+        bench.fewshot_steps_rule(tmp_path)
+
+
+@pytest.mark.slow
+def test_fewshot_style_cell_records_oracle_every_other_eval_and_why_before_and_after(
+        tmp_path, load_benchmark):
+    bench = load_benchmark("sample_efficiency")
+    from torchrl_extoken.recipes import run_cells
+
+    spec = {**TINY, "methods": ["extoken_recipe"], "budgets": [16], "seeds": [0],
+            "final_eval_init_states": 2, "oracle_budgets": [16], "eval_oracle_every": 2,
+            "why": dict(init_states=1, repeats=2, following_init_states=1)}
+    [rec] = run_cells(bench.make_grid("small", spec=spec), bench.make_cell_fn(tmp_path, False),
+                      tmp_path, scale="small", argv=["tiny"], progress=False)
+    res = rec["result"]
+    assert res["curve"]["steps"] == [0, 1, 2] and res["oracle_curve"]["steps"] == [0, 2]
+    for when in ("start", "end"):
+        why = res["why"][when]
+        assert why["diversity"]["episodes"] == 1 * 1 * 2  # 1 task x 1 state x 2 repeats
+        assert len(why["following"]["success_per_token"]) == 3  # the tiny book's K
+    json.dumps(rec)

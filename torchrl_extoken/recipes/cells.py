@@ -11,9 +11,10 @@ through :func:`~torchrl_extoken.utils.atomic_write_json` *as soon as it finishes
   after the cell returned, to a temporary file renamed into place;
 * ``benchmarks/make_results.py`` builds ``benchmarks/RESULTS.md`` from these files alone.
 
-**Scales.** Every grid benchmark takes ``--scale small|medium|paper``
+**Scales.** Every grid benchmark takes ``--scale small|medium|paper|fewshot``
 (:data:`SCALES`, :func:`add_cell_arguments`): ``small`` checks the pipeline in minutes
-on a CPU, ``medium`` gives first numbers, ``paper`` is the reported grid. A benchmark
+on a CPU, ``medium`` gives first numbers, ``paper`` is the reported grid; ``fewshot`` is
+a grid from the few-shot RL start (``benchmarks/sample_efficiency.py`` only). A benchmark
 maps each scale to its :class:`Grid`; the default output folder is
 ``results/<benchmark>/<scale>`` (:func:`default_out`), so scales never share cells.
 
@@ -67,8 +68,8 @@ __all__ = ["SCALES", "CELL_SCHEMA", "CELL_VERSION", "Grid", "Cell", "run_cells",
            "load_cells", "machine_info", "add_cell_arguments", "default_out", "cell_out",
            "grid_main"]
 
-#: the grid sizes every grid benchmark offers, smallest first
-SCALES = ("small", "medium", "paper")
+#: the grid scales, in the order the report ranks them (a benchmark need not offer all)
+SCALES = ("small", "medium", "paper", "fewshot")
 #: the ``"schema"`` field of a cell record
 CELL_SCHEMA = "torchrl_extoken.cell"
 #: the ``"version"`` field; bumped when the record's layout changes
@@ -497,10 +498,17 @@ def grid_main(
     args = parser.parse_args(argv)
     if threads is not None:
         torch.set_num_threads(threads)
-    if before_cells is not None:
-        early = before_cells(args, parser)
-        if early is not None:
-            return early
+    try:
+        if before_cells is not None:
+            early = before_cells(args, parser)
+            if early is not None:
+                return early
+        grid = make_grid(args)
+    except KeyError as err:
+        if err.args != (args.scale,):
+            raise
+        # a benchmark's scales table need not hold every scale of SCALES
+        parser.error(f"--scale {args.scale}: {benchmark} has no grid at that scale.")
     out = cell_out(benchmark, args)
-    return run_cells(make_grid(args), make_cell_fn(out, args.progress), out, scale=args.scale,
+    return run_cells(grid, make_cell_fn(out, args.progress), out, scale=args.scale,
                      argv=argv, progress=args.progress, shard=args.shard)
