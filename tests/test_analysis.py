@@ -559,7 +559,10 @@ def test_make_results_states_the_verdict_from_paired_final_evals(tmp_path, gain,
     make_results.main(["--results", str(results), "--out", str(out), "--readme", str(readme)])
     text = readme.read_text()
     assert verdict in text and "old" not in text and text.endswith("<!-- headline:end -->\nafter\n")
-    assert text.startswith("# x\n<!-- headline:start -->\n`sample_efficiency` at scale `medium`")
+    # the few-shot verdict (#33) opens the block: pending while it has no cells
+    assert text.startswith("# x\n<!-- headline:start -->\nFew-shot verdict (#33): no "
+                           "`sample_efficiency` cells at scale `fewshot` yet.\n\n"
+                           "`sample_efficiency` at scale `medium`")
 
 
 def test_make_results_judges_the_design_change_by_the_primary_rule(tmp_path):
@@ -591,6 +594,73 @@ def test_make_results_keeps_the_verdict_pending_until_every_seed_is_in(tmp_path)
     page = out.read_text()
     assert "**Verdict pending**" in page and "extoken@256 2/3" in page
     assert "**Verdict:" not in page
+
+
+def _fewshot_grid(results: Path, arm_gain: float, seeds: int, arm_speed: float = 2.0,
+                  grpo512_gain: float = 0.0) -> None:
+    """Few-shot cells: on 500 eval states per seed GRPO@256 succeeds on a base set, the
+    ExToken arm@256 on that set plus a share ``arm_gain`` of the rest (so the paired
+    difference is tight), GRPO@512 on the base set; the arm's curve rises ``arm_speed``
+    times as fast per interaction as GRPO@512's and ends at its final success."""
+    def cell(c):
+        arm = (c.params["method"], c.params["budget"])
+        rng = np.random.default_rng(c.seed)
+        base = rng.random(500) < 0.4 + 0.01 * c.seed
+        gain = {("extoken_recipe", 256): arm_gain, ("grpo", 512): grpo512_gain}.get(arm, 0.0)
+        states = base | (np.random.default_rng(100 + c.seed).random(500) < gain)
+        steps = [0, 20, 40, 60]
+        x = [s * arm[1] * 50 for s in steps]
+        final = float(states.mean())
+        if arm == ("extoken_recipe", 256):
+            y = [0.2, min(final, 0.2 + arm_speed * 0.1), final, final]
+        else:
+            y = [0.2, 0.3, 0.35, final]
+        return {"final_success": final, "initial_success": 0.2,
+                "curve": {"interactions": x, "success": y, "steps": steps},
+                "final": {"success": final, "episodes": {"success": [states.astype(int).tolist()]}}}
+
+    primary = [("grpo", 256), ("grpo", 512), ("extoken_recipe", 256)]
+    grid = Grid("sample_efficiency", {"method": ["grpo", "extoken_recipe"], "budget": [256, 512],
+                                      "seed": list(range(seeds))},
+                where=lambda p: (p["method"], p["budget"]) in primary)
+    run_cells(grid, cell, results / "se" / "fewshot", scale="fewshot", progress=False)
+
+
+def test_fewshot_section_waits_for_the_power_estimates_seeds_then_states_the_verdict(tmp_path):
+    make_results = _make_results()
+    results, out = tmp_path / "results", tmp_path / "RESULTS.md"
+    _fewshot_grid(results, 0.3, seeds=2)
+    make_results.main(["--results", str(results), "--out", str(out)])
+    page = out.read_text()
+    assert "fixed before the grid's first cell" in page
+    assert "Power estimate from the pilot" in page and "seeds used: 5" in page
+    assert "**Few-shot verdict pending**" in page and "extoken_recipe@256 2/5" in page
+    assert "Provisional, not the verdict" in page and "Few-shot verdict: (a)" not in page
+    # the medium section is still there, on its own
+    assert "## Sample efficiency (`sample_efficiency`)" in page
+
+    _fewshot_grid(results, 0.3, seeds=5)
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- headline:start -->\n<!-- headline:end -->\n")
+    make_results.main(["--results", str(results), "--out", str(out), "--readme", str(readme)])
+    page = out.read_text()
+    summary = next(line for line in page.splitlines() if line.startswith("Few-shot verdict: (a)"))
+    assert "seeds 5" in summary and "machine hours" in summary
+    sentence = next(line for line in page.splitlines() if line.startswith("**The ExToken arm@256"))
+    assert "beats GRPO@256" in sentence and "with fewer interactions" in sentence
+    assert sentence in readme.read_text() and summary in readme.read_text()
+    assert "sample_efficiency_fewshot.png" in page
+
+
+def test_fewshot_ratio_counts_an_arm_that_never_reaches_as_zero(tmp_path):
+    make_results = _make_results()
+    results, out = tmp_path / "results", tmp_path / "RESULTS.md"
+    _fewshot_grid(results, 0.0, seeds=5, grpo512_gain=0.2)  # the arm ends below GRPO@512
+    make_results.main(["--results", str(results), "--out", str(out)])
+    summary = next(line for line in out.read_text().splitlines()
+                   if line.startswith("Few-shot verdict: (a)") or
+                   line.startswith("Provisional"))
+    assert "(a) 0.00 [0.00, 0.00]" in summary
 
 
 # ---------------------------------------------------------------- make_results: Stacks

@@ -15,6 +15,7 @@ from torchrl_extoken.utils import atomic_write
 from .context import Context, fmt
 from .coverage import coverage
 from .diversity import diversity
+from .fewshot import fewshot
 from .k_ablation import k_ablation
 from .recap import recap
 from .rl_climb import rl_climb
@@ -38,6 +39,10 @@ SECTIONS = {
 }
 #: sections that render every scale (the screen and the confirmation)
 ALL_SCALES = {"rl_climb"}
+#: a benchmark's scales that are sections of their own, before its main section (which
+#: then reports the largest of its other scales): (benchmark, scale) -> title
+SCALE_SECTIONS = {("sample_efficiency", "fewshot"):
+                  "Sample efficiency where RL climbs: the few-shot start"}
 #: the page written when ``--out`` is left out; it also updates the README's blocks
 DEFAULT_OUT = Path(__file__).parents[1] / "RESULTS.md"
 
@@ -79,6 +84,26 @@ def _provenance(cells: list[dict]) -> list[str]:
     ]
 
 
+def t2_step_seconds(rl_climb_cells: list[dict]) -> float | None:
+    """This machine's B=512 step: the mean over #31's T2 cells (GRPO@512, few-shot start)."""
+    steps = [c["result"]["step_seconds"] for c in rl_climb_cells
+             if c["params"].get("start") == "fewshot" and c["params"].get("lever") == "v1"
+             and c["params"].get("protocol") == "held_out"]
+    return sum(steps) / len(steps) if steps else None
+
+
+def _scale_section(cells: list[dict], title: str, bench: str, scale: str, ctx: Context,
+                   by_benchmark: dict) -> list[str]:
+    lines = [f"## {title} (`{bench}`, scale `{scale}`)", ""]
+    if not cells:
+        ctx.blocks[scale] = [f"Few-shot verdict (#33): no `{bench}` cells at scale `{scale}` "
+                             "yet."]
+        return lines + [f"No results yet: no `{bench}` cell records at scale `{scale}`.", ""]
+    lines += [f"{len(cells)} cells, seeds {sorted({c['seed'] for c in cells})}.", ""]
+    lines += fewshot(cells, ctx, t2_step_seconds(by_benchmark.get("rl_climb", [])))
+    return lines + ["", *_provenance(cells), ""]
+
+
 def render(records: list[dict], ctx: Context, results_label: str) -> str:
     """The Markdown page for ``records``, then the file sections (read under
     ``ctx.results``); writes the plots through ``ctx``."""
@@ -92,8 +117,14 @@ def render(records: list[dict], ctx: Context, results_label: str) -> str:
              "two-sided 95% Student-t intervals over seeds (a single seed gives a degenerate "
              "one).", ""]
     for bench, title in SECTIONS.items():
+        for (owner, scale), own_title in SCALE_SECTIONS.items():
+            own = sorted((c for c in by_benchmark.get(bench, []) if (owner, c["scale"]) ==
+                          (bench, scale)), key=lambda c: c["name"])
+            if owner == bench:
+                lines += _scale_section(own, own_title, bench, scale, ctx, by_benchmark)
         lines += [f"## {title} (`{bench}`)", ""]
-        cells = by_benchmark.get(bench)
+        cells = [c for c in by_benchmark.get(bench, [])
+                 if (bench, c["scale"]) not in SCALE_SECTIONS]
         if not cells:
             lines += [f"No results yet: no `{bench}` cell records.", ""]
             continue
@@ -179,7 +210,9 @@ def main(argv=None) -> Path:
     if readme is None and out.resolve() == DEFAULT_OUT.resolve():
         readme = DEFAULT_OUT.parents[1] / "README.md"
     if readme:
-        write_headline(Path(readme), ctx.headline)
+        fewshot_lines = [x for line in ctx.blocks.get("fewshot", []) for x in (line, "")]
+        write_headline(Path(readme), fewshot_lines + ctx.headline if ctx.headline
+                       else fewshot_lines)
         write_headline(Path(readme), ctx.blocks.get("recap", []), "recap",
                        "No RECAP records yet.")
     print(f"wrote {out} ({len(records)} cell records, {len(ctx.written)} plots)", file=sys.stderr)

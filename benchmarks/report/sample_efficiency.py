@@ -136,8 +136,8 @@ def _verdict(groups: dict, ctx: Context) -> list[str]:
             lines += [rule, "", *_paired_verdict(groups, key, (*REFERENCES, PRIMARY),
                                                  "Design change"),
                       *_secondary(groups, key, ctx)]
-    lines += _oracle_lines(groups, ctx)
-    lines += _diagnostics(groups)
+    lines += oracle_lines(groups, ctx)
+    lines += diagnostics_lines(groups)
     return lines
 
 
@@ -146,7 +146,7 @@ def _tail_mean(values, n: int = 10):
     return float(np.mean(values[-n:])) if values else None
 
 
-def _diagnostics(groups: dict) -> list[str]:
+def diagnostics_lines(groups: dict) -> list[str]:
     """What the records say about why a method leads or trails: per (method, budget)."""
     rows = []
     for (m, b), group in groups.items():
@@ -166,7 +166,8 @@ def _diagnostics(groups: dict) -> list[str]:
                      "eval end", "token entropy"], rows), ""]
 
 
-def _oracle_lines(groups: dict, ctx: Context) -> list[str]:
+def oracle_lines(groups: dict, ctx: Context, plot_name: str = "sample_efficiency_regret.png"
+                 ) -> list[str]:
     """The selector's eval success against the best-of-K token (greedy) over RL steps."""
     cells = {k: [c for c in v if "oracle_curve" in c["result"]] for k, v in groups.items()}
     cells = {k: v for k, v in cells.items() if v}
@@ -198,7 +199,7 @@ def _oracle_lines(groups: dict, ctx: Context) -> list[str]:
            title="selector regret (periodic eval states)")
     ax.legend(fontsize="small")
     fig.tight_layout()
-    lines += [ctx.plot(fig, "sample_efficiency_regret.png"), ""]
+    lines += [ctx.plot(fig, plot_name), ""]
     return lines
 
 

@@ -1,0 +1,302 @@
+"""The few-shot verdict (#33): ExToken against GRPO from the few-shot start, where RL climbs.
+
+The rule below was written, with ``benchmarks/sample_efficiency.py``'s docstring, before the
+grid's first cell; the section renders it whatever the records say, then the pilot's power
+estimate, the verdict (or what it still waits for), the curves, and the records' "why".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from torchrl_extoken.analysis import (
+    bootstrap_seeds,
+    curve_bands,
+    interactions_ratio,
+    interactions_to_threshold,
+    paired_bootstrap,
+    seeds_for_power,
+)
+
+from .context import NA, Context, ci, curve_of, fmt, group_cells, md_table, paired_finals, rate
+from .sample_efficiency import diagnostics_lines, oracle_lines
+
+#: the arms, as (method, budget)
+ARM, ARM_512 = ("extoken_recipe", 256), ("extoken_recipe", 512)
+GRPO_256, GRPO_512, UNIFORM = ("grpo", 256), ("grpo", 512), ("uniform", 256)
+PRIMARY, SECONDARY = (GRPO_256, GRPO_512, ARM), (ARM_512, UNIFORM)
+#: the pilot the power estimate reads, and the difference it must detect
+PILOT_ARMS, PILOT_SEEDS, DELTA = (GRPO_256, ARM), (0, 1), 0.03
+MIN_SEEDS, SECONDARY_SEEDS = 5, 3
+#: shards the grid runs on at once (one per core): machine hours = cell hours / SHARDS
+SHARDS = 2
+#: the cost target: machine hours on a machine whose B=512 step takes REFERENCE_STEP_S
+TARGET_HOURS, REFERENCE_STEP_S = 6.0, 12.0
+
+RULE = [
+    "**The rule, fixed before the grid's first cell** (also in "
+    "`benchmarks/sample_efficiency.py`). From the paper's few-shot start (K=3, the SFT on 2 "
+    "demos per cluster, 2,000 steps; warm-up seed = RL seed), spatial, all 10 tasks, "
+    "`RECIPE_GRPO` as #31 left it. Arms: GRPO@256, GRPO@512 and the ExToken arm@256 "
+    "(`extoken_recipe`: mode `extoken` with `RECIPE_SELECTOR`, one selector token per "
+    "rollout); secondary, 3 seeds: the ExToken arm@512 and `uniform`@256. Seeds: a pilot "
+    "(seeds 0 and 1 of GRPO@256 and the ExToken arm@256) gives the seeds for 80% power "
+    "against a 3-point paired difference at 256 (two-sided paired t-test at 5% over seeds, "
+    "the seed spread floored by the eval noise: `analysis.seeds_for_power`); the primary "
+    "arms run at least that many and no fewer than 5, the pilot cells counting. "
+    "**Primary (a)**: GRPO@512's interactions to reach its own final success over the "
+    "ExToken arm@256's interactions to reach it, on the seed-mean curves of the periodic "
+    "evals (> 1: ExToken needs fewer), with a bootstrap interval over seeds in which a draw "
+    "that never reaches it counts as 0; a win if the interval lies above 1, a loss below 1. "
+    "**Primary (b)**: final success of the ExToken arm@256 against GRPO@256, paired over the "
+    "500 eval states, bootstrap over seeds then states; a win if the interval lies above 0, "
+    "a loss below 0, else not resolved. **Secondary**: the ExToken arm@512 against GRPO@512, "
+    "final, paired; curve areas (the mean periodic eval success over the RL steps).",
+]
+
+
+def pilot_estimate(groups: dict):
+    """The power estimate from the pilot's paired finals (None until the pilot is in)."""
+    def pilot(key):
+        return {c["seed"]: c for c in groups.get(key, [])
+                if c["seed"] in PILOT_SEEDS and "final" in c["result"]}
+
+    if not all(len(pilot(k)) == len(PILOT_SEEDS) for k in PILOT_ARMS):
+        return None
+    pilot_groups = {k: list(pilot(k).values()) for k in PILOT_ARMS}
+    arm, grpo = paired_finals(pilot_groups, ARM, GRPO_256)
+    return seeds_for_power(arm, grpo, delta=DELTA)
+
+
+def planned_seeds(estimate) -> int:
+    """The primary arms' seeds: the estimate's, at least :data:`MIN_SEEDS`."""
+    if estimate is None:
+        return MIN_SEEDS
+    return MIN_SEEDS if estimate.seeds is None else max(MIN_SEEDS, estimate.seeds)
+
+
+def _mean_curve(cells: list[dict]):
+    band = curve_bands(*zip(*(curve_of(c, "success") for c in cells)))
+    return band.x, band.mean
+
+
+def interactions_ratio_zero(arm_cells: list[dict], ref_cells: list[dict]) -> float:
+    """(a): the reference's interactions to its own final success over the arm's; 0 where
+    the arm's seed-mean curve never reaches it (so a bootstrap interval stays finite)."""
+    rx, ry = _mean_curve(ref_cells)
+    # the reference reaches its own last value by definition: the tolerance only absorbs
+    # the rounding between the band's mean and the trailing-mean test
+    threshold = float(ry[-1]) - 1e-9
+    reference = interactions_to_threshold(rx, ry, threshold)
+    arm = interactions_to_threshold(*_mean_curve(arm_cells), threshold)
+    return 0.0 if arm is None else interactions_ratio(reference, arm)
+
+
+def curve_area(cell: dict) -> float:
+    """The mean periodic eval success over the RL steps (trapezoids, normalised by the steps)."""
+    steps, success = cell["result"]["curve"]["steps"], cell["result"]["curve"]["success"]
+    if len(steps) < 2:
+        return float(success[0])
+    return float(np.trapezoid(success, steps) / (steps[-1] - steps[0]))
+
+
+def machine_hours(cells: list[dict]) -> float:
+    """The grid's machine hours: its cells' wall time (all segments) over the shards."""
+    return sum(c["wall_time_s"] for c in cells) / 3600 / SHARDS
+
+
+def _with_final(groups: dict, key, n: int) -> int:
+    return sum("final" in c["result"] for c in groups.get(key, []) if c["seed"] < n)
+
+
+def _ratio_text(point, lo, hi) -> str:
+    if point is None:
+        return NA
+    return f"{fmt(point, 2)} [{fmt(lo, 2)}, {fmt(hi, 2)}]" if lo is not None else \
+        f"{fmt(point, 2)} (interval undefined)"
+
+
+def _a_word(lo, hi) -> str:
+    if lo is not None and lo > 1:
+        return "reaches GRPO@512's final success with fewer interactions than GRPO@512"
+    if hi is not None and hi < 1:
+        return "needs more interactions than GRPO@512 to reach GRPO@512's final success"
+    return "is not resolved from GRPO@512 in interactions to GRPO@512's final success"
+
+
+def _b_word(m) -> str:
+    return ("beats" if m.lo > 0 else "trails" if m.hi < 0 else "is not resolved from")
+
+
+def verdict_lines(groups: dict, cells: list[dict], n_seeds: int) -> list[str]:
+    """The verdict sentence and its summary line, or the pending line with provisional numbers."""
+    have = {k: _with_final(groups, k, n_seeds) for k in PRIMARY}
+    complete = all(v >= n_seeds for v in have.values())
+    arm = [c for c in groups.get(ARM, []) if "final" in c["result"] and c["seed"] < n_seeds]
+    ref = [c for c in groups.get(GRPO_512, []) if "final" in c["result"] and c["seed"] < n_seeds]
+    lines = []
+    a = bootstrap_seeds(interactions_ratio_zero, [arm, ref]) if arm and ref else None
+    pair = paired_finals({k: [c for c in groups.get(k, []) if c["seed"] < n_seeds]
+                          for k in (ARM, GRPO_256)}, ARM, GRPO_256)
+    b = paired_bootstrap(*pair) if pair is not None else None
+    hours = machine_hours(cells)
+    if complete and a is not None and b is not None:
+        point, lo, hi, _ = a
+        lines += [f"**The ExToken arm@256 {_a_word(lo, hi)} (ratio {_ratio_text(point, lo, hi)}), "
+                  f"and {_b_word(b)} GRPO@256 in final success ({b.mean:+.3f} "
+                  f"[{b.lo:+.3f}, {b.hi:+.3f}] on the 500 paired eval states), over "
+                  f"{n_seeds} seeds from the few-shot start.**", "",
+                  f"Few-shot verdict: (a) {_ratio_text(point, lo, hi)}; (b) {b.mean:+.3f} "
+                  f"[{b.lo:+.3f}, {b.hi:+.3f}]; seeds {n_seeds}; grid {hours:.1f} machine hours",
+                  ""]
+        return lines
+    lines += ["**Few-shot verdict pending**: primary cells with a final paired eval so far: "
+              + ", ".join(f"{m}@{bud} {have[(m, bud)]}/{n_seeds}" for m, bud in PRIMARY)
+              + f"; {hours:.1f} machine hours so far.", ""]
+    provisional = []
+    if a is not None:
+        provisional.append(f"(a) {_ratio_text(*a[:3])} on {len(arm)} and {len(ref)} seeds")
+    if b is not None:
+        provisional.append(f"(b) {b.mean:+.3f} [{b.lo:+.3f}, {b.hi:+.3f}] on {b.n} paired seeds")
+    if provisional:
+        lines += ["Provisional, not the verdict (fewer seeds than the rule asks): "
+                  + "; ".join(provisional) + ".", ""]
+    return lines
+
+
+def _secondary(groups: dict) -> list[str]:
+    lines = []
+    pair = paired_finals(groups, ARM_512, GRPO_512)
+    if pair is not None:
+        m = paired_bootstrap(*pair)
+        lines += [f"Secondary: the ExToken arm@512 against GRPO@512, final success paired over "
+                  f"the 500 eval states: {m.mean:+.3f} [{m.lo:+.3f}, {m.hi:+.3f}], {m.n} seeds "
+                  f"({_b_word(m)}).", ""]
+    rows = [[f"{k[0]}@{k[1]}", str(len(v)), rate([curve_area(c) for c in v]),
+             rate([c["result"]["initial_success"] for c in v]),
+             rate([c["result"]["final_success"] for c in v])]
+            for k, v in groups.items()]
+    if rows:
+        lines += ["Curve areas (mean periodic eval success over the RL steps, 20 eval states "
+                  "per task) and success at the start and at the end (the final paired eval "
+                  "on all 500 states), mean [95% t] over seeds:", "",
+                  *md_table(["arm", "seeds", "curve area", "start", "final"], rows), ""]
+    return lines
+
+
+def _power_lines(estimate, n_seeds: int) -> list[str]:
+    if estimate is None:
+        return [f"Power estimate: pending (the pilot, seeds {list(PILOT_SEEDS)} of "
+                "GRPO@256 and the ExToken arm@256, is not in yet); the primary arms plan "
+                f"{n_seeds} seeds until then.", ""]
+    needed = "more than 100" if estimate.seeds is None else str(estimate.seeds)
+    return [f"Power estimate from the pilot (ExToken arm@256 - GRPO@256, seeds "
+            f"{list(PILOT_SEEDS)}): difference {estimate.pilot_difference:+.3f}; sd of one "
+            f"seed's paired difference {estimate.sd_seed_difference:.4f} (seed spread "
+            f"{estimate.between:.4f}, eval noise alone {estimate.within:.4f}); seeds for 80% "
+            f"power against {DELTA:.2f}: {needed}; seeds used: {n_seeds}.", ""]
+
+
+def _cost_lines(cells: list[dict], step_s: float | None) -> list[str]:
+    hours = machine_hours(cells)
+    if step_s is None:
+        return [f"Cost: {hours:.1f} machine hours so far (cells' wall time over {SHARDS} "
+                "shards); this machine's B=512 step is not recorded here.", ""]
+    target = TARGET_HOURS * (step_s / SHARDS) / REFERENCE_STEP_S
+    return [f"Cost: {hours:.1f} machine hours so far (cells' wall time, every segment, over "
+            f"{SHARDS} shards on {SHARDS} cores), against the target of {TARGET_HOURS:.0f} h on a "
+            f"machine whose B=512 step takes {REFERENCE_STEP_S:.0f} s, scaled by this machine's: "
+            f"{step_s:.1f} s per B=512 step with {SHARDS} cells side by side ({step_s / SHARDS:.1f} "
+            f"s of the machine's time), so a target of {target:.1f} h here.", ""]
+
+
+def _why_lines(groups: dict) -> list[str]:
+    rows = []
+    for (m, b), group in groups.items():
+        whys = [c["result"]["why"] for c in group if "why" in c["result"]]
+        if not whys:
+            continue
+
+        def of(when, *path, whys=whys):
+            out = []
+            for w in whys:
+                v = w[when]
+                for p in path:
+                    v = None if v is None else v.get(p)
+                out.append(v)
+            return out
+
+        rows.append([f"{m}@{b}", str(len(whys)),
+                     f"{ci(of('start', 'diversity', 'similarity'))} -> "
+                     f"{ci(of('end', 'diversity', 'similarity'))}",
+                     f"{ci(of('start', 'diversity', 'mode_entropy'))} -> "
+                     f"{ci(of('end', 'diversity', 'mode_entropy'))}",
+                     f"{ci(of('start', 'diversity', 'successful', 'mode_entropy'))} -> "
+                     f"{ci(of('end', 'diversity', 'successful', 'mode_entropy'))}",
+                     f"{rate(of('start', 'following', 'following'))} -> "
+                     f"{rate(of('end', 'following', 'following'))}"
+                     if whys[0]["start"].get("following") else NA])
+    if not rows:
+        return []
+    modes = {}
+    for (m, b), group in groups.items():
+        for c in group:
+            for name, e in c["result"].get("why", {}).get("end", {}).get(
+                    "diversity", {}).get("success_per_mode", {}).items():
+                modes.setdefault((f"{m}@{b}", name), []).append(e["success"])
+    lines = ["Why, from the records (start -> end of RL, mean [95% t] over seeds): the "
+             "diversity of the policy's *sampled* rollouts per train state (4 states per task, "
+             "4 rollouts each, its RL distribution: similarity of the trajectory embeddings, "
+             "lower is more diverse; entropy of the executed modes in nats, over all rollouts "
+             "and over the successful ones of states with two or more), and token following "
+             "(greedy, every token on 10 eval states per task, feasible tokens):", "",
+             *md_table(["arm", "seeds", "similarity", "mode entropy", "mode entropy (successful)",
+                        "token following"], rows), ""]
+    if modes:
+        names = sorted({n for _, n in modes})
+        arms = sorted({a for a, _ in modes})
+        lines += ["Sampled success per executed mode at the end of RL (mean over seeds):", "",
+                  *md_table(["arm", *names], [[a, *(fmt(float(np.mean(modes[(a, n)])))
+                                                    if (a, n) in modes else NA for n in names)]
+                                             for a in arms]), ""]
+    return lines
+
+
+def _curves(groups: dict, ctx: Context) -> str:
+    budgets = sorted({b for _, b in groups})
+    fig = Figure(figsize=(5 * len(budgets), 7.2))
+    for i, b in enumerate(budgets):
+        for row, x_key in enumerate(("interactions", "steps")):
+            ax = fig.add_subplot(2, len(budgets), row * len(budgets) + i + 1)
+            for key, group in ((k, v) for k, v in groups.items() if k[1] == b):
+                band = curve_bands([c["result"]["curve"][x_key] for c in group],
+                                   [c["result"]["curve"]["success"] for c in group])
+                line, = ax.plot(band.x, band.mean, label=f"{key[0]} (n={band.n})")
+                ax.fill_between(band.x, band.lo, band.hi, color=line.get_color(), alpha=0.2)
+            ax.set(xlabel="interactions" if x_key == "interactions" else "RL step",
+                   ylabel="eval success (20 states per task)", title=f"budget={b}, held-out")
+            ax.legend(fontsize="small")
+    fig.tight_layout()
+    return ctx.plot(fig, "sample_efficiency_fewshot.png")
+
+
+def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None) -> list[str]:
+    """The section's lines: the rule, the power estimate, the verdict, the secondary
+    comparisons, the curves, the diagnostics and the records' "why"; ``step_s`` is this
+    machine's B=512 step (#31's T2 cells), for the cost target."""
+    groups = group_cells(cells, "method", "budget")
+    estimate = pilot_estimate(groups)
+    n_seeds = planned_seeds(estimate)
+    verdict = verdict_lines(groups, cells, n_seeds)
+    # the README's results block opens with it (the pending line until the grid is in)
+    ctx.blocks["fewshot"] = [x for x in verdict if x][:2]
+    lines = ["### The verdict where RL climbs: from the few-shot start", "", *RULE, "",
+             *_power_lines(estimate, n_seeds), *verdict,
+             *_secondary(groups), *_cost_lines(cells, step_s)]
+    lines += ["Curves per arm and budget (seed mean and 95% t band; periodic greedy evals on "
+              "20 eval states per task; held-out protocol):", "", _curves(groups, ctx), ""]
+    lines += oracle_lines(groups, ctx, "sample_efficiency_fewshot_regret.png")
+    lines += diagnostics_lines(groups)
+    lines += _why_lines(groups)
+    return lines
