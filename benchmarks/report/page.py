@@ -15,6 +15,7 @@ from torchrl_extoken.utils import atomic_write
 from .context import Context, fmt
 from .coverage import coverage
 from .diversity import diversity
+from .fewshot import RULE as FEWSHOT_RULE
 from .fewshot import fewshot
 from .k_ablation import k_ablation
 from .recap import recap
@@ -98,7 +99,9 @@ def _scale_section(cells: list[dict], title: str, bench: str, scale: str, ctx: C
     if not cells:
         ctx.blocks[scale] = [f"Few-shot verdict (#33): no `{bench}` cells at scale `{scale}` "
                              "yet."]
-        return lines + [f"No results yet: no `{bench}` cell records at scale `{scale}`.", ""]
+        # the rule is on the page before the grid's first cell, as #33 asks
+        return lines + [*FEWSHOT_RULE, "", f"The grid has not started: no `{bench}` cell "
+                        f"records at scale `{scale}` yet.", ""]
     lines += [f"{len(cells)} cells, seeds {sorted({c['seed'] for c in cells})}.", ""]
     lines += fewshot(cells, ctx, t2_step_seconds(by_benchmark.get("rl_climb", [])))
     return lines + ["", *_provenance(cells), ""]
