@@ -12,7 +12,7 @@ from matplotlib.figure import Figure
 from torchrl_extoken.analysis import curve_bands
 from torchrl_extoken.recipes import RECIPE_GRPO_V1
 
-from .context import NA, PRIMARY_SEEDS, Context, fmt, group_cells, md_table, rate
+from .context import NA, PRIMARY_SEEDS, Context, ci, fmt, group_cells, md_table, rate, result_file
 
 #: the rule of benchmarks/rl_climb.py, fixed before its confirmation cells ran
 CLIMB_RULE = (
@@ -70,10 +70,30 @@ def climb_choice(cells: list[dict]) -> tuple[str, dict]:
                                      "control_mean": control, "seeds_below_start": below}
 
 
+#: token following before and after ExToken RL under RECIPE_GRPO (benchmarks/selector_learning.py
+#: --following), the kept target "token following after RL stays >= 0.95"
+FOLLOWING_FILE = "selector_learning/small/following.json"
+
+
+def _following_lines(ctx: Context) -> list[str]:
+    payload, label = result_file(ctx, FOLLOWING_FILE)
+    if payload is None or "before" not in payload or "recipe" not in payload:
+        return [f"Token following after RL: not measured yet (`{label}`).", ""]
+    before, after = payload["before"], payload["recipe"]
+    steps = len(after.get("train_success", []))
+    kept = "kept" if after["following"] >= 0.95 else "NOT kept"
+    return [f"Token following after RL (the kept target, >= 0.95): {before['following']:.3f} "
+            f"at the recipe's start, {after['following']:.3f} after {steps} steps of `extoken` "
+            f"RL with `RECIPE_GRPO` and `RECIPE_SELECTOR` at 256 rollouts per step (seed 0; "
+            f"every token on 20 eval states per task, feasible tokens, "
+            f"{after['n_counted']} episodes counted): {kept}. From `{label}` "
+            "(`python benchmarks/selector_learning.py --following`).", ""]
+
+
 def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
     """The section's lines: the targets, the diagnosis, the levers' table and curves,
     and the recipe the rule chose."""
-    summary = []
+    summary, intervals = [], []
     for target, (start, suite) in CLIMB_TARGETS.items():
         chosen, _ = climb_choice(cells)
         pool = [c for c in cells if c["scale"] == "medium" and _climb_start(c) == start
@@ -86,7 +106,11 @@ def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
                            if target != "T3" else "T3: not measured yet")
             continue
         ends = [c["result"]["curve"]["success"][-1] for c in pool]
+        starts = [c["result"]["curve"]["success"][0] for c in pool]
         steps = pool[0]["result"]["curve"]["steps"][-1]
+        intervals.append(f"{target} ({start} start, {suite}, step {steps}): start "
+                         f"{rate(starts)}, end {rate(ends)}, gain "
+                         f"{ci([b - a for a, b in zip(starts, ends)])}")
         if target == "T1":
             summary.append(f"T1: greedy {fmt(float(np.mean(ends)))} (lowest seed "
                            f"{fmt(min(ends))}) at step {steps}")
@@ -97,6 +121,10 @@ def rl_climb(cells: list[dict], ctx: Context) -> list[str]:
                            + (f" ({suite}, {len(pool)} seed{'s' * (len(pool) > 1)}, "
                               f"{steps} steps)" if target == "T3" else ""))
     lines = ["**" + "; ".join(summary) + "**", ""]
+    if intervals:
+        lines += ["Over seeds (greedy success on the 500 held-out eval states, mean [95% t "
+                  "interval]): " + "; ".join(intervals) + ".", ""]
+    lines += _following_lines(ctx)
     diag = ctx.results / "rl_climb" / "diagnosis" / "diagnosis.md" if ctx.results else None
     if diag is not None and diag.is_file():
         body = diag.read_text().split("\n")
