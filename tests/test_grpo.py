@@ -248,6 +248,24 @@ def test_multisync_collector_with_two_workers_gives_whole_groups():
     assert (counts == G).all() and len(counts) == 4  # worker group ids do not collide
 
 
+@pytest.mark.slow
+def test_multisync_collects_for_a_policy_that_reads_the_instruction_string():
+    # the instruction arrives as a string; TorchRL's shared buffers cannot ship one between
+    # processes (the worker's send failed in a feeder thread and the collection hung)
+    actor = ExTokenActor(instruction="hash", seed=0)
+    cfg = GRPOConfig(rollouts_per_step=8, group_size=G, tasks=[0], collector="multisync",
+                     num_workers=2)
+    collector, _ = make_grpo_collector(cfg, actor)
+    try:
+        batch = next(iter(collector)).reshape(-1)
+    finally:
+        collector.shutdown()
+    assert len(trajectory_summary(batch)["success"]) == 8
+    instructions = batch.get("language_instruction").tolist()
+    assert len(instructions) == batch.numel() and all(isinstance(x, str) for x in instructions)
+    assert set(instructions) == {"pick up the red cube and place it on the plate"}  # task 0
+
+
 def test_token_transform_slots_in_per_group():
     actor = _actor(num_tokens=3)
     batch = _collect(actor, B=16, tokens="uniform", token_assignment="per_group",

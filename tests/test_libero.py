@@ -160,3 +160,22 @@ def test_bad_construction_raises():
         libero_mod.RealLiberoEnv(SUITE, 1, tasks=["no_such_task"])
     with pytest.raises(ValueError, match="multiple of group_repeats"):
         libero_mod.RealLiberoEnv(SUITE, 3, group_repeats=2)
+
+
+@pytest.mark.slow
+def test_the_spec_writes_an_instruction_only_where_the_policy_reads_one():
+    # the spec's contract (instruction_key=None: none); a string the policy does not read
+    # would only burden the multi-process collectors, which ship it between processes
+    _require_libero()
+    from torchrl_extoken.envs.adapters.libero_spec import libero_env_spec
+
+    spec = libero_env_spec(SUITE, max_steps=8)
+    for key in (None, "language_instruction"):
+        env = spec.make(2, tasks=[0], group_repeats=2, instruction_key=key)
+        try:
+            td = env.reset()
+        finally:
+            env.close()
+        assert ("language_instruction" in td.keys()) == (key is not None)
+        if key is not None:
+            assert td.get("language_instruction").tolist() == [spec.instructions[0]] * 2

@@ -86,8 +86,16 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
                                   frames_per_worker=frames // config.num_workers), None
     if kind == "multisync":
         fns = grpo_env_factories(config, actor, plan=plan)
+        # A policy that reads a language instruction gets it as a string (NonTensorData).
+        # TorchRL's shared buffers put that string in a multiprocessing Array, which the
+        # worker cannot then send through its queue ("SynchronizedString objects should
+        # only be shared between processes through inheritance"): the send fails in a
+        # feeder thread and the trainer waits forever. Without buffers the batches are
+        # pickled whole, strings included; the tensor-only case keeps its buffers.
+        strings = as_policy_interface(actor).instruction_key is not None
         collector = MultiSyncCollector(
-            fns, actor, frames_per_batch=frames, cat_results="stack", **common)
+            fns, actor, frames_per_batch=frames, cat_results="stack",
+            use_buffers=False if strings else None, **common)
         return collector, None
     if kind == "parallel":
         planned = config.plans_every_start

@@ -46,9 +46,9 @@ class _LiberoFactory:
                 raise ValueError(f"n_init_states={n_init_states!r}: the {split!r} split of "
                                  f"{self.suite!r} holds {len(ids)} init states per task.")
             ids = ids[: int(n_init_states)]
-        kwargs = dict(self.env_kwargs)
-        if instruction_key is not None:
-            kwargs["instruction_key"] = instruction_key
+        # the spec's contract: None writes no instruction (RealLiberoEnv's own default
+        # writes one, a string the multi-process collectors would have to ship)
+        kwargs = {**self.env_kwargs, "instruction_key": instruction_key}
         return RealLiberoEnv(self.suite, num_envs, tasks=tasks, init_state_mode=init_state_mode,
                              init_ids=ids, group_repeats=group_repeats,
                              group_id_offset=group_id_offset,
