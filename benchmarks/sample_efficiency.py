@@ -50,7 +50,7 @@ in RESULTS.md by ``benchmarks/report/fewshot.py``, which holds the rule's text):
   cluster labels of all 50 demos per task (the selector reads only the initial
   observation, so it uses every demo's label even though the policy's SFT saw 6 per task).
 * *Steps*: 60, or 100 if GRPO@512's seed mean from this start rises by more than 2 points
-  between steps 40 and 60. The grid's pilot has no GRPO@512 cell, so the rule reads
+  between steps 40 and 60. Decided before the pilot: 100 (0.379 -> 0.412, :data:`FEWSHOT_STEPS`). The grid's pilot has no GRPO@512 cell, so the rule reads
   #31's T2 cells (``results/rl_climb/medium/cells/suite=spatial__start=fewshot__*``: the
   same arm, the same starts, 3 seeds, greedy on all 500 eval states every 20 steps).
 * *Evals*: greedy on 20 eval states per task every 10 steps; oracle sweeps (every token,
@@ -153,8 +153,11 @@ FEWSHOT_PILOT = {"arms": [["grpo", 256], ["extoken_recipe", 256]], "seeds": [0, 
 MIN_PRIMARY_SEEDS = 5
 SECONDARY_SEEDS = 3
 #: the few-shot grid's RL steps, by the docstring's rule (:func:`fewshot_steps_rule` over
-#: #31's T2 cells); ``None`` until those cells reach step 60 on every seed
-FEWSHOT_STEPS = None
+#: #31's T2 cells), decided on 2026-12-22 before any of the grid's cells: GRPO@512's seed
+#: mean rose from 0.379 at step 40 to 0.412 at step 60 (seeds 0, 1, 2: 0.368 -> 0.372,
+#: 0.400 -> 0.452, 0.370 -> 0.412), +3.3 points > 2, so 100 steps
+#: (tests/test_sample_efficiency.py checks it against the committed cells)
+FEWSHOT_STEPS = 100
 #: where the rule reads #31's T2 cells: GRPO@512 from the few-shot start, held-out protocol
 T2_CELLS = Path("results/rl_climb/medium/cells")
 T2_PATTERN = "suite=spatial__start=fewshot__protocol=held_out__lever=v1__seed=*.json"

@@ -1,6 +1,7 @@
 """benchmarks/sample_efficiency.py end to end at a tiny scale: cells, budgets, CIs."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -147,3 +148,12 @@ def test_fewshot_style_cell_records_oracle_every_other_eval_and_why_before_and_a
         assert why["diversity"]["episodes"] == 1 * 1 * 2  # 1 task x 1 state x 2 repeats
         assert len(why["following"]["success_per_token"]) == 3  # the tiny book's K
     json.dumps(rec)
+
+
+def test_fewshot_steps_are_the_rules_answer_on_the_committed_t2_cells(load_benchmark):
+    bench = load_benchmark("sample_efficiency")
+    cells = Path(__file__).resolve().parents[1] / bench.T2_CELLS
+    if len(list(cells.glob(bench.T2_PATTERN))) < 3:
+        pytest.skip("#31's T2 cells of seeds 0-2 are not all committed yet")
+    assert bench.FEWSHOT_STEPS == bench.fewshot_steps_rule(cells)["steps"]
+    assert bench.SCALES["fewshot"]["steps"] == bench.FEWSHOT_STEPS
