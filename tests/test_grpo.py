@@ -411,3 +411,14 @@ def test_oracle_sweeps_run_only_at_the_evaluations_eval_oracle_every_names(tmp_p
     # step 1 is not a multiple of 2; the start and the end always sweep
     assert ["oracle" in e for e in evals] == [True, False, True, True]
     assert all(len(e["token_success"]) == 2 for e in evals if "oracle" in e)
+
+
+def test_eval_num_envs_batches_the_evaluation_without_changing_it():
+    from torchrl_extoken.training import evaluate_run
+
+    actor = ExTokenActor(num_tokens=2, instruction="task_id", num_tasks=10, seed=0)
+    base = dict(tasks=[0, 1], eval_init_states=3, tokens="uniform", eval_oracle=True)
+    whole = evaluate_run(actor, GRPOConfig(**base), episodes=True)
+    # 6 (task, init) pairs in batches of 4 and 2 sub-envs
+    batched = evaluate_run(actor, GRPOConfig(eval_num_envs=4, **base), episodes=True)
+    assert batched["episodes"] == whole["episodes"] and batched["oracle"] == whole["oracle"]

@@ -46,7 +46,7 @@ FLAT_RECORD = {
     "selector_temperature": 2.0, "selector_entropy_coef": 0.0,
     "selector_baseline_decay": 0.9, "selector_baseline": "task", "selector_epsilon": 0.0,
     "eval_every": 0, "eval_init_states": 1, "eval_oracle": False, "eval_oracle_every": 0,
-    "eval_decoding": "mean",
+    "eval_decoding": "mean", "eval_num_envs": None,
     "collector": "single", "num_workers": 2, "ray_address": None, "device": "cpu", "seed": 0, "out": None,
     "checkpoint_every": 1, "resume": True, "logger": "csv", "progress": False,
 }

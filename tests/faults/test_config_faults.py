@@ -74,6 +74,7 @@ GRPO_FIELDS = {
     "eval_oracle": Flag(),
     "eval_oracle_every": Count(0),
     "eval_decoding": Choice(("argmax", "mean")),
+    "eval_num_envs": Count(1, optional=True),
     "collector": Choice(("auto", "single", "parallel", "multisync", "ray")),
     "num_workers": Count(1),
     "ray_address": Text(),

@@ -47,7 +47,8 @@ GRPO_FIELDS: dict[str, Rule] = {
     "keep_return_bounds": optional(pair(number(0, 1), increasing=True)),
     "gae_gamma": _UNIT, "gae_lambda": _UNIT, "value_lr": _POSITIVE, "skip_solved": count(0),
     "update_policy": flag(), "eval_every": count(0), "eval_init_states": count(1),
-    "eval_oracle": flag(), "eval_oracle_every": count(0), "num_workers": count(1), "ray_address": optional(text()),
+    "eval_oracle": flag(), "eval_oracle_every": count(0),
+    "eval_num_envs": optional(count(1)), "num_workers": count(1), "ray_address": optional(text()),
     "seed": count(None), "out": optional(path_like()), "checkpoint_every": count(1),
     "resume": choice(True, False, "force"), "progress": choice(True, False, "lines"),
 }

@@ -11,8 +11,9 @@ import torch
 from ..envs.spec import GRPOEnvSpec, env_spec
 from ..validation import check_token_mask
 from .config_fields import GRPO_FIELDS, check_fields
+from .config_records import config_record, format_config
 from .device import resolve_device
-from .selector_config import SELECTOR_PREFIX, SelectorConfig, selector_record_names
+from .selector_config import SelectorConfig, selector_record_names
 
 __all__ = ["GRPOConfig", "GRPOResult", "COLLECTORS", "TOKEN_DRAWS", "config_record",
            "format_config", "accepts_record_names"]
@@ -204,6 +205,10 @@ class GRPOConfig:
     multiple of this (the start and the end always; a sweep costs K evaluations); 0: all"""
     eval_decoding: str = "mean"
     """greedy decoding of the bin head at evaluation: mean (expected bin) or argmax"""
+    eval_num_envs: int | None = None
+    """episodes an evaluation steps together (None: every (task, init state) pair at once).
+    A simulator whose sub-envs are heavy (real LIBERO: ~0.8 GB and seconds each) wants a
+    few, e.g. the collection's size; the results do not depend on it"""
     collector: str = "auto"
     """auto (default): multisync where it applies (the fastest on 2 cores), else single;
     multisync: MultiSyncCollector(num_workers); single: one batched env in this process;
@@ -546,55 +551,3 @@ class GRPOResult:
         return {"interactions": [e["interactions"] for e in self.evals],
                 "steps": [e["step"] for e in self.evals],
                 "success": [e["success"] for e in self.evals]}
-
-
-def config_record(config: GRPOConfig) -> dict:
-    """The config as a flat JSON-ready dict: tuples as lists, an env spec as its name, the
-    selector section's fields by their record names (``selector_lr``).
-
-    Example:
-        >>> config_record(GRPOConfig(clip_epsilon=(0.2, 0.28)))["clip_epsilon"]
-        [0.2, 0.28]
-    """
-    out = {}
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if isinstance(value, SelectorConfig):
-            # a section is recorded flat, by its fields' record names
-            for sub in dataclasses.fields(value):
-                out[SELECTOR_PREFIX + sub.name] = getattr(value, sub.name)
-            continue
-        if isinstance(value, GRPOEnvSpec):
-            value = value.name
-        elif isinstance(value, tuple | list):
-            value = list(value)
-        out[field.name] = value
-    return out
-
-
-def format_config(config: GRPOConfig, sources: dict | None = None) -> str:
-    """The config as one ``name = value  (source)`` line per recorded setting.
-
-    ``source`` says where the value came from: ``sources[name]`` where given (what
-    :func:`~torchrl_extoken.recipes.run_config` records: a preset's name, ``"mode"`` or
-    ``"user"``), else ``"default"`` for a field's default value and ``"set"`` for any
-    other.
-
-    Args:
-        config (GRPOConfig): the config (or a subclass's).
-        sources (dict, optional): ``{record name: source}``; default
-            ``config.sources`` when the config has one.
-
-    Example:
-        >>> print(format_config(GRPOConfig(steps=3)).splitlines()[8])
-        steps                   = 3  (set)
-    """
-    sources = getattr(config, "sources", None) if sources is None else sources
-    record, defaults = config_record(config), config_record(type(config)())
-    width = max(len(k) for k in record)
-    lines = []
-    for name, value in record.items():
-        source = (sources or {}).get(name) or ("default" if value == defaults.get(name)
-                                               else "set")
-        lines.append(f"{name:<{width}} = {value!r}  ({source})")
-    return "\n".join(lines)

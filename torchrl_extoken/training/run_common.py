@@ -98,7 +98,8 @@ def evaluate_run(actor, config: GRPOConfig, *, selector=None, step: int = 0,
         if oracle:
             sweep = evaluate_tokens(actor, config.suite, split="eval", n_init_states=n,
                                     tasks=config.tasks, seed=config.seed, deterministic=True,
-                                    progress=False, token_mask=_mask(config))
+                                    progress=False, token_mask=_mask(config),
+                                    num_envs=config.eval_num_envs)
     finally:
         actor.set_distribution(decoding=previous)
     row = {"step": step, "success": res.mean, "per_task": res.per_task()}
@@ -142,7 +143,8 @@ def _run_eval(actor, config: GRPOConfig, n_init_states: int, selector=None):
     mask = _mask(config) if config.tokens == "uniform" else None
     return evaluate(actor, config.suite, tokens=tokens, split="eval",
                     n_init_states=n_init_states, tasks=config.tasks,
-                    seed=config.seed, deterministic=True, progress=False, token_mask=mask)
+                    seed=config.seed, deterministic=True, progress=False, token_mask=mask,
+                    num_envs=config.eval_num_envs)
 
 
 def first_evaluation(actor, config: GRPOConfig, *, selector, evals: list, wall: dict,
