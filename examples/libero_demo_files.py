@@ -136,6 +136,8 @@ def main(argv=None) -> dict:
                             collector="single", rollouts_per_step=args.budget,
                             group_size=args.group_size, eval_every=0,
                             eval_init_states=args.eval_init_states, seed=args.seed,
+                            # one simulation per sub-env: evaluate as many at once as RL collects
+                            eval_num_envs=args.budget,
                             progress=progress, out=str(out / f"grpo_{mode}"))
         if mode == modes[0]:
             print(f"\n## GRPO config (mode {mode})\n" + format_config(config))
