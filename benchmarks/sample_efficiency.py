@@ -306,7 +306,8 @@ def why_records(actor, selector, mode: str, config: GRPOConfig, start, why: dict
 
     * ``diversity``: :func:`~torchrl_extoken.analysis.rollout_diversity` of the policy's
       sampled rollouts (its RL rollout distribution, the mode's tokens) on the first
-      ``why["init_states"]`` train states per task, ``why["repeats"]`` each: similarity
+      ``why["init_states"]`` train states per task, ``why["repeats"]`` each (the selector
+      draws at its RL temperature and epsilon): similarity
       and mode entropy over all and over successful rollouts, success per executed mode;
     * ``following`` (token-conditioned modes): token following over the fixed-token
       sweep on the first ``why["following_init_states"]`` eval states per task, greedy
@@ -316,7 +317,11 @@ def why_records(actor, selector, mode: str, config: GRPOConfig, start, why: dict
     run = dataclasses.replace(config, **MODE_SETTINGS[mode])
     previous = actor.decoding
     configure_actor(actor, run)  # the distribution RL collected with
-    tokens = selector if run.tokens == "selector" else run.tokens
+    tokens = run.tokens
+    if run.tokens == "selector":  # the selector's draws as RL made them
+        tokens = copy.deepcopy(selector)
+        tokens.set_temperature(run.selector.temperature)
+        tokens.set_epsilon(run.selector.epsilon)
     record = {"diversity": rollout_diversity(actor, run.suite, start.book, start.demos,
                                              tokens=tokens, n_init_states=why["init_states"],
                                              repeats=why["repeats"], tasks=run.tasks)}
