@@ -122,7 +122,8 @@ def hf_actor_part(ctx: Context) -> list[str]:
              f"{s['rl_steps']} GRPO step{'s' * (s['rl_steps'] != 1)} of B={s['B']}; greedy "
              f"success on {s['eval_init_states']} eval init states per task. Step time: one "
              "GRPO step at "
-             f"B={s['step_B']}, each actor at the same config.", ""]
+             f"B={s['step_B']}, each actor at the same config, back to back in one cell "
+             "(compare the two within a row: cells may run beside other jobs).", ""]
     rows = []
     for r in records:
         res, step = r["result"], r["result"]["step"]
