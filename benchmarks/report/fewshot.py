@@ -211,7 +211,8 @@ def _cost_lines(cells: list[dict], step_s: float | None) -> list[str]:
     return [f"Cost: {hours:.1f} machine hours so far (cells' wall time, every segment, over "
             f"{SHARDS} shards on {SHARDS} cores), against the target of {TARGET_HOURS:.0f} h on a "
             f"machine whose B=512 step takes {REFERENCE_STEP_S:.0f} s, scaled by this machine's: "
-            f"{step_s:.1f} s per B=512 step with {SHARDS} cells side by side ({step_s / SHARDS:.1f} "
+            f"{step_s:.1f} s per B=512 step (the fastest of #31's T2 cells) with {SHARDS} cells "
+            f"side by side ({step_s / SHARDS:.1f} "
             f"s of the machine's time), so a target of {target:.1f} h here.", ""]
 
 

@@ -86,11 +86,12 @@ def _provenance(cells: list[dict]) -> list[str]:
 
 
 def t2_step_seconds(rl_climb_cells: list[dict]) -> float | None:
-    """This machine's B=512 step: the mean over #31's T2 cells (GRPO@512, few-shot start)."""
+    """This machine's B=512 step: the fastest of #31's T2 cells (GRPO@512, few-shot start),
+    the one least slowed by other jobs (the strictest scale for the cost target)."""
     steps = [c["result"]["step_seconds"] for c in rl_climb_cells
              if c["params"].get("start") == "fewshot" and c["params"].get("lever") == "v1"
              and c["params"].get("protocol") == "held_out"]
-    return sum(steps) / len(steps) if steps else None
+    return min(steps) if steps else None
 
 
 def _scale_section(cells: list[dict], title: str, bench: str, scale: str, ctx: Context,
