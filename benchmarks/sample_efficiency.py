@@ -35,10 +35,10 @@ in RESULTS.md by ``benchmarks/report/fewshot.py``, which holds the rule's text):
 
 * *Start*: the paper's few-shot start (``recipes.FEW_SHOT_START``: K=3, the SFT on 2 demos
   per cluster, 2,000 steps, expected-value decoding), spatial, all 10 tasks; the warm-up
-  seed is the RL seed. #31's few-shot climb (T2: GRPO@512 from this start, seed 0
-  0.240 -> 0.434 in 100 steps, +19.4 points) came out below +20 points; it is still the
-  start where RL climbed most (from the recipe's start GRPO@512 gained +6 to +11 points in
-  60 steps), so the grid runs from it, as #33 asks in that case.
+  seed is the RL seed. #31's few-shot climb (T2: GRPO@512 from this start, 3 seeds,
+  +0.123 in 100 steps: +19.4, +9.0, +8.4 points) came out below +20 points; it is still the
+  start where RL climbed most (+8.4 points at step 60, against +7.0 from the recipe's
+  start: +6.2, +9.6, +5.2), so the grid runs from it, as #33 asks in that case.
 * *RL*: ``RECIPE_GRPO`` as #31 left it (``RECIPE_GRPO_V1``), one process per cell, one
   cell per core (``collector="single"``).
 * *Arms*: primary ``grpo``@256, ``grpo``@512 and the ExToken arm ``extoken_recipe``@256
