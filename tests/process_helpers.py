@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 from pathlib import Path
 
 
@@ -25,3 +27,17 @@ def ray_collector_pids() -> list[int]:
             if cmd.startswith(b"ray::Collector"):
                 pids.append(int(entry.name))
     return pids
+
+
+def kill_if_alive(pid: int | None) -> None:
+    """SIGKILLs ``pid`` if it is still there: a test's cleanup after a worker fault.
+
+    Example:
+        >>> kill_if_alive(None)  # nothing to clean up
+    """
+    if pid is None:
+        return
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except ProcessLookupError:  # already gone, as the test intended
+        pass

@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 import torch
 from fault_battery import TALLY, comparable_history, weights_hash
-from process_helpers import ray_collector_pids
+from process_helpers import kill_if_alive, ray_collector_pids
 
 from torchrl_extoken.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_extoken.modules import ExTokenActor
@@ -282,11 +282,7 @@ def test_a_stalled_multisync_worker_ends_the_wait_with_a_timeout_naming_it(tmp_p
         for fragment in ("Waited 5 s for step 2's collection", "multisync worker"):
             assert fragment in str(err.value), str(err.value)
     finally:
-        if stopped is not None:
-            try:
-                os.kill(stopped, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_if_alive(stopped)
         collector.shutdown(timeout=5.0)
     _tally()
 
@@ -334,11 +330,7 @@ def test_the_ray_collector_has_no_hang(fault, tmp_path):
         for fragment in (*fault.names, f"pid {pid}"):
             assert fragment in message, message
     finally:
-        if pid is not None:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_if_alive(pid)
         collector.shutdown()
         if started:
             ray.shutdown()
