@@ -349,12 +349,6 @@ def make_cell_fn(out, progress: bool):
         start = starts[seed]
         mode, changes = DESIGN_CHANGES.get(p["method"], (p["method"], {}))
         oracle = mode in SELECTOR_METHODS and p["budget"] in s.get("oracle_budgets", [])
-        why_before = None
-        if s.get("why"):  # the start's behaviour, to compare the trained policy's with
-            why_config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], seed=cell.seed,
-                                    **{**s["grpo"], **changes})
-            why_before = why_records(copy.deepcopy(mode_policy(mode, start.warmup)),
-                                     start.selector, mode, why_config, start, s["why"])
         config = GRPOConfig(suite=s["suite"], tasks=s["tasks"], steps=s["steps"],
                             rollouts_per_step=p["budget"], eval_every=s["eval_every"],
                             eval_init_states=s["eval_init_states"], seed=cell.seed,
@@ -362,6 +356,10 @@ def make_cell_fn(out, progress: bool):
                             eval_oracle_every=s.get("eval_oracle_every", 0) if oracle else 0,
                             collector="single",  # one process per cell, one cell per core
                             **{**s["grpo"], **changes})
+        why_before = None
+        if s.get("why"):  # the start's behaviour, to compare the trained policy's with
+            why_before = why_records(copy.deepcopy(mode_policy(mode, start.warmup)),
+                                     start.selector, mode, config, start, s["why"])
         result, actor, selector = run_mode(mode, start.warmup, config, selector=start.selector)
         evals = result.evals
         record = {
