@@ -64,7 +64,8 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
     """
     config.validate()
     B = config.rollouts_per_step
-    check_token_input(config, as_policy_interface(actor))
+    iface = as_policy_interface(actor)
+    check_token_input(config, iface)
     if config.plans_every_start:
         if plan is None:
             raise ValueError(f"token_draw='planned' with tokens={config.tokens!r} needs the "
@@ -72,7 +73,7 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
         if plan.num_envs != B:
             raise ValueError(f"The reset plan holds {plan.num_envs} rows; the collector runs "
                              f"rollouts_per_step={B} sub-envs.")
-    frames = B * max_decisions(config, as_policy_interface(actor).chunk_size)
+    frames = B * max_decisions(config, iface.chunk_size)
     # the envs, the collecting copy of the policy and the batches stay on the CPU; the
     # learner (config.device) hands its weights over with update_policy_weights_()
     common = dict(total_frames=-1, trajs_per_batch=B, traj_format="cat",
@@ -92,7 +93,7 @@ def make_grpo_collector(config: GRPOConfig, actor, *, selector=None,
         # only be shared between processes through inheritance"): the send fails in a
         # feeder thread and the trainer waits forever. Without buffers the batches are
         # pickled whole, strings included; the tensor-only case keeps its buffers.
-        strings = as_policy_interface(actor).instruction_key is not None
+        strings = iface.instruction_key is not None
         collector = MultiSyncCollector(
             fns, actor, frames_per_batch=frames, cat_results="stack",
             use_buffers=False if strings else None, **common)
