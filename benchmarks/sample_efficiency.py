@@ -53,6 +53,11 @@ in RESULTS.md by ``benchmarks/report/fewshot.py``, which holds the rule's text):
   between steps 40 and 60. Decided before the pilot: 100 (0.379 -> 0.412, :data:`FEWSHOT_STEPS`). The grid's pilot has no GRPO@512 cell, so the rule reads
   #31's T2 cells (``results/rl_climb/medium/cells/suite=spatial__start=fewshot__*``: the
   same arm, the same starts, 3 seeds, greedy on all 500 eval states every 20 steps).
+* *The peer protocol, once* (#33's point 4; added with the grid's first run, before any
+  cell finished): ``grpo_peer``@512 and ``extoken_recipe_peer``@512, seed 0, the same
+  arms trained on the 50 eval init states per task they are evaluated on
+  (``train_split="eval"``), as SimpleVLA-RL and RIPT-VLA report; they run last, count in
+  the cost, and are reported apart, labelled, never in the verdict.
 * *Evals*: greedy on 20 eval states per task every 10 steps; oracle sweeps (every token,
   best per state) for the ExToken arm only, every 20 steps (``eval_oracle_every``); the
   final eval on all 500 eval states, paired across methods.
@@ -93,7 +98,8 @@ Scales (budgets keep the paper's 1:2:4 ratio)::
             all 50 per task                                  (~5 h on 2 cores, resumable)
     paper   as medium with 100 steps and periodic evals on all 50 init states per task
     fewshot the few-shot grid above (#33): spatial, all tasks, the few-shot start per seed,
-            the primary arms at 256/512 on --primary-seeds seeds, the secondary on 3
+            the primary arms at 256/512 on --primary-seeds seeds, the secondary on 3,
+            the peer protocol's two arms at 512 on seed 0
 
 Usage::
 
@@ -142,11 +148,19 @@ SELECTOR_METHODS = ("extoken", "selector_only")
 #: GRPOConfig fields it changes from the recipe's)
 DESIGN_CHANGES = {"extoken_per_rollout": ("extoken", dict(token_assignment="per_rollout")),
                   # the few-shot grid's ExToken arm: the recipe's selector training
-                  "extoken_recipe": ("extoken", dict(RECIPE_SELECTOR))}
+                  "extoken_recipe": ("extoken", dict(RECIPE_SELECTOR)),
+                  # the few-shot grid's peer protocol (#33, point 4): the same two arms,
+                  # trained on the eval init states they are evaluated on
+                  "grpo_peer": ("grpo", dict(train_split="eval")),
+                  "extoken_recipe_peer": ("extoken", dict(RECIPE_SELECTOR, train_split="eval"))}
 #: the few-shot grid's arms, as (method, budget): the primary ones run the power
 #: estimate's seeds, the secondary ones SECONDARY_SEEDS
 FEWSHOT_PRIMARY = [["grpo", 256], ["grpo", 512], ["extoken_recipe", 256]]
 FEWSHOT_SECONDARY = [["extoken_recipe", 512], ["uniform", 256]]
+#: the peer protocol, once (PEER_SEEDS seed): GRPO and the ExToken arm at 512, trained and
+#: evaluated on the same 50 eval init states per task, as SimpleVLA-RL and RIPT-VLA report
+FEWSHOT_PEER = [["grpo_peer", 512], ["extoken_recipe_peer", 512]]
+PEER_SEEDS = 1
 #: the pilot: the cells the power estimate reads (they count in the analysis)
 FEWSHOT_PILOT = {"arms": [["grpo", 256], ["extoken_recipe", 256]], "seeds": [0, 1]}
 #: the primary arms' seeds before the estimate, and at least
@@ -214,12 +228,14 @@ SCALES = {
                   selector_only_budgets=[256], oracle_budgets=[256]),
     # #33: see the docstring; steps from the rule there (T2's GRPO@512 seed mean)
     "fewshot": dict(suite="spatial", **FEW_SHOT_START,
-                    methods=["grpo", "extoken_recipe", "uniform"], budgets=[256, 512],
+                    methods=["grpo", "extoken_recipe", "uniform", "grpo_peer",
+                             "extoken_recipe_peer"], budgets=[256, 512],
                     steps=FEWSHOT_STEPS, seeds=list(range(MIN_PRIMARY_SEEDS)), eval_every=10,
                     eval_init_states=20, final_eval_init_states=50, warmup_seed="rl_seed",
                     oracle_budgets=[256, 512], eval_oracle_every=20,
-                    arms={"primary": FEWSHOT_PRIMARY, "secondary": FEWSHOT_SECONDARY},
-                    secondary_seeds=SECONDARY_SEEDS,
+                    arms={"primary": FEWSHOT_PRIMARY, "secondary": FEWSHOT_SECONDARY,
+                          "peer": FEWSHOT_PEER},
+                    secondary_seeds=SECONDARY_SEEDS, peer_seeds=PEER_SEEDS,
                     why=dict(init_states=4, repeats=4, following_init_states=10)),
 }
 
@@ -243,13 +259,16 @@ def _priority(params: dict) -> tuple:
 
 
 def _fewshot_priority(params: dict) -> tuple:
-    """The pilot first, then GRPO@512 and the other primary seeds, then the secondary arms."""
+    """The pilot first, then GRPO@512 and the other primary seeds, then the secondary arms,
+    then the peer protocol."""
     arm, seed = [params["method"], params["budget"]], params["seed"]
     if arm in FEWSHOT_PILOT["arms"] and seed in FEWSHOT_PILOT["seeds"]:
         return 0, seed, FEWSHOT_PILOT["arms"].index(arm)
     if arm in FEWSHOT_PRIMARY:
         return 1, seed, FEWSHOT_PRIMARY.index(arm)
-    return 2, seed, FEWSHOT_SECONDARY.index(arm) if arm in FEWSHOT_SECONDARY else 0
+    if arm in FEWSHOT_SECONDARY:
+        return 2, seed, FEWSHOT_SECONDARY.index(arm)
+    return 3, seed, FEWSHOT_PEER.index(arm) if arm in FEWSHOT_PEER else 0
 
 
 def make_grid(scale: str, spec: dict | None = None, primary_seeds: int | None = None) -> Grid:
@@ -278,7 +297,9 @@ def make_grid(scale: str, spec: dict | None = None, primary_seeds: int | None = 
         if arms is not None:  # the few-shot grid: its arms, each on its own seeds
             arm = [p["method"], p["budget"]]
             return (arm in [list(a) for a in arms["primary"]] and p["seed"] < n) or \
-                (arm in [list(a) for a in arms["secondary"]] and p["seed"] < s["secondary_seeds"])
+                (arm in [list(a) for a in arms["secondary"]] and p["seed"] < s["secondary_seeds"]) \
+                or (arm in [list(a) for a in arms.get("peer", [])]
+                    and p["seed"] < s.get("peer_seeds", 0))
         # selector_only and the design changes run only in the 256 column
         if p["method"] == "selector_only" or p["method"] in DESIGN_CHANGES:
             return only is None or p["budget"] in only

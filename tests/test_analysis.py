@@ -597,7 +597,7 @@ def test_make_results_keeps_the_verdict_pending_until_every_seed_is_in(tmp_path)
 
 
 def _fewshot_grid(results: Path, arm_gain: float, seeds: int, arm_speed: float = 2.0,
-                  grpo512_gain: float = 0.0) -> None:
+                  grpo512_gain: float = 0.0, peer: bool = False) -> None:
     """Few-shot cells: on 500 eval states per seed GRPO@256 succeeds on a base set, the
     ExToken arm@256 on that set plus a share ``arm_gain`` of the rest (so the paired
     difference is tight), GRPO@512 on the base set; the arm's curve rises ``arm_speed``
@@ -606,7 +606,8 @@ def _fewshot_grid(results: Path, arm_gain: float, seeds: int, arm_speed: float =
         arm = (c.params["method"], c.params["budget"])
         rng = np.random.default_rng(c.seed)
         base = rng.random(500) < 0.4 + 0.01 * c.seed
-        gain = {("extoken_recipe", 256): arm_gain, ("grpo", 512): grpo512_gain}.get(arm, 0.0)
+        gain = {("extoken_recipe", 256): arm_gain, ("grpo", 512): grpo512_gain,
+                ("grpo_peer", 512): 0.5}.get(arm, 0.0)
         states = base | (np.random.default_rng(100 + c.seed).random(500) < gain)
         steps = [0, 20, 40, 60]
         x = [s * arm[1] * 50 for s in steps]
@@ -620,9 +621,11 @@ def _fewshot_grid(results: Path, arm_gain: float, seeds: int, arm_speed: float =
                 "final": {"success": final, "episodes": {"success": [states.astype(int).tolist()]}}}
 
     primary = [("grpo", 256), ("grpo", 512), ("extoken_recipe", 256)]
-    grid = Grid("sample_efficiency", {"method": ["grpo", "extoken_recipe"], "budget": [256, 512],
-                                      "seed": list(range(seeds))},
-                where=lambda p: (p["method"], p["budget"]) in primary)
+    peers = [("grpo_peer", 512)] if peer else []
+    grid = Grid("sample_efficiency", {"method": ["grpo", "extoken_recipe", "grpo_peer"],
+                                      "budget": [256, 512], "seed": list(range(seeds))},
+                where=lambda p: (p["method"], p["budget"]) in primary
+                or ((p["method"], p["budget"]) in peers and p["seed"] == 0))
     run_cells(grid, cell, results / "se" / "fewshot", scale="fewshot", progress=False)
 
 
@@ -650,6 +653,26 @@ def test_fewshot_section_waits_for_the_power_estimates_seeds_then_states_the_ver
     assert "beats GRPO@256" in sentence and "with fewer interactions" in sentence
     assert sentence in readme.read_text() and summary in readme.read_text()
     assert "sample_efficiency_fewshot.png" in page
+
+
+def test_fewshot_peer_protocol_sits_apart_beside_its_held_out_twin(tmp_path):
+    make_results = _make_results()
+    results, out = tmp_path / "results", tmp_path / "RESULTS.md"
+    _fewshot_grid(results, 0.3, seeds=5)
+    make_results.main(["--results", str(results), "--out", str(out)])
+    without = out.read_text()
+    _fewshot_grid(results, 0.3, seeds=5, peer=True)
+    make_results.main(["--results", str(results), "--out", str(out)])
+    page = out.read_text()
+    table = page.split("The peer protocol, once (seed 0;", 1)[1].split("\n\n", 2)[1]
+    rows = [r.split(" | ") for r in table.splitlines()[2:]]
+    assert [(r[0].lstrip("| "), r[1]) for r in rows] == [("grpo_peer@512", "peer"),
+                                                        ("grpo@512", "held-out")]
+    assert float(rows[0][-1].rstrip(" |")) > float(rows[1][-1].rstrip(" |"))  # its 0.5 gain
+    # the verdict, the curve areas and the curves read the held-out cells only
+    verdict = next(x for x in page.splitlines() if x.startswith("Few-shot verdict: (a)"))
+    assert verdict.split("; grid")[0] in without
+    assert "| grpo_peer@512 | 1 |" not in page
 
 
 def test_fewshot_ratio_counts_an_arm_that_never_reaches_as_zero(tmp_path):

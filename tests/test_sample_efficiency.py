@@ -87,14 +87,21 @@ def test_fewshot_grid_runs_the_pilot_first_and_each_arm_on_its_own_seeds(tmp_pat
     bench = load_benchmark("sample_efficiency")
     cells = bench.make_grid("fewshot", spec=_fewshot_spec(bench)).cells("fewshot", tmp_path)
     keys = [(c.params["method"], c.params["budget"], c.params["seed"]) for c in cells]
-    assert len(keys) == 3 * 5 + 2 * 3  # primary arms on 5 seeds, secondary on 3
-    # the pilot (seeds 0-1 of GRPO@256 and the ExToken arm@256) runs first
+    # primary arms on 5 seeds, secondary on 3, the peer protocol's two arms on 1
+    assert len(keys) == 3 * 5 + 2 * 3 + 2
+    # the pilot (seeds 0-1 of GRPO@256 and the ExToken arm@256) runs first, the peer last
     assert set(keys[:4]) == {(m, 256, s) for m in ("grpo", "extoken_recipe") for s in (0, 1)}
+    assert set(keys[-2:]) == {("grpo_peer", 512, 0), ("extoken_recipe_peer", 512, 0)}
     assert {(m, b) for m, b, _ in keys} == {("grpo", 256), ("grpo", 512), ("extoken_recipe", 256),
-                                           ("extoken_recipe", 512), ("uniform", 256)}
+                                           ("extoken_recipe", 512), ("uniform", 256),
+                                           ("grpo_peer", 512), ("extoken_recipe_peer", 512)}
     assert max(s for m, b, s in keys if (m, b) == ("uniform", 256)) == 2
     more = bench.make_grid("fewshot", spec=_fewshot_spec(bench), primary_seeds=8)
-    assert len(more.cells("fewshot", tmp_path)) == 3 * 8 + 2 * 3
+    assert len(more.cells("fewshot", tmp_path)) == 3 * 8 + 2 * 3 + 2
+    # the peer arms are the held-out arms trained on the eval split, nothing else
+    assert bench.DESIGN_CHANGES["grpo_peer"] == ("grpo", {"train_split": "eval"})
+    assert bench.DESIGN_CHANGES["extoken_recipe_peer"] == (
+        "extoken", {**bench.DESIGN_CHANGES["extoken_recipe"][1], "train_split": "eval"})
     # the arm's selector training is the recipe's, and its oracle sweeps are thinned out
     from torchrl_extoken.recipes import RECIPE_SELECTOR
 

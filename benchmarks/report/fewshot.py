@@ -26,6 +26,9 @@ from .sample_efficiency import diagnostics_lines, oracle_lines
 ARM, ARM_512 = ("extoken_recipe", 256), ("extoken_recipe", 512)
 GRPO_256, GRPO_512, UNIFORM = ("grpo", 256), ("grpo", 512), ("uniform", 256)
 PRIMARY, SECONDARY = (GRPO_256, GRPO_512, ARM), (ARM_512, UNIFORM)
+#: the peer protocol's arms (trained on the eval states they report on), and the held-out
+#: arm each sits beside
+PEER = {("grpo_peer", 512): GRPO_512, ("extoken_recipe_peer", 512): ARM_512}
 #: the pilot the power estimate reads, and the difference it must detect
 PILOT_ARMS, PILOT_SEEDS, DELTA = (GRPO_256, ARM), (0, 1), 0.03
 MIN_SEEDS, SECONDARY_SEEDS = 5, 3
@@ -56,7 +59,10 @@ RULE = [
     "**Primary (b)**: final success of the ExToken arm@256 against GRPO@256, paired over the "
     "500 eval states, bootstrap over seeds then states; a win if the interval lies above 0, "
     "a loss below 0, else not resolved. **Secondary**: the ExToken arm@512 against GRPO@512, "
-    "final, paired; curve areas (the mean periodic eval success over the RL steps).",
+    "final, paired; curve areas (the mean periodic eval success over the RL steps). "
+    "**The peer protocol, once** (added with the grid's first run, before any cell "
+    "finished): GRPO@512 and the ExToken arm@512, seed 0, trained on the eval states they "
+    "report on; shown apart, labelled, never in the verdict.",
 ]
 
 
@@ -268,6 +274,34 @@ def _why_lines(groups: dict) -> list[str]:
     return lines
 
 
+def peer_lines(peer: dict, held_out: dict) -> list[str]:
+    """The peer protocol's cells beside the held-out arm of the same seed (labelled apart:
+    never part of the verdict)."""
+    rows = []
+    for key, group in peer.items():
+        twin = {c["seed"]: c for c in held_out.get(PEER.get(key), [])}
+        for c in group:
+            rows.append(_peer_row(f"{key[0]}@{key[1]}", "peer", c))
+            if c["seed"] in twin:
+                rows.append(_peer_row(f"{twin[c['seed']]['params']['method']}@{key[1]}",
+                                      "held-out", twin[c["seed"]]))
+    if not rows:
+        return []
+    return ["The peer protocol, once (seed 0; RL trains on the 50 eval init states per task "
+            "that it is evaluated on, as SimpleVLA-RL and RIPT-VLA report), beside the "
+            "held-out arm of the same seed: greedy success on the periodic evals (the first 20 "
+            "eval states per task; the peer arms trained on them) at the start and the last "
+            "step, and the final eval on all 50 per task:", "",
+            *md_table(["arm", "protocol", "seed", "start", "last periodic", "gain", "final (500)"],
+                      rows), ""]
+
+
+def _peer_row(label: str, protocol: str, cell: dict) -> list[str]:
+    success = cell["result"]["curve"]["success"]
+    return [label, protocol, str(cell["seed"]), fmt(success[0]), fmt(success[-1]),
+            f"{success[-1] - success[0]:+.3f}", fmt(cell["result"]["final_success"])]
+
+
 def _curves(groups: dict, ctx: Context) -> str:
     budgets = sorted({b for _, b in groups})
     fig = Figure(figsize=(5 * len(budgets), 7.2))
@@ -288,9 +322,12 @@ def _curves(groups: dict, ctx: Context) -> str:
 
 def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None) -> list[str]:
     """The section's lines: the rule, the power estimate, the verdict, the secondary
-    comparisons, the curves, the diagnostics and the records' "why"; ``step_s`` is this
+    comparisons, the curves, the diagnostics, the records' "why" and the peer protocol
+    (apart); ``step_s`` is this
     machine's B=512 step (#31's T2 cells), for the cost target."""
-    groups = group_cells(cells, "method", "budget")
+    everything = group_cells(cells, "method", "budget")
+    peer = {k: v for k, v in everything.items() if k in PEER}
+    groups = {k: v for k, v in everything.items() if k not in PEER}  # the held-out protocol
     estimate = pilot_estimate(groups)
     n_seeds = planned_seeds(estimate)
     verdict = verdict_lines(groups, cells, n_seeds)
@@ -304,4 +341,5 @@ def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None) -> lis
     lines += oracle_lines(groups, ctx, "sample_efficiency_fewshot_regret.png")
     lines += diagnostics_lines(groups)
     lines += _why_lines(groups)
+    lines += peer_lines(peer, groups)
     return lines
