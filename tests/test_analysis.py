@@ -617,6 +617,7 @@ def _fewshot_grid(results: Path, arm_gain: float, seeds: int, arm_speed: float =
         else:
             y = [0.2, 0.3, 0.35, final]
         return {"final_success": final, "initial_success": 0.2,
+                "wall_time": {"collect": 60 * 20.0 * arm[1] / 512, "update": 60 * 5.0, "eval": 99.0},
                 "curve": {"interactions": x, "success": y, "steps": steps},
                 "final": {"success": final, "episodes": {"success": [states.astype(int).tolist()]}}}
 
@@ -624,7 +625,7 @@ def _fewshot_grid(results: Path, arm_gain: float, seeds: int, arm_speed: float =
     peers = [("grpo_peer", 512)] if peer else []
     grid = Grid("sample_efficiency", {"method": ["grpo", "extoken_recipe", "grpo_peer"],
                                       "budget": [256, 512], "seed": list(range(seeds))},
-                where=lambda p: (p["method"], p["budget"]) in primary
+                settings={"steps": 60}, where=lambda p: (p["method"], p["budget"]) in primary
                 or ((p["method"], p["budget"]) in peers and p["seed"] == 0))
     run_cells(grid, cell, results / "se" / "fewshot", scale="fewshot", progress=False)
 
@@ -653,6 +654,8 @@ def test_fewshot_section_waits_for_the_power_estimates_seeds_then_states_the_ver
     assert "beats GRPO@256" in sentence and "with fewer interactions" in sentence
     assert sentence in readme.read_text() and summary in readme.read_text()
     assert "sample_efficiency_fewshot.png" in page
+    # the cost target scales by the B=512 step timed in the grid's own GRPO@512 cells
+    assert "25.0 s per B=512 step (the mean of this grid's GRPO@512 cells" in page
 
 
 def test_fewshot_peer_protocol_sits_apart_beside_its_held_out_twin(tmp_path):

@@ -208,8 +208,21 @@ def _power_lines(estimate, n_seeds: int) -> list[str]:
             f"power against {DELTA:.2f}: {needed}; seeds used: {n_seeds}.", ""]
 
 
-def _cost_lines(cells: list[dict], step_s: float | None) -> list[str]:
+def grid_step_seconds(groups: dict) -> float | None:
+    """This machine's B=512 step timed in the grid itself: the mean collect + update time
+    per RL step of its GRPO@512 cells (held-out; evals left out), None before the first."""
+    steps = [(c["result"]["wall_time"]["collect"] + c["result"]["wall_time"]["update"])
+             / c["settings"]["steps"] for c in groups.get(GRPO_512, [])
+             if isinstance(c["result"].get("wall_time"), dict) and c["settings"].get("steps")]
+    return float(np.mean(steps)) if steps else None
+
+
+def _cost_lines(cells: list[dict], step_s: float | None, grid_step_s: float | None = None
+                ) -> list[str]:
     hours = machine_hours(cells)
+    source = "the fastest of #31's T2 cells"
+    if grid_step_s is not None:  # timed in the same run as the grid, as #33 asks
+        step_s, source = grid_step_s, "the mean of this grid's GRPO@512 cells, evals left out"
     if step_s is None:
         return [f"Cost: {hours:.1f} machine hours so far (cells' wall time over {SHARDS} "
                 "shards); this machine's B=512 step is not recorded here.", ""]
@@ -217,7 +230,7 @@ def _cost_lines(cells: list[dict], step_s: float | None) -> list[str]:
     return [f"Cost: {hours:.1f} machine hours so far (cells' wall time, every segment, over "
             f"{SHARDS} shards on {SHARDS} cores), against the target of {TARGET_HOURS:.0f} h on a "
             f"machine whose B=512 step takes {REFERENCE_STEP_S:.0f} s, scaled by this machine's: "
-            f"{step_s:.1f} s per B=512 step (the fastest of #31's T2 cells) with {SHARDS} cells "
+            f"{step_s:.1f} s per B=512 step ({source}) with {SHARDS} cells "
             f"side by side ({step_s / SHARDS:.1f} "
             f"s of the machine's time), so a target of {target:.1f} h here.", ""]
 
@@ -323,8 +336,8 @@ def _curves(groups: dict, ctx: Context) -> str:
 def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None) -> list[str]:
     """The section's lines: the rule, the power estimate, the verdict, the secondary
     comparisons, the curves, the diagnostics, the records' "why" and the peer protocol
-    (apart); ``step_s`` is this
-    machine's B=512 step (#31's T2 cells), for the cost target."""
+    (apart); ``step_s`` is this machine's B=512 step from #31's T2 cells, for the cost
+    target until the grid's own GRPO@512 cells time it."""
     everything = group_cells(cells, "method", "budget")
     peer = {k: v for k, v in everything.items() if k in PEER}
     groups = {k: v for k, v in everything.items() if k not in PEER}  # the held-out protocol
@@ -335,7 +348,7 @@ def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None) -> lis
     ctx.blocks["fewshot"] = [x for x in verdict if x][:2]
     lines = ["### The verdict where RL climbs: from the few-shot start", "", *RULE, "",
              *_power_lines(estimate, n_seeds), *verdict,
-             *_secondary(groups), *_cost_lines(cells, step_s)]
+             *_secondary(groups), *_cost_lines(cells, step_s, grid_step_seconds(groups))]
     lines += ["Curves per arm and budget (seed mean and 95% t band; periodic greedy evals on "
               "20 eval states per task; held-out protocol):", "", _curves(groups, ctx), ""]
     lines += oracle_lines(groups, ctx, "sample_efficiency_fewshot_regret.png")
