@@ -658,15 +658,17 @@ def test_fewshot_section_waits_for_the_power_estimates_seeds_then_states_the_ver
     assert "25.0 s per B=512 step (the mean of this grid's GRPO@512 cells" in page
 
 
-def test_fewshot_peer_protocol_sits_apart_beside_its_held_out_twin(tmp_path):
-    make_results = _make_results()
+def _fewshot_page(tmp_path: Path, arm_gain: float, seeds: int, **grid) -> str:
+    """RESULTS.md after the few-shot cells of :func:`_fewshot_grid` (added to those before)."""
     results, out = tmp_path / "results", tmp_path / "RESULTS.md"
-    _fewshot_grid(results, 0.3, seeds=5)
-    make_results.main(["--results", str(results), "--out", str(out)])
-    without = out.read_text()
-    _fewshot_grid(results, 0.3, seeds=5, peer=True)
-    make_results.main(["--results", str(results), "--out", str(out)])
-    page = out.read_text()
+    _fewshot_grid(results, arm_gain, seeds, **grid)
+    _make_results().main(["--results", str(results), "--out", str(out)])
+    return out.read_text()
+
+
+def test_fewshot_peer_protocol_sits_apart_beside_its_held_out_twin(tmp_path):
+    without = _fewshot_page(tmp_path, 0.3, seeds=5)
+    page = _fewshot_page(tmp_path, 0.3, seeds=5, peer=True)
     table = page.split("The peer protocol, once (seed 0;", 1)[1].split("\n\n", 2)[1]
     rows = [r.split(" | ") for r in table.splitlines()[2:]]
     assert [(r[0].lstrip("| "), r[1]) for r in rows] == [("grpo_peer@512", "peer"),
@@ -679,11 +681,8 @@ def test_fewshot_peer_protocol_sits_apart_beside_its_held_out_twin(tmp_path):
 
 
 def test_fewshot_ratio_counts_an_arm_that_never_reaches_as_zero(tmp_path):
-    make_results = _make_results()
-    results, out = tmp_path / "results", tmp_path / "RESULTS.md"
-    _fewshot_grid(results, 0.0, seeds=5, grpo512_gain=0.2)  # the arm ends below GRPO@512
-    make_results.main(["--results", str(results), "--out", str(out)])
-    summary = next(line for line in out.read_text().splitlines()
+    page = _fewshot_page(tmp_path, 0.0, seeds=5, grpo512_gain=0.2)  # the arm ends below GRPO@512
+    summary = next(line for line in page.splitlines()
                    if line.startswith("Few-shot verdict: (a)") or
                    line.startswith("Provisional"))
     assert "(a) 0.00 [0.00, 0.00]" in summary
