@@ -677,7 +677,28 @@ def test_fewshot_peer_protocol_sits_apart_beside_its_held_out_twin(tmp_path):
     # the verdict, the curve areas and the curves read the held-out cells only
     verdict = next(x for x in page.splitlines() if x.startswith("Few-shot verdict: (a)"))
     assert verdict.split("; grid")[0] in without
-    assert "| grpo_peer@512 | 1 |" not in page
+    areas = page.split("Curve areas (mean periodic", 1)[1].split("\n\n", 2)[1]
+    assert "grpo@512" in areas and "grpo_peer" not in areas
+    # the peer cells count in where the grid's time went, and so in its cost
+    assert "| grpo_peer@512 | 1 |" in page.split("Where this grid's time went", 1)[1]
+
+
+def test_grid_time_names_the_cell_whose_phase_ran_far_slower_than_its_arm():
+    _make_results()  # puts benchmarks/ on sys.path
+    from report.grid_time import outliers, phase_rows, time_lines
+
+    def cell(seed, evals):
+        return {"name": f"seed={seed}", "params": {"method": "grpo", "budget": 256},
+                "settings": {"steps": 10}, "wall_time_s": 600.0,
+                "result": {"wall_time": {"collect": 100.0 + seed, "update": 20.0, "eval": evals}}}
+
+    cells = [cell(0, 60.0), cell(1, 3000.0), cell(2, 70.0)]
+    rows = phase_rows(cells)
+    assert rows[("grpo", 256)][0]["collect"] == 10.0  # seconds per RL step
+    assert outliers(rows) == ["`seed=1`: eval 3000.0 s against its arm's median 70.0"]
+    lines = time_lines(cells, "a grid")
+    assert "| grpo@256 | 3 | 10.1 [10.0, 10.2] | 2.0 [2.0, 2.0] | 70.0 [60.0, 3000.0] | 0.50 |" in lines
+    assert outliers(phase_rows(cells[::2])) == []
 
 
 def test_fewshot_ratio_counts_an_arm_that_never_reaches_as_zero(tmp_path):

@@ -20,6 +20,7 @@ from torchrl_extoken.analysis import (
 )
 
 from .context import NA, Context, ci, curve_of, fmt, group_cells, md_table, paired_finals, rate
+from .grid_time import time_lines
 from .sample_efficiency import diagnostics_lines, oracle_lines
 
 #: the arms, as (method, budget)
@@ -333,11 +334,26 @@ def _curves(groups: dict, ctx: Context) -> str:
     return ctx.plot(fig, "sample_efficiency_fewshot.png")
 
 
-def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None) -> list[str]:
+#: why #19's medium grid took so long, and what was cut before this one (the figures
+#: themselves are the tables' numbers, read from the cells)
+TIME_CUTS = (
+    "#19's medium grid ran two shards, each with its own `MultiSyncCollector` (two worker "
+    "processes beside the main one): six busy processes on two cores, so a cell's collection "
+    "time depended on what else ran beside it (the spread of its 512 column above). Its "
+    "outliers are single cells, one phase each, while the other cells of the same arm ran "
+    "at the median: that points at load beside the grid in those hours, not at the grid's "
+    "settings (the records do not say what ran). Cut before this grid: one cell per core, "
+    "each in one process (`collector=\"single\"`, one torch thread), oracle sweeps for the "
+    "ExToken arm only and only every 20 steps, periodic evals on 20 states per task.")
+
+
+def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None,
+            before: list[dict] | None = None) -> list[str]:
     """The section's lines: the rule, the power estimate, the verdict, the secondary
     comparisons, the curves, the diagnostics, the records' "why" and the peer protocol
     (apart); ``step_s`` is this machine's B=512 step from #31's T2 cells, for the cost
-    target until the grid's own GRPO@512 cells time it."""
+    target until the grid's own GRPO@512 cells time it; ``before``: #19's medium cells,
+    for where the time went."""
     everything = group_cells(cells, "method", "budget")
     peer = {k: v for k, v in everything.items() if k in PEER}
     groups = {k: v for k, v in everything.items() if k not in PEER}  # the held-out protocol
@@ -348,7 +364,9 @@ def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None) -> lis
     ctx.blocks["fewshot"] = [x for x in verdict if x][:2]
     lines = ["### The verdict where RL climbs: from the few-shot start", "", *RULE, "",
              *_power_lines(estimate, n_seeds), *verdict,
-             *_secondary(groups), *_cost_lines(cells, step_s, grid_step_seconds(groups))]
+             *_secondary(groups), *_cost_lines(cells, step_s, grid_step_seconds(groups)),
+             *time_lines(before or [], "#19's medium grid"), TIME_CUTS, "",
+             *time_lines(cells, "this grid")]
     lines += ["Curves per arm and budget (seed mean and 95% t band; periodic greedy evals on "
               "20 eval states per task; held-out protocol):", "", _curves(groups, ctx), ""]
     lines += oracle_lines(groups, ctx, "sample_efficiency_fewshot_regret.png")

@@ -104,7 +104,8 @@ def _scale_section(cells: list[dict], title: str, bench: str, scale: str, ctx: C
         return lines + [*FEWSHOT_RULE, "", f"The grid has not started: no `{bench}` cell "
                         f"records at scale `{scale}` yet.", ""]
     lines += [f"{len(cells)} cells, seeds {sorted({c['seed'] for c in cells})}.", ""]
-    lines += fewshot(cells, ctx, t2_step_seconds(by_benchmark.get("rl_climb", [])))
+    medium = [c for c in by_benchmark.get(bench, []) if c["scale"] == "medium"]
+    lines += fewshot(cells, ctx, t2_step_seconds(by_benchmark.get("rl_climb", [])), medium)
     return lines + ["", *_provenance(cells), ""]
 
 
