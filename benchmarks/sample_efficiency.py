@@ -66,8 +66,10 @@ in RESULTS.md by ``benchmarks/report/fewshot.py``, which holds the rule's text):
   (``analysis.seeds_for_power``: the seed-level spread, floored by the eval noise; a
   two-sided paired t-test at 5%), the seeds for 80% power against a 3-point paired
   difference at 256; the primary arms run ``max(that, 5)`` seeds (``--primary-seeds``),
-  the pilot cells count. The estimate is written here once measured:
-  *not measured yet*.
+  the pilot cells count. The estimate, measured on 2026-12-22 from the pilot's four cells
+  (RESULTS.md renders it from them): paired difference -0.009, sd of one seed's paired
+  difference 0.020 (the seed spread 0.016, floored by the eval noise 0.020), so **6 seeds**
+  for 80% power against 0.03 (:data:`FEWSHOT_PRIMARY_SEEDS`, the grid's default since).
 * *The verdict*: primary (a) GRPO@512's interactions to reach its own final success over
   the ExToken arm@256's interactions to reach it (seed-mean curves of the periodic evals;
   > 1: ExToken needs fewer), with a bootstrap interval over seeds, a draw in which the
@@ -110,8 +112,8 @@ Usage::
     python benchmarks/sample_efficiency.py --scale medium --shard 1/2
     python benchmarks/make_results.py
 
-    # the few-shot grid: the pilot cells run first; then rerun with the power estimate's
-    # seeds (--primary-seeds N), the finished cells are kept
+    # the few-shot grid: the pilot cells ran first; the primary arms now run the power
+    # estimate's seeds (FEWSHOT_PRIMARY_SEEDS; --primary-seeds N overrides), cells are kept
     python benchmarks/sample_efficiency.py --scale fewshot --shard 0/2 &
     python benchmarks/sample_efficiency.py --scale fewshot --shard 1/2
 """
@@ -165,6 +167,10 @@ PEER_SEEDS = 1
 FEWSHOT_PILOT = {"arms": [["grpo", 256], ["extoken_recipe", 256]], "seeds": [0, 1]}
 #: the primary arms' seeds before the estimate, and at least
 MIN_PRIMARY_SEEDS = 5
+#: the primary arms' seeds by the pilot's power estimate (the docstring; RESULTS.md's
+#: "Power estimate" line; tests/test_sample_efficiency.py checks it against the committed
+#: pilot cells)
+FEWSHOT_PRIMARY_SEEDS = 6
 SECONDARY_SEEDS = 3
 #: the few-shot grid's RL steps, by the docstring's rule (:func:`fewshot_steps_rule` over
 #: #31's T2 cells), decided on 2026-12-22 before any of the grid's cells: GRPO@512's seed
@@ -230,7 +236,7 @@ SCALES = {
     "fewshot": dict(suite="spatial", **FEW_SHOT_START,
                     methods=["grpo", "extoken_recipe", "uniform", "grpo_peer",
                              "extoken_recipe_peer"], budgets=[256, 512],
-                    steps=FEWSHOT_STEPS, seeds=list(range(MIN_PRIMARY_SEEDS)), eval_every=10,
+                    steps=FEWSHOT_STEPS, seeds=list(range(FEWSHOT_PRIMARY_SEEDS)), eval_every=10,
                     eval_init_states=20, final_eval_init_states=50, warmup_seed="rl_seed",
                     oracle_budgets=[256, 512], eval_oracle_every=20,
                     arms={"primary": FEWSHOT_PRIMARY, "secondary": FEWSHOT_SECONDARY,
@@ -274,8 +280,9 @@ def _fewshot_priority(params: dict) -> tuple:
 def make_grid(scale: str, spec: dict | None = None, primary_seeds: int | None = None) -> Grid:
     """The method x budget x seed grid of ``scale`` (or of an explicit ``spec``).
 
-    ``primary_seeds`` (the few-shot grid only): the primary arms' seeds, from the power
-    estimate; at least :data:`MIN_PRIMARY_SEEDS`.
+    ``primary_seeds`` (the few-shot grid only): the primary arms' seeds, at least
+    :data:`MIN_PRIMARY_SEEDS`; None: the scale's (the power estimate's,
+    :data:`FEWSHOT_PRIMARY_SEEDS`).
     """
     s = dict(SCALES[scale] if spec is None else spec)
     arms = s.get("arms")
@@ -284,7 +291,7 @@ def make_grid(scale: str, spec: dict | None = None, primary_seeds: int | None = 
             raise ValueError("The few-shot grid's steps are not decided yet: FEWSHOT_STEPS is "
                              "set by fewshot_steps_rule() once #31's T2 cells reach step 60 on "
                              "every seed (see the docstring).")
-        n = MIN_PRIMARY_SEEDS if primary_seeds is None else int(primary_seeds)
+        n = len(s["seeds"]) if primary_seeds is None else int(primary_seeds)
         if n < MIN_PRIMARY_SEEDS:
             raise ValueError(f"primary_seeds must be >= {MIN_PRIMARY_SEEDS} (#33: no fewer than "
                              f"5, and at least the power estimate's), got {primary_seeds!r}.")

@@ -87,8 +87,8 @@ def test_fewshot_grid_runs_the_pilot_first_and_each_arm_on_its_own_seeds(tmp_pat
     bench = load_benchmark("sample_efficiency")
     cells = bench.make_grid("fewshot", spec=_fewshot_spec(bench)).cells("fewshot", tmp_path)
     keys = [(c.params["method"], c.params["budget"], c.params["seed"]) for c in cells]
-    # primary arms on 5 seeds, secondary on 3, the peer protocol's two arms on 1
-    assert len(keys) == 3 * 5 + 2 * 3 + 2
+    # primary arms on the power estimate's seeds, secondary on 3, the peer protocol's on 1
+    assert len(keys) == 3 * bench.FEWSHOT_PRIMARY_SEEDS + 2 * 3 + 2
     # the pilot (seeds 0-1 of GRPO@256 and the ExToken arm@256) runs first, the peer last
     assert set(keys[:4]) == {(m, 256, s) for m in ("grpo", "extoken_recipe") for s in (0, 1)}
     assert set(keys[-2:]) == {("grpo_peer", 512, 0), ("extoken_recipe_peer", 512, 0)}
@@ -164,3 +164,25 @@ def test_fewshot_steps_are_the_rules_answer_on_the_committed_t2_cells(load_bench
         pytest.skip("#31's T2 cells of seeds 0-2 are not all committed yet")
     assert bench.FEWSHOT_STEPS == bench.fewshot_steps_rule(cells)["steps"]
     assert bench.SCALES["fewshot"]["steps"] == bench.FEWSHOT_STEPS
+
+
+def test_fewshot_primary_seeds_are_the_pilots_power_estimate(tmp_path, load_benchmark):
+    import sys
+
+    bench = load_benchmark("sample_efficiency")
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "benchmarks"))
+    from report.context import group_cells
+    from report.fewshot import pilot_estimate, planned_seeds
+
+    from torchrl_extoken.recipes import load_cells
+
+    cells = load_cells(root / "results" / "sample_efficiency" / "fewshot")
+    estimate = pilot_estimate(group_cells(cells, "method", "budget"))
+    if estimate is None:
+        pytest.skip("the few-shot pilot's cells are not all committed yet")
+    assert bench.FEWSHOT_PRIMARY_SEEDS == planned_seeds(estimate) >= bench.MIN_PRIMARY_SEEDS
+    # the default grid runs the primary arms on exactly those seeds
+    cells = bench.make_grid("fewshot").cells("fewshot", tmp_path)
+    assert {c.params["seed"] for c in cells if c.params["method"] == "grpo"} == \
+        set(range(bench.FEWSHOT_PRIMARY_SEEDS))
