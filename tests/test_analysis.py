@@ -701,6 +701,26 @@ def test_grid_time_names_the_cell_whose_phase_ran_far_slower_than_its_arm():
     assert outliers(phase_rows(cells[::2])) == []
 
 
+def test_fewshot_projection_prices_missing_cells_by_their_arm_or_their_budget():
+    _make_results()  # puts benchmarks/ on sys.path
+    from report.fewshot import planned_cells, projected_hours
+
+    def cell(method, budget, seed, hours):
+        return {"params": {"method": method, "budget": budget}, "seed": seed,
+                "wall_time_s": hours * 3600}
+
+    assert sum(planned_cells(6).values()) == 3 * 6 + 2 * 3 + 2
+    assert projected_hours({}, 6) == (0, 26, None)
+    groups = {("grpo", 256): [cell("grpo", 256, 0, 1.0), cell("grpo", 256, 1, 1.0)],
+              ("grpo", 512): [cell("grpo", 512, 0, 4.0)]}
+    done, planned, hours = projected_hours(groups, 6)
+    # grpo@256: 6 x 1 h; grpo@512: 6 x 4 h; every other arm at the finished cells' median
+    # hours per rollout (1/256 h) times its budget: extoken_recipe@256 6 x 1, @512 3 x 2,
+    # uniform@256 3 x 1, the two peer arms at 512 2 x 2; over 2 shards
+    assert (done, planned) == (3, 26)
+    assert hours == pytest.approx((6 + 24 + 6 + 6 + 3 + 4) / 2)
+
+
 def test_fewshot_ratio_counts_an_arm_that_never_reaches_as_zero(tmp_path):
     page = _fewshot_page(tmp_path, 0.0, seeds=5, grpo512_gain=0.2)  # the arm ends below GRPO@512
     summary = next(line for line in page.splitlines()

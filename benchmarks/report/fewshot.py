@@ -218,22 +218,53 @@ def grid_step_seconds(groups: dict) -> float | None:
     return float(np.mean(steps)) if steps else None
 
 
-def _cost_lines(cells: list[dict], step_s: float | None, grid_step_s: float | None = None
-                ) -> list[str]:
+def planned_cells(n_seeds: int) -> dict[tuple, int]:
+    """The grid's cells per arm: the primary arms on ``n_seeds``, the secondary on
+    :data:`SECONDARY_SEEDS`, the peer protocol's on 1."""
+    return {**{k: n_seeds for k in PRIMARY}, **{k: SECONDARY_SEEDS for k in SECONDARY},
+            **{k: 1 for k in PEER}}
+
+
+def projected_hours(groups: dict, n_seeds: int) -> tuple[int, int, float | None]:
+    """(finished cells, planned cells, the grid's projected machine hours): each missing
+    cell at its arm's median cell hours, or, for an arm with none yet, at the median of the
+    finished cells' hours scaled to its budget (rollouts per step); None before any cell."""
+    plan = planned_cells(n_seeds)
+    done = {k: [c for c in groups.get(k, []) if c["seed"] < n] for k, n in plan.items()}
+    finished = [c for group in done.values() for c in group]
+    if not finished:
+        return 0, sum(plan.values()), None
+    per_rollout = float(np.median([c["wall_time_s"] / c["params"]["budget"] for c in finished]))
+    missing = 0.0
+    for (method, budget), n in plan.items():
+        own = [c["wall_time_s"] for c in done[(method, budget)]]
+        each = float(np.median(own)) if own else per_rollout * budget
+        missing += max(0, n - len(own)) * each
+    total = (sum(c["wall_time_s"] for c in finished) + missing) / 3600 / SHARDS
+    return len(finished), sum(plan.values()), total
+
+
+def _cost_lines(cells: list[dict], step_s: float | None, grid_step_s: float | None = None,
+                projection: tuple | None = None) -> list[str]:
     hours = machine_hours(cells)
+    ahead = []
+    if projection is not None and projection[2] is not None:
+        ahead = [f"Cells finished: {projection[0]} of {projection[1]}; at the finished cells' "
+                 f"pace the whole grid comes to ~{projection[2]:.1f} machine hours (a "
+                 "projection, not a measurement).", ""]
     source = "the fastest of #31's T2 cells"
     if grid_step_s is not None:  # timed in the same run as the grid, as #33 asks
         step_s, source = grid_step_s, "the mean of this grid's GRPO@512 cells, evals left out"
     if step_s is None:
         return [f"Cost: {hours:.1f} machine hours so far (cells' wall time over {SHARDS} "
-                "shards); this machine's B=512 step is not recorded here.", ""]
+                "shards); this machine's B=512 step is not recorded here.", "", *ahead]
     target = TARGET_HOURS * (step_s / SHARDS) / REFERENCE_STEP_S
     return [f"Cost: {hours:.1f} machine hours so far (cells' wall time, every segment, over "
             f"{SHARDS} shards on {SHARDS} cores), against the target of {TARGET_HOURS:.0f} h on a "
             f"machine whose B=512 step takes {REFERENCE_STEP_S:.0f} s, scaled by this machine's: "
             f"{step_s:.1f} s per B=512 step ({source}) with {SHARDS} cells "
             f"side by side ({step_s / SHARDS:.1f} "
-            f"s of the machine's time), so a target of {target:.1f} h here.", ""]
+            f"s of the machine's time), so a target of {target:.1f} h here.", "", *ahead]
 
 
 def _why_lines(groups: dict) -> list[str]:
@@ -364,7 +395,8 @@ def fewshot(cells: list[dict], ctx: Context, step_s: float | None = None,
     ctx.blocks["fewshot"] = [x for x in verdict if x][:2]
     lines = ["### The verdict where RL climbs: from the few-shot start", "", *RULE, "",
              *_power_lines(estimate, n_seeds), *verdict,
-             *_secondary(groups), *_cost_lines(cells, step_s, grid_step_seconds(groups)),
+             *_secondary(groups), *_cost_lines(cells, step_s, grid_step_seconds(groups),
+                                             projected_hours(everything, n_seeds)),
              *time_lines(before or [], "#19's medium grid"), TIME_CUTS, "",
              *time_lines(cells, "this grid")]
     lines += ["Curves per arm and budget (seed mean and 95% t band; periodic greedy evals on "
