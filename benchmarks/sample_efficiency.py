@@ -303,10 +303,9 @@ def make_grid(scale: str, spec: dict | None = None, primary_seeds: int | None = 
     def where(p):
         if arms is not None:  # the few-shot grid: its arms, each on its own seeds
             arm = [p["method"], p["budget"]]
-            return (arm in [list(a) for a in arms["primary"]] and p["seed"] < n) or \
-                (arm in [list(a) for a in arms["secondary"]] and p["seed"] < s["secondary_seeds"]) \
-                or (arm in [list(a) for a in arms.get("peer", [])]
-                    and p["seed"] < s.get("peer_seeds", 0))
+            return any(arm in [list(a) for a in arms.get(kind, [])] and p["seed"] < seeds
+                       for kind, seeds in (("primary", n), ("secondary", s["secondary_seeds"]),
+                                           ("peer", s.get("peer_seeds", 0))))
         # selector_only and the design changes run only in the 256 column
         if p["method"] == "selector_only" or p["method"] in DESIGN_CHANGES:
             return only is None or p["budget"] in only

@@ -20,7 +20,7 @@ from torchrl_extoken.analysis import (
 )
 
 from .context import NA, Context, ci, curve_of, fmt, group_cells, md_table, paired_finals, rate
-from .grid_time import time_lines
+from .grid_time import phase_rows, time_lines
 from .sample_efficiency import diagnostics_lines, oracle_lines
 
 #: the arms, as (method, budget)
@@ -212,10 +212,8 @@ def _power_lines(estimate, n_seeds: int) -> list[str]:
 def grid_step_seconds(groups: dict) -> float | None:
     """This machine's B=512 step timed in the grid itself: the mean collect + update time
     per RL step of its GRPO@512 cells (held-out; evals left out), None before the first."""
-    steps = [(c["result"]["wall_time"]["collect"] + c["result"]["wall_time"]["update"])
-             / c["settings"]["steps"] for c in groups.get(GRPO_512, [])
-             if isinstance(c["result"].get("wall_time"), dict) and c["settings"].get("steps")]
-    return float(np.mean(steps)) if steps else None
+    rows = phase_rows(groups.get(GRPO_512, [])).get(GRPO_512, [])
+    return float(np.mean([r["collect"] + r["update"] for r in rows])) if rows else None
 
 
 def planned_cells(n_seeds: int) -> dict[tuple, int]:
@@ -324,7 +322,7 @@ def peer_lines(peer: dict, held_out: dict) -> list[str]:
     never part of the verdict)."""
     rows = []
     for key, group in peer.items():
-        twin = {c["seed"]: c for c in held_out.get(PEER.get(key), [])}
+        twin = {c["seed"]: c for c in held_out.get(PEER[key], [])}
         for c in group:
             rows.append(_peer_row(f"{key[0]}@{key[1]}", "peer", c))
             if c["seed"] in twin:
